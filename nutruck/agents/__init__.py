@@ -1,0 +1,1 @@
+"""nuTruck agents."""

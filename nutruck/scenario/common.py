@@ -1,0 +1,162 @@
+"""Helpers every reader shares: lane geometry, resampling to 10 Hz, headings, routes from recorded paths."""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+from shapely import STRtree
+
+from .schema import DT, EgoTrack, Lane, MapData, Route
+
+
+def lane_polygon(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Lane area from its boundaries (both in the driving direction): left, then right reversed."""
+    return np.concatenate([left, right[::-1]], axis=0)
+
+
+def resample_polyline(line: np.ndarray, num: int) -> np.ndarray:
+    """``num`` points equally spaced by arc length along ``line`` ``(N, 2)``."""
+    seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return np.repeat(line[:1], num, axis=0)
+    t = np.linspace(0.0, s[-1], num)
+    return np.stack([np.interp(t, s, line[:, 0]), np.interp(t, s, line[:, 1])], axis=1)
+
+
+def centerline_from_boundaries(left: np.ndarray, right: np.ndarray, num: int | None = None) -> np.ndarray:
+    """Centreline as the mean of both boundaries resampled to the same number of points by arc length."""
+    if num is None:
+        length = max(np.linalg.norm(np.diff(left, axis=0), axis=1).sum(), np.linalg.norm(np.diff(right, axis=0), axis=1).sum())
+        num = int(np.clip(np.ceil(length / 1.0), 2, 200)) + 1
+    return 0.5 * (resample_polyline(left, num) + resample_polyline(right, num))
+
+
+def unwrap_heading(heading: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Unwrap ``(..., T)`` headings along time over the valid samples only (invalid samples are left as 0)."""
+    out = np.zeros_like(heading, dtype=np.float64)
+    flat_h = heading.reshape(-1, heading.shape[-1])
+    flat_v = valid.reshape(-1, valid.shape[-1])
+    flat_o = out.reshape(-1, heading.shape[-1])
+    for i in range(flat_h.shape[0]):  # once per track at load time, not a hot path
+        idx = np.flatnonzero(flat_v[i])
+        if len(idx):
+            flat_o[i, idx] = np.unwrap(flat_h[i, idx])
+    return out
+
+
+def uniform_times(t0_s: float, t1_s: float) -> np.ndarray:
+    """The 10 Hz grid from ``t0_s`` covering up to ``t1_s`` (seconds)."""
+    n = int(np.floor((t1_s - t0_s) / DT + 1e-6)) + 1
+    return t0_s + np.arange(n) * DT
+
+
+def interp_track(times_s: np.ndarray, values: np.ndarray, grid_s: np.ndarray, max_gap_s: float = 0.35) -> tuple[np.ndarray, np.ndarray]:
+    """Linearly interpolate a track sampled at ``times_s`` ``(N,)`` with ``values`` ``(N, C)`` onto ``grid_s``.
+
+    A grid time is valid when it lies within the sampled span and its neighbouring samples are at most
+    ``max_gap_s`` apart (no bridging over long occlusions).  Angles must be unwrapped beforehand.
+    Returns ``(values (G, C), valid (G,))``.
+    """
+    order = np.argsort(times_s)
+    times_s, values = times_s[order], values[order]
+    out = np.zeros((len(grid_s), values.shape[1]))
+    valid = np.zeros(len(grid_s), bool)
+    if len(times_s) == 0:
+        return out, valid
+    if len(times_s) == 1:
+        hit = np.abs(grid_s - times_s[0]) <= 0.5 * DT + 1e-6
+        out[hit] = values[0]
+        return out, hit
+    j = np.clip(np.searchsorted(times_s, grid_s), 1, len(times_s) - 1)
+    t_lo, t_hi = times_s[j - 1], times_s[j]
+    inside = (grid_s >= times_s[0] - 1e-6) & (grid_s <= times_s[-1] + 1e-6)
+    valid = inside & ((t_hi - t_lo) <= max_gap_s + 1e-9)
+    w = np.clip((grid_s - t_lo) / np.maximum(t_hi - t_lo, 1e-9), 0.0, 1.0)[:, None]
+    out = (1 - w) * values[j - 1] + w * values[j]
+    out[~valid] = 0.0
+    return out, valid
+
+
+def velocity_from_positions(x: np.ndarray, y: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Map-frame velocity ``(A, T)`` by central differences over valid neighbours (one-sided at the ends)."""
+    vx = np.zeros_like(x)
+    vy = np.zeros_like(y)
+    prev_ok = np.zeros_like(valid)
+    prev_ok[..., 1:] = valid[..., 1:] & valid[..., :-1]
+    next_ok = np.zeros_like(valid)
+    next_ok[..., :-1] = valid[..., :-1] & valid[..., 1:]
+    for arr, out in ((x, vx), (y, vy)):
+        back = np.zeros_like(arr)
+        back[..., 1:] = (arr[..., 1:] - arr[..., :-1]) / DT
+        fwd = np.zeros_like(arr)
+        fwd[..., :-1] = (arr[..., 1:] - arr[..., :-1]) / DT
+        both = prev_ok & next_ok
+        out[...] = np.where(both, 0.5 * (back + fwd), np.where(prev_ok, back, np.where(next_ok, fwd, 0.0)))
+    return vx, vy
+
+
+def _heading_at(line: np.ndarray, point: np.ndarray) -> float:
+    """Heading of polyline ``line`` at the segment nearest ``point``."""
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", point - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
+    d = np.linalg.norm(a + t[:, None] * ab - point, axis=1)
+    k = int(np.argmin(d))
+    return float(np.arctan2(ab[k, 1], ab[k, 0]))
+
+
+def derive_route(ego: EgoTrack, map_data: MapData, start: int = 0, max_heading_error: float = np.pi / 3) -> Route:
+    """The ordered lanes (and their roadblocks) the recorded ego drove through from step ``start`` on.
+
+    At every valid step the ego centre is matched to the lanes whose polygon contains it and whose
+    direction agrees with the ego heading within ``max_heading_error``; on ties the lane already on the
+    route, then a successor of the last route lane, then the nearest centreline wins.  Consecutive
+    duplicates are removed.  Steps on no lane add nothing.
+    """
+    lanes = list(map_data.lanes.values())
+    if not lanes:
+        return Route([], [], derived=True)
+    polys = [shapely.Polygon(l.polygon) if len(l.polygon) >= 3 else shapely.Point(l.centerline[0]).buffer(0.1) for l in lanes]
+    polys = [p if p.is_valid else p.buffer(0) for p in polys]
+    tree = STRtree(polys)
+    idx = np.flatnonzero(ego.valid[start:]) + start
+    pts = np.stack([ego.x[idx], ego.y[idx]], axis=1)
+    hits = tree.query(shapely.points(pts), predicate="intersects")  # (2, K): point index, lane index
+    route: list[str] = []
+    for i in range(len(pts)):
+        cand = hits[1][hits[0] == i]
+        best, best_key = None, None
+        for c in cand:
+            lane = lanes[c]
+            err = abs((_heading_at(lane.centerline, pts[i]) - ego.heading[idx[i]] + np.pi) % (2 * np.pi) - np.pi)
+            if err > max_heading_error:
+                continue
+            on_route = bool(route) and lane.id == route[-1]
+            successor = bool(route) and lane.id in map_data.lanes[route[-1]].successors
+            dist = shapely.distance(shapely.LineString(lane.centerline), shapely.Point(pts[i]))
+            key = (not on_route, not successor, dist)
+            if best_key is None or key < best_key:
+                best, best_key = lane.id, key
+        if best is not None and (not route or route[-1] != best):
+            route.append(best)
+    roadblocks: list[str] = []
+    for lane_id in route:
+        rb = map_data.lanes[lane_id].roadblock_id or lane_id
+        if not roadblocks or roadblocks[-1] != rb:
+            roadblocks.append(rb)
+    return Route(route, roadblocks, derived=True)
+
+
+HISTORY_STEPS = 20
+"""nuPlan's 2 s of history before the simulated window, in steps."""
+
+
+def default_window(num_steps: int) -> tuple[int, int]:
+    """``(sim_start_index, sim_num_steps)`` for a log of ``num_steps`` samples.
+
+    The window is nuPlan's 15 s (150 steps) with up to 2 s of history before it: the history shrinks first
+    when the log is short (a 15.5 s Argoverse 2 log gets 0.5 s), then the window itself.
+    """
+    start = min(HISTORY_STEPS, max(0, num_steps - 1 - 150))
+    return start, max(1, min(150, num_steps - 1 - start))
