@@ -1,0 +1,197 @@
+"""Batched planar geometry on torch tensors: angles, oriented boxes, polygons, polylines.
+
+Every function broadcasts over leading dimensions ``...`` and keeps the input's device and dtype.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+
+def wrap_angle(a: torch.Tensor) -> torch.Tensor:
+    """Angles wrapped to ``[-pi, pi)``."""
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
+def rotate(xy: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Rotate ``(..., 2)`` vectors counter-clockwise by ``angle`` ``(...)``."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    return torch.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], dim=-1)
+
+
+def box_corners(center: torch.Tensor, heading: torch.Tensor, length: torch.Tensor, width: torch.Tensor) -> torch.Tensor:
+    """Corners ``(..., 4, 2)`` of oriented boxes in nuPlan's order: front-left, rear-left, rear-right, front-right."""
+    half_l, half_w = 0.5 * length, 0.5 * width
+    local = torch.stack(
+        [torch.stack([half_l, half_w], -1), torch.stack([-half_l, half_w], -1), torch.stack([-half_l, -half_w], -1), torch.stack([half_l, -half_w], -1)],
+        dim=-2,
+    )  # (..., 4, 2)
+    return rotate(local, heading.unsqueeze(-1)) + center.unsqueeze(-2)
+
+
+def boxes_overlap(corners_a: torch.Tensor, corners_b: torch.Tensor) -> torch.Tensor:
+    """Whether oriented boxes overlap (separating-axis test); ``(..., 4, 2)`` each, broadcast; returns ``(...)`` bool.
+
+    Touching boxes (zero-area contact) count as overlapping, as shapely's ``intersects`` does.
+    """
+    def axes(c):
+        e = c[..., [1, 3], :] - c[..., [0, 0], :]  # two edge directions of a rectangle: (..., 2, 2)
+        return e / torch.linalg.norm(e, dim=-1, keepdim=True).clamp_min(1e-12)
+
+    ax = torch.cat(torch.broadcast_tensors(axes(corners_a), axes(corners_b)), dim=-2)  # (..., 4, 2)
+    pa = torch.einsum("...kd,...jd->...kj", ax, corners_a.expand(*ax.shape[:-2], 4, 2))  # (..., 4 axes, 4 corners)
+    pb = torch.einsum("...kd,...jd->...kj", ax, corners_b.expand(*ax.shape[:-2], 4, 2))
+    separated = (pa.amax(-1) < pb.amin(-1)) | (pb.amax(-1) < pa.amin(-1))
+    return ~separated.any(-1)
+
+
+def points_in_polygons(points: torch.Tensor, polygons: torch.Tensor, point_valid: torch.Tensor) -> torch.Tensor:
+    """Whether each point lies inside each polygon (even-odd rule).
+
+    ``points`` ``(..., M, 2)``; ``polygons`` ``(..., G, Q, 2)`` padded rings (not closed: the last valid
+    vertex connects back to the first); ``point_valid`` ``(..., G, Q)``.  Returns ``(..., M, G)`` bool.
+    Padding vertices are skipped by closing each ring at its last valid vertex.
+    """
+    Q = polygons.shape[-2]
+    n = point_valid.sum(-1, keepdim=True).clamp_min(1)  # (..., G, 1)
+    idx = torch.arange(Q, device=polygons.device)
+    nxt = torch.where(idx + 1 < n, idx + 1, torch.zeros_like(idx)).clamp_max(Q - 1)  # next valid vertex, wrapping
+    a = polygons  # (..., G, Q, 2)
+    b = torch.gather(polygons, -2, nxt.unsqueeze(-1).expand(*nxt.shape, 2))
+    px = points[..., :, None, None, 0]  # (..., M, 1, 1)
+    py = points[..., :, None, None, 1]
+    ax, ay = a[..., None, :, :, 0], a[..., None, :, :, 1]  # (..., 1, G, Q)
+    bx, by = b[..., None, :, :, 0], b[..., None, :, :, 1]
+    crosses = ((ay > py) != (by > py)) & (px < (bx - ax) * (py - ay) / torch.where((by - ay).abs() < 1e-12, torch.full_like(by, 1e-12), by - ay) + ax)
+    crosses = crosses & point_valid[..., None, :, :]
+    return (crosses.sum(-1) % 2) == 1
+
+
+def project_on_polylines(points: torch.Tensor, lines: torch.Tensor, point_valid: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Project points onto polylines.
+
+    ``points`` ``(..., M, 2)``; ``lines`` ``(..., L, P, 2)`` padded; ``point_valid`` ``(..., L, P)``.
+    Returns a dict of ``(..., M, L)`` tensors: ``distance`` (to the nearest point of the polyline, inf for
+    empty lines), ``arc`` (arc length of that point from the line start), ``lateral`` (signed offset,
+    left positive), ``heading`` (direction of the nearest segment), and ``length`` ``(..., L)``.
+    """
+    a, b = lines[..., :-1, :], lines[..., 1:, :]
+    seg_ok = point_valid[..., :-1] & point_valid[..., 1:]
+    d = b - a  # (..., L, P-1, 2)
+    seg_len = torch.linalg.norm(d, dim=-1) * seg_ok
+    cum = torch.cat([torch.zeros_like(seg_len[..., :1]), seg_len.cumsum(-1)], dim=-1)  # (..., L, P)
+    rel = points[..., :, None, None, :] - a[..., None, :, :, :]  # (..., M, L, P-1, 2)
+    dd = (d * d).sum(-1).clamp_min(1e-12)[..., None, :, :]
+    t = ((rel * d[..., None, :, :, :]).sum(-1) / dd).clamp(0, 1)
+    foot = a[..., None, :, :, :] + t[..., None] * d[..., None, :, :, :]
+    dist = torch.linalg.norm(points[..., :, None, None, :] - foot, dim=-1)
+    dist = torch.where(seg_ok[..., None, :, :], dist, torch.full_like(dist, float("inf")))
+    best = dist.argmin(-1, keepdim=True)  # (..., M, L, 1)
+    distance = dist.gather(-1, best).squeeze(-1)
+    seg_len_e = seg_len[..., None, :, :].expand_as(dist)
+    arc = cum[..., None, :, :-1].expand_as(dist).gather(-1, best).squeeze(-1) + (t.gather(-1, best) * seg_len_e.gather(-1, best)).squeeze(-1)
+    dx = d[..., None, :, :, 0].expand_as(dist).gather(-1, best).squeeze(-1)
+    dy = d[..., None, :, :, 1].expand_as(dist).gather(-1, best).squeeze(-1)
+    rx = rel[..., 0].gather(-1, best).squeeze(-1)
+    ry = rel[..., 1].gather(-1, best).squeeze(-1)
+    cross = dx * ry - dy * rx
+    lateral = torch.sign(cross) * distance
+    return {"distance": distance, "arc": arc, "lateral": lateral, "heading": torch.atan2(dy, dx), "length": cum[..., -1]}
+
+
+def lane_polygons(left: torch.Tensor, right: torch.Tensor, point_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Lane areas ``(..., L, 2P, 2)`` from padded boundaries: left boundary, then the right one reversed.
+
+    Returns ``(polygons, valid)``; the valid vertices come first in each ring, as
+    :func:`points_in_polygons` expects.
+    """
+    P = left.shape[-2]
+    n = point_valid.sum(-1)  # (..., L)
+    idx = torch.arange(P, device=left.device)
+    # reversed right boundary over its valid prefix: index n-1-k for k < n
+    rev = (n.unsqueeze(-1) - 1 - idx).clamp_min(0)
+    right_rev = torch.gather(right, -2, rev.unsqueeze(-1).expand(*rev.shape, 2))
+    valid_prefix = idx < n.unsqueeze(-1)
+    # place the reversed right boundary right after the left boundary's valid prefix
+    poly = torch.zeros(*left.shape[:-2], 2 * P, 2, dtype=left.dtype, device=left.device)
+    pos = torch.arange(2 * P, device=left.device)
+    in_left = pos < n.unsqueeze(-1)
+    in_right = (pos >= n.unsqueeze(-1)) & (pos < 2 * n.unsqueeze(-1))
+    left_src = pos.clamp_max(P - 1).expand(*n.shape, 2 * P)
+    right_src = (pos - n.unsqueeze(-1)).clamp(0, P - 1)
+    poly = torch.where(in_left.unsqueeze(-1), torch.gather(left, -2, left_src.unsqueeze(-1).expand(*left_src.shape, 2)), poly)
+    poly = torch.where(in_right.unsqueeze(-1), torch.gather(right_rev, -2, right_src.unsqueeze(-1).expand(*right_src.shape, 2)), poly)
+    del valid_prefix
+    return poly, in_left | in_right
+
+
+def polygon_bounds(polygons: torch.Tensor, point_valid: torch.Tensor) -> torch.Tensor:
+    """Axis-aligned bounds ``(..., G, 4)`` (xmin, ymin, xmax, ymax) of padded rings ``(..., G, Q, 2)``.
+
+    Empty rings get an empty box (``+inf`` minimum, ``-inf`` maximum) that contains no point.
+    """
+    inf = torch.tensor(float("inf"), dtype=polygons.dtype, device=polygons.device)
+    v = point_valid.unsqueeze(-1)
+    lo = torch.where(v, polygons, inf).amin(-2)
+    hi = torch.where(v, polygons, -inf).amax(-2)
+    return torch.cat([lo, hi], dim=-1)
+
+
+def points_in_polygons_sparse(points: torch.Tensor, polygons: torch.Tensor, point_valid: torch.Tensor, bounds: torch.Tensor | None = None, chunk: int = 131072) -> torch.Tensor:
+    """:func:`points_in_polygons` for ``points`` ``(B, M, 2)`` and ``polygons`` ``(B, G, Q, 2)``, testing only
+    the point/polygon pairs whose bounding box holds the point (the same result, far cheaper on maps).
+
+    Returns ``(B, M, G)`` bool.  ``bounds`` ``(B, G, 4)`` may be passed to reuse :func:`polygon_bounds`.
+    """
+    B, M, _ = points.shape
+    G = polygons.shape[1]
+    out = torch.zeros(B, M, G, dtype=torch.bool, device=points.device)
+    if G == 0 or M == 0:
+        return out
+    if bounds is None:
+        bounds = polygon_bounds(polygons, point_valid)
+    px, py = points[..., 0, None], points[..., 1, None]  # (B, M, 1)
+    lo_x, lo_y, hi_x, hi_y = (bounds[:, None, :, i] for i in range(4))
+    cand = (px >= lo_x) & (px <= hi_x) & (py >= lo_y) & (py <= hi_y)  # (B, M, G)
+    b, m, g = cand.nonzero(as_tuple=True)
+    for s in range(0, b.numel(), chunk):
+        bb, mm, gg = b[s : s + chunk], m[s : s + chunk], g[s : s + chunk]
+        inside = points_in_polygons(points[bb, mm][:, None, :], polygons[bb, gg][:, None], point_valid[bb, gg][:, None])
+        out[bb, mm, gg] = inside[:, 0, 0]
+    return out
+
+
+def points_polygon_boundary_distance(points: torch.Tensor, polygons: torch.Tensor, point_valid: torch.Tensor) -> torch.Tensor:
+    """Distance from each point to each ring's boundary: ``points`` ``(..., M, 2)``, ``polygons``
+    ``(..., G, Q, 2)`` padded rings, ``point_valid`` ``(..., G, Q)``; returns ``(..., M, G)`` (inf for empty
+    rings).  For a point outside a polygon this is shapely's ``polygon.distance(point)``.
+    """
+    Q = polygons.shape[-2]
+    n = point_valid.sum(-1, keepdim=True).clamp_min(1)
+    idx = torch.arange(Q, device=polygons.device)
+    nxt = torch.where(idx + 1 < n, idx + 1, torch.zeros_like(idx)).clamp_max(Q - 1)
+    a = polygons
+    b = torch.gather(polygons, -2, nxt.unsqueeze(-1).expand(*nxt.shape, 2))
+    d = (b - a)[..., None, :, :, :]  # (..., 1, G, Q, 2)
+    rel = points[..., :, None, None, :] - a[..., None, :, :, :]  # (..., M, G, Q, 2)
+    t = ((rel * d).sum(-1) / (d * d).sum(-1).clamp_min(1e-12)).clamp(0, 1)
+    dist = torch.linalg.norm(rel - t[..., None] * d, dim=-1)
+    dist = torch.where(point_valid[..., None, :, :], dist, torch.full_like(dist, float("inf")))
+    return dist.amin(-1)
+
+
+def segment_box_overlap(p0: torch.Tensor, p1: torch.Tensor, corners: torch.Tensor) -> torch.Tensor:
+    """Whether segments ``p0 -> p1`` ``(..., 2)`` touch oriented boxes ``(..., 4, 2)`` (separating axes:
+    the box's two edge directions and the segment's normal); returns ``(...)`` bool, touching counts."""
+    e = corners[..., [1, 3], :] - corners[..., [0, 0], :]
+    seg = p1 - p0
+    normal = torch.stack([-seg[..., 1], seg[..., 0]], -1)
+    ax = torch.cat([e, normal.unsqueeze(-2)], dim=-2)  # (..., 3, 2)
+    ax = ax / torch.linalg.norm(ax, dim=-1, keepdim=True).clamp_min(1e-12)
+    pb = torch.einsum("...kd,...jd->...kj", ax, corners)  # (..., 3, 4)
+    s0 = (ax * p0.unsqueeze(-2)).sum(-1)
+    s1 = (ax * p1.unsqueeze(-2)).sum(-1)
+    separated = (torch.maximum(s0, s1) < pb.amin(-1)) | (pb.amax(-1) < torch.minimum(s0, s1))
+    return ~separated.any(-1)
