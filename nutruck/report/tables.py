@@ -25,15 +25,21 @@ def scenario_row(s: Scenario) -> dict:
     }
 
 
+def _agent_summary(counts: dict[str, int]) -> str:
+    static = sum(v for k, v in counts.items() if k not in ("vehicle", "pedestrian", "bicycle"))
+    return f"V{counts.get('vehicle', 0)} P{counts.get('pedestrian', 0)} B{counts.get('bicycle', 0)} S{static}"
+
+
 def scenario_table(scenarios: list[Scenario]) -> Table:
-    table = Table(title=f"{len(scenarios)} scenarios", show_lines=False)
-    for col in ("id", "source", "duration", "window", "agents by type", "lanes", "map size", "tags"):
+    table = Table(title=f"{len(scenarios)} scenarios", caption="agents: V vehicle, P pedestrian, B bicycle, S static objects", show_lines=False)
+    table.add_column("id", overflow="fold", min_width=24)
+    for col in ("source", "duration", "window", "agents", "lanes", "map size", "tags"):
         table.add_column(col, overflow="fold")
     for s in scenarios:
         r = scenario_row(s)
-        agents = " ".join(f"{k}:{v}" for k, v in r["agents"].items()) or "-"
+        agents = _agent_summary(r["agents"])
         table.add_row(
             r["id"], r["source"], f"{r['duration_s']:.1f} s", f"{r['window_s']:.1f} s", agents, str(r["lanes"]),
-            f"{r['map_size_m'][0]} x {r['map_size_m'][1]} m", ",".join(r["tags"]) or "-",
+            f"{r['map_size_m'][0]}x{r['map_size_m'][1]} m", ",".join(r["tags"]) or "-",
         )
     return table

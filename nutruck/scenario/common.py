@@ -106,13 +106,32 @@ def _heading_at(line: np.ndarray, point: np.ndarray) -> float:
     return float(np.arctan2(ab[k, 1], ab[k, 0]))
 
 
+def _lane_path(map_data: MapData, start: str, goal: str, max_depth: int = 4) -> list[str] | None:
+    """Shortest lane sequence ``[start, ..., goal]`` through successors or lateral neighbours, or None."""
+    frontier, seen = [[start]], {start}
+    for _ in range(max_depth):
+        nxt = []
+        for path in frontier:
+            lane = map_data.lanes[path[-1]]
+            for n in (*lane.successors, *lane.left_neighbors, *lane.right_neighbors):
+                if n == goal:
+                    return path + [n]
+                if n in map_data.lanes and n not in seen:
+                    seen.add(n)
+                    nxt.append(path + [n])
+        frontier = nxt
+    return None
+
+
 def derive_route(ego: EgoTrack, map_data: MapData, start: int = 0, max_heading_error: float = np.pi / 3) -> Route:
     """The ordered lanes (and their roadblocks) the recorded ego drove through from step ``start`` on.
 
     At every valid step the ego centre is matched to the lanes whose polygon contains it and whose
     direction agrees with the ego heading within ``max_heading_error``; on ties the lane already on the
-    route, then a successor of the last route lane, then the nearest centreline wins.  Consecutive
-    duplicates are removed.  Steps on no lane add nothing.
+    route, then a successor of the last route lane, then a lane reachable from it in a few lane-graph hops
+    (successors or lateral neighbours; the lanes in between are inserted so that the route stays
+    connected), then the nearest centreline wins.  Consecutive duplicates are removed.  Steps on no lane
+    add nothing.
     """
     lanes = list(map_data.lanes.values())
     if not lanes:
@@ -134,11 +153,14 @@ def derive_route(ego: EgoTrack, map_data: MapData, start: int = 0, max_heading_e
                 continue
             on_route = bool(route) and lane.id == route[-1]
             successor = bool(route) and lane.id in map_data.lanes[route[-1]].successors
+            gap = _lane_path(map_data, route[-1], lane.id) if route and not (on_route or successor) else None
             dist = shapely.distance(shapely.LineString(lane.centerline), shapely.Point(pts[i]))
-            key = (not on_route, not successor, dist)
+            key = (not on_route, not successor, gap is None, dist)
             if best_key is None or key < best_key:
                 best, best_key = lane.id, key
         if best is not None and (not route or route[-1] != best):
+            bridge = _lane_path(map_data, route[-1], best) if route else None
+            route.extend(bridge[1:-1] if bridge else [])
             route.append(best)
     roadblocks: list[str] = []
     for lane_id in route:
