@@ -106,32 +106,14 @@ def _heading_at(line: np.ndarray, point: np.ndarray) -> float:
     return float(np.arctan2(ab[k, 1], ab[k, 0]))
 
 
-def _lane_path(map_data: MapData, start: str, goal: str, max_depth: int = 4) -> list[str] | None:
-    """Shortest lane sequence ``[start, ..., goal]`` through successors or lateral neighbours, or None."""
-    frontier, seen = [[start]], {start}
-    for _ in range(max_depth):
-        nxt = []
-        for path in frontier:
-            lane = map_data.lanes[path[-1]]
-            for n in (*lane.successors, *lane.left_neighbors, *lane.right_neighbors):
-                if n == goal:
-                    return path + [n]
-                if n in map_data.lanes and n not in seen:
-                    seen.add(n)
-                    nxt.append(path + [n])
-        frontier = nxt
-    return None
-
-
 def derive_route(ego: EgoTrack, map_data: MapData, start: int = 0, max_heading_error: float = np.pi / 3) -> Route:
     """The ordered lanes (and their roadblocks) the recorded ego drove through from step ``start`` on.
 
     At every valid step the ego centre is matched to the lanes whose polygon contains it and whose
     direction agrees with the ego heading within ``max_heading_error``; on ties the lane already on the
-    route, then a successor of the last route lane, then a lane reachable from it in a few lane-graph hops
-    (successors or lateral neighbours; the lanes in between are inserted so that the route stays
-    connected), then the nearest centreline wins.  Consecutive duplicates are removed.  Steps on no lane
-    add nothing.
+    route, then a successor of the last route lane, then the nearest centreline wins.  Consecutive
+    duplicates are removed; steps on no lane add nothing.  Gaps between consecutive lanes that are not
+    linked are then closed by :func:`repair_route`.
     """
     lanes = list(map_data.lanes.values())
     if not lanes:
@@ -153,21 +135,59 @@ def derive_route(ego: EgoTrack, map_data: MapData, start: int = 0, max_heading_e
                 continue
             on_route = bool(route) and lane.id == route[-1]
             successor = bool(route) and lane.id in map_data.lanes[route[-1]].successors
-            gap = _lane_path(map_data, route[-1], lane.id) if route and not (on_route or successor) else None
             dist = shapely.distance(shapely.LineString(lane.centerline), shapely.Point(pts[i]))
-            key = (not on_route, not successor, gap is None, dist)
+            key = (not on_route, not successor, dist)
             if best_key is None or key < best_key:
                 best, best_key = lane.id, key
         if best is not None and (not route or route[-1] != best):
-            bridge = _lane_path(map_data, route[-1], best) if route else None
-            route.extend(bridge[1:-1] if bridge else [])
             route.append(best)
+    return repair_route(route, map_data)
+
+
+def repair_route(lane_ids: list[str], map_data: MapData, max_hops: int = 3, derived: bool = True) -> Route:
+    """Close gaps in a route derived from the ego path where consecutive lanes are not linked.
+
+    In intersections, lane connectors overlap, so the path-matched lanes can jump between parallel
+    connectors.  Where lane ``b`` follows ``a`` without a successor or neighbour link, the lanes are re-linked
+    through the shortest successor chain (at most ``max_hops`` lanes) from the lane before ``a`` to ``b``
+    (which drops a spurious ``a``), else from ``a`` to ``b``; a gap that cannot be closed is kept.
+    """
+    lanes = map_data.lanes
+
+    def linked(a: str, b: str) -> bool:
+        la = lanes[a]
+        return b in la.successors or b in la.left_neighbors or b in la.right_neighbors
+
+    def chain(a: str, b: str) -> list[str] | None:  # intermediate lanes of the shortest successor chain a -> b
+        frontier, seen = [[a]], {a}
+        for _ in range(max_hops + 1):
+            nxt = []
+            for p in frontier:
+                for s in lanes[p[-1]].successors:
+                    if s == b:
+                        return p[1:]
+                    if s not in seen:
+                        seen.add(s)
+                        nxt.append(p + [s])
+            frontier = nxt
+        return None
+
+    out: list[str] = []
+    for b in lane_ids:
+        if out and not linked(out[-1], b):
+            via = chain(out[-2], b) if len(out) >= 2 else None
+            if via is not None:
+                out[-1:] = via
+            else:
+                out += chain(out[-1], b) or []
+        if not out or out[-1] != b:
+            out.append(b)
     roadblocks: list[str] = []
-    for lane_id in route:
-        rb = map_data.lanes[lane_id].roadblock_id or lane_id
+    for lane_id in out:
+        rb = lanes[lane_id].roadblock_id or lane_id
         if not roadblocks or roadblocks[-1] != rb:
             roadblocks.append(rb)
-    return Route(route, roadblocks, derived=True)
+    return Route(out, roadblocks, derived=derived)
 
 
 HISTORY_STEPS = 20

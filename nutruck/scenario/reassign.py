@@ -163,8 +163,11 @@ def reassign_ego(s: Scenario, track_id: str) -> Scenario:
     if s.metadata.ego_track_id in tr.ids:
         raise ScenarioError(f"scenario {s.id}: a track already has the ego's id {s.metadata.ego_track_id!r}")
     tracks = _concat(tr.select(keep), _former_ego_track(s))
-    extra = dict(s.metadata.extra)
+    # facts about the old ego's expert (e.g. CommonRoad's synthetic lane-following expert) no longer hold
+    extra = {k: v for k, v in s.metadata.extra.items() if k not in ("expert", "recorded_ego_steps")}
     extra["reassigned_from"] = s.id
+    if "expert" in s.metadata.extra:
+        extra["former_ego_expert"] = s.metadata.extra["expert"]
     metadata = dataclasses.replace(s.metadata, ego_track_id=track_id, tags=(), extra=extra)
     new = s.replace(
         id=f"{s.id}@{track_id}", tracks=tracks, ego=ego,
