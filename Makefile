@@ -20,8 +20,7 @@ test: venv
 	$(BIN)/python -m pytest -q
 
 benchmark: venv
-	$(BIN)/nutruck scenarios list
-	$(BIN)/nutruck scenarios render av2-sensor:7fab2350-7eaf-3b7e-a39d-6937a4c1bede --out $(OUT)/scene.png
+	$(BIN)/nutruck benchmark --planner expert --controller pure-pursuit --challenge all --out $(OUT)
 
 clean:
 	rm -rf $(VENV) runs

@@ -139,11 +139,25 @@ def polygon_bounds(polygons: torch.Tensor, point_valid: torch.Tensor) -> torch.T
     return torch.cat([lo, hi], dim=-1)
 
 
-def points_in_polygons_sparse(points: torch.Tensor, polygons: torch.Tensor, point_valid: torch.Tensor, bounds: torch.Tensor | None = None, chunk: int = 131072) -> torch.Tensor:
+def polygon_edges(polygons: torch.Tensor, point_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Edges of padded rings ``(..., G, Q, 2)``: ``(start, end)`` ``(..., G, Q, 2)`` each, the ring closed at
+    its last valid vertex; edges from padding vertices are degenerate (start == end) and never cross."""
+    Q = polygons.shape[-2]
+    n = point_valid.sum(-1, keepdim=True).clamp_min(1)
+    idx = torch.arange(Q, device=polygons.device)
+    nxt = torch.where(idx + 1 < n, idx + 1, torch.zeros_like(idx)).clamp_max(Q - 1)
+    end = torch.gather(polygons, -2, nxt.unsqueeze(-1).expand(*nxt.shape, 2))
+    end = torch.where(point_valid.unsqueeze(-1), end, polygons)
+    return polygons, end
+
+
+def points_in_polygons_sparse(points: torch.Tensor, polygons: torch.Tensor, point_valid: torch.Tensor, bounds: torch.Tensor | None = None,
+                              point_mask: torch.Tensor | None = None, chunk: int = 1024) -> torch.Tensor:
     """:func:`points_in_polygons` for ``points`` ``(B, M, 2)`` and ``polygons`` ``(B, G, Q, 2)``, testing only
     the point/polygon pairs whose bounding box holds the point (the same result, far cheaper on maps).
 
-    Returns ``(B, M, G)`` bool.  ``bounds`` ``(B, G, 4)`` may be passed to reuse :func:`polygon_bounds`.
+    Returns ``(B, M, G)`` bool.  ``bounds`` ``(B, G, 4)`` may be passed to reuse :func:`polygon_bounds`;
+    points where ``point_mask`` ``(B, M)`` is False are not tested (reported outside).
     """
     B, M, _ = points.shape
     G = polygons.shape[1]
@@ -155,11 +169,41 @@ def points_in_polygons_sparse(points: torch.Tensor, polygons: torch.Tensor, poin
     px, py = points[..., 0, None], points[..., 1, None]  # (B, M, 1)
     lo_x, lo_y, hi_x, hi_y = (bounds[:, None, :, i] for i in range(4))
     cand = (px >= lo_x) & (px <= hi_x) & (py >= lo_y) & (py <= hi_y)  # (B, M, G)
+    if point_mask is not None:
+        cand &= point_mask[..., None]
     b, m, g = cand.nonzero(as_tuple=True)
-    for s in range(0, b.numel(), chunk):
-        bb, mm, gg = b[s : s + chunk], m[s : s + chunk], g[s : s + chunk]
-        inside = points_in_polygons(points[bb, mm][:, None, :], polygons[bb, gg][:, None], point_valid[bb, gg][:, None])
-        out[bb, mm, gg] = inside[:, 0, 0]
+    if b.numel() == 0:
+        return out
+    a, e = polygon_edges(polygons, point_valid)
+    Q = polygons.shape[-2]
+    E = 16  # edges per group
+    C = -(-Q // E)
+    pad = C * E - Q
+
+    def grouped(x):  # (B, G, Q) -> (B, G, C, E), padding edges are degenerate (y0 == y1: never cross)
+        return torch.nn.functional.pad(x, (0, pad)).view(*x.shape[:-1], C, E)
+
+    x0, y0, x1, y1 = grouped(a[..., 0]), grouped(a[..., 1]), grouped(e[..., 0]), grouped(e[..., 1])
+    dy = y1 - y0
+    slope = (x1 - x0) / torch.where(dy.abs() < 1e-12, torch.full_like(dy, 1e-12), dy)
+    edge = torch.stack([x0, y0, y1, slope], -1)  # (B, G, C, E, 4)
+    # a horizontal ray to +x crosses an edge of a group only if the group's y-range holds the point's y
+    # and the group reaches right of the point: most groups of a map polygon are skipped
+    g_ylo, g_yhi = torch.minimum(y0, y1).amin(-1), torch.maximum(y0, y1).amax(-1)  # (B, G, C)
+    g_xhi = torch.maximum(x0, x1).amax(-1)
+    for s in range(0, b.numel(), 16 * chunk):
+        bb, mm, gg = b[s : s + 16 * chunk], m[s : s + 16 * chunk], g[s : s + 16 * chunk]
+        qx, qy = points[bb, mm, 0], points[bb, mm, 1]  # (n,)
+        live = (g_ylo[bb, gg] <= qy[:, None]) & (g_yhi[bb, gg] > qy[:, None]) & (g_xhi[bb, gg] > qx[:, None])  # (n, C)
+        p, c = live.nonzero(as_tuple=True)
+        count = torch.zeros(bb.numel(), dtype=torch.long, device=points.device)
+        for t in range(0, p.numel(), 4 * chunk):
+            pp, cc = p[t : t + 4 * chunk], c[t : t + 4 * chunk]
+            ex0, ey0, ey1, esl = edge[bb[pp], gg[pp], cc].unbind(-1)  # (k, E)
+            px_, py_ = qx[pp, None], qy[pp, None]
+            crosses = ((ey0 > py_) != (ey1 > py_)) & (px_ < esl * (py_ - ey0) + ex0)
+            count.index_add_(0, pp, crosses.sum(-1))
+        out[bb, mm, gg] = (count % 2) == 1
     return out
 
 

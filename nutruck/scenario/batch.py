@@ -8,12 +8,15 @@ G polygons, Q points per polygon.  Every padded entry is zero and masked invalid
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, fields
 
 import numpy as np
+import shapely
 import torch
+from shapely import STRtree
 
-from .schema import Scenario, TrafficLightState
+from .schema import Area, MapData, Scenario, TrafficLightState
 
 
 @dataclass
@@ -58,6 +61,22 @@ class ScenarioBatch:
     lane_traffic_light: torch.Tensor  # (B, T, L) int8
     goal: torch.Tensor  # (B, 3); NaN where the scenario has none
     lane_ids: list[list[str]]
+    # added for the metrics (nuPlan's roadblocks and intersections)
+    lane_roadblock: torch.Tensor | None = None
+    """``(B, L)`` long: index of the lane's roadblock (lane group) within its scenario; a lane without a
+    roadblock id is a roadblock of its own; the lanes and the connectors of one roadblock id are two
+    roadblocks, as in nuPlan (docs/parity.md); -1 for padding."""
+    intersection_polygons: torch.Tensor | None = None
+    """``(B, G, Q, 2)`` the map's intersection areas."""
+    intersection_point_valid: torch.Tensor | None = None
+    """``(B, G, Q)`` bool."""
+    lane_bounds: torch.Tensor | None = None
+    """``(B, L, 4)`` xmin, ymin, xmax, ymax over both boundaries of each lane (empty box for padding)."""
+    drivable_bounds: torch.Tensor | None = None
+    """``(B, G, 4)`` bounds of the drivable polygons."""
+    # added for the engine (placing the simulated ego on the recorded pose)
+    ego_rear_axle_to_center: torch.Tensor | None = None
+    """``(B,)`` distance from the recorded ego's rear axle forward to its box centre (m)."""
 
     @property
     def batch_size(self) -> int:
@@ -86,8 +105,65 @@ def _pad_polylines(lines: list[list[np.ndarray]], max_points: int) -> tuple[np.n
     return out, valid
 
 
-def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu", max_points: int = 64) -> ScenarioBatch:
-    """Pad and stack scenarios.  Polylines longer than ``max_points`` are resampled by arc length."""
+def _like_centerline(line: np.ndarray, lane) -> np.ndarray:
+    """``line`` resampled by arc length to the number of points of ``lane.centerline`` (unchanged if equal)."""
+    from .common import resample_polyline
+
+    return line if len(line) == len(lane.centerline) else resample_polyline(line, len(lane.centerline))
+
+
+CROP_RADIUS = 100.0
+"""Default map crop (m) around the expert's path in the simulated window: see :func:`crop_map`."""
+
+
+def crop_map(s: Scenario, radius: float = CROP_RADIUS) -> MapData:
+    """The part of ``s.map`` within ``radius`` of the recorded ego path over the simulated window.
+
+    Lanes that come within ``radius`` of the path are kept whole (and every route lane); drivable areas
+    and intersections are clipped to the path's bounding box grown by ``radius``.  Batches pad every
+    scenario to the largest map, so cropping keeps a city-sized map from slowing every other scenario's
+    map queries.  An ego 100 m away from the expert's path has long left the road, so no metric changes.
+    """
+    w = slice(s.sim_start_index, s.sim_start_index + s.sim_num_steps + 1)
+    ok = s.ego.valid[w]
+    pts = np.stack([s.ego.x[w][ok], s.ego.y[w][ok]], 1)
+    if len(pts) == 0:
+        return s.map
+    path = shapely.LineString(pts) if len(pts) > 1 else shapely.Point(pts[0])
+    zone = path.buffer(radius, quad_segs=4)
+    box = shapely.box(*zone.bounds)
+    lanes = list(s.map.lanes.values())
+    hit = set(STRtree([shapely.LineString(l.centerline) for l in lanes]).query(zone, predicate="intersects").tolist()) if lanes else set()
+    route = set(s.route.lane_ids)
+    kept = {l.id: l for i, l in enumerate(lanes) if i in hit or l.id in route}
+
+    def clip(areas: list[Area]) -> list[Area]:
+        out = []
+        for a in areas:
+            if len(a.polygon) < 3:
+                continue
+            poly = shapely.Polygon(a.polygon)
+            if not poly.is_valid:
+                poly = poly.buffer(0)
+            if not poly.intersects(box):
+                continue
+            if box.contains(poly):
+                out.append(a)
+                continue
+            part = poly.intersection(box)
+            for k, g in enumerate(getattr(part, "geoms", [part])):
+                if isinstance(g, shapely.Polygon) and g.area > 0:
+                    out.append(Area(f"{a.id}#{k}", np.asarray(g.exterior.coords)[:-1]))
+        return out
+
+    return dataclasses.replace(s.map, lanes=kept, drivable_areas=clip(s.map.drivable_areas), intersections=clip(s.map.intersections))
+
+
+def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu", max_points: int = 64, crop_radius: float | None = CROP_RADIUS) -> ScenarioBatch:
+    """Pad and stack scenarios.  Polylines longer than ``max_points`` are resampled by arc length; maps are
+    cropped to ``crop_radius`` around the expert path (:func:`crop_map`; None keeps the whole map)."""
+    if crop_radius is not None:
+        scenarios = [s.replace(map=crop_map(s, crop_radius)) for s in scenarios]
     B = len(scenarios)
     T = max(s.num_steps for s in scenarios)
     A = max((s.tracks.num_tracks for s in scenarios), default=0)
@@ -128,8 +204,9 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
     lane_lists = [list(s.map.lanes.values()) for s in scenarios]
     L = max((len(x) for x in lane_lists), default=0)
     cl, pv = _pad_polylines([[l.centerline - origin[b] for l in x] for b, x in enumerate(lane_lists)], max_points)
-    lb, _ = _pad_polylines([[l.left_boundary - origin[b] for l in x] for b, x in enumerate(lane_lists)], max_points)
-    rb, _ = _pad_polylines([[l.right_boundary - origin[b] for l in x] for b, x in enumerate(lane_lists)], max_points)
+    # the boundaries are resampled to their centreline's number of points, so that lane_point_valid holds for all three
+    lb, _ = _pad_polylines([[_like_centerline(l.left_boundary, l) - origin[b] for l in x] for b, x in enumerate(lane_lists)], max_points)
+    rb, _ = _pad_polylines([[_like_centerline(l.right_boundary, l) - origin[b] for l in x] for b, x in enumerate(lane_lists)], max_points)
     lane_valid = np.zeros((B, L), bool)
     speed = np.zeros((B, L))
     speed_default = np.zeros((B, L), bool)
@@ -153,6 +230,22 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
             if lane_id in index:
                 tl[b, : s.num_steps, index[lane_id]] = s.traffic_lights.states[:, j]
     dp, dv = _pad_polylines([[a.polygon - origin[b] for a in s.map.drivable_areas] for b, s in enumerate(scenarios)], 4 * max_points)
+    ip, iv = _pad_polylines([[a.polygon - origin[b] for a in s.map.intersections] for b, s in enumerate(scenarios)], 4 * max_points)
+
+    def bounds(points, valid):
+        v = valid[..., None]
+        return np.concatenate([np.where(v, points, np.inf).min(-2), np.where(v, points, -np.inf).max(-2)], -1)
+
+    lane_box = bounds(np.concatenate([lb, rb], 2), np.concatenate([pv, pv], 2)) if L else np.zeros((B, 0, 4))
+    drivable_box = bounds(dp, dv)
+    roadblock = np.full((B, L), -1, np.int64)
+    for b, lanes in enumerate(lane_lists):
+        rb_index: dict[tuple[str, str, bool], int] = {}
+        for i, l in enumerate(lanes):
+            # nuPlan's roadblocks hold lanes or lane connectors, never both (the nuPlan writer splits a mixed
+            # roadblock into a lane group and a lane-group connector): key on (roadblock, is_connector)
+            key = ("roadblock", l.roadblock_id, l.is_connector) if l.roadblock_id is not None else ("lane", l.id, l.is_connector)
+            roadblock[b, i] = rb_index.setdefault(key, len(rb_index))
 
     long = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.long, device=device)  # noqa: E731
     boolean = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.bool, device=device)  # noqa: E731
@@ -173,4 +266,8 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
         lane_traffic_light=torch.as_tensor(tl, device=device),
         goal=f(goal),
         lane_ids=[[l.id for l in x] for x in lane_lists],
+        lane_roadblock=long(roadblock),
+        intersection_polygons=f(ip), intersection_point_valid=boolean(iv),
+        lane_bounds=f(lane_box), drivable_bounds=f(drivable_box),
+        ego_rear_axle_to_center=f([s.ego.rear_axle_to_center for s in scenarios]),
     )

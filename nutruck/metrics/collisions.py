@@ -1,0 +1,141 @@
+"""``no_ego_at_fault_collisions``: nuPlan's collision types, fault rules and per-class scores.
+
+Each track counts once, at the first sample its box overlaps the ego's (nuPlan ``find_new_collisions``).
+Collision type at that sample (stopped threshold ``config.stopped_speed_threshold``, 0.05 m/s):
+ego stopped -> STOPPED_EGO; track static or stopped -> STOPPED_TRACK; track centre more than 150 deg from
+the heading seen from the rear axle -> ACTIVE_REAR; ego front bumper (FL -> FR) touches the track box ->
+ACTIVE_FRONT; else ACTIVE_LATERAL.  At fault: ACTIVE_FRONT, STOPPED_TRACK, or ACTIVE_LATERAL while the
+ego is not in one common / connected lane.  Score: 1 without at-fault collisions, else the product over
+the classes VRU / vehicle / object of ``max(0, 1 - n / (threshold + 1))`` (thresholds 0 / 0 / 1).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+import torch
+
+from ..geometry import box_corners, boxes_overlap, segment_box_overlap
+from ..scenario.schema import ObjectType
+from .config import MetricConfig
+from .frame import MetricFrame
+
+
+class CollisionType(IntEnum):
+    """nuPlan ``CollisionType``."""
+
+    STOPPED_EGO = 0
+    STOPPED_TRACK = 1
+    ACTIVE_FRONT = 2
+    ACTIVE_REAR = 3
+    ACTIVE_LATERAL = 4
+
+
+VRU_TYPES = (ObjectType.PEDESTRIAN, ObjectType.BICYCLE)
+VEHICLE_TYPES = (ObjectType.VEHICLE,)
+OBJECT_TYPES = (ObjectType.TRAFFIC_CONE, ObjectType.BARRIER, ObjectType.CZONE_SIGN, ObjectType.GENERIC_OBJECT)
+MOVING_AGENT_TYPES = (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.BICYCLE)
+
+
+def _isin(types: torch.Tensor, values) -> torch.Tensor:
+    return torch.isin(types, torch.tensor([int(v) for v in values], device=types.device))
+
+
+def relative_angle(origin: torch.Tensor, heading: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """nuPlan ``get_agent_relative_angle``: angle (rad) between the heading and the direction to ``target``."""
+    v = target - origin
+    n = torch.linalg.norm(v, dim=-1).clamp_min(1e-12)
+    dot = (heading.cos() * v[..., 0] + heading.sin() * v[..., 1]) / n
+    return torch.arccos(dot.clamp(-1.0, 1.0))
+
+
+def agent_corners(frame: MetricFrame) -> torch.Tensor:
+    """``(B, A, K, 4, 2)`` track boxes."""
+    s = frame.agent_size
+    return box_corners(frame.agent_xy, frame.agent_heading, s[..., 0], s[..., 1])
+
+
+def track_speed(frame: MetricFrame) -> torch.Tensor:
+    """``(B, A, K)``: ``|v|`` for agents, 0 for static objects (nuPlan reads no velocity from them)."""
+    moving = _isin(frame.agent_type, MOVING_AGENT_TYPES)[..., None]
+    return torch.linalg.norm(frame.agent_vel, dim=-1) * moving
+
+
+def overlaps(frame: MetricFrame) -> torch.Tensor:
+    """``(B, A, K)`` bool: ego box and track box overlap at the sample (circle pre-check, then the exact test)."""
+    B, A, K = frame.agent_valid.shape
+    out = torch.zeros(B, A, K, dtype=torch.bool, device=frame.center.device)
+    if A == 0:
+        return out
+    ego_r = 0.5 * torch.hypot(frame.length, frame.width)[:, None, None]
+    ag_r = 0.5 * torch.hypot(frame.agent_size[..., 0], frame.agent_size[..., 1])
+    dist = torch.linalg.norm(frame.agent_xy - frame.center[:, None], dim=-1)
+    cand = frame.agent_valid & (dist < ego_r + ag_r)
+    b, a, k = cand.nonzero(as_tuple=True)
+    if b.numel():
+        s = frame.agent_size[b, a, k]
+        track = box_corners(frame.agent_xy[b, a, k], frame.agent_heading[b, a, k], s[:, 0], s[:, 1])
+        out[b, a, k] = boxes_overlap(frame.corners[b, k], track)
+    return out
+
+
+@dataclass
+class CollisionResult:
+    score: torch.Tensor
+    """``(B,)``."""
+    first_sample: torch.Tensor
+    """``(B, A)`` long: sample of the track's (only counted) collision, -1 without."""
+    kind: torch.Tensor
+    """``(B, A)`` long :class:`CollisionType`, -1 without collision."""
+    at_fault: torch.Tensor
+    """``(B, A)`` bool."""
+    at_fault_sample: torch.Tensor
+    """``(B, K)`` bool: an at-fault collision starts at the sample."""
+    counts: torch.Tensor
+    """``(B, 3)`` at-fault collisions with VRUs, vehicles, objects."""
+
+
+def classify_collisions(frame: MetricFrame, in_common: torch.Tensor, config: MetricConfig) -> CollisionResult:
+    """nuPlan ``find_new_collisions`` + ``classify_at_fault_collisions``; ``in_common`` ``(B, K)``."""
+    B, A, K = frame.agent_valid.shape
+    dev = frame.center.device
+    hit = overlaps(frame) & frame.valid[:, None, :]
+    has = hit.any(-1)
+    first = torch.where(has, hit.float().argmax(-1), torch.full((B, A), -1, device=dev, dtype=torch.long))
+    kk = first.clamp_min(0)
+    bi = torch.arange(B, device=dev)[:, None].expand(B, A)
+    ai = torch.arange(A, device=dev)[None].expand(B, A)
+
+    ego_speed = frame.speed[bi, kk]
+    static = ~_isin(frame.agent_type, MOVING_AGENT_TYPES)
+    tr_speed = torch.linalg.norm(frame.agent_vel[bi, ai, kk], dim=-1)
+    stopped_ego = ego_speed <= config.stopped_speed_threshold
+    stopped_track = static | (tr_speed <= config.stopped_speed_threshold)
+    behind = relative_angle(frame.rear_axle[bi, kk], frame.heading[bi, kk], frame.agent_xy[bi, ai, kk]) > math.radians(config.behind_angle_deg)
+    ego_c = frame.corners[bi, kk]  # (B, A, 4, 2)
+    s = frame.agent_size[bi, ai, kk]
+    tr_c = box_corners(frame.agent_xy[bi, ai, kk], frame.agent_heading[bi, ai, kk], s[..., 0], s[..., 1])
+    front = segment_box_overlap(ego_c[..., 0, :], ego_c[..., 3, :], tr_c)
+    kind = torch.full((B, A), int(CollisionType.ACTIVE_LATERAL), device=dev, dtype=torch.long)
+    kind = torch.where(front, int(CollisionType.ACTIVE_FRONT), kind)
+    kind = torch.where(behind, int(CollisionType.ACTIVE_REAR), kind)
+    kind = torch.where(stopped_track, int(CollisionType.STOPPED_TRACK), kind)
+    kind = torch.where(stopped_ego, int(CollisionType.STOPPED_EGO), kind)
+    kind = torch.where(has, kind, -1)
+
+    common_at = in_common[bi, kk]
+    at_fault = has & (
+        (kind == CollisionType.ACTIVE_FRONT) | (kind == CollisionType.STOPPED_TRACK) | ((kind == CollisionType.ACTIVE_LATERAL) & ~common_at)
+    )
+    counts = torch.stack([(at_fault & _isin(frame.agent_type, t)).sum(-1) for t in (VRU_TYPES, VEHICLE_TYPES, OBJECT_TYPES)], -1)
+    thr = torch.tensor(
+        [config.max_violation_threshold_vru, config.max_violation_threshold_vehicle, config.max_violation_threshold_object],
+        device=dev, dtype=frame.center.dtype,
+    )
+    per_class = (1.0 - counts.to(thr.dtype) / (thr + 1.0)).clamp_min(0.0)
+    score = torch.where(counts.sum(-1) == 0, torch.ones_like(per_class[:, 0]), per_class.prod(-1))
+    at_fault_sample = torch.zeros(B, K + 1, dtype=torch.bool, device=dev)
+    at_fault_sample.scatter_(1, torch.where(at_fault, kk, K), True)
+    return CollisionResult(score, first, kind, at_fault, at_fault_sample[:, :K], counts)

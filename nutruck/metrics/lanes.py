@@ -1,0 +1,188 @@
+"""Which lanes / lane connectors a pose belongs to, as nuPlan's ``route_extractor`` decides it.
+
+A set of map objects is a ``(B, L)`` bool mask over the batch's lanes; "the first object" of a set is its
+lowest lane index (nuPlan takes the first object its map query returns).  Every function is batched over
+scenarios and loops only over time, as the devkit's rules are sequential.
+
+* :func:`current_route_objects`: the lane containing the point, else every connector containing it;
+* :func:`get_route`: the lane sequence of a path (centre poses), with the candidate, connector-proximity
+  and extra-connector rules of ``get_route``;
+* :func:`corners_route`: the same per box corner (``extract_corners_route``);
+* :func:`in_common_or_connected_route`: all four corners in one lane, or in lanes connected rear to front
+  (``extract_common_or_connecting_route_objs``); False when a corner is off-lane.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..geometry import points_polygon_boundary_distance
+
+
+def first_index(mask: torch.Tensor) -> torch.Tensor:
+    """Index of the first True along the last dim (0 where none)."""
+    L = mask.shape[-1]
+    ar = torch.arange(L, 0, -1, device=mask.device)
+    return (mask.long() * ar).argmax(-1)
+
+
+def one_hot_first(mask: torch.Tensor) -> torch.Tensor:
+    """Mask keeping only the first True along the last dim."""
+    out = torch.zeros_like(mask)
+    out.scatter_(-1, first_index(mask).unsqueeze(-1), True)
+    return out & mask.any(-1, keepdim=True)
+
+
+def _edges(sets: torch.Tensor, lists: torch.Tensor) -> torch.Tensor:
+    """Union over the objects in ``sets`` ``(B, ..., L)`` of their edges ``lists`` ``(B, L, S)`` (-1 padding)."""
+    shape = sets.shape
+    B, L = shape[0], shape[-1]
+    flat = sets.reshape(B, -1, L)
+    b, m, i = flat.nonzero(as_tuple=True)  # the (few) members of every set
+    e = lists[b, i]  # (n, S)
+    ok = e >= 0
+    out = torch.zeros(B, flat.shape[1], L + 1, dtype=torch.bool, device=sets.device)
+    S = e.shape[-1]
+    out[b[:, None].expand(-1, S), m[:, None].expand(-1, S), torch.where(ok, e, L)] = True
+    return out[..., :L].reshape(shape)
+
+
+def outgoing(sets: torch.Tensor, successor: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """Union of the outgoing edges of the objects in ``sets`` ``(B, ..., L)``; ``successor`` is the
+    frame's ``(successor lists, predecessor lists)``."""
+    return _edges(sets, successor[0])
+
+
+def incoming(sets: torch.Tensor, successor: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """Union of the incoming edges of the objects in ``sets``."""
+    return _edges(sets, successor[1])
+
+
+def current_route_objects(inside: torch.Tensor, is_connector: torch.Tensor) -> torch.Tensor:
+    """nuPlan ``get_current_route_objects``: the (first) lane holding the point, else every connector holding it.
+
+    ``inside`` ``(B, ..., L)`` point-in-lane; ``is_connector`` ``(B, L)``."""
+    conn = is_connector.reshape(is_connector.shape[0], *([1] * (inside.dim() - 2)), is_connector.shape[-1])
+    lanes = inside & ~conn
+    return torch.where(lanes.any(-1, keepdim=True), one_hot_first(lanes), inside & conn)
+
+
+def _with_candidates(inside: torch.Tensor, cand: torch.Tensor, successor, cand_out: torch.Tensor | None = None) -> torch.Tensor:
+    """nuPlan ``get_route_obj_with_candidates`` (empty where ``cand`` is empty); ``cand_out`` the outgoing
+    edges of ``cand`` when already known."""
+    hit = inside & cand
+    found = hit.any(-1, keepdim=True)
+    single = cand.sum(-1, keepdim=True) == 1
+    if not bool((single & ~found).any()):  # nobody needs the outgoing edges (the usual case)
+        return hit
+    out = outgoing(cand, successor) if cand_out is None else cand_out
+    via_out = inside & out & single
+    return torch.where(found, hit, via_out)
+
+
+def get_route(inside: torch.Tensor, valid: torch.Tensor, points: torch.Tensor, in_intersection: torch.Tensor,
+              is_connector: torch.Tensor, successor, lane_polygon: torch.Tensor,
+              lane_polygon_valid: torch.Tensor, proximity: float) -> torch.Tensor:
+    """nuPlan ``get_route`` over a path: ``(B, K, L)`` route-object sets per sample.
+
+    ``inside`` ``(B, K, L)`` point-in-lane, ``valid`` ``(B, K)``, ``points`` ``(B, K, 2)``,
+    ``in_intersection`` ``(B, K)``.  Invalid samples (only after a scenario's end) get empty sets.
+    """
+    B, K, L = inside.shape
+    conn = is_connector
+    route = torch.zeros_like(inside)
+    cur = torch.zeros(B, L, dtype=torch.bool, device=inside.device)
+    for k in range(K):
+        ins = inside[:, k]
+        cand = _with_candidates(ins, cur, successor)
+        fresh_needed = ~cand.any(-1)
+        fresh = current_route_objects(ins, conn)
+        obj = torch.where(fresh_needed[:, None], fresh, cand)
+        if k > 1:
+            prev = route[:, k - 1]
+            prev_conn = prev.any(-1) & conn.gather(1, first_index(prev)[:, None])[:, 0]
+            fresh_conn = fresh.any(-1) & conn.gather(1, first_index(fresh)[:, None])[:, 0]
+            rule = fresh_needed & prev_conn & (fresh_conn | (~fresh.any(-1) & in_intersection[:, k]))
+            if bool(rule.any()):
+                rows = rule.nonzero().flatten()
+                dist = points_polygon_boundary_distance(points[rows, k][:, None], lane_polygon[rows], lane_polygon_valid[rows])[:, 0]
+                inside_prev = ins[rows]  # a pose inside a polygon is at distance 0
+                near = prev[rows] & ((dist < proximity) | inside_prev)
+                keep = near.any(-1)
+                obj[rows] = torch.where(keep[:, None], near, obj[rows])
+        obj = obj & valid[:, k, None]
+        route[:, k] = obj
+        cur = obj
+    return remove_extra_lane_connectors(route, valid, conn, successor)
+
+
+def remove_extra_lane_connectors(route: torch.Tensor, valid: torch.Tensor, is_connector: torch.Tensor, successor) -> torch.Tensor:
+    """nuPlan ``remove_extra_lane_connectors``: a backward pass that narrows multi-object sets to the one the
+    path ends up in (including the devkit's behaviour of emptying a set whose successor sample is empty)."""
+    K = route.shape[1]
+    out = route.clone()
+    for k in range(K - 2, -1, -1):
+        cur = route[:, k]
+        nxt = out[:, k + 1]
+        active = valid[:, k] & valid[:, k + 1] & (cur.sum(-1) > 1)
+        if not bool(active.any()):  # only samples with several objects are narrowed
+            continue
+        subset = ~(nxt & ~cur).any(-1)
+        replace = active & (cur.sum(-1) > nxt.sum(-1)) & subset
+        new = torch.where(replace[:, None], nxt, cur)
+        nxt_first = first_index(nxt)
+        nxt_is_lane = nxt.any(-1) & ~is_connector.gather(1, nxt_first[:, None])[:, 0]
+        inc = incoming(one_hot_first(nxt), successor)  # incoming edges of nxt's first lane
+        keep = cur & inc
+        cull = active & nxt_is_lane & keep.any(-1)
+        new = torch.where(cull[:, None], keep, new)
+        out[:, k] = torch.where(active[:, None], new, cur)
+    return out
+
+
+def corners_route(inside: torch.Tensor, valid: torch.Tensor, is_connector: torch.Tensor, successor) -> torch.Tensor:
+    """nuPlan ``extract_corners_route``: ``inside`` ``(B, K, 4, L)`` -> route-object sets ``(B, K, 4, L)``,
+    with the candidate set carried from one sample to the next (and its sample-1 update quirk)."""
+    B, K, C, L = inside.shape
+    out = torch.zeros_like(inside)
+    cand = torch.zeros(B, L, dtype=torch.bool, device=inside.device)
+    for k in range(K):
+        if k != 1:
+            # the candidate set is fixed within the sample: all corners at once
+            ins = inside[:, k]  # (B, C, L)
+            obj = _with_candidates(ins, cand[:, None], successor)
+            obj = torch.where(obj.any(-1, keepdim=True), obj, current_route_objects(ins, is_connector))
+            obj = obj & valid[:, k, None, None]
+            out[:, k] = obj
+            cand = obj.any(1)
+            continue
+        # sample 1: the devkit adds each corner's fresh result to the candidates of the next corners
+        nxt = torch.zeros_like(cand)
+        for c in range(C):
+            ins = inside[:, k, c]
+            obj = _with_candidates(ins, cand, successor)
+            need = ~obj.any(-1, keepdim=True)
+            fresh = current_route_objects(ins, is_connector)
+            obj = torch.where(need, fresh, obj)
+            cand = cand | (fresh & need)
+            obj = obj & valid[:, k, None]
+            out[:, k, c] = obj
+            nxt = nxt | obj
+        cand = nxt
+    return out
+
+
+def in_common_or_connected_route(corner_sets: torch.Tensor, successor) -> torch.Tensor:
+    """``(B, K)`` bool: nuPlan's ``timestamps_in_common_or_connected_route_objs`` membership.
+
+    ``corner_sets`` ``(B, K, 4, L)`` in FL, RL, RR, FR order."""
+    fl, rl, rr, fr = corner_sets.unbind(2)
+    all_in = corner_sets.any(-1).all(-1)
+    common = (fl & rl & rr & fr).any(-1)
+    rr_o = rr | outgoing(rr, successor)
+    rl_o = rl | outgoing(rl, successor)
+    rear = ((rl & rr_o) | (rr & rl_o)).any(-1)
+    fl_i = fl | incoming(fl, successor)
+    fr_i = fr | incoming(fr, successor)
+    connected = rear & ((fl_i & rr_o) & (fr_i & rl_o)).any(-1)
+    return all_in & (common | connected)

@@ -1,0 +1,273 @@
+"""The benchmark runner, its commands and the rollout renderer, on short hand-made scenes.
+
+The scenes: a straight 4 m lane, the recorded car at 10 m/s for a 3 s window, one vehicle 40 m ahead at the
+same speed.  "pinch" adds a stopped car beside the lane that the recorded car passes but the truck's wider
+footprint hits: the feasibility filter must drop it.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from nutruck.planning import PLANNERS
+from nutruck.scenario.schema import (
+    Area, EgoTrack, Lane, MapData, Metadata, Route, Scenario, TrafficLights, Tracks, validate,
+)
+from nutruck.sim.interfaces import TrajectoryPlanner
+from nutruck.sim.kept_list import feasibility_entries, read_kept_list, write_kept_list
+from nutruck.sim.runner import CHALLENGES, RunConfigError, load_rollout, run_benchmark, safe_id, summary_table
+
+CONTROLLER = "pure-pursuit"
+
+
+def make_scene(sid: str, pinch: bool = False, steps: int = 30, speed: float = 10.0) -> Scenario:
+    T = steps + 6
+    start = 3
+    t = np.arange(T) * 0.1
+    x = speed * (t - start * 0.1)
+    y = np.zeros(T)
+    cl = np.stack([np.linspace(-100.0, 400.0, 101), np.zeros(101)], 1)
+    left, right = cl + [0.0, 2.0], cl - [0.0, 2.0]
+    poly = np.concatenate([left, right[::-1]])
+    lane = Lane("L0", cl, left, right, poly, 15.0, False, roadblock_id="R0")
+    area = np.array([[-100.0, -6.0], [400.0, -6.0], [400.0, 6.0], [-100.0, 6.0]])
+    mp = MapData({"L0": lane}, drivable_areas=[Area("D0", area)], crosswalks=[Area("C0", np.array([[60, -2], [64, -2], [64, 2], [60, 2.0]]))])
+    xs, ys, vx = [x + 40.0], [y], [np.full(T, speed)]
+    if pinch:  # a parked car whose near edge is 1.1 m from the lane centre: 0.1 m clear of the car, not of the truck
+        xs.append(np.full(T, 15.0))
+        ys.append(np.full(T, 2.0))
+        vx.append(np.zeros(T))
+    k = len(xs)
+    tracks = Tracks(
+        [f"a{i}" for i in range(k)], np.zeros(k, np.int8), ["car"] * k, np.stack(xs), np.stack(ys), np.zeros((k, T)),
+        np.stack(vx), np.zeros((k, T)), 4.5 * np.ones((k, T)), 1.8 * np.ones((k, T)), 1.6 * np.ones((k, T)), np.ones((k, T), bool),
+    )
+    ego = EgoTrack(x, y, np.zeros(T), np.full(T, speed), np.zeros(T), np.ones(T, bool), 4.8, 2.0, 1.6, 1.4)
+    s = Scenario(sid, mp, tracks, ego, TrafficLights.empty(T), Route(["L0"], ["R0"], False), np.array([x[-1], 0.0, 0.0]),
+                 0, start, steps, Metadata("handmade", sid))
+    return validate(s)
+
+
+class _Delegating(TrajectoryPlanner):
+    """The expert planner, with a hook that sees every batch it is reset for."""
+
+    def __init__(self, hook=None, nan_for=None, raise_for=None):
+        self.inner = PLANNERS["expert"]() if callable(PLANNERS["expert"]) else PLANNERS["expert"]
+        self.horizon = getattr(self.inner, "horizon", 80)
+        self.hook, self.nan_for, self.raise_for = hook, nan_for, raise_for
+
+    def reset(self, batch):
+        self.ids = list(batch.ids)
+        if self.hook:
+            self.hook(self.ids)
+        self.inner.reset(batch)
+
+    def plan(self, obs):
+        p = self.inner.plan(obs)
+        if self.raise_for in self.ids and obs.step == 5:
+            raise RuntimeError(f"planner exploded on {self.raise_for}")
+        if self.nan_for in self.ids and obs.step == 5:
+            p = p.clone()
+            p[self.ids.index(self.nan_for)] = float("nan")
+        return p
+
+
+def _register(monkeypatch, name, **kw):
+    monkeypatch.setitem(PLANNERS, name, lambda: _Delegating(**kw))
+
+
+@pytest.fixture
+def scenes():
+    return [make_scene(f"road/{i}") for i in range(5)]
+
+
+def test_safe_ids_are_files_and_distinct():
+    assert safe_id("plain-id_1.x") == "plain-id_1.x"
+    a, b = safe_id("av2:a/b"), safe_id("av2:a_b")
+    assert "/" not in a and ":" not in a and a != b
+
+
+def test_resume_skips_finished_scenarios(tmp_path, monkeypatch, scenes):
+    calls: list[list[str]] = []
+
+    def interrupt_second(ids):
+        calls.append(ids)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+
+    _register(monkeypatch, "t-interrupt", hook=interrupt_second)
+    with pytest.raises(KeyboardInterrupt):
+        run_benchmark("t-interrupt", CONTROLLER, ["static"], scenes, tmp_path, batch_size=2, progress=False)
+    assert len(list((tmp_path / "results").glob("*.parquet"))) == 1  # the first batch is on disk
+
+    calls.clear()
+    _register(monkeypatch, "t-interrupt", hook=calls.append)
+    res = run_benchmark("t-interrupt", CONTROLLER, ["static"], scenes, tmp_path, batch_size=2, progress=False)
+    seen = [i for b in calls for i in b]
+    assert sorted(seen) == ["road/2", "road/3", "road/4"]  # road/0 and road/1 were not recomputed
+    assert res.resumed == 2 and res.computed == 3
+    assert sorted(res.rows["scenario_id"]) == [s.id for s in scenes]
+    assert not res.rows["failed"].any()
+
+    calls.clear()
+    again = run_benchmark("t-interrupt", CONTROLLER, ["static"], scenes, tmp_path, batch_size=2, progress=False)
+    assert calls == [] and again.computed == 0
+    pd.testing.assert_frame_equal(again.rows, res.rows)
+    merged = pd.read_parquet(tmp_path / "results.parquet")
+    assert len(merged) == 5 and set(merged["challenge"]) == {"static"}
+
+
+def test_a_run_directory_keeps_one_configuration(tmp_path, scenes):
+    run_benchmark("expert", CONTROLLER, ["static"], scenes[:1], tmp_path, progress=False, save_rollouts=False)
+    with pytest.raises(RunConfigError, match="planner"):
+        run_benchmark("constant-velocity", CONTROLLER, ["static"], scenes[:1], tmp_path, progress=False)
+    # another challenge in the same directory is allowed and recorded
+    run_benchmark("expert", CONTROLLER, ["nonreactive"], scenes[:1], tmp_path, progress=False, save_rollouts=False)
+    assert json.loads((tmp_path / "run.json").read_text())["challenges"] == ["static", "nonreactive"]
+
+
+@pytest.mark.parametrize("mode", ["raise", "nan"])
+def test_one_failing_scenario_is_one_failed_row(tmp_path, monkeypatch, scenes, mode):
+    bad = "road/2"
+    _register(monkeypatch, "t-bad", **({"raise_for": bad} if mode == "raise" else {"nan_for": bad}))
+    res = run_benchmark("t-bad", CONTROLLER, ["nonreactive"], scenes, tmp_path / "bad", batch_size=4, progress=False)
+    good = run_benchmark("expert", CONTROLLER, ["nonreactive"], scenes, tmp_path / "good", batch_size=4, progress=False)
+    rows = res.rows.set_index("scenario_id")
+    assert rows["failed"].tolist() == [i == bad for i in rows.index]
+    reason = rows.loc[bad, "failure"]
+    assert ("planner exploded on road/2" in reason) if mode == "raise" else reason != ""
+    assert rows.loc[bad, "score"] == 0 and np.isnan(rows.loc[bad, "drivable_area_compliance"])
+    ref = good.rows.set_index("scenario_id")
+    ok = [i for i in rows.index if i != bad]
+    np.testing.assert_allclose(rows.loc[ok, "score"].to_numpy(float), ref.loc[ok, "score"].to_numpy(float), atol=1e-6)
+    # a failed scenario counts 0 in the summary
+    n = len(scenes)
+    assert res.summary["nonreactive"]["failed"] == 1
+    assert res.summary["nonreactive"]["CLS"] == pytest.approx(100 * ref.loc[ok, "score"].sum() / n, abs=1e-4)
+    assert not (tmp_path / "bad" / "rollouts" / "nonreactive" / f"{safe_id(bad)}.npz").exists()
+
+
+def test_summary_table_layout():
+    summary = {
+        "static": {"CLS": 75.65, "CLS-Safe": 49.44, "NRS": 62.03, "EPAR": 85.63, "scenarios": 10, "failed": 1},
+        "reactive": {"CLS": 63.28, "CLS-Safe": 41.75, "NRS": 63.43, "EPAR": 76.65, "scenarios": 10, "failed": 0},
+        "nonreactive": {"CLS": 59.78, "CLS-Safe": 39.64, "NRS": 63.45, "EPAR": 77.02, "scenarios": 10, "failed": 0},
+    }
+    lines = summary_table("IDM", "iLQR", summary).splitlines()
+    head = [c.strip() for c in lines[0].strip("|").split("|")]
+    assert head[:2] == ["Planner", "Controller"]
+    assert head[2:] == [f"{c} {m}" for c in ("Static", "Nonreactive", "Reactive") for m in ("CLS", "CLS-Safe", "NRS", "EPAR")]
+    row = [c.strip() for c in lines[2].strip("|").split("|")]
+    assert row == ["IDM", "iLQR", "75.65", "49.44", "62.03", "85.63", "59.78", "39.64", "63.45", "77.02", "63.28", "41.75", "63.43", "76.65"]
+    assert "static: 10 scenarios, 1 failed" in lines[-1]
+    action = summary_table("CaRL-A4", None, {"static": summary["static"]}).splitlines()
+    assert [c.strip() for c in action[2].strip("|").split("|")][:2] == ["CaRL-A4", "-"]
+
+
+def test_rows_summary_and_rollouts(tmp_path, scenes):
+    res = run_benchmark("expert", CONTROLLER, list(CHALLENGES), scenes[:2], tmp_path, progress=False)
+    assert len(res.rows) == 6
+    for col in ("scenario_id", "source", "challenge", "planner", "controller", "score", "nrs", "cls_safe", "epar",
+                "max_ltr", "mean_ltr", "failed", "failure", "batch_wall_s", "no_ego_at_fault_collisions",
+                "drivable_area_compliance", "ego_progress_along_expert_route"):
+        assert col in res.rows, col
+    # the summary is the mean of the rows
+    for c in CHALLENGES:
+        sub = res.rows[res.rows["challenge"] == c]
+        assert res.summary[c]["CLS"] == pytest.approx(100 * sub["score"].mean(), abs=1e-6)
+        assert res.summary[c]["CLS-Safe"] == pytest.approx(100 * sub["cls_safe"].mean(), abs=1e-6)
+    np.testing.assert_allclose(res.rows["cls_safe"], res.rows["score"] * res.rows["nrs"], atol=1e-6)
+    assert (tmp_path / "summary.md").read_text() == res.table
+    ro = load_rollout(tmp_path, scenes[1].id, "static")
+    assert str(ro["scenario_id"]) == scenes[1].id and ro["ego_xy"].shape == (scenes[1].sim_num_steps + 1, 2)
+    assert ro["ltr"].shape[0] == scenes[1].sim_num_steps * int(ro["substeps"])
+    assert ro["agent_xy"].shape[0] == 0  # static challenge: no agents
+    nr = load_rollout(tmp_path, scenes[1].id, "nonreactive")
+    assert nr["agent_xy"].shape[0] == 1
+    # the truck starts where the expert (placed with the truck's footprint) starts: the origin
+    np.testing.assert_allclose(nr["ego_xy"][0], 0.0, atol=5.0)
+
+
+@pytest.mark.slow
+def test_ray_two_workers_equal_one_process(tmp_path, scenes):
+    pytest.importorskip("ray")
+    one = run_benchmark("expert", CONTROLLER, ["reactive"], scenes[:3], tmp_path / "one", batch_size=2, progress=False)
+    two = run_benchmark("expert", CONTROLLER, ["reactive"], scenes[:3], tmp_path / "two", batch_size=2, workers=2, progress=False)
+    assert len(two.rows) == 3 and not two.rows["failed"].any()
+    key = ["challenge", "scenario_id"]
+    a = one.rows.sort_values(key).reset_index(drop=True).drop(columns=["batch_wall_s"])
+    b = two.rows.sort_values(key).reset_index(drop=True).drop(columns=["batch_wall_s"])
+    pd.testing.assert_frame_equal(a, b, check_exact=False, atol=1e-5, rtol=1e-5)
+    assert sorted(p.name for p in (tmp_path / "two" / "rollouts" / "reactive").iterdir()) == sorted(
+        p.name for p in (tmp_path / "one" / "rollouts" / "reactive").iterdir())
+
+
+def test_no_workers_starts_no_ray(tmp_path, monkeypatch, scenes):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # any `import ray` now raises ImportError
+    res = run_benchmark("expert", CONTROLLER, ["static"], scenes[:1], tmp_path, progress=False, save_rollouts=False)
+    assert not res.rows["failed"].any()
+    with pytest.raises(ImportError, match="ray"):
+        run_benchmark("expert", CONTROLLER, ["nonreactive"], scenes[:1], tmp_path, progress=False, workers=2)
+
+
+def test_filter_keeps_and_drops_with_reasons(tmp_path):
+    scenes = [make_scene("clear"), make_scene("pinch", pinch=True)]
+    entries = feasibility_entries(scenes)
+    by = {e["id"]: e for e in entries}
+    assert by["clear"]["kept"] and by["clear"]["reason"] == ""
+    assert not by["pinch"]["kept"] and by["pinch"]["reason"]
+    for suffix in ("json", "csv"):
+        write_kept_list(entries, tmp_path / f"kept.{suffix}")
+        assert read_kept_list(tmp_path / f"kept.{suffix}") == by
+
+
+def test_render_rollout_writes_a_gif(tmp_path, scenes):
+    from PIL import Image
+
+    from nutruck.report.rollout import render_rollout, render_rollout_frame
+
+    run_benchmark("expert", CONTROLLER, ["nonreactive"], scenes[:1], tmp_path, progress=False)
+    ro = load_rollout(tmp_path, scenes[0].id)
+    render_rollout(ro, scenes[0], tmp_path / "r.gif", every=10)
+    with Image.open(tmp_path / "r.gif") as im:
+        assert im.format == "GIF" and im.n_frames == 4  # steps 0, 10, 20, 30
+    render_rollout_frame(ro, scenes[0], 15, tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 10_000
+
+
+def test_cli_filter_benchmark_render(tmp_path):
+    """The three commands end to end on two shipped real scenes (CommonRoad recordings of 4 s and 6 s; the
+    truck collides with a recorded vehicle on Peach's expert path)."""
+    from nutruck.cli import app
+    from nutruck.scenario.io import DEFAULT_DATA
+
+    cli = CliRunner()
+    srcs = [str(DEFAULT_DATA / "commonroad" / f"{n}.xml") for n in ("USA_Lanker-1_1_T-1", "USA_Peach-4_8_T-1")]
+    data = [a for p in srcs for a in ("--data", p)]
+    sid = "commonroad:USA_Lanker-1_1_T-1"
+    kept = tmp_path / "kept.csv"
+    r = cli.invoke(app, ["filter", *data, "--out", str(kept)])
+    assert r.exit_code == 0, r.output
+    table = pd.read_csv(kept, keep_default_na=False).set_index("id")
+    assert table["kept"].to_dict() == {sid: True, "commonroad:USA_Peach-4_8_T-1": False}
+    assert "collides" in table.loc["commonroad:USA_Peach-4_8_T-1", "reason"] and table.loc[sid, "reason"] == ""
+    out = tmp_path / "run"
+    r = cli.invoke(app, ["benchmark", "--planner", "expert", "--controller", CONTROLLER, "--challenge", "static",
+                         *data, "--kept", str(kept), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "Static CLS" in (out / "summary.md").read_text()
+    assert pd.read_parquet(out / "results.parquet")["scenario_id"].tolist() == [sid]
+    gif = tmp_path / "r.gif"
+    r = cli.invoke(app, ["render-rollout", str(out), sid, "--out", str(gif), "--every", "20"])
+    assert r.exit_code == 0, r.output
+    assert gif.stat().st_size > 10_000
+    r = cli.invoke(app, ["benchmark", "--planner", "constant-velocity", "--controller", CONTROLLER, "--challenge", "static",
+                         *data, "--no-filter", "--out", str(out)])
+    assert r.exit_code == 1 and "planner" in r.output
