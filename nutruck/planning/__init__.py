@@ -1,1 +1,14 @@
-"""nuTruck planning."""
+"""Trajectory planners: they return box-centre poses over at least 8 s (see :mod:`nutruck.sim.interfaces`).
+
+``PLANNERS`` maps the names the command line accepts to planner classes (constructed without arguments).
+"""
+
+from .constant_velocity import ConstantVelocityPlanner
+from .expert import ExpertPlanner
+
+PLANNERS = {
+    "expert": ExpertPlanner,
+    "constant-velocity": ConstantVelocityPlanner,
+}
+
+__all__ = ["PLANNERS", "ConstantVelocityPlanner", "ExpertPlanner"]

@@ -166,7 +166,7 @@ def repair_route(lane_ids: list[str], map_data: MapData, max_hops: int = 3, deri
                 for s in lanes[p[-1]].successors:
                     if s == b:
                         return p[1:]
-                    if s not in seen:
+                    if s in lanes and s not in seen:  # successors may point outside a cropped map
                         seen.add(s)
                         nxt.append(p + [s])
             frontier = nxt

@@ -1,0 +1,141 @@
+"""Pure pursuit steering with a speed PI loop: the simple tracking controller of nuTruck, batched.
+
+**Truck** (12-dim control through the A4 pattern, steering split FRO): the front axle steers ``delta``,
+the middle axle 0 and the rear axle ``-delta``.  With that split the instantaneous centre of rotation lies
+on the lateral line through the point midway between the front and rear axles (the middle axle and box
+centre of the shipped geometry), so the kinematic curvature is ``kappa = 2 tan(delta) / (x_f - x_r)``
+and pure pursuit steers that point onto the plan: ``kappa = 2 sin(alpha) / l_d`` towards the lookahead
+point at distance ``l_d = clip(k_ld v + l_0, l_min, l_max)``.  One torque for all six wheels comes from
+the speed loop ``a = k_p (v_ref - v) + k_i integral + a_ff`` plus rolling resistance and drag, within the
+actuator limits; below ``stop_speed`` with a stopping plan the truck brakes and holds.
+
+**Car** (2-dim control: acceleration, steering rate), the same loop on the rear axle of the kinematic
+bicycle: ``delta = atan(2 L sin(alpha) / l_d)`` reached through the steering rate
+``(delta - delta_now) / 0.1``; nuPlan's stopping rule (``a = -0.5 v`` when the reference and the speed are
+both at most 0.2 m/s).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..scenario.batch import ScenarioBatch
+from ..sim.interfaces import Controller, Observation
+from ..sim.placement import body_velocity, unit
+from .tracking import DT, lookahead_point, planned_speed, reference_points
+
+
+@dataclass
+class PurePursuitGains:
+    lookahead_gain: float = 0.8  # s
+    lookahead_min: float = 4.0  # m
+    lookahead_base: float = 3.0  # m
+    lookahead_max: float = 20.0  # m
+    kp: float = 2.0  # 1/s
+    ki: float = 0.1  # 1/s^2
+    k_station: float = 1.0  # 1/s, along-track position error to speed
+    k_cross: float = 0.3  # cross-track integral gain: k v / l_d^3 (1/(m^2 s)), slower than pure pursuit itself;
+    # it removes the steady offset of the tyres' understeer
+    cross_integral_max: float = 2.0  # m s
+    integral_max: float = 2.0  # m/s
+    accel_min: float = -5.0  # m/s^2
+    accel_max: float = 2.0  # m/s^2
+    speed_preview: int = 5  # planned poses averaged for the reference speed (0.5 s)
+    stop_speed: float = 0.2  # m/s
+
+
+class PurePursuitController(Controller):
+    """Pure pursuit + speed PI for the truck (``obs.vehicle == 'det'``) or the car (``'car'``)."""
+
+    vehicle = None  # either; dispatched on obs.vehicle
+
+    def __init__(self, gains: PurePursuitGains | None = None):
+        self.gains = gains or PurePursuitGains()
+        self._integral = None
+        self._cross = None
+
+    def reset(self, batch: ScenarioBatch) -> None:
+        self._integral = torch.zeros(batch.batch_size, dtype=batch.ego_xy.dtype, device=batch.ego_xy.device)
+        self._cross = torch.zeros_like(self._integral)
+
+    def control(self, obs: Observation, plan: torch.Tensor) -> torch.Tensor:
+        if self._integral is None or self._integral.shape[0] != obs.batch_size:
+            self.reset(obs.batch)
+        if obs.vehicle == "det":
+            return self._det(obs, plan)
+        if obs.vehicle == "car":
+            return self._car(obs, plan)
+        raise ValueError(f"PurePursuitController: unknown vehicle {obs.vehicle!r}")
+
+    # ----- shared: geometry and speed --------------------------------------------------------------------
+    def _track(self, obs: Observation, plan: torch.Tensor, offset: float):
+        """Lookahead point (vehicle frame), its distance, speed error terms.  ``offset``: the tracked
+        point's position ahead of the box centre."""
+        g = self.gains
+        heading = obs.ego_heading
+        point = obs.ego_xy + offset * unit(heading)
+        v = body_velocity(obs.ego_vel, heading)[:, 0]
+        ref = reference_points(plan, offset)
+        ld = (g.lookahead_gain * v.abs() + g.lookahead_base).clamp(g.lookahead_min, g.lookahead_max)
+        target, dist = lookahead_point(ref, point, heading, ld)
+        self._ki = g.k_cross * v.abs() / ld**3
+        speeds = planned_speed(ref)
+        n = g.speed_preview
+        v_ref = speeds[:, :n].mean(1)
+        a_ff = (speeds[:, n : 2 * n].mean(1) - v_ref) / (n * DT) if speeds.shape[1] >= 2 * n else torch.zeros_like(v_ref)
+        # along-track error: where the plan expects the point now (first pose moved back by one step)
+        expected = ref[:, 0] - speeds[:, 0, None] * DT * unit(plan[:, 0, 2])
+        h0 = unit(plan[:, 0, 2])
+        station = ((expected - point) * h0).sum(-1)
+        cross = ((point - expected) * torch.stack([-h0[:, 1], h0[:, 0]], -1)).sum(-1)  # left of the plan positive
+        v_cmd = (v_ref + g.k_station * station).clamp_min(0.0)
+        stopping = (v_ref <= g.stop_speed) & (v.abs() <= g.stop_speed + 0.3)
+        moving = obs.active & (v.abs() > 0.5)
+        self._cross = torch.where(moving, (self._cross + cross * DT).clamp(-g.cross_integral_max, g.cross_integral_max), self._cross)
+        return target, dist, v, v_cmd, a_ff, stopping
+
+    def _accel(self, v, v_cmd, a_ff, active):
+        g = self.gains
+        err = v_cmd - v
+        self._integral = torch.where(active, (self._integral + err * DT).clamp(-g.integral_max, g.integral_max), self._integral)
+        return (g.kp * err + g.ki * self._integral + a_ff).clamp(g.accel_min, g.accel_max)
+
+    def _curvature(self, target, dist):
+        """Pure pursuit ``2 sin(alpha) / l_d`` plus the cross-track integral term."""
+        safe = dist.clamp_min(1e-3)
+        pp = torch.where(dist > 0.5, 2.0 * target[:, 1] / (safe * safe), torch.zeros_like(dist))
+        return pp - self._ki * self._cross
+
+    # ----- truck ---------------------------------------------------------------------------------------
+    def _det(self, obs: Observation, plan: torch.Tensor) -> torch.Tensor:
+        p = obs.vehicle_params
+        x_f, x_r = p.axle_x[0], p.axle_x[2]
+        x0 = 0.5 * (x_f + x_r)  # FRO pivot ahead of the CoG
+        target, dist, v, v_cmd, a_ff, stopping = self._track(obs, plan, x0 - p.cog_to_center)
+        kappa = self._curvature(target, dist)
+        delta = torch.atan(0.5 * (x_f - x_r) * kappa).clamp(-p.steer_max, p.steer_max)
+        delta = torch.where(dist > 0.5, delta, obs.control_prev[:, 6])  # hold when on top of the target
+        a = self._accel(v, v_cmd, a_ff, obs.active)
+        resist = p.rolling_resistance * p.mass * p.gravity + 0.5 * p.air_density * p.drag_coefficient * p.frontal_area * v * v.abs()
+        force = p.mass * a + torch.where(v > 0.05, resist, torch.zeros_like(resist))
+        torque = (force * p.wheel_radius / 6.0).clamp(-p.torque_brake_max, p.torque_drive_max)
+        torque = torch.where(stopping, torch.full_like(torque, -0.5 * p.torque_brake_max), torque)
+        self._integral = torch.where(stopping, torch.zeros_like(self._integral), self._integral)
+        z = torch.zeros_like(delta)
+        from ..vehicle.actions import expand_action
+
+        return expand_action("A4", torch.stack([torque, delta, z, -delta], dim=-1))
+
+    # ----- car -----------------------------------------------------------------------------------------
+    def _car(self, obs: Observation, plan: torch.Tensor) -> torch.Tensor:
+        p = obs.vehicle_params
+        target, dist, v, v_cmd, a_ff, stopping = self._track(obs, plan, -p.rear_axle_to_center)
+        kappa = self._curvature(target, dist)
+        steer_now = obs.vehicle_state[:, 4]
+        delta = torch.atan(p.wheelbase * kappa).clamp(-p.max_steering_angle, p.max_steering_angle)
+        delta = torch.where(dist > 0.5, delta, steer_now)
+        a = self._accel(v, v_cmd, a_ff, obs.active)
+        a = torch.where(stopping, -0.5 * v, a)
+        return torch.stack([a, (delta - steer_now) / DT], dim=-1)

@@ -1,0 +1,389 @@
+"""The batched closed-loop simulator: B scenarios in lockstep, planner and controller at 10 Hz, the truck at 100 Hz.
+
+One planner step k (``0 <= k < N``, N the longest window of the batch):
+
+1. :meth:`Simulation.observe` builds the :class:`~nutruck.sim.interfaces.Observation` of sample k;
+2. the planner returns poses (then the controller a control) or an action (expanded through its pattern);
+3. the vehicle advances one 0.1 s interval (DET: ``substeps`` Euler substeps with the control ramped
+   from the previous command; car: one kinematic-bicycle step), or is set onto the log (log playback);
+4. the agents move to sample k + 1 (log replay, or the IDM agents from the states at sample k).
+
+A scenario runs while ``k < sim_steps[b]`` and it has not failed; after that it is frozen (its state no
+longer changes) and its samples are masked out (``sample_valid``, ``substep_valid``).  A non-finite plan,
+control or vehicle state fails only that scenario, with the reason in ``history.failure[b]``.
+
+Everything is a tensor over the batch; the only Python loop is over planner steps.  See
+``docs/simulation.md`` for the timing, the placement of the truck on the recorded pose and the challenges.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..agents.replay import replay_agents, window_index
+from ..scenario.batch import ScenarioBatch
+from ..scenario.schema import DT
+from .history import SimHistory
+from .interfaces import HISTORY, ActionPlanner, Controller, Observation, TrajectoryPlanner
+from .placement import log_offset, log_yaw_rate, place_on_log
+from .vehicles import DETVehicle, make_vehicle
+
+CHALLENGES = ("static", "nonreactive", "reactive")
+
+STANDSTILL_SPEED = 0.3
+"""m/s: below this recorded speed the initial yaw rate and lateral velocity are set to 0 (heading jitter
+of a standing car is not a rotation)."""
+
+
+class Simulation:
+    """The state of one batched closed-loop run; :func:`simulate` drives it from start to end.
+
+    Kept as an object (rather than a single function) so that a training environment can step it:
+    ``sim = Simulation(...); while not sim.done: sim.step()``; ``sim.history()`` at any time.
+    """
+
+    def __init__(self, batch: ScenarioBatch, planner, controller=None, challenge: str = "nonreactive", vehicle: str = "det",
+                 det_params=None, car_params=None, fast: bool = True):
+        if challenge not in CHALLENGES:
+            raise ValueError(f"unknown challenge {challenge!r}; expected one of {', '.join(CHALLENGES)}")
+        if not isinstance(planner, (TrajectoryPlanner, ActionPlanner)):
+            raise TypeError(f"planner must be a TrajectoryPlanner or an ActionPlanner, got {type(planner).__name__}")
+        if isinstance(planner, ActionPlanner) and vehicle != "det":
+            raise ValueError("an action planner drives the DET through an action pattern; vehicle must be 'det'")
+        if isinstance(planner, TrajectoryPlanner) and controller is None:
+            from ..control.pure_pursuit import PurePursuitController
+
+            controller = PurePursuitController()
+        if controller is not None and not isinstance(controller, Controller):
+            raise TypeError(f"controller must be a Controller, got {type(controller).__name__}")
+        if controller is not None and getattr(controller, "vehicle", None) not in (None, vehicle):
+            raise ValueError(f"controller {type(controller).__name__} is for vehicle {controller.vehicle!r}, not {vehicle!r}")
+        self.batch, self.planner, self.controller = batch, planner, controller
+        self.challenge, self.vehicle_name = challenge, vehicle
+        self.veh = make_vehicle(vehicle, det_params, car_params, fast=fast)
+        self.playback = bool(controller is not None and controller.plays_back_log)
+
+        ref = batch.ego_xy
+        self.dtype, self.device = ref.dtype, ref.device
+        B = batch.batch_size
+        self.B, self.K = B, HISTORY
+        self.N = N = int(batch.sim_steps.max().item()) if B else 0
+        self.S = S = self.veh.substeps
+        self.steps = batch.sim_steps.to(self.device)
+        self.k = 0
+        f = dict(dtype=self.dtype, device=self.device)
+
+        # the recorded ego placed with the simulated ego's footprint, over the whole log
+        self.expert = place_on_log(batch, log_offset(batch, vehicle, getattr(self.veh.params, "rear_axle_to_center", 0.0)))
+        index, inside = window_index(batch, N + 1, self.K)  # (B, K + N + 1)
+        self.buf_index, self.buf_inside = index, inside
+        b = torch.arange(B, device=self.device)[:, None]
+        ego_valid = self.expert["valid"][b, index] & inside
+        m = ego_valid[..., None]
+        self.ego_xy = torch.where(m, self.expert["xy"][b, index], torch.zeros(2, **f))
+        self.ego_heading = torch.where(ego_valid, self.expert["heading"][b, index], torch.zeros((), **f))
+        self.ego_vel = torch.where(m, self.expert["vel"][b, index], torch.zeros(2, **f))
+        self.ego_yaw_rate = torch.where(ego_valid, self.expert["yaw_rate"][b, index], torch.zeros((), **f))
+        self.ego_accel = torch.zeros(B, self.K + N + 1, 2, **f)
+        self.ego_valid = ego_valid.clone()
+        self.ego_valid[:, self.K + 1 :] = False
+
+        # the initial state: the logged ego at the window's first sample
+        self.failed = torch.zeros(B, dtype=torch.bool, device=self.device)
+        self.failure = [""] * B
+        start_ok = ego_valid[:, self.K]
+        for i in torch.nonzero(~start_ok).flatten().tolist():
+            self._fail_one(i, "recorded ego is not valid at the window's first sample")
+        xy0, h0, v0, w0 = self.ego_xy[:, self.K], self.ego_heading[:, self.K], self.ego_vel[:, self.K], self.ego_yaw_rate[:, self.K]
+        truck_start = vehicle == "det" and not self.playback
+        if truck_start:
+            v0, w0 = self._robust_start(v0, w0)
+        moving = (torch.linalg.norm(v0, dim=-1) > STANDSTILL_SPEED) | (not truck_start)  # the car starts as nuPlan's
+        w0 = torch.where(moving, w0, torch.zeros_like(w0))
+        v0 = torch.where(moving[:, None], v0, torch.zeros_like(v0))
+        init = self.veh.state_from_pose if self.playback else self.veh.initial_state  # playback: the log's curvature too
+        self.state = init(xy0, h0, v0, w0)
+        self.u_prev = torch.zeros(B, self.veh.control_dim, **f)
+        self.vehicle_state = torch.zeros(B, N + 1, self.state.shape[-1], **f)
+        self.vehicle_state[:, 0] = self.state
+        self.control = torch.zeros(B, N, self.veh.control_dim, **f)
+        self.plan = None  # (B, N, H, 3), allocated at the first plan
+        self.ltr = torch.zeros(B, N * S, **f)
+        self.wheel_load = torch.zeros(B, N * S, 6, **f)
+        self.substep_valid = torch.zeros(B, N * S, dtype=torch.bool, device=self.device)
+        self.sample_valid = torch.zeros(B, N + 1, dtype=torch.bool, device=self.device)
+        self.sample_valid[:, 0] = ~self.failed
+        acc0 = self._log_accel(self.K) if self.playback and vehicle == "car" else torch.zeros(B, 2, **f)  # parity: see _log_accel
+        if self.playback:  # keep the placed log's exact pose and velocity at sample 0 too
+            self.ego_accel[:, self.K] = acc0
+        else:
+            self._write_ego(0, self.state, acc0, torch.ones(B, dtype=torch.bool, device=self.device))
+
+        # agents
+        ag = replay_agents(batch, N + 1, self.K, copy=challenge == "reactive")  # IDM edits the buffers in place
+        self.agent_xy, self.agent_heading, self.agent_vel = ag["xy"], ag["heading"], ag["vel"]
+        self.agent_size, self.agent_valid = ag["size"], ag["valid"]
+        self.agent_type = batch.agent_type
+        self.idm = None
+        if challenge == "static":
+            self.agent_valid[:, :, self.K :] = False
+        elif challenge == "reactive":
+            from ..agents.idm import IDMAgents
+
+            self.idm = IDMAgents(batch, self)
+
+        self.planner.reset(batch)
+        if self.controller is not None:
+            self.controller.reset(batch)
+
+    def _robust_start(self, v0: torch.Tensor, w0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The truck's initial velocity ``(B, 2)`` and yaw rate ``(B,)`` with the yaw rate measured over
+        +-0.3 s (:func:`~nutruck.sim.placement.log_yaw_rate` with ``span=3``) and the recorded velocity moved
+        rigidly to the truck's box centre with it (``v + w x r``)."""
+        batch, b = self.batch, torch.arange(self.B, device=self.device)
+        w = log_yaw_rate(batch.ego_heading, batch.ego_valid, span=3)[b, batch.sim_start]
+        r = self.ego_xy[:, self.K] - batch.ego_xy[b, batch.sim_start]  # recorded centre -> truck centre
+        perp = torch.stack([-r[:, 1], r[:, 0]], -1)  # z x r
+        return v0 + (w - w0)[:, None] * perp, w
+
+    # ----- records ---------------------------------------------------------------------------------------
+    def _fail_one(self, i: int, reason: str) -> None:
+        if not self.failed[i]:
+            self.failed[i] = True
+            self.failure[i] = reason
+
+    def _fail(self, bad: torch.Tensor, reason: str) -> None:
+        """Mark the running scenarios where ``bad`` ``(B,)`` as failed with ``reason``."""
+        new = bad & ~self.failed & self.active
+        if bool(new.any()):
+            for i in torch.nonzero(new).flatten().tolist():
+                self._fail_one(i, reason)
+
+    def _write_ego(self, sample: int, state: torch.Tensor, accel: torch.Tensor, valid: torch.Tensor) -> None:
+        p = self.veh.pose(state)
+        j = self.K + sample
+        self.ego_xy[:, j] = p["xy"]
+        self.ego_heading[:, j] = p["heading"]
+        self.ego_vel[:, j] = p["vel"]
+        self.ego_yaw_rate[:, j] = p["yaw_rate"]
+        self.ego_accel[:, j] = accel
+        self.ego_valid[:, j] = valid
+
+    @property
+    def active(self) -> torch.Tensor:
+        """``(B,)`` bool: inside its window and not failed, at the current step."""
+        return (self.k < self.steps) & ~self.failed
+
+    @property
+    def done(self) -> bool:
+        return self.k >= self.N or not bool(self.active.any())
+
+    # ----- one step ----------------------------------------------------------------------------------------
+    def observe(self) -> Observation:
+        k, K, j = self.k, self.K, self.K + self.k
+        batch = self.batch
+        log_index = batch.sim_start + k
+        T = batch.lane_traffic_light.shape[1]
+        tl = batch.lane_traffic_light[torch.arange(self.B, device=self.device), log_index.clamp_max(T - 1)]
+        return Observation(
+            step=k,
+            time_s=torch.full((self.B,), k * DT, dtype=self.dtype, device=self.device),
+            log_index=log_index,
+            active=self.active,
+            ego_xy=self.ego_xy[:, j], ego_heading=self.ego_heading[:, j], ego_vel=self.ego_vel[:, j],
+            ego_accel=self.ego_accel[:, j], ego_yaw_rate=self.ego_yaw_rate[:, j],
+            ego_size=self.ego_size, rear_axle_to_center=self.rear_axle_to_center,
+            ego_history_xy=self.ego_xy[:, j - K : j + 1], ego_history_heading=self.ego_heading[:, j - K : j + 1],
+            ego_history_vel=self.ego_vel[:, j - K : j + 1], ego_history_valid=self.ego_valid[:, j - K : j + 1],
+            vehicle=self.vehicle_name, vehicle_params=self.veh.params,
+            vehicle_state=self.state, control_prev=self.u_prev,
+            agent_xy=self.agent_xy[:, :, j], agent_heading=self.agent_heading[:, :, j], agent_vel=self.agent_vel[:, :, j],
+            agent_size=self.agent_size[:, :, j], agent_type=self.agent_type, agent_valid=self.agent_valid[:, :, j],
+            agent_history_xy=self.agent_xy[:, :, j - K : j + 1], agent_history_heading=self.agent_heading[:, :, j - K : j + 1],
+            agent_history_vel=self.agent_vel[:, :, j - K : j + 1], agent_history_valid=self.agent_valid[:, :, j - K : j + 1],
+            traffic_light=tl, batch=batch,
+            expert_xy=self.expert["xy"], expert_heading=self.expert["heading"], expert_vel=self.expert["vel"],
+            expert_valid=self.expert["valid"],
+        )
+
+    @property
+    def ego_size(self) -> torch.Tensor:
+        return torch.tensor([self.veh.length, self.veh.width, self.veh.height], dtype=self.dtype, device=self.device).expand(self.B, 3)
+
+    @property
+    def rear_axle_to_center(self) -> torch.Tensor:
+        return torch.full((self.B,), self.veh.rear_axle_to_center, dtype=self.dtype, device=self.device)
+
+    def step(self) -> None:
+        """Advance every running scenario by one planner step (0.1 s)."""
+        if self.done:
+            return
+        k, S = self.k, self.S
+        active = self.active
+        obs = self.observe()
+        u = self._decide(obs)
+        if k == 0 and isinstance(self.veh, DETVehicle):
+            # the truck starts in the steady state of its first command (no ramp up from zero torque and
+            # straight wheels, no steering-rate limit on the first command)
+            self.u_prev = self.veh.model.clip_controls(u, u)
+        if self.playback:
+            nxt, applied, ltr, fz, acc = self._playback(k)
+        else:
+            r = self.veh.advance(self.state, self.u_prev, u)
+            nxt, applied, ltr, fz, acc = r.state, r.control, r.ltr, r.fz, r.accel
+        self._fail(~torch.isfinite(nxt).all(-1) | ~torch.isfinite(acc).all(-1), f"vehicle state became non-finite at step {k}")
+        ok = active & ~self.failed
+        self.state = torch.where(ok[:, None], nxt, self.state)
+        self.u_prev = torch.where(ok[:, None], applied, self.u_prev)
+        self.vehicle_state[:, k + 1] = self.state
+        self.control[:, k] = torch.where(ok[:, None], applied, torch.zeros_like(applied))
+        ltr = torch.where(torch.isfinite(ltr), ltr, torch.zeros_like(ltr))
+        fz = torch.where(torch.isfinite(fz), fz, torch.zeros_like(fz))
+        self.ltr[:, k * S : (k + 1) * S] = torch.where(ok[:, None], ltr, torch.zeros_like(ltr))
+        self.wheel_load[:, k * S : (k + 1) * S] = torch.where(ok[:, None, None], fz, torch.zeros_like(fz))
+        self.substep_valid[:, k * S : (k + 1) * S] = ok[:, None]
+        prev = self.K + k
+        acc = torch.where(ok[:, None], acc, self.ego_accel[:, prev])
+        if self.playback:  # the buffers already hold the placed log: keep its exact poses and velocities
+            j = prev + 1
+            for buf in (self.ego_xy, self.ego_heading, self.ego_vel, self.ego_yaw_rate):
+                buf[:, j] = torch.where(ok.reshape(-1, *[1] * (buf.dim() - 2)), buf[:, j], buf[:, prev])
+            self.ego_accel[:, j] = acc
+            self.ego_valid[:, j] = ok
+        else:
+            self._write_ego(k + 1, self.state, acc, ok)
+        self.sample_valid[:, k + 1] = ok
+        if self.idm is not None:
+            self.idm.step(k)
+        self.k += 1
+
+    def _decide(self, obs: Observation) -> torch.Tensor:
+        """The control ``(B, C)`` for this step; records the plan; fails scenarios with non-finite output."""
+        k = self.k
+        active = obs.active
+        if isinstance(self.planner, ActionPlanner):
+            from ..vehicle.actions import expand_action
+
+            a = self.planner.act(obs)
+            bad = ~torch.isfinite(a).reshape(self.B, -1).all(-1)
+            self._fail(bad, f"action planner returned a non-finite action at step {k}")
+            u = expand_action(self.planner.pattern, torch.where(bad[:, None], torch.zeros_like(a), a))
+        else:
+            plan = self.planner.plan(obs)
+            if plan.dim() != 3 or plan.shape[0] != self.B or plan.shape[2] != 3:
+                raise ValueError(f"{type(self.planner).__name__}.plan returned shape {tuple(plan.shape)}, expected ({self.B}, H, 3)")
+            if self.plan is None:
+                if plan.shape[1] < 80:
+                    raise ValueError(f"{type(self.planner).__name__}.plan returned {plan.shape[1]} poses; at least 80 (8 s) are required")
+                self.plan = torch.zeros(self.B, self.N, plan.shape[1], 3, dtype=self.dtype, device=self.device)
+            plan = plan.to(self.dtype)
+            bad = ~torch.isfinite(plan).reshape(self.B, -1).all(-1)
+            self._fail(bad, f"planner returned non-finite trajectory at step {k}")
+            hold = torch.cat([obs.ego_xy, obs.ego_heading[:, None]], -1)[:, None].expand_as(plan)
+            plan = torch.where(bad[:, None, None], hold, plan)
+            self.plan[:, k] = torch.where((active & ~self.failed)[:, None, None], plan, torch.zeros_like(plan))
+            u = self.controller.control(obs, plan)
+        u = u.to(self.dtype)
+        bad = ~torch.isfinite(u).all(-1)
+        self._fail(bad, f"controller returned a non-finite control at step {k}")
+        return torch.where(bad[:, None], self.u_prev, u)
+
+    def _playback(self, k: int):
+        """Log playback: the next state is the recorded ego (placed with the simulated footprint) at k + 1.
+
+        The control is estimated from consecutive states (car: acceleration and steering rate; DET: zeros).
+        LTR and wheel loads are not computed (zeros): nothing integrates the dynamics here.
+        """
+        j = self.K + k + 1
+        nxt = self.veh.state_from_pose(self.ego_xy[:, j], self.ego_heading[:, j], self.ego_vel[:, j], self.ego_yaw_rate[:, j])
+        valid = self.buf_inside[:, j] & self.expert["valid"][torch.arange(self.B, device=self.device), self.buf_index[:, j]]
+        self._fail(~valid, f"log playback: the recorded ego is not valid at step {k + 1}")
+        nxt = torch.where(valid[:, None], nxt, self.state)
+        B = self.B
+        if self.vehicle_name == "car":
+            accel = (nxt[:, 3] - self.state[:, 3]) / DT
+            steer_rate = (nxt[:, 4] - self.state[:, 4]) / DT
+            nxt = torch.cat([nxt[:, :5], accel[:, None]], -1)
+            applied = torch.stack([accel, steer_rate], -1)
+            acc = self._log_accel(j)
+        else:
+            applied = torch.zeros(B, self.veh.control_dim, dtype=self.dtype, device=self.device)
+            vb_now = torch.stack([self.state[:, 0], self.state[:, 1]], -1)
+            vb_next = torch.stack([nxt[:, 0], nxt[:, 1]], -1)
+            acc = (vb_next - vb_now) / DT + torch.stack([-nxt[:, 1] * nxt[:, 2], nxt[:, 0] * nxt[:, 2]], -1)
+        z = torch.zeros(B, self.S, dtype=self.dtype, device=self.device)
+        return nxt, applied, z, torch.zeros(B, self.S, 6, dtype=self.dtype, device=self.device), acc
+
+    def _log_accel(self, j: int) -> torch.Tensor:
+        """``(B, 2)`` the recorded rear-axle acceleration at buffer sample ``j``, vehicle frame (longitudinal,
+        lateral): central differences of the recorded rear-axle velocity over the neighbouring log samples
+        (one-sided at the ends of the log).  What a nuPlan log's ``ego_pose`` holds (the nuPlan writer computes
+        it the same way) and so what the devkit's log playback evaluates; docs/parity.md."""
+        b = torch.arange(self.B, device=self.device)
+        t = self.buf_index[:, j]
+        ev = self.expert["valid"]
+        T = ev.shape[1]
+        lo = torch.where((t > 0) & ev[b, (t - 1).clamp_min(0)], t - 1, t)
+        hi = torch.where((t < T - 1) & ev[b, (t + 1).clamp_max(T - 1)], t + 1, t)
+        h = self.expert["heading"]
+        d = self.veh.rear_axle_to_center
+
+        def rear_vel(i):
+            n = torch.stack([-torch.sin(h[b, i]), torch.cos(h[b, i])], -1)
+            return self.expert["vel"][b, i] - (d * self.expert["yaw_rate"][b, i])[:, None] * n
+
+        span = ((hi - lo).to(self.dtype) * DT).clamp_min(DT)
+        a = torch.where((hi > lo)[:, None], (rear_vel(hi) - rear_vel(lo)) / span[:, None], torch.zeros(self.B, 2, dtype=self.dtype, device=self.device))
+        c, s = torch.cos(h[b, t]), torch.sin(h[b, t])
+        return torch.stack([c * a[:, 0] + s * a[:, 1], -s * a[:, 0] + c * a[:, 1]], -1)
+
+    # ----- the record ----------------------------------------------------------------------------------------
+    def history(self) -> SimHistory:
+        K = self.K
+        if self.k < self.N:  # stopped early (nothing left running): freeze the remaining samples
+            off = torch.zeros(self.B, dtype=torch.bool, device=self.device)
+            for s in range(self.k + 1, self.N + 1):
+                self._write_ego(s, self.state, self.ego_accel[:, K + s - 1], off)
+                self.vehicle_state[:, s] = self.state
+        plan = self.plan if self.plan is not None else torch.zeros(self.B, self.N, 80, 3, dtype=self.dtype, device=self.device)
+        return SimHistory(
+            ids=list(self.batch.ids), origin=self.batch.origin, dt=DT, substeps=self.S, vehicle=self.vehicle_name,
+            sample_valid=self.sample_valid,
+            ego_xy=self.ego_xy[:, K:], ego_heading=self.ego_heading[:, K:], ego_vel=self.ego_vel[:, K:],
+            ego_accel=self.ego_accel[:, K:], ego_yaw_rate=self.ego_yaw_rate[:, K:], ego_size=self.ego_size.clone(),
+            rear_axle_to_center=self.rear_axle_to_center, vehicle_state=self.vehicle_state, control=self.control, plan=plan,
+            agent_xy=self.agent_xy[:, :, K:], agent_heading=self.agent_heading[:, :, K:], agent_vel=self.agent_vel[:, :, K:],
+            agent_size=self.agent_size[:, :, K:], agent_type=self.agent_type, agent_valid=self.agent_valid[:, :, K:],
+            ltr=self.ltr, wheel_load=self.wheel_load, substep_valid=self.substep_valid,
+            failed=self.failed.clone(), failure=list(self.failure),
+        )
+
+
+def simulate(batch: ScenarioBatch, planner, controller=None, challenge: str = "nonreactive", vehicle: str = "det",
+             det_params=None, car_params=None, fast: bool = True) -> SimHistory:
+    """Run ``planner`` (and ``controller``; default: pure pursuit) closed-loop on every scenario of ``batch``.
+
+    ``challenge``: ``static`` (no agents), ``nonreactive`` (every object replayed from the log) or
+    ``reactive`` (vehicles present at the first sample driven by IDM, pedestrians and static objects
+    replayed, bicycles dropped).  ``vehicle``: ``det`` (the truck, :class:`~nutruck.vehicle.det.DETModel`
+    at 100 Hz) or ``car`` (nuPlan's kinematic bicycle with the Pacifica at 10 Hz).  ``fast`` lets the
+    DET model use ``torch.compile``.  Returns the filled :class:`~nutruck.sim.history.SimHistory`.
+    """
+    sim = Simulation(batch, planner, controller, challenge, vehicle, det_params, car_params, fast=fast)
+    while not sim.done:
+        sim.step()
+    return sim.history()
+
+
+def expert_history(batch: ScenarioBatch, vehicle: str = "det", det_params=None, car_params=None) -> SimHistory:
+    """The simulated ego's footprint placed on the expert's recorded path with perfect tracking (log
+    playback), among log-replayed agents: what the DET feasibility filter checks for collisions.
+
+    No dynamics are integrated, so ``ltr`` and ``wheel_load`` are zeros (unknown); ``control`` is zero for
+    the DET and the recorded (acceleration, steering rate) for the car.
+    """
+    from ..control.log_playback import LogPlaybackController
+    from ..planning.expert import ExpertPlanner
+
+    return simulate(batch, ExpertPlanner(), LogPlaybackController(), challenge="nonreactive", vehicle=vehicle,
+                    det_params=det_params, car_params=car_params)

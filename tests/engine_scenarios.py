@@ -1,0 +1,81 @@
+"""Small hand-made scenarios for the engine tests: a straight two-lane road along +x, chained lane pieces.
+
+Lane ``a<i>`` (right lane, y = 0) and ``b<i>`` (left lane, y = 3.5), pieces of ``piece`` metres from
+x = -100; the ego drives along y = 0.  Optional traffic light on lane piece ``a<k>``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nutruck.scenario.schema import (
+    Area, EgoTrack, Lane, MapData, Metadata, ObjectType, Route, Scenario, TrafficLights, TrafficLightState, Tracks,
+)
+
+LANE_WIDTH = 3.5
+PACIFICA = dict(length=5.176, width=2.297, height=1.777, rear_axle_to_center=1.461)
+
+
+def straight_map(x0: float = -100.0, pieces: int = 6, piece: float = 100.0, speed_limit: float = 15.0) -> MapData:
+    lanes = {}
+    for lane, y in (("a", 0.0), ("b", LANE_WIDTH)):
+        for i in range(pieces):
+            xs = np.linspace(x0 + i * piece, x0 + (i + 1) * piece, 21)
+            c = np.stack([xs, np.full_like(xs, y)], 1)
+            left, right = c + [0, LANE_WIDTH / 2], c - [0, LANE_WIDTH / 2]
+            lanes[f"{lane}{i}"] = Lane(
+                id=f"{lane}{i}", centerline=c, left_boundary=left, right_boundary=right,
+                polygon=np.concatenate([left, right[::-1]]), speed_limit=speed_limit, speed_limit_is_default=False,
+                predecessors=(f"{lane}{i - 1}",) if i else (), successors=(f"{lane}{i + 1}",) if i + 1 < pieces else (),
+                roadblock_id=f"rb{i}",
+            )
+    x1 = x0 + pieces * piece
+    da = Area("road", np.array([[x0, -LANE_WIDTH / 2], [x1, -LANE_WIDTH / 2], [x1, 1.5 * LANE_WIDTH], [x0, 1.5 * LANE_WIDTH]]))
+    return MapData(lanes=lanes, drivable_areas=[da], name="straight")
+
+
+def make_tracks(T: int, objects: list[dict]) -> Tracks:
+    """``objects``: dicts with x (T,) or scalar, y, heading, vx, vy, length, width, type, valid (T,) bool."""
+    if not objects:
+        return Tracks.empty(T)
+    arr = {k: np.zeros((len(objects), T)) for k in ("x", "y", "heading", "vx", "vy", "length", "width", "height")}
+    valid = np.zeros((len(objects), T), bool)
+    for i, o in enumerate(objects):
+        for k in arr:
+            arr[k][i] = np.broadcast_to(np.asarray(o.get(k, {"length": 4.5, "width": 2.0, "height": 1.6}.get(k, 0.0)), float), (T,))
+        valid[i] = np.broadcast_to(np.asarray(o.get("valid", True)), (T,))
+    for k in arr:
+        arr[k][~valid] = 0.0
+    types = np.array([int(o.get("type", ObjectType.VEHICLE)) for o in objects], np.int8)
+    return Tracks(ids=[f"t{i}" for i in range(len(objects))], types=types, source_types=["car"] * len(objects), valid=valid, **arr)
+
+
+def straight_scenario(sid: str = "straight", speed: float = 8.0, num_steps: int = 171, sim_start: int = 20,
+                      sim_steps: int | None = None, objects: list[dict] | None = None, lights: dict | None = None,
+                      ego_x0: float = 0.0, accel: float = 0.0) -> Scenario:
+    """The ego at ``ego_x0`` (box centre) at ``sim_start``, driving +x at ``speed`` (+ ``accel`` t)."""
+    T = num_steps
+    t = (np.arange(T) - sim_start) * 0.1
+    v = np.maximum(speed + accel * t, 0.0)
+    x = ego_x0 + speed * t + 0.5 * accel * t**2
+    if accel < 0:  # stops and stays
+        t_stop = speed / -accel
+        x = np.where(t < t_stop, x, ego_x0 + speed * t_stop + 0.5 * accel * t_stop**2)
+    ego = EgoTrack(x=x, y=np.zeros(T), heading=np.zeros(T), vx=v, vy=np.zeros(T), valid=np.ones(T, bool), **PACIFICA)
+    m = straight_map()
+    tl = TrafficLights.empty(T)
+    if lights:
+        ids = list(lights)
+        tl = TrafficLights(ids, np.stack([np.asarray(lights[i], np.int8) for i in ids], 1))
+    steps = sim_steps if sim_steps is not None else min(150, T - 1 - sim_start)
+    return Scenario(
+        id=sid, map=m, tracks=make_tracks(T, objects or []), ego=ego, traffic_lights=tl,
+        route=Route([f"a{i}" for i in range(6)], [f"rb{i}" for i in range(6)], derived=False), goal=np.array([x[-1], 0.0, 0.0]),
+        start_time_us=0, sim_start_index=sim_start, sim_num_steps=steps, metadata=Metadata(source="test", scene_id=sid),
+    )
+
+
+def light_states(T: int, state: TrafficLightState, from_step: int = 0) -> np.ndarray:
+    s = np.full(T, TrafficLightState.GREEN, np.int8)
+    s[from_step:] = state
+    return s
