@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import List, Optional
 
@@ -11,7 +12,7 @@ from rich.console import Console
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="nuTruck: closed-loop benchmark for planners on distributed electric-drive trucks.")
 scenarios_app = typer.Typer(no_args_is_help=True, help="List and render scenarios.")
 app.add_typer(scenarios_app, name="scenarios")
-console = Console()
+console = Console(width=None if sys.stdout.isatty() else 160)  # full rows when piped or logged
 
 
 def _fail(msg: str) -> None:
@@ -99,6 +100,183 @@ def convert(
     except ScenarioError as e:
         _fail(str(e))
     for p in written:
+        console.print(f"wrote {p}")
+
+
+def _benchmark_scenarios(paths, scenario_ids, reassign_ego: int):
+    """The scenarios a benchmark or filter command works on: every scenario under ``paths`` (default
+    data/), plus up to ``reassign_ego`` re-assigned ones per scene, or only those named by ``scenario_ids``;
+    and the source file of each (by id, for ``render-rollout``)."""
+    from .scenario.io import DEFAULT_DATA, find_sources, read_source
+
+    scenarios, files = [], {}
+    for kind, p in find_sources(list(paths) if paths else [DEFAULT_DATA]):
+        for s in read_source(kind, p):
+            scenarios.append(s)
+            files[s.id] = str(Path(p).resolve())
+    if reassign_ego:
+        from .scenario.reassign import reassigned_scenarios
+
+        extra = [r for s in scenarios for r in reassigned_scenarios(s, max_per_scene=reassign_ego)]
+        files.update({r.id: files[r.id.split("@")[0]] for r in extra if r.id.split("@")[0] in files})
+        scenarios = scenarios + extra
+    if scenario_ids:
+        scenarios = [_find(scenarios, i) for i in scenario_ids]
+        files.update({s.id: files[s.id.split("@")[0]] for s in scenarios if s.id not in files and s.id.split("@")[0] in files})
+    return scenarios, {s.id: files.get(s.id) for s in scenarios}
+
+
+CHALLENGE_HELP = "static | nonreactive | reactive | all (repeatable)."
+
+
+@app.command("benchmark")
+def benchmark(
+    planner: str = typer.Option(..., "--planner", help="Planner name (nutruck.planning.PLANNERS)."),
+    controller: Optional[str] = typer.Option(None, "--controller", help="Controller name (nutruck.control.CONTROLLERS); none for action planners."),
+    challenge: List[str] = typer.Option(["all"], "--challenge", help=CHALLENGE_HELP),
+    out: Path = typer.Option(..., "--out", help="Run directory (results.parquet, summary.md, rollouts/); rerun to resume."),
+    scenario_ids: Optional[List[str]] = typer.Option(None, "--scenarios", help="Only these scenario ids (repeatable)."),
+    paths: Optional[List[Path]] = typer.Option(None, "--data", help="Where to look (default: data/)."),
+    reassign_ego: int = typer.Option(0, "--reassign-ego", help="Add up to N scenarios per scene by ego re-assignment."),
+    no_filter: bool = typer.Option(False, "--no-filter", help="Run every scenario, not only the feasibility filter's kept list."),
+    kept: Optional[Path] = typer.Option(None, "--kept", help="Kept list from `nutruck filter` (default: computed and cached in the run directory)."),
+    vehicle: str = typer.Option("det", "--vehicle", help="det (the truck) or car (the nuPlan car reference)."),
+    batch_size: int = typer.Option(64, "--batch-size", help="Scenarios simulated together."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Run batches on N Ray workers (default: this process, no Ray)."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="An existing Ray cluster (with --workers)."),
+    device: str = typer.Option("cpu", "--device", help="Torch device."),
+    dtype: str = typer.Option("float32", "--dtype", help="float32 or float64."),
+    no_rollouts: bool = typer.Option(False, "--no-rollouts", help="Do not save the per-scenario rollouts."),
+) -> None:
+    """Simulate and score a planner (and controller) on the challenges; resumes an interrupted run."""
+    from .scenario.schema import ScenarioError
+    from .sim.kept_list import apply_kept_list, cached_entries, read_kept_list
+    from .sim.runner import CHALLENGES, RunConfigError, run_benchmark
+
+    challenges = list(CHALLENGES) if "all" in challenge else challenge
+    bad = [c for c in challenges if c not in CHALLENGES]
+    if bad:
+        _fail(f"unknown challenge {bad[0]!r}; choose from {', '.join(CHALLENGES)} or all")
+    if ray_address and not workers:
+        _fail("--ray-address needs --workers N")
+    try:
+        scenarios, files = _benchmark_scenarios(paths, scenario_ids, reassign_ego)
+        total = len(scenarios)
+        if not no_filter:
+            if kept is not None:
+                entries, where = read_kept_list(kept), str(kept)
+            else:
+                console.print(f"feasibility filter over {total} scenarios (cached in {out / 'kept.json'})")
+                entries, where = cached_entries(scenarios, out / "kept.json", batch_size, device), str(out / "kept.json")
+            scenarios = apply_kept_list(scenarios, entries, where)
+            console.print(f"{len(scenarios)} of {total} scenarios kept by the feasibility filter")
+        if not scenarios:
+            _fail("no scenario to run")
+        run_info = {"data": [str(p) for p in paths] if paths else None, "reassign_ego": reassign_ego,
+                    "sources": {s.id: files[s.id] for s in scenarios}}
+        result = run_benchmark(
+            planner, controller, challenges, scenarios, out, batch_size=batch_size, workers=workers,
+            ray_address=ray_address, device=device, save_rollouts=not no_rollouts, vehicle=vehicle, dtype=dtype,
+            run_info=run_info, console=console,
+        )
+    except (ScenarioError, RunConfigError, KeyError, ValueError) as e:
+        _fail(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
+    if result.resumed:
+        console.print(f"resumed: {result.resumed} finished (challenge, scenario) pairs found in {out}, {result.computed} computed now")
+    console.print(result.table, markup=False, highlight=False, soft_wrap=True)
+    console.print(f"wrote {out / 'results.parquet'} and {out / 'summary.md'}")
+
+
+@app.command("filter")
+def filter_cmd(
+    out: Path = typer.Option(..., "--out", help="Kept list to write (.json or .csv)."),
+    paths: Optional[List[Path]] = typer.Option(None, "--data", help="Where to look (default: data/)."),
+    scenario_ids: Optional[List[str]] = typer.Option(None, "--scenarios", help="Only these scenario ids."),
+    reassign_ego: int = typer.Option(0, "--reassign-ego", help="Add up to N scenarios per scene by ego re-assignment."),
+    batch_size: int = typer.Option(64, "--batch-size", help="Scenarios filtered together."),
+) -> None:
+    """The DET feasibility filter: the truck on the expert's recorded path; drop the scenarios where it collides."""
+    from .scenario.schema import ScenarioError
+    from .sim.kept_list import feasibility_entries, write_kept_list
+
+    if out.suffix not in (".json", ".csv"):
+        _fail(f"{out}: the kept list is written as .json or .csv")
+    try:
+        scenarios, _ = _benchmark_scenarios(paths, scenario_ids, reassign_ego)
+    except ScenarioError as e:
+        _fail(str(e))
+    entries = feasibility_entries(scenarios, batch_size)
+    write_kept_list(entries, out)
+    dropped = [e for e in entries if not e["kept"]]
+    for e in dropped:
+        console.print(f"dropped {e['id']}: {e['reason']}")
+    console.print(f"kept {len(entries) - len(dropped)} of {len(entries)} scenarios; wrote {out}")
+
+
+@app.command("render-rollout")
+def render_rollout_cmd(
+    run_dir: Path = typer.Argument(..., help="A benchmark run directory."),
+    scenario_id: str = typer.Argument(..., help="Scenario id."),
+    out: Path = typer.Option(..., "--out", help="Animation to write (.gif, or .mp4 where ffmpeg is installed)."),
+    challenge: Optional[str] = typer.Option(None, "--challenge", help="Which challenge's rollout (default: the first saved)."),
+    paths: Optional[List[Path]] = typer.Option(None, "--data", help="Where the scenario's map is (default: as in the run's run.json)."),
+    every: int = typer.Option(2, "--every", help="Draw every n-th planner step."),
+) -> None:
+    """Animate a saved rollout: map, agents, the truck with its planned trajectory, and its LTR over time."""
+    from .report.rollout import render_rollout
+    from .scenario.schema import ScenarioError
+    from .sim.runner import load_rollout, read_run_config
+
+    try:
+        info = read_run_config(run_dir)
+        rollout = load_rollout(run_dir, scenario_id, challenge)
+        data = paths or ([Path(p) for p in info["data"]] if info.get("data") else None)
+        scenario = _find_lazy(data, scenario_id, None if paths else info.get("sources", {}).get(scenario_id))
+    except (FileNotFoundError, ScenarioError) as e:
+        _fail(str(e))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    render_rollout(rollout, scenario, out, every=every, title=f"{info['planner']} + {info.get('controller') or '-'}")
+    console.print(f"wrote {out}")
+
+
+def _find_lazy(paths, scenario_id: str, source_file: str | None = None):
+    """The scenario ``scenario_id``: read from ``source_file`` when it is known, else the sources under
+    ``paths`` one at a time until it is found."""
+    from .scenario.io import DEFAULT_DATA, detect, find_sources, read_source
+    from .scenario.schema import ScenarioError
+
+    if source_file and Path(source_file).exists() and detect(Path(source_file)):
+        candidates = [(detect(Path(source_file)), Path(source_file))]
+    else:
+        candidates = find_sources(list(paths) if paths else [DEFAULT_DATA])
+    for kind, p in candidates:
+        try:
+            return _find(read_source(kind, p), scenario_id)
+        except ScenarioError:  # not in this source
+            continue
+    return _find([], scenario_id)
+
+
+@app.command("fidelity")
+def fidelity_cmd(
+    out: Path = typer.Option(..., "--out", help="Folder for fidelity.md, fidelity.csv and s_curve.png."),
+    clips: int = typer.Option(124, "--clips", help="Number of sine-curve clips (batched in one rollout)."),
+    duration: float = typer.Option(15.0, "--duration", help="Clip length, s (a multiple of 0.1)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the clip signals."),
+    ablation: bool = typer.Option(True, "--ablation/--no-ablation", help="Also one hi-fi reference per single effect."),
+) -> None:
+    """Prediction accuracy of the DET model (Euler, 100 Hz) against RK4 at 1 kHz and a higher-fidelity variant."""
+    from .vehicle.fidelity import markdown_table, run_fidelity
+
+    if clips < 1:
+        _fail(f"--clips must be positive, got {clips}")
+    try:
+        result = run_fidelity(out, num_clips=clips, duration_s=duration, seed=seed, ablation=ablation)
+    except ValueError as e:
+        _fail(str(e))
+    for ref in ("rk4-1kHz", "hifi"):
+        console.print(f"against {ref}:\n{markdown_table(result.table[ref])}")
+    for p in result.files.values():
         console.print(f"wrote {p}")
 
 
