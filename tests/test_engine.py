@@ -59,6 +59,19 @@ def test_expert_pure_pursuit_tracks_a_straight_road_to_the_end():
     assert h.ego_xy[0, -1, 0] > 115
 
 
+def test_first_sample_acceleration_is_the_trucks_own_and_the_drive_is_comfortable():
+    """Following a steadily accelerating expert: the acceleration recorded at sample 0 is the truck's own
+    at the start (not 0), so the comfort metrics see no spurious jerk there."""
+    from nutruck.metrics import compute_metrics
+
+    batch = collate([straight_scenario(speed=5.0, accel=1.0, num_steps=121, sim_steps=100)])
+    h = run(batch)
+    assert h.ego_accel[0, 0, 0].item() > 0.5
+    assert h.ego_accel[0, 0, 0].item() == pytest.approx(h.ego_accel[0, 1, 0].item(), abs=0.3)
+    m = compute_metrics(h, batch)
+    assert m["ego_lon_jerk"].item() == 1.0 and m["ego_jerk"].item() == 1.0 and m["ego_is_comfortable"].item() == 1.0
+
+
 def test_expert_pure_pursuit_tracks_a_curve_and_loads_the_wheels():
     batch = collate([circle_scenario(40.0, 8.0)])
     h = run(batch)

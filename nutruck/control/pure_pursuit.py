@@ -6,8 +6,8 @@ on the lateral line through the point midway between the front and rear axles (t
 centre of the shipped geometry), so the kinematic curvature is ``kappa = 2 tan(delta) / (x_f - x_r)``
 and pure pursuit steers that point onto the plan: ``kappa = 2 sin(alpha) / l_d`` towards the lookahead
 point at distance ``l_d = clip(k_ld v + l_0, l_min, l_max)``.  One torque for all six wheels comes from
-the speed loop ``a = k_p (v_ref - v) + k_i integral + a_ff`` plus rolling resistance and drag, within the
-actuator limits; below ``stop_speed`` with a stopping plan the truck brakes and holds.
+the speed loop ``a = k_p (v_ref - v) + k_i integral + a_ff``, rate-limited to ``jerk_max``, plus rolling
+resistance and drag, within the actuator limits; below ``stop_speed`` with a stopping plan the truck brakes and holds.
 
 **Car** (2-dim control: acceleration, steering rate), the same loop on the rear axle of the kinematic
 bicycle: ``delta = atan(2 L sin(alpha) / l_d)`` reached through the steering rate
@@ -42,6 +42,8 @@ class PurePursuitGains:
     integral_max: float = 2.0  # m/s
     accel_min: float = -5.0  # m/s^2
     accel_max: float = 2.0  # m/s^2
+    jerk_max: float = 2.5  # m/s^3, rate limit on the commanded acceleration (nuPlan's comfort bound on the
+    # longitudinal jerk is 4.13): the recorded plans' speeds are noisy, and an unlimited PI passes that on
     speed_preview: int = 5  # planned poses averaged for the reference speed (0.5 s)
     stop_speed: float = 0.2  # m/s
 
@@ -55,10 +57,12 @@ class PurePursuitController(Controller):
         self.gains = gains or PurePursuitGains()
         self._integral = None
         self._cross = None
+        self._a_prev = None  # (B,) commanded acceleration of the previous step, NaN before the first
 
     def reset(self, batch: ScenarioBatch) -> None:
         self._integral = torch.zeros(batch.batch_size, dtype=batch.ego_xy.dtype, device=batch.ego_xy.device)
         self._cross = torch.zeros_like(self._integral)
+        self._a_prev = torch.full_like(self._integral, float("nan"))
 
     def control(self, obs: Observation, plan: torch.Tensor) -> torch.Tensor:
         if self._integral is None or self._integral.shape[0] != obs.batch_size:
@@ -100,7 +104,11 @@ class PurePursuitController(Controller):
         g = self.gains
         err = v_cmd - v
         self._integral = torch.where(active, (self._integral + err * DT).clamp(-g.integral_max, g.integral_max), self._integral)
-        return (g.kp * err + g.ki * self._integral + a_ff).clamp(g.accel_min, g.accel_max)
+        a = (g.kp * err + g.ki * self._integral + a_ff).clamp(g.accel_min, g.accel_max)
+        step = g.jerk_max * DT
+        a = torch.where(torch.isnan(self._a_prev), a, torch.minimum(torch.maximum(a, self._a_prev - step), self._a_prev + step))
+        self._a_prev = torch.where(active, a, self._a_prev)
+        return a
 
     def _curvature(self, target, dist):
         """Pure pursuit ``2 sin(alpha) / l_d`` plus the cross-track integral term."""

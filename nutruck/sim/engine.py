@@ -243,6 +243,10 @@ class Simulation:
         self.wheel_load[:, k * S : (k + 1) * S] = torch.where(ok[:, None, None], fz, torch.zeros_like(fz))
         self.substep_valid[:, k * S : (k + 1) * S] = ok[:, None]
         prev = self.K + k
+        if k == 0 and not self.playback and r.accel_start is not None:
+            # the first sample's acceleration is the truck's own at the start, not 0: a zero there would put
+            # a spurious jerk into the comfort metrics
+            self.ego_accel[:, prev] = torch.where(ok[:, None], r.accel_start, self.ego_accel[:, prev])
         acc = torch.where(ok[:, None], acc, self.ego_accel[:, prev])
         if self.playback:  # the buffers already hold the placed log: keep its exact poses and velocities
             j = prev + 1

@@ -29,6 +29,8 @@ class Step(NamedTuple):
     """``(B, S, 6)`` wheel loads at every substep (zeros for the car)."""
     accel: torch.Tensor
     """``(B, 2)`` longitudinal, lateral acceleration of the box centre at the end of the interval."""
+    accel_start: torch.Tensor | None = None
+    """``(B, 2)`` the same at the start of the interval (the first substep), for the history's first sample."""
 
 
 class DETVehicle:
@@ -56,12 +58,16 @@ class DETVehicle:
     def advance(self, state: torch.Tensor, u_prev: torch.Tensor, u: torch.Tensor) -> Step:
         r = self.model.advance(state, u_prev, u)
         c2c = self.params.cog_to_center
+        dt = self.params.dt
+
+        def box_accel(a_cog, wz, wz_dot):  # a_cog + wz_dot x r - wz^2 r, with r = c2c along the body x axis
+            return a_cog + torch.stack([-wz * wz * c2c, wz_dot * c2c], dim=-1)
+
         wz = r.states[:, -1, 2]
         wz_prev = r.states[:, -2, 2] if r.states.shape[1] > 1 else state[:, 2]
-        wz_dot = (wz - wz_prev) / self.params.dt
-        # acceleration of the box centre: a_cog + wz_dot x r - wz^2 r, with r = c2c along the body x axis
-        acc = r.accel[:, -1] + torch.stack([-wz * wz * c2c, wz_dot * c2c], dim=-1)
-        return Step(r.state, r.control, r.ltr, r.fz, acc)
+        acc = box_accel(r.accel[:, -1], wz, (wz - wz_prev) / dt)
+        acc0 = box_accel(r.accel[:, 0], state[:, 2], (r.states[:, 0, 2] - state[:, 2]) / dt)
+        return Step(r.state, r.control, r.ltr, r.fz, acc, acc0)
 
     def pose(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
         return placement.det_pose_from_state(state, self.params.cog_to_center)
