@@ -36,6 +36,7 @@ import pandas as pd
 import pyarrow as pa
 import shapely
 
+from . import mapgeom
 from .common import (
     centerline_from_boundaries, default_window, derive_route, interp_track, lane_polygon, unwrap_heading,
     velocity_from_positions,
@@ -187,25 +188,11 @@ def _roadblocks(lanes: dict[str, Lane]) -> dict[str, str]:
     same way (end-to-end directions within 60 degrees): AV2 also names the opposing lane across a centre
     line as a neighbour.  The roadblock id is ``rb_<smallest lane id>`` of the component.
     """
-    parent = {i: i for i in lanes}
+    def joins(lane: Lane, other: Lane) -> bool:
+        return other.is_intersection == lane.is_intersection and float(_direction(lane.centerline) @ _direction(other.centerline)) >= 0.5
 
-    def find(i: str) -> str:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for lane in lanes.values():
-        for nb in lane.left_neighbors + lane.right_neighbors:
-            other = lanes[nb]
-            if other.is_intersection != lane.is_intersection:
-                continue
-            if float(_direction(lane.centerline) @ _direction(other.centerline)) < 0.5:
-                continue
-            a, b = find(lane.id), find(nb)
-            if a != b:
-                parent[max(a, b, key=_id_key)] = min(a, b, key=_id_key)
-    return {i: f"rb_{find(i)}" for i in lanes}
+    neighbors = {l.id: tuple(nb for nb in l.left_neighbors + l.right_neighbors if joins(l, lanes[nb])) for l in lanes.values()}
+    return mapgeom.roadblocks_from_adjacency(sorted(lanes, key=_id_key), neighbors, prefix="rb_")
 
 
 def _id_key(i: str):
