@@ -55,3 +55,39 @@ def test_validate_rejects_bad_window():
     s = straight_scenario(40, 1)
     with pytest.raises(ScenarioError, match="window"):
         validate(s.replace(sim_num_steps=100))
+
+
+def test_fit_polyline_keeps_corners_and_drops_collinear_points():
+    from nutruck.scenario.batch import fit_polyline
+
+    # an L of 201 points: 100 collinear points per leg, one corner
+    leg = np.linspace(0.0, 50.0, 101)
+    line = np.concatenate([np.stack([leg, 0 * leg], 1), np.stack([0 * leg[1:] + 50.0, leg[1:]], 1)])
+    got = fit_polyline(line, 64)
+    np.testing.assert_allclose(got, [[0, 0], [50, 0], [50, 50]], atol=1e-12)
+    # a ring with a sharp notch: arc-length resampling to 8 points would cut the notch, the fit keeps it
+    ring = np.array([[0, 0], [10, 0], [10, 10], [5.2, 10], [5, 2], [4.8, 10], [0, 10]], float)
+    dense = np.concatenate([np.linspace(ring[i], ring[(i + 1) % len(ring)], 20, endpoint=False) for i in range(len(ring))])
+    fitted = fit_polyline(dense, 8, ring=True)
+    assert len(fitted) == 7 and np.abs(fitted - [5, 2]).sum(1).min() < 1e-12
+    # over budget: the tolerance grows, the most significant vertices stay, the budget holds
+    wiggle = np.stack([np.linspace(0, 100, 500), np.sin(np.linspace(0, 20, 500))], 1)
+    assert len(fit_polyline(wiggle, 32)) <= 32
+    np.testing.assert_allclose(fit_polyline(wiggle, 32)[[0, -1]], wiggle[[0, -1]])
+
+
+def test_collate_carries_the_maps_lane_polygon():
+    s = straight_scenario(171, 0)
+    lane = s.map.lanes["L0"]
+    # a lane polygon wider than its boundaries (as nuScenes' own polygons can be), densely sampled
+    poly = np.array([[-20, -4], [400, -4], [400, 4], [-20, 4]], float) + [1000.0, 5000.0]
+    dense = np.concatenate([np.linspace(poly[i], poly[(i + 1) % 4], 50, endpoint=False) for i in range(4)])
+    s.map.lanes["L0"] = Lane(lane.id, lane.centerline, lane.left_boundary, lane.right_boundary, dense,
+                             speed_limit=lane.speed_limit, speed_limit_is_default=False, roadblock_id="R0")
+    b = collate([s], dtype=torch.float64, crop_radius=None)
+    n = int(b.lane_polygon_valid[0, 0].sum())
+    assert n == 4  # collinear vertices dropped, the four corners kept
+    np.testing.assert_allclose(b.lane_polygon[0, 0, :n].numpy() + b.origin[0], poly, atol=1e-9)
+    # the lane's bounding box covers its polygon (the metrics' map-view prefilter uses it)
+    np.testing.assert_allclose(b.lane_bounds[0, 0].numpy() + np.tile(b.origin[0], 2), [980, 4996, 1400, 5004], atol=1e-9)
+    assert b.lane_point_valid[0, 0].sum() == 2  # the straight centreline keeps its endpoints

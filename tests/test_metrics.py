@@ -422,3 +422,38 @@ def test_real_scenes_map_cropping_changes_nothing(monkeypatch):
     for k, v in cropped.items():
         assert torch.equal(v, whole[k]) or torch.allclose(v, whole[k], equal_nan=True), k
     assert torch.allclose(cropped["ego_progress_along_expert_route"], torch.ones(len(scenes), dtype=torch.float64))
+
+
+def test_lane_membership_uses_the_maps_lane_polygon():
+    """Point-in-lane tests use ``Lane.polygon`` (the devkit's lane geometry), not the polygon between the
+    boundaries: a source polygon wider than the boundaries holds points the boundaries leave out."""
+    import dataclasses
+
+    from metrics_fixtures import Area
+
+    m = road_map()
+    e = m.lanes["E"]
+    wide = np.array([[-60, -4.0], [400, -4.0], [400, LANE_W / 2], [-60, LANE_W / 2]])
+    lanes = {"E": dataclasses.replace(e, polygon=wide), "W": m.lanes["W"]}
+    area = Area("road", np.array([[-60, -4.0], [400, -4.0], [400, 1.5 * LANE_W], [-60, 1.5 * LANE_W]]))
+    p = straight_path(10.0, y=-3.0)  # 1.2 m outside lane E's right boundary (y = -1.8), inside its polygon
+    s = make_scenario("wide", p, map_data=MapData(lanes=lanes, drivable_areas=[area], name="test"))
+    batch = collate([s], dtype=torch.float64)
+    f = build_frame(make_history(batch, local(batch, 0, p)[None]), batch, MetricConfig())
+    e_idx = batch.lane_ids[0].index("E")
+    view = (f.map.lane_centerline[0, :, 0] - batch.lane_centerline[0, e_idx, 0]).abs().sum(-1).argmin()
+    assert f.center_in_lane[0, :, view].all() and f.expert_in_lane[0, :, view].all()
+
+
+def test_parity_expert_is_the_simulated_car_on_the_recorded_rear_axle():
+    """In parity mode the expert path is the engine's placement of the simulated vehicle on the log (the car:
+    its rear axle on the recorded rear axle); otherwise the recorded centre."""
+    p = straight_path(10.0)
+    s = make_scenario("placed", p)  # recorded rear axle 1.3 m behind the recorded centre, heading 0
+    batch = collate([s], dtype=torch.float64)
+    h = make_history(batch, local(batch, 0, p)[None], vehicle="car", size=(5.18, 2.3, 1.8), rear_to_center=1.461)
+    recorded = local(batch, 0, p)
+    parity = build_frame(h, batch, MetricConfig(nuplan_parity=True)).expert_center[0]
+    plain = build_frame(h, batch, MetricConfig(nuplan_parity=False)).expert_center[0]
+    torch.testing.assert_close(plain, recorded)
+    torch.testing.assert_close(parity, recorded + torch.tensor([1.461 - 1.3, 0.0], dtype=torch.float64))

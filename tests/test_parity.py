@@ -79,17 +79,6 @@ DEVKIT_SHIFTED = {
         "scene-1077": (0.5, 0.0, 1.0, 1.0, 0.9801636, 0.0, 1.0, 0.0, 0.0),
     },
 }
-# Known gaps (docs/parity.md, "Open discrepancies"): cells where nuTruck differs from the devkit today, with the
-# cause.  They are strict xfails: when the cause is fixed they pass, and the entry must be removed.
-POLY = "lane membership uses the polygon rebuilt from the lane boundaries, the devkit the map's lane polygon"
-EXPERT = "the expert centre is the recorded car's, the devkit's the Pacifica's on the recorded rear axle"
-KNOWN_GAPS = {
-    (-1.5, "scene-0061", "drivable_area_compliance"): POLY,
-    (-1.5, "scene-0757", "ego_progress_along_expert_route"): POLY + "; " + EXPERT,
-    (-1.5, "scene-0757", "score"): POLY + "; " + EXPERT,
-    (3.5, "scene-0757", "ego_progress_along_expert_route"): POLY,
-    (3.5, "scene-0916", "ego_progress_along_expert_route"): POLY,
-}
 COMFORT = ("ego_lon_acceleration", "ego_lat_acceleration", "ego_jerk", "ego_lon_jerk", "ego_yaw_rate", "ego_yaw_acceleration")
 TOL = 1e-3
 
@@ -151,13 +140,6 @@ def test_the_comparison_is_not_vacuous(parity):
 @pytest.mark.parametrize("offset, scene", [(o, s) for o in DEVKIT_SHIFTED for s in sorted(DEVKIT_SHIFTED[o])])
 def test_shifted_ego_equals_the_devkit(parity, offset, scene):
     ours = parity[offset][scene]
-    bad = {c: (ours[c], want) for c, want in zip(COLUMNS, DEVKIT_SHIFTED[offset][scene])
-           if (offset, scene, c) not in KNOWN_GAPS and abs(ours[c] - want) > TOL}
+    bad = {c: (ours[c], want) for c, want in zip(COLUMNS, DEVKIT_SHIFTED[offset][scene]) if abs(ours[c] - want) > TOL}
     assert not bad, f"{scene} shifted {offset} m: (nuTruck, devkit) differ by more than {TOL}: {bad}"
 
-
-@pytest.mark.parametrize("offset, scene, metric", [
-    pytest.param(o, s, c, marks=pytest.mark.xfail(strict=True, reason=why)) for (o, s, c), why in KNOWN_GAPS.items()])
-def test_known_gaps(parity, offset, scene, metric):
-    want = DEVKIT_SHIFTED[offset][scene][COLUMNS.index(metric)]
-    assert abs(parity[offset][scene][metric] - want) <= TOL

@@ -2,7 +2,7 @@
 expert over the same window, the agents, and where each point lies on the map.
 
 Shapes: B scenarios, K samples (the history's N + 1), A agents, L lanes.  Every per-sample tensor is
-masked by ``valid``; map memberships use the lane polygons built from the lane boundaries.
+masked by ``valid``; map memberships use the map's own lane polygons (``batch.lane_polygon``), as the devkit.
 """
 
 from __future__ import annotations
@@ -11,9 +11,10 @@ from dataclasses import dataclass
 
 import torch
 
-from ..geometry import box_corners, lane_polygons, points_in_polygons_sparse, polygon_bounds
+from ..geometry import box_corners, points_in_polygons_sparse, polygon_bounds
 from ..scenario.batch import ScenarioBatch
 from ..sim.history import SimHistory
+from ..sim.placement import log_offset, place_on_log
 from .config import MetricConfig
 
 
@@ -33,6 +34,9 @@ class MapView:
     lane_is_connector: torch.Tensor
     lane_roadblock: torch.Tensor
     lane_successors: torch.Tensor
+    lane_polygon: torch.Tensor
+    """``(B, L, Q, 2)`` the map's lane areas (``batch.lane_polygon``)."""
+    lane_polygon_valid: torch.Tensor
     drivable_polygons: torch.Tensor
     drivable_point_valid: torch.Tensor
     intersection_polygons: torch.Tensor | None
@@ -119,12 +123,15 @@ def map_view(batch: ScenarioBatch, pts: torch.Tensor, pts_ok: torch.Tensor, dtyp
     ip, iv = _polygons_view(ip, batch.intersection_point_valid, pts, pts_ok, margin)
     if batch.lane_roadblock is None:
         raise ValueError("ScenarioBatch has no lane_roadblock: build it with nutruck.scenario.batch.collate")
+    if batch.lane_polygon is None or batch.lane_polygon_valid is None:
+        raise ValueError("ScenarioBatch has no lane_polygon: build it with nutruck.scenario.batch.collate")
     return MapView(
         lane_centerline=_take(batch.lane_centerline.to(dtype), idx), lane_left=_take(batch.lane_left.to(dtype), idx),
         lane_right=_take(batch.lane_right.to(dtype), idx), lane_point_valid=_take(batch.lane_point_valid, idx) & kept[..., None],
         lane_valid=kept, lane_speed_limit=_take(batch.lane_speed_limit.to(dtype), idx),
         lane_speed_limit_is_default=_take(batch.lane_speed_limit_is_default, idx), lane_is_connector=_take(batch.lane_is_connector, idx) & kept,
         lane_roadblock=torch.where(kept, _take(batch.lane_roadblock, idx), -1), lane_successors=s_new,
+        lane_polygon=_take(batch.lane_polygon.to(dtype), idx), lane_polygon_valid=_take(batch.lane_polygon_valid, idx) & kept[..., None],
         drivable_polygons=dp, drivable_point_valid=dv, intersection_polygons=ip, intersection_point_valid=iv,
     )
 
@@ -246,13 +253,17 @@ def build_frame(history: SimHistory, batch: ScenarioBatch, config: MetricConfig)
     T = batch.ego_xy.shape[1]
     k = torch.arange(K, device=dev)
     t = (batch.sim_start[:, None] + k).clamp_max(T - 1)
-    expert_center = torch.gather(batch.ego_xy.to(dtype), 1, t[..., None].expand(B, K, 2))
+    expert_xy = batch.ego_xy
+    if config.parity_for(history.vehicle):
+        # the devkit's expert is its own vehicle placed on the log (the Pacifica on the recorded rear axle):
+        # the engine's placement of the simulated vehicle
+        expert_xy = place_on_log(batch, log_offset(batch, history.vehicle, history.rear_axle_to_center.to(batch.ego_xy.dtype)))["xy"]
+    expert_center = torch.gather(expert_xy.to(dtype), 1, t[..., None].expand(B, K, 2))
     expert_valid = (k[None] <= batch.sim_steps[:, None]) & torch.gather(batch.ego_valid, 1, t)
     boxes, boxes_ok = path_boxes(torch.cat([center, expert_center], 1), torch.cat([valid, expert_valid], 1))
     mv = map_view(batch, boxes, boxes_ok, dtype)
     L = mv.lane_centerline.shape[1]
-    poly, poly_valid = lane_polygons(mv.lane_left, mv.lane_right, mv.lane_point_valid)
-    poly_valid = poly_valid & mv.lane_valid[..., None]
+    poly, poly_valid = mv.lane_polygon, mv.lane_polygon_valid & mv.lane_valid[..., None]
     succ_list, pred_list = adjacency_lists(mv.lane_successors, mv.lane_valid)
     pts = torch.cat([corners, center[:, :, None], expert_center[:, :, None]], dim=2).reshape(B, K * 6, 2)
     inl = points_in_polygons_sparse(pts, poly, poly_valid).reshape(B, K, 6, L)

@@ -71,7 +71,13 @@ class ScenarioBatch:
     intersection_point_valid: torch.Tensor | None = None
     """``(B, G, Q)`` bool."""
     lane_bounds: torch.Tensor | None = None
-    """``(B, L, 4)`` xmin, ymin, xmax, ymax over both boundaries of each lane (empty box for padding)."""
+    """``(B, L, 4)`` xmin, ymin, xmax, ymax over both boundaries and the polygon of each lane (empty box for
+    padding)."""
+    lane_polygon: torch.Tensor | None = None
+    """``(B, L, Q, 2)`` the map's own lane area (``Lane.polygon``, what nuPlan's point-in-lane tests use),
+    open rings fitted by :func:`fit_polyline`; the valid vertices come first."""
+    lane_polygon_valid: torch.Tensor | None = None
+    """``(B, L, Q)`` bool."""
     drivable_bounds: torch.Tensor | None = None
     """``(B, G, 4)`` bounds of the drivable polygons."""
     # added for the engine (placing the simulated ego on the recorded pose)
@@ -87,29 +93,77 @@ class ScenarioBatch:
         return ScenarioBatch(**kw)
 
 
-def _pad_polylines(lines: list[list[np.ndarray]], max_points: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pad ragged ``[B][L] (N, 2)`` polylines to ``(B, Lmax, P, 2)``, resampling longer ones to ``max_points``."""
-    from .common import resample_polyline
+SIMPLIFY_TOLERANCE = 1e-3
+"""m: :func:`fit_polyline` drops only the vertices that lie this close to the simplified line.  1 mm keeps
+nuPlan parity (docs/parity.md: at 1 cm, progress totals move by 1.6 cm and EPAR by up to 8e-4 on the
+shifted variants; at 1 mm EPAR moves by 1e-5)."""
 
+
+def fit_polyline(line: np.ndarray, budget: int, tolerance: float = SIMPLIFY_TOLERANCE, ring: bool = False) -> np.ndarray:
+    """``line`` ``(N, 2)`` with at most ``budget`` of its own vertices, keeping its shape.
+
+    Douglas-Peucker simplification drops the vertices that lie within ``tolerance`` of the simplified line
+    (collinear ones, and the dense sampling of gentle curves); the endpoints of a polyline are kept, and a
+    ``ring`` (closed or open input, returned open) is simplified as a closed ring.  While more than
+    ``budget`` vertices remain, the tolerance doubles: the vertices dropped are always those that matter
+    least, so corners survive (an arc-length resampling to a fixed count cuts them).  The result is a
+    subset of the input's vertices, in order.
+    """
+    line = np.asarray(line, dtype=np.float64)
+    if len(line) <= 2 or (ring and len(line) <= 3):
+        return line
+    geom = shapely.LinearRing(line) if ring else shapely.LineString(line)
+    tol = tolerance
+    for _ in range(64):
+        out = shapely.simplify(geom, tol, preserve_topology=ring)
+        pts = np.asarray(out.coords)[:-1] if ring else np.asarray(out.coords)
+        if len(pts) <= budget and (len(pts) >= 3 or not ring):
+            return pts
+        if len(pts) < 3:  # a degenerate ring: keep it as it came
+            return line[:budget]
+        tol *= 2.0
+    raise ValueError(f"fit_polyline: cannot bring a line of {len(line)} points under {budget} points")
+
+
+def _pad_polylines(lines: list[list[np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Pad ragged ``[B][L] (N, 2)`` polylines to ``(B, Lmax, P, 2)`` (P: the longest) and their validity."""
     B = len(lines)
     L = max((len(x) for x in lines), default=0)
-    P = min(max((len(p) for x in lines for p in x), default=0), max_points)
+    P = max((len(p) for x in lines for p in x), default=0)
     out = np.zeros((B, L, max(P, 1), 2))
     valid = np.zeros((B, L, max(P, 1)), bool)
     for b, group in enumerate(lines):
         for i, p in enumerate(group):
-            if len(p) > P:
-                p = resample_polyline(p, P)
             out[b, i, : len(p)] = p
             valid[b, i, : len(p)] = True
     return out, valid
 
 
-def _like_centerline(line: np.ndarray, lane) -> np.ndarray:
-    """``line`` resampled by arc length to the number of points of ``lane.centerline`` (unchanged if equal)."""
-    from .common import resample_polyline
+def _fit_all(lines: list[list[np.ndarray]], budget: int, ring: bool = False) -> list[list[np.ndarray]]:
+    return [[fit_polyline(p, budget, ring=ring) for p in x] for x in lines]
 
-    return line if len(line) == len(lane.centerline) else resample_polyline(line, len(lane.centerline))
+
+def _at_fractions(line: np.ndarray, frac: np.ndarray) -> np.ndarray:
+    """Points of ``line`` ``(N, 2)`` at the arc-length fractions ``frac`` ``(M,)`` of its length."""
+    seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return np.repeat(line[:1], len(frac), axis=0)
+    t = frac * s[-1]
+    return np.stack([np.interp(t, s, line[:, 0]), np.interp(t, s, line[:, 1])], axis=1)
+
+
+def _like_centerline(line: np.ndarray, centerline: np.ndarray, fitted: np.ndarray) -> np.ndarray:
+    """A lane boundary ``line`` sampled at the arc-length fractions where the vertices ``fitted`` (from
+    :func:`fit_polyline`) lie along the full ``centerline``: one boundary point per centreline point."""
+    if len(fitted) == len(centerline) == len(line):
+        return line
+    full = shapely.LineString(centerline)
+    if full.length <= 0:
+        return _at_fractions(line, np.linspace(0.0, 1.0, len(fitted)))
+    frac = np.asarray(shapely.line_locate_point(full, shapely.points(fitted))) / full.length
+    frac[0], frac[-1] = 0.0, 1.0
+    return _at_fractions(line, np.maximum.accumulate(np.clip(frac, 0.0, 1.0)))
 
 
 CROP_RADIUS = 100.0
@@ -159,9 +213,13 @@ def crop_map(s: Scenario, radius: float = CROP_RADIUS) -> MapData:
     return dataclasses.replace(s.map, lanes=kept, drivable_areas=clip(s.map.drivable_areas), intersections=clip(s.map.intersections))
 
 
-def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu", max_points: int = 64, crop_radius: float | None = CROP_RADIUS) -> ScenarioBatch:
-    """Pad and stack scenarios.  Polylines longer than ``max_points`` are resampled by arc length; maps are
-    cropped to ``crop_radius`` around the expert path (:func:`crop_map`; None keeps the whole map)."""
+def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu", max_points: int = 128, crop_radius: float | None = CROP_RADIUS) -> ScenarioBatch:
+    """Pad and stack scenarios.  Every lane centreline is reduced by :func:`fit_polyline` to at most
+    ``max_points`` of its own vertices (only the vertices within ``SIMPLIFY_TOLERANCE`` of the simplified
+    line go, unless the budget forces a larger tolerance), its boundaries are sampled at the same
+    arc-length fractions; lane polygons and drivable and intersection rings likewise, to at most
+    ``4 * max_points``.  Maps are cropped to ``crop_radius`` around the expert path (:func:`crop_map`;
+    None keeps the whole map)."""
     if crop_radius is not None:
         scenarios = [s.replace(map=crop_map(s, crop_radius)) for s in scenarios]
     B = len(scenarios)
@@ -203,10 +261,13 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
 
     lane_lists = [list(s.map.lanes.values()) for s in scenarios]
     L = max((len(x) for x in lane_lists), default=0)
-    cl, pv = _pad_polylines([[l.centerline - origin[b] for l in x] for b, x in enumerate(lane_lists)], max_points)
-    # the boundaries are resampled to their centreline's number of points, so that lane_point_valid holds for all three
-    lb, _ = _pad_polylines([[_like_centerline(l.left_boundary, l) - origin[b] for l in x] for b, x in enumerate(lane_lists)], max_points)
-    rb, _ = _pad_polylines([[_like_centerline(l.right_boundary, l) - origin[b] for l in x] for b, x in enumerate(lane_lists)], max_points)
+    centre = [[l.centerline - origin[b] for l in x] for b, x in enumerate(lane_lists)]
+    fitted = _fit_all(centre, max_points)
+    cl, pv = _pad_polylines(fitted)
+    # the boundaries get one point per fitted centreline point, so that lane_point_valid holds for all three
+    lb, _ = _pad_polylines([[_like_centerline(l.left_boundary - origin[b], c, q) for l, c, q in zip(x, centre[b], fitted[b])] for b, x in enumerate(lane_lists)])
+    rb, _ = _pad_polylines([[_like_centerline(l.right_boundary - origin[b], c, q) for l, c, q in zip(x, centre[b], fitted[b])] for b, x in enumerate(lane_lists)])
+    lp, lpv = _pad_polylines(_fit_all([[l.polygon - origin[b] for l in x] for b, x in enumerate(lane_lists)], 4 * max_points, ring=True))
     lane_valid = np.zeros((B, L), bool)
     speed = np.zeros((B, L))
     speed_default = np.zeros((B, L), bool)
@@ -229,14 +290,16 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
         for j, lane_id in enumerate(s.traffic_lights.lane_ids):
             if lane_id in index:
                 tl[b, : s.num_steps, index[lane_id]] = s.traffic_lights.states[:, j]
-    dp, dv = _pad_polylines([[a.polygon - origin[b] for a in s.map.drivable_areas] for b, s in enumerate(scenarios)], 4 * max_points)
-    ip, iv = _pad_polylines([[a.polygon - origin[b] for a in s.map.intersections] for b, s in enumerate(scenarios)], 4 * max_points)
+    dp, dv = _pad_polylines(_fit_all([[a.polygon - origin[b] for a in s.map.drivable_areas] for b, s in enumerate(scenarios)], 4 * max_points, ring=True))
+    ip, iv = _pad_polylines(_fit_all([[a.polygon - origin[b] for a in s.map.intersections] for b, s in enumerate(scenarios)], 4 * max_points, ring=True))
 
     def bounds(points, valid):
         v = valid[..., None]
         return np.concatenate([np.where(v, points, np.inf).min(-2), np.where(v, points, -np.inf).max(-2)], -1)
 
-    lane_box = bounds(np.concatenate([lb, rb], 2), np.concatenate([pv, pv], 2)) if L else np.zeros((B, 0, 4))
+    # over both boundaries and the lane polygon: the map-view prefilter must keep every lane whose polygon
+    # (what point-in-lane tests) reaches a path
+    lane_box = bounds(np.concatenate([lb, rb, lp], 2), np.concatenate([pv, pv, lpv], 2)) if L else np.zeros((B, 0, 4))
     drivable_box = bounds(dp, dv)
     roadblock = np.full((B, L), -1, np.int64)
     for b, lanes in enumerate(lane_lists):
@@ -269,5 +332,6 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
         lane_roadblock=long(roadblock),
         intersection_polygons=f(ip), intersection_point_valid=boolean(iv),
         lane_bounds=f(lane_box), drivable_bounds=f(drivable_box),
+        lane_polygon=f(lp), lane_polygon_valid=boolean(lpv),
         ego_rear_axle_to_center=f([s.ego.rear_axle_to_center for s in scenarios]),
     )
