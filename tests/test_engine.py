@@ -350,3 +350,23 @@ def test_real_scenes_run_in_every_challenge(real_batch, challenge):
         assert idm.sum() > 10  # most logged vehicles became IDM agents
         moved = torch.linalg.norm(h.agent_xy[:, :, 30] - h.agent_xy[:, :, 0], dim=-1)[idm & h.agent_valid[:, :, 30]]
         assert (moved > 1.0).any()
+
+
+def test_real_reactive_agents_do_not_depend_on_the_rest_of_the_batch():
+    """A scenario's IDM agents move the same alone and batched with others (leader search over the
+    scenario's own objects; ties among the coarse candidates in object order, not by batch padding)."""
+    from pathlib import Path
+
+    from nutruck.scenario.io import DEFAULT_DATA, load_scenarios
+
+    scenes = load_scenarios([Path(DEFAULT_DATA) / "commonroad", Path(DEFAULT_DATA) / "av2" / "forecasting"])
+    scenes = [s.replace(sim_num_steps=min(60, s.sim_num_steps)) for s in scenes]
+    h = run(collate(scenes), challenge="reactive")
+    for b in (0, len(scenes) - 1):
+        h1 = run(collate([scenes[b]]), challenge="reactive")
+        A, T = h1.agent_xy.shape[1], h1.agent_xy.shape[2]
+        assert torch.equal(h.agent_valid[b, :A, :T], h1.agent_valid[0])
+        assert not h.agent_valid[b, A:].any()
+        m = h1.agent_valid[0]
+        assert m.any()
+        assert torch.allclose(h.agent_xy[b, :A, :T][m], h1.agent_xy[0][m], atol=1e-4)

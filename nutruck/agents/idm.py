@@ -23,6 +23,12 @@ Rules and parameters follow nuPlan's ``IDMAgents`` observation (``idm_agents_obs
 
 All agents are updated simultaneously from the states at sample k (nuPlan updates them one after another
 within a step, so an agent can see the already-moved position of an earlier one).
+
+Layout: after placement the agents are one flat list over the batch (``n`` agents, scenario ``b``, slot
+``slot``), with everything fixed per episode precomputed (path, its headings and speed limits, lane
+starts and ends along it) and a fixed list of (agent, object) pairs: each agent with its scenario's ego,
+other agents, and the open-loop objects whose logged boxes ever come near its path.  A step is a fixed
+sequence of batched tensor ops on those (no Python loop over agents or scenarios, no host sync).
 """
 
 from __future__ import annotations
@@ -54,7 +60,6 @@ class IDMParams:
     window_back: float = 8.0  # m of path behind the agent's centre in the leader search
     window_spacing: float = 4.0  # m between points of the leader-search window
     window_points: int = 25  # leader search covers -8 m .. +88 m of path
-    chunk_elements: int = 4_000_000  # projection work per chunk of scenarios
 
 
 COARSE_STRIDE = 4
@@ -72,7 +77,8 @@ class IDMAgents:
 
     Built from the simulation's replayed buffers (which it edits in place: IDM slots get the snapped
     poses, dropped slots become invalid over the window); :meth:`step` writes sample ``k + 1``.
-    Shapes: B scenarios, A track slots, V the most IDM agents of a scenario, M path points.
+    Shapes: B scenarios, A track slots, V the most candidate vehicles of a scenario (placement only), n the
+    agents kept (flat over the batch), M path points, G lanes per path, P (agent, object) pairs.
     """
 
     def __init__(self, batch, sim, params: IDMParams | None = None):
@@ -94,7 +100,7 @@ class IDMAgents:
         V = int(vehicle.sum(1).max().item()) if A else 0
         self.V = V
         if V == 0:  # no vehicle to drive: only the open-loop objects remain
-            self.alive = torch.zeros(B, 0, dtype=torch.bool, device=dev)
+            self.n = 0
             self._keep_open_loop_only()
             return
         order = torch.argsort((~vehicle).to(torch.int8), dim=1, stable=True)[:, :V]  # candidates first, in slot order
@@ -108,27 +114,30 @@ class IDMAgents:
 
         start_lane, start_arc = self._start_lanes(xy0, h0, cand)
         placed = cand & (start_lane >= 0)
-        self._build_paths(start_lane.clamp_min(0), start_arc, v0, placed)
-        self.s = start_arc.clone()
-        self.v = v0.to(dt_)
+        vmax = float(batch.lane_speed_limit.max().item()) if batch.lane_speed_limit.numel() else self.p.target_velocity
+        vmax = max(vmax, self.p.target_velocity, float(v0.max().item()))
+        # from here on the placed agents are one flat list (n,), in scenario then slot order
+        pb, pv = torch.nonzero(placed, as_tuple=True)
+        self.n = pb.numel()
+        if self.n == 0:
+            self._keep_open_loop_only()
+            return
+        self._build_paths(pb[:, None], start_lane[pb, pv][:, None], start_arc[pb, pv][:, None], vmax,
+                          torch.ones(self.n, 1, dtype=torch.bool, device=dev))
+        for name in ("seq", "seg_end", "seg_start", "length", "path", "path_heading", "point_v0"):
+            setattr(self, name, getattr(self, name)[:, 0])
+        self.b, self.slot, self.size = pb, slot[pb, pv], size[pb, pv]
+        self.s = start_arc[pb, pv]
+        self.v = v0[pb, pv].to(dt_)
+        self.alive = torch.ones(self.n, dtype=torch.bool, device=dev)
         xy, hd = self._pose(self.s)
         # drop agents whose snapped box overlaps the ego, an open-loop object or an earlier agent
-        corners = box_corners(xy, hd, size[..., 0], size[..., 1])  # (B, V, 4, 2)
-        ego_c = box_corners(sim.ego_xy[:, K], sim.ego_heading[:, K], sim.ego_size[:, 0], sim.ego_size[:, 1])  # (B, 4, 2)
-        hit = boxes_overlap(corners, ego_c[:, None])
-        if A and V:
-            ol = open_loop & valid0
-            ol_c = box_corners(sim.agent_xy[:, :, K], sim.agent_heading[:, :, K], sim.agent_size[:, :, K, 0], sim.agent_size[:, :, K, 1])
-            hit |= (boxes_overlap(corners[:, :, None], ol_c[:, None]) & ol[:, None]).any(-1)
-            pair = boxes_overlap(corners[:, :, None], corners[:, None]) & placed[:, None, :]
-            earlier = torch.ones(V, V, dtype=torch.bool, device=dev).tril(-1)  # j < i
-            hit |= (pair & earlier).any(-1)
-        self.alive = placed & ~hit
-        self.slot, self.size = slot, size
+        self.alive = ~self._overlapping(xy, hd, open_loop & valid0)
+        self._flatten()
 
         # edit the simulation's buffers over the window: only IDM agents and open-loop objects remain
         self._keep_open_loop_only()
-        self._write(K, xy, hd)
+        self._write(K, *self._pose(self.s))
 
     # ----- construction --------------------------------------------------------------------------------------
     def _keep_open_loop_only(self) -> None:
@@ -141,11 +150,6 @@ class IDMAgents:
             w = buf[:, :, K:]
             w.masked_fill_(gone if w.dim() == 3 else gone[..., None], 0.0)
 
-    def _chunks(self, per_scenario: int):
-        step = max(1, self.p.chunk_elements // max(per_scenario, 1))
-        for b0 in range(0, self.B, step):
-            yield slice(b0, min(self.B, b0 + step))
-
     def _start_lanes(self, xy, heading, cand):
         """``(B, V)`` start lane index (-1: none) and the arc of the agent's projection on it."""
         batch, p = self.batch, self.p
@@ -155,7 +159,6 @@ class IDMAgents:
         arc = torch.zeros(B, V, dtype=xy.dtype, device=xy.device)
         if V == 0 or L == 0:
             return lane, arc
-        P = batch.lane_centerline.shape[2]
         # lanes whose bounding box (grown by the snap distance) holds a candidate; the rest cannot match
         pts, pv_all = batch.lane_centerline, batch.lane_point_valid
         big = torch.finfo(pts.dtype).max
@@ -163,42 +166,44 @@ class IDMAgents:
         m = pv_all[:, :, None, :, None].expand_as(ext)
         lo = torch.where(m, ext, torch.full_like(ext, big)).amin((2, 3)) - p.connector_snap
         hi = torch.where(m, ext, torch.full_like(ext, -big)).amax((2, 3)) + p.connector_snap
-        for c in self._chunks(V * L * P * 4):
-            q = xy[c]
-            near = ((q[:, :, None] >= lo[c][:, None]) & (q[:, :, None] <= hi[c][:, None])).all(-1) & cand[c][..., None]
-            near &= batch.lane_valid[c][:, None, :]
-            keep = torch.nonzero(near.any(1).any(0)).flatten()  # lanes near any candidate of the chunk
-            if keep.numel() == 0:
-                continue
-            sub = lambda x: x[c][:, keep]  # noqa: E731
-            proj = project_on_polylines(q, sub(pts), sub(pv_all))  # (b, V, L')
-            poly, pv = lane_polygons(sub(batch.lane_left), sub(batch.lane_right), sub(pv_all))
-            inside = points_in_polygons(q, poly, pv) & near[:, :, keep]
-            conn = sub(batch.lane_is_connector)[:, None, :]
-            near_conn = conn & (proj["distance"] <= p.connector_snap) & near[:, :, keep]
-            ok = inside | near_conn
-            err = wrap_angle(proj["heading"] - heading[c][..., None]).abs()
-            score = err + math.pi * (conn | ~inside).to(err.dtype)  # lanes holding the centre first
-            score = torch.where(ok, score, torch.full_like(score, float("inf")))
-            best = score.argmin(-1)
-            found = torch.isfinite(score.gather(-1, best[..., None])[..., 0])
-            lane[c] = torch.where(found, keep[best], torch.full_like(best, -1))
-            arc[c] = proj["arc"].gather(-1, best[..., None])[..., 0]
+        # every (candidate, lane) pair whose box holds the candidate, as one flat list
+        near = ((xy[:, :, None] >= lo[:, None]) & (xy[:, :, None] <= hi[:, None])).all(-1) & cand[..., None]
+        near &= batch.lane_valid[:, None, :]
+        pb, pv, pl = torch.nonzero(near, as_tuple=True)
+        if pb.numel() == 0:
+            return lane, arc
+        q = xy[pb, pv][:, None]  # (np, 1, 2): each pair a batch of one point and one lane
+        sub = lambda x: x[pb, pl][:, None]  # noqa: E731
+        proj = {k: v[:, 0, 0] for k, v in project_on_polylines(q, sub(pts), sub(pv_all)).items() if k != "length"}
+        poly, ppv = lane_polygons(sub(batch.lane_left), sub(batch.lane_right), sub(pv_all))
+        inside = points_in_polygons(q, poly, ppv)[:, 0, 0]
+        conn = batch.lane_is_connector[pb, pl]
+        ok = inside | (conn & (proj["distance"] <= p.connector_snap))
+        err = wrap_angle(proj["heading"] - heading[pb, pv]).abs()
+        score = err + math.pi * (conn | ~inside).to(err.dtype)  # lanes holding the centre first
+        dense = torch.full((B, V, L), float("inf"), dtype=xy.dtype, device=xy.device)
+        dense[pb, pv, pl] = torch.where(ok, score, torch.full_like(score, float("inf")))
+        best = dense.argmin(-1)  # the lowest lane index among equal scores
+        found = torch.isfinite(dense.gather(-1, best[..., None])[..., 0])
+        lane = torch.where(found, best, torch.full_like(best, -1))
+        arcs = torch.zeros(B, V, L, dtype=xy.dtype, device=xy.device)
+        arcs[pb, pv, pl] = proj["arc"]
+        arc = torch.where(found, arcs.gather(-1, best[..., None])[..., 0], arc)
         return lane, arc
 
-    def _build_paths(self, start_lane, start_arc, speed, placed):
-        """Chain successors from the start lane; resample the chained centrelines every ``path_spacing``."""
+    def _build_paths(self, bi, start_lane, start_arc, vmax, placed):
+        """Chain successors from the start lane; resample the chained centrelines every ``path_spacing``.
+
+        Agents ``(B', V')`` (here the flat list of placed agents, ``V' = 1``) in scenarios ``bi`` ``(B', 1)``;
+        ``vmax`` the speed the path must last the window at."""
         batch, p, sim = self.batch, self.p, self.sim
         B, V = start_lane.shape
         dev, dt_ = start_arc.device, start_arc.dtype
-        bi = torch.arange(B, device=dev)[:, None]
         pts, pvalid = batch.lane_centerline, batch.lane_point_valid
         seglen = (torch.linalg.norm(pts[:, :, 1:] - pts[:, :, :-1], dim=-1) * (pvalid[:, :, 1:] & pvalid[:, :, :-1])).sum(-1)  # (B, L)
         kappa0 = _start_curvature(pts, pvalid)  # (B, L)
         t0 = (batch.sim_start).clamp_max(batch.lane_traffic_light.shape[1] - 1)
-        tl0 = batch.lane_traffic_light[torch.arange(B, device=dev), t0].long()  # (B, L)
-        vmax = float(batch.lane_speed_limit.max().item()) if batch.lane_speed_limit.numel() else p.target_velocity
-        vmax = max(vmax, p.target_velocity, float(speed.max().item()) if speed.numel() else 0.0)
+        tl0 = batch.lane_traffic_light[torch.arange(self.B, device=dev), t0].long()  # (B, L)
         need = start_arc + 1.1 * vmax * sim.N * DT + p.minimum_path_length + p.headway_time * vmax  # (B, V)
 
         lanes = [torch.where(placed, start_lane, torch.full_like(start_lane, -1))]
@@ -270,70 +275,179 @@ class IDMAgents:
         limit = batch.lane_speed_limit[bi[..., None], self.point_lane.clamp_min(0)]
         self.point_v0 = torch.where((self.point_lane >= 0) & (limit > 0), limit, torch.full_like(limit, p.target_velocity))
 
+    def _overlapping(self, xy, hd, ol):
+        """``(n,)`` whether each placed agent's snapped box (centre ``(n, 2)``, heading ``(n,)``) overlaps the
+        ego, an open-loop object ``ol`` ``(B, A)`` or an earlier placed agent of its scenario; only pairs whose
+        circumscribed circles meet are tested."""
+        sim, K, n, dev = self.sim, self.sim.K, self.n, xy.device
+        size, b = self.size, self.b
+        corners = box_corners(xy, hd, size[:, 0], size[:, 1])  # (n, 4, 2)
+        ego_c = box_corners(sim.ego_xy[:, K], sim.ego_heading[:, K], sim.ego_size[:, 0], sim.ego_size[:, 1])  # (B, 4, 2)
+        hit = boxes_overlap(corners, ego_c[b])
+        rad = 0.5 * torch.hypot(size[:, 0], size[:, 1])
+        ob, os_ = torch.nonzero(ol, as_tuple=True)
+        o_xy, o_h, o_size = sim.agent_xy[ob, os_, K], sim.agent_heading[ob, os_, K], sim.agent_size[ob, os_, K]
+        o_rad = 0.5 * torch.hypot(o_size[:, 0], o_size[:, 1])
+        idx = torch.arange(n, device=dev)
+        # (agent, object) and (agent, earlier agent) pairs of a scenario whose circles meet
+        near_o = (b[:, None] == ob[None, :]) & (torch.cdist(xy, o_xy, compute_mode="donot_use_mm_for_euclid_dist") <= rad[:, None] + o_rad[None, :] + 1e-3)
+        near_a = (b[:, None] == b[None, :]) & (idx[None, :] < idx[:, None]) & (torch.cdist(xy, xy, compute_mode="donot_use_mm_for_euclid_dist") <= rad[:, None] + rad[None, :] + 1e-3)
+        i, o = torch.nonzero(near_o, as_tuple=True)
+        if i.numel():
+            oc = box_corners(o_xy[o], o_h[o], o_size[o, 0], o_size[o, 1])
+            hit[i[boxes_overlap(corners[i], oc)]] = True
+        i, e = torch.nonzero(near_a, as_tuple=True)
+        if i.numel():
+            hit[i[boxes_overlap(corners[i], corners[e])]] = True
+        return hit
+
+    # ----- the flat agent list ---------------------------------------------------------------------------------
+    def _flatten(self) -> None:
+        """Keep only the agents alive after the build, as one flat list of ``n`` agents over the batch, and the
+        fixed object list and (agent, object) pairs of the leader search.
+
+        Objects: each scenario's ego, every agent, every open-loop slot valid at some sample of the window.
+        Pairs: every agent with every object of its scenario but itself, grouped by agent (``Jmax`` at most
+        per agent); the dense ``(n, Jmax)`` tables hold pair ``q`` at flat position ``pair_dense[q]``."""
+        sim, dev, K = self.sim, self.sim.device, self.sim.K
+        B, A = self.B, self.A
+        keep = torch.nonzero(self.alive).flatten()
+        for name in ("b", "slot", "s", "v", "size", "seq", "seg_end", "seg_start", "length", "path", "path_heading", "point_v0"):
+            setattr(self, name, getattr(self, name)[keep])
+        self.n = n = keep.numel()
+        ab = self.b
+        self.alive = torch.ones(n, dtype=torch.bool, device=dev)
+        ol_any = self.open_loop & sim.agent_valid[:, :, K:].any(-1)
+        olb, ols = torch.nonzero(ol_any, as_tuple=True)
+        self.ol_b, self.ol_slot = olb, ols
+        # object o: ego (o < B), agent o - B (o < B + n), open-loop slot o - B - n
+        obj_b = torch.cat([torch.arange(B, device=dev), ab, olb])
+        n_o = obj_b.numel()
+        self_obj = torch.arange(n, device=dev) + B
+        pair = (obj_b[None, :] == ab[:, None]) & (torch.arange(n_o, device=dev)[None, :] != self_obj[:, None])  # (n, n_o)
+        pa, po = torch.nonzero(pair, as_tuple=True)  # row-major: grouped by agent, objects in order
+        keep = self._may_lead(pa, po)
+        pa, po = pa[keep], po[keep]
+        count = torch.bincount(pa, minlength=n)
+        first = torch.cumsum(count, 0) - count
+        col = torch.arange(pa.numel(), device=dev) - first[pa]
+        self.Jmax = Jmax = int(count.max().item()) if n else 0
+        self.pair_agent, self.pair_obj, self.pair_dense = pa, po, pa * max(Jmax, 1) + col
+        obj_dense = torch.zeros(n * max(Jmax, 1), dtype=torch.long, device=dev)
+        obj_dense[self.pair_dense] = po
+        self.obj_dense = obj_dense.reshape(n, max(Jmax, 1))
+        self.cols = torch.arange(max(Jmax, 1), device=dev).expand(n, -1)
+        # rows of the (B * A)-flattened buffers: the agents, then the open-loop objects
+        self.lin = ab * A + self.slot
+        self.obj_lin = torch.cat([self.lin, olb * A + ols])
+
+    def _may_lead(self, pa, po, piece: int = 32):
+        """``(P,)`` whether object ``po`` can ever be a coarse candidate of agent ``pa``: always for the ego and the
+        agents; an open-loop object only if its logged box over the window comes near the agent's path.
+
+        A coarse candidate lies within ``half width + radius + COARSE_MARGIN`` of a coarse piece, a chord
+        of at most ``COARSE_STRIDE * window_spacing`` between two path points, so within that plus half the chord
+        of a path point: compared here bounding box (of the object's positions) to bounding box (of ``piece``
+        path points), which never rejects a candidate."""
+        sim, K, B, n, p = self.sim, self.sim.K, self.B, self.n, self.p
+        keep = po < B + n
+        ol = torch.nonzero(~keep).flatten()
+        if ol.numel() == 0:
+            return keep
+        o = po[ol] - B - n
+        ob, os_ = self.ol_b, self.ol_slot
+        valid = sim.agent_valid[ob, os_, K:]
+        xy = sim.agent_xy[ob, os_, K:]
+        inf = torch.tensor(float("inf"), dtype=xy.dtype, device=xy.device)
+        o_lo = torch.where(valid[..., None], xy, inf).amin(1)  # (n_ol, 2)
+        o_hi = torch.where(valid[..., None], xy, -inf).amax(1)
+        size = sim.agent_size[ob, os_, K:]
+        o_rad = torch.where(valid, 0.5 * torch.hypot(size[..., 0], size[..., 1]), torch.zeros_like(inf)).amax(1)
+        M = self.M
+        pad = (-M) % piece
+        path = torch.cat([self.path, self.path[:, -1:].expand(n, pad, 2)], 1).reshape(n, -1, piece, 2)
+        p_lo, p_hi = path.amin(2), path.amax(2)  # (n, M / piece, 2)
+        reach = 0.5 * self.size[:, 1] + COARSE_MARGIN + 0.5 * COARSE_STRIDE * p.window_spacing + 0.01  # (n,)
+        for c in range(0, ol.numel(), 8192):
+            a, q = pa[ol[c : c + 8192]], o[c : c + 8192]
+            gap = torch.maximum(o_lo[q][:, None] - p_hi[a], p_lo[a] - o_hi[q][:, None]).clamp_min(0.0)  # (c, pieces, 2)
+            near = (torch.hypot(gap[..., 0], gap[..., 1]) <= (reach[a] + o_rad[q])[:, None]).any(-1)
+            keep[ol[c : c + 8192]] = near
+        return keep
+
     # ----- geometry on the path ------------------------------------------------------------------------------
     def _index(self, s):
         i = (s / self.p.path_spacing).floor().long().clamp(0, self.M - 2)
         return i, ((s - i.to(s.dtype) * self.p.path_spacing) / self.p.path_spacing).clamp(0, 1)
 
     def _pose(self, s):
-        """Centre ``(B, V, 2)`` and heading ``(B, V)`` at arc ``s`` ``(B, V)``."""
+        """Centre ``(n, 2)`` and heading ``(n,)`` at arc ``s`` ``(n,)``."""
         i, w = self._index(s)
-        p0 = self.path.gather(2, i[..., None, None].expand(*i.shape, 1, 2))[..., 0, :]
-        p1 = self.path.gather(2, (i + 1)[..., None, None].expand(*i.shape, 1, 2))[..., 0, :]
-        return p0 + w[..., None] * (p1 - p0), self.path_heading.gather(2, i[..., None])[..., 0]
+        p0 = self.path.gather(1, i[:, None, None].expand(-1, 1, 2))[:, 0]
+        p1 = self.path.gather(1, (i + 1)[:, None, None].expand(-1, 1, 2))[:, 0]
+        return p0 + w[:, None] * (p1 - p0), self.path_heading.gather(1, i[:, None])[:, 0]
 
     def _write(self, j, xy, hd):
-        """Write the agents' poses into the simulation's buffers at buffer sample ``j``."""
-        sim, B = self.sim, self.B
-        if self.V == 0:
-            return
-        bi = torch.arange(B, device=xy.device)[:, None].expand_as(self.slot)
+        """Write the agents' poses into the simulation's buffers at buffer sample ``j``: the alive ones valid,
+        the removed ones invalid and zero (as the window was cleared at the build)."""
         a = self.alive
-        vel = self.v[..., None] * torch.stack([torch.cos(hd), torch.sin(hd)], -1)
-        b_, s_ = bi[a], self.slot[a]
-        sim.agent_xy[b_, s_, j] = xy[a]
-        sim.agent_heading[b_, s_, j] = hd[a]
-        sim.agent_vel[b_, s_, j] = vel[a]
-        sim.agent_size[b_, s_, j] = self.size[a]
-        sim.agent_valid[b_, s_, j] = True
+        m = a[:, None]
+        vel = self.v[:, None] * torch.stack([torch.cos(hd), torch.sin(hd)], -1)
+        zero = torch.zeros((), dtype=xy.dtype, device=xy.device)
+        for buf, val in ((self.sim.agent_xy, torch.where(m, xy, zero)), (self.sim.agent_heading, torch.where(a, hd, zero)),
+                         (self.sim.agent_vel, torch.where(m, vel, zero)), (self.sim.agent_size, torch.where(m, self.size, zero)),
+                         (self.sim.agent_valid, a)):
+            _at(buf, j).index_copy_(0, self.lin, val)
 
     # ----- one step -------------------------------------------------------------------------------------------
     def step(self, k: int) -> None:
         """Move every IDM agent from sample ``k`` to ``k + 1`` (the ego and the objects at sample k)."""
-        if self.V == 0:
+        if self.n == 0:
             return
         p, sim = self.p, self.sim
         j = sim.K + k
         xy, hd = self._pose(self.s)
-        ego_xy = sim.ego_xy[:, j]
-        far = torch.linalg.norm(xy - ego_xy[:, None], dim=-1) > p.radius
+        far = torch.linalg.norm(xy - sim.ego_xy[self.b, j], dim=-1) > p.radius
         self.alive = self.alive & ~far
-        gap, v_lead = self._leaders(j, xy, hd)
         i, _ = self._index(self.s)
-        v0 = self.point_v0.gather(2, i[..., None])[..., 0]
+        v0 = self.point_v0.gather(1, i[:, None])[:, 0]
+        gap, v_lead = self._leaders(j, v0)
         v = self.v
         s0, T, a, b = p.min_gap_to_lead_agent, p.headway_time, p.accel_max, p.decel_max
         s_star = s0 + v * T + v * (v - v_lead) / (2.0 * math.sqrt(a * b))
         s_gap = gap.clamp_min(s0)
         acc = (a * (1.0 - (v / v0) ** p.exponent - (s_star / s_gap) ** 2)).clamp(-b, a)
-        run = self.alive & sim.active[:, None]
+        run = self.alive & sim.active[self.b]
         self.s = torch.where(run, (self.s + v * DT).clamp_max(self.length), self.s)
         self.v = torch.where(run, (v + acc * DT).clamp_min(0.0), v)
         nxy, nhd = self._pose(self.s)
         self._write(j + 1, nxy, nhd)
 
-    def _leaders(self, j, xy, hd):
-        """Gap to the leader (front bumper to its nearest point, m) and its speed along the path, ``(B, V)``."""
+    def _objects(self, j):
+        """The objects at buffer sample ``j``: centre ``(n_o, 2)``, heading, length, width, speed, valid ``(n_o,)``
+        (agents with their footprint extended ``v T`` ahead)."""
+        sim, B, n = self.sim, self.B, self.n
+        get = lambda buf: _at(buf, j).index_select(0, self.obj_lin)  # noqa: E731  agents, then open-loop objects
+        xy, h, size, vel, valid = (get(x) for x in (sim.agent_xy, sim.agent_heading, sim.agent_size, sim.agent_vel, sim.agent_valid))
+        ext = torch.cat([self.v * self.p.headway_time, torch.zeros_like(h[n:])])
+        xy = xy + (0.5 * ext)[:, None] * torch.stack([torch.cos(h), torch.sin(h)], -1)
+        valid = torch.cat([self.alive, valid[n:]])
+        return (torch.cat([sim.ego_xy[:, j], xy]), torch.cat([sim.ego_heading[:, j], h]),
+                torch.cat([sim.ego_size[:, 0], size[:, 0] + ext]), torch.cat([sim.ego_size[:, 1], size[:, 1]]),
+                torch.cat([torch.linalg.norm(sim.ego_vel[:, j], dim=-1), torch.linalg.norm(vel, dim=-1)]),
+                torch.cat([torch.ones(B, dtype=torch.bool, device=xy.device), valid]))
+
+    def _leaders(self, j, v0):
+        """Gap to the leader (front bumper to its nearest point, m) and its speed along the path, ``(n,)``;
+        ``v0`` ``(n,)`` the speed limit where each agent is."""
         p, sim, batch = self.p, self.sim, self.batch
-        B, V, A = self.B, self.V, self.A
-        dev, dt_ = xy.device, xy.dtype
-        half_len = 0.5 * self.size[..., 0]
+        n, dev, dt_ = self.n, self.s.device, self.s.dtype
+        half_len = 0.5 * self.size[:, 0]
         # route end: the end of the first lane finishing at least 20 + 1.5 v0 ahead (nuPlan's route extension)
-        i, _ = self._index(self.s)
-        v0 = self.point_v0.gather(2, i[..., None])[..., 0]
         reach = self.s + p.minimum_path_length + p.headway_time * v0
-        ends = torch.where(self.seq >= 0, self.seg_end, torch.full_like(self.seg_end, float("inf")))
-        route_end = torch.where(ends >= reach[..., None], ends, torch.full_like(ends, float("inf"))).amin(-1)
+        inf_g = torch.full_like(self.seg_end, float("inf"))
+        ends = torch.where(self.seq >= 0, self.seg_end, inf_g)
+        route_end = torch.where(ends >= reach[:, None], ends, inf_g).amin(-1)
         route_end = torch.minimum(route_end, self.length)
         ahead = route_end - self.s  # path to go
         gap = ahead - half_len
@@ -341,100 +455,80 @@ class IDMAgents:
 
         # red lights: the start of a RED lane on the path, ahead of the centre and before the route end
         t = (batch.sim_start + (j - sim.K)).clamp_max(batch.lane_traffic_light.shape[1] - 1)
-        tl = batch.lane_traffic_light[torch.arange(B, device=dev), t].long()  # (B, L)
-        bi = torch.arange(B, device=dev)[:, None, None]
-        red = (tl[bi, self.seq.clamp_min(0)] == int(TrafficLightState.RED)) & (self.seq >= 0)
-        rel = self.seg_start - self.s[..., None]
-        red = red & (rel >= 0) & (rel <= ahead[..., None])
-        red_gap = torch.where(red, rel - half_len[..., None], torch.full_like(rel, float("inf"))).amin(-1).clamp_min(0.0)
+        tl = batch.lane_traffic_light[torch.arange(self.B, device=dev), t]  # (B, L)
+        red = (tl[self.b[:, None], self.seq.clamp_min(0)] == int(TrafficLightState.RED)) & (self.seq >= 0)
+        rel = self.seg_start - self.s[:, None]
+        red = red & (rel >= 0) & (rel <= ahead[:, None])
+        red_gap = torch.where(red, rel - half_len[:, None], torch.full_like(rel, float("inf"))).amin(-1).clamp_min(0.0)
         use = red_gap < gap
         gap = torch.where(use, red_gap, gap)
         v_lead = torch.where(use, torch.zeros_like(v_lead), v_lead)
-
-        # objects: the ego, every agent slot (IDM agents with their footprint extended v T ahead, open-loop objects)
-        ag_valid = sim.agent_valid[:, :, j].clone()
-        ag_xy, ag_h = sim.agent_xy[:, :, j].clone(), sim.agent_heading[:, :, j].clone()
-        ag_len, ag_wid = sim.agent_size[:, :, j, 0].clone(), sim.agent_size[:, :, j, 1].clone()
-        ag_speed = torch.linalg.norm(sim.agent_vel[:, :, j], dim=-1)
-        bs = torch.arange(B, device=dev)[:, None].expand_as(self.slot)
-        a = self.alive
-        ag_valid[bs[a], self.slot[a]] = True
-        ext = torch.zeros_like(ag_len)
-        ext[bs[a], self.slot[a]] = (self.v * p.headway_time)[a]
-        idm_slot = torch.zeros_like(ag_valid)
-        idm_slot[bs[a], self.slot[a]] = True
-        ag_valid = ag_valid & (idm_slot | self.open_loop)
-        ag_xy = ag_xy + (0.5 * ext)[..., None] * torch.stack([torch.cos(ag_h), torch.sin(ag_h)], -1)
-        ego_speed = torch.linalg.norm(sim.ego_vel[:, j], dim=-1)
-        o_xy = torch.cat([sim.ego_xy[:, j, None], ag_xy], 1)  # (B, 1 + A, 2)
-        o_h = torch.cat([sim.ego_heading[:, j, None], ag_h], 1)
-        o_len = torch.cat([sim.ego_size[:, 0, None], ag_len + ext], 1)
-        o_wid = torch.cat([sim.ego_size[:, 1, None], ag_wid], 1)
-        o_speed = torch.cat([ego_speed[:, None], ag_speed], 1)
-        o_valid = torch.cat([torch.ones(B, 1, dtype=torch.bool, device=dev), ag_valid], 1)
-        o_slot = torch.arange(-1, A, device=dev).expand(B, A + 1)
-        # compact: the valid objects first, as many as the fullest scenario has
-        J = int(o_valid.sum(1).max().item())
-        order = torch.argsort((~o_valid).to(torch.int8), dim=1, stable=True)[:, :J]
-        o_xy = o_xy.gather(1, order[..., None].expand(B, J, 2))
-        o_h, o_len, o_wid, o_speed, o_valid, o_slot = (x.gather(1, order) for x in (o_h, o_len, o_wid, o_speed, o_valid, o_slot))
-        o_rad = 0.5 * torch.hypot(o_len, o_wid)
-
-        # compact the agents too: only the alive ones are searched
-        Va = int(self.alive.sum(1).max().item())
-        if Va == 0 or J == 0:
+        if self.Jmax == 0:
             return gap, v_lead
-        ai = torch.argsort((~self.alive).to(torch.int8), dim=1, stable=True)[:, :Va]  # (B, Va)
-        pick = lambda x: x.gather(1, ai)  # noqa: E731
-        a_s, a_alive, a_slot, a_end, a_ahead = pick(self.s), pick(self.alive), pick(self.slot), pick(route_end), pick(ahead)
-        a_half_len, a_half_w = pick(half_len), 0.5 * pick(self.size[..., 1])
-        a_gap, a_vlead = pick(gap), pick(v_lead)
-        flat_path = self.path.reshape(B, V * self.M, 2)
 
+        # the path window of each agent: W points every window_spacing from window_back behind (repeats past the end)
+        o_xy, o_h, o_len, o_wid, o_speed, o_valid = self._objects(j)
+        o_rad = 0.5 * torch.hypot(o_len, o_wid)
         W, step = p.window_points, COARSE_STRIDE
-        k_fine = min(FINE_CANDIDATES, J)
-        for c in self._chunks(Va * J * (W // step + 1) * 4 + Va * k_fine * W * 4):
-            s = a_s[c]
-            b = s.shape[0]
-            start = (s - p.window_back).clamp_min(0.0)
-            start = (start / p.path_spacing).floor() * p.path_spacing
-            raw_arc = start[..., None] + torch.arange(W, dtype=dt_, device=dev) * p.window_spacing  # (b, Va, W)
-            warc = torch.minimum(raw_arc, a_end[c][..., None])
-            widx = (warc / p.path_spacing).round().long().clamp(0, self.M - 1) + ai[c][..., None] * self.M
-            win = flat_path[c].gather(1, widx.reshape(b, -1, 1).expand(b, Va * W, 2)).reshape(b, Va, W, 2)  # repeats past the end
-            back = (start - s)[..., None]
-            half_w = a_half_w[c][..., None]
-            ok = a_alive[c][..., None] & o_valid[c][:, None] & (o_slot[c][:, None] != a_slot[c][..., None])
-            # coarse: every object against a coarse window; keep the nearest candidates along the path
-            arc, lat, _ = _project(o_xy[c][:, None].expand(b, Va, J, 2), win[:, :, ::step])
-            arc = arc + back
-            rad = o_rad[c][:, None]
-            ahead_c = a_ahead[c][..., None]
-            cand = ok & (lat.abs() <= half_w + rad + COARSE_MARGIN) & (arc + rad >= -COARSE_MARGIN) & (arc - rad <= ahead_c + COARSE_MARGIN)
-            key = torch.where(cand, arc, torch.full_like(arc, float("inf")))
-            sel = key.topk(k_fine, dim=-1, largest=False).indices  # (b, Va, k)
-            cand = cand.gather(-1, sel)
-            g = lambda x: x[c][:, None].expand(b, Va, J).gather(-1, sel)  # noqa: E731
-            q = o_xy[c][:, None].expand(b, Va, J, 2).gather(2, sel[..., None].expand(b, Va, k_fine, 2))
-            # fine: the candidates against the full window
-            arc, lat, seg_h = _project(q, win)
-            arc = arc + back
-            dpsi = g(o_h) - seg_h
-            cd, sd = torch.cos(dpsi).abs(), torch.sin(dpsi).abs()
-            ln, wd = g(o_len), g(o_wid)
-            hl = 0.5 * ln * cd + 0.5 * wd * sd
-            hw = 0.5 * ln * sd + 0.5 * wd * cd
-            hit = cand & (lat.abs() <= half_w + hw) & (arc + hl >= 0) & (arc - hl <= ahead_c)
-            og = torch.where(hit, (arc - hl - a_half_len[c][..., None]).clamp_min(0.0), torch.full_like(arc, float("inf")))
-            best = og.argmin(-1, keepdim=True)
-            bg = og.gather(-1, best)[..., 0]
-            bv = (g(o_speed) * torch.cos(dpsi)).gather(-1, best)[..., 0]
-            use = bg < a_gap[c]
-            a_gap[c] = torch.where(use, bg, a_gap[c])
-            a_vlead[c] = torch.where(use, bv, a_vlead[c])
-        gap = gap.scatter(1, ai, a_gap)
-        v_lead = v_lead.scatter(1, ai, a_vlead)
-        return gap, v_lead
+        start = (self.s - p.window_back).clamp_min(0.0)
+        start = (start / p.path_spacing).floor() * p.path_spacing
+        raw_arc = start[:, None] + torch.arange(W, dtype=dt_, device=dev) * p.window_spacing  # (n, W)
+        warc = torch.minimum(raw_arc, route_end[:, None])
+        widx = (warc / p.path_spacing).round().long().clamp(0, self.M - 1)
+        win = self.path.gather(1, widx[..., None].expand(n, W, 2))  # (n, W, 2)
+        back = start - self.s
+        half_w = 0.5 * self.size[:, 1]
+
+        # coarse: every (agent, object) pair against the coarse window; keep the nearest candidates along the path
+        pa, po = self.pair_agent, self.pair_obj
+        inf = torch.tensor(float("inf"), dtype=dt_, device=dev)
+        # per agent: back, half width + margin, to go + margin (inf: not alive); per object: x, y, radius (inf: invalid)
+        per_a = torch.stack([back, half_w + COARSE_MARGIN, torch.where(self.alive, ahead + COARSE_MARGIN, -inf)]).index_select(1, pa)
+        per_o = torch.cat([o_xy.T, torch.where(o_valid, o_rad, -inf)[None]]).index_select(1, po)  # (3, P)
+        arc, dist = _project_pairs(_segments(win[:, ::step]).index_select(1, pa), per_o[:2])  # (P,)
+        arc = arc + per_a[0]
+        rad = per_o[2]
+        cand = (dist <= per_a[1] + rad) & (arc + rad >= -COARSE_MARGIN) & (arc - rad <= per_a[2])
+        key = torch.full((n * self.Jmax,), float("inf"), dtype=dt_, device=dev)
+        key[self.pair_dense] = torch.where(cand, arc, inf)
+        key = key.reshape(n, self.Jmax)
+        # the k nearest along the path, ties (objects projecting on the same window end) in object order, so
+        # that the choice does not depend on the batch: all keys below the k-th one, then the equal ones
+        k_fine = min(FINE_CANDIDATES, self.Jmax)
+        kth = key.topk(k_fine, dim=-1, largest=False).values[:, -1:]
+        less = key < kth
+        eq = key == kth
+        tie = eq & (eq.cumsum(-1) <= k_fine - less.sum(-1, keepdim=True))
+        take = (less | tie) & torch.isfinite(key)
+        # the taken columns in object order: column c goes to place (taken before c); the rest to a spare place k
+        place = torch.where(take, take.cumsum(-1) - 1, torch.full_like(self.cols, k_fine))
+        pick = torch.zeros(n, k_fine + 1, dtype=torch.long, device=dev).scatter_(1, place, self.cols)[:, :k_fine]
+        sel_ok = torch.arange(k_fine, device=dev) < take.sum(-1, keepdim=True)
+        sel_key = key.gather(1, pick)
+        obj = self.obj_dense.gather(1, pick)  # (n, k)
+        # fine: the candidates against the full window
+        arc, lat, seg_h = _project(o_xy[obj], win)
+        arc = arc + back[:, None]
+        dpsi = o_h[obj] - seg_h
+        cd, sd = torch.cos(dpsi).abs(), torch.sin(dpsi).abs()
+        ln, wd = o_len[obj], o_wid[obj]
+        hl = 0.5 * ln * cd + 0.5 * wd * sd
+        hw = 0.5 * ln * sd + 0.5 * wd * cd
+        hit = sel_ok & (lat.abs() <= half_w[:, None] + hw) & (arc + hl >= 0) & (arc - hl <= ahead[:, None])
+        og = torch.where(hit, (arc - hl - half_len[:, None]).clamp_min(0.0), torch.full_like(arc, float("inf")))
+        # the nearest; equal gaps (overlapping objects at gap 0): the nearest along the path first, then object order
+        first = torch.where(og == og.amin(-1, keepdim=True), sel_key, inf)
+        best = first.argmin(-1, keepdim=True)
+        bg = og.gather(-1, best)[:, 0]
+        bv = (o_speed[obj] * torch.cos(dpsi)).gather(-1, best)[:, 0]
+        use = bg < gap
+        return torch.where(use, bg, gap), torch.where(use, bv, v_lead)
+
+
+def _at(buf: torch.Tensor, j: int) -> torch.Tensor:
+    """Sample ``j`` of a ``(B, A, T, ...)`` buffer as a ``(B * A, ...)`` view: writes go to ``buf`` (``view``
+    raises rather than copy where the buffer's layout does not allow it; the engine's buffers are dense)."""
+    return buf.select(2, j).view(-1, *buf.shape[3:])
 
 
 def _project(q: torch.Tensor, line: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -462,6 +556,32 @@ def _project(q: torch.Tensor, line: torch.Tensor) -> tuple[torch.Tensor, torch.T
     cross = bdx * pick(ey) - bdy * pick(ex)
     lat = torch.where(torch.isfinite(dist), torch.where(cross < 0, -dist, dist), torch.full_like(dist, float("inf")))
     return arc, lat, torch.atan2(bdy, bdx)
+
+
+def _segments(line: torch.Tensor) -> torch.Tensor:
+    """Pieces of polylines ``line`` ``(..., W, 2)`` for :func:`_project_pairs`: ``(8, ..., W - 1)`` holding the
+    start x, y, direction dx, dy, squared length (clamped), length from the line's start, length, and 0 or
+    inf (zero-length pieces, skipped)."""
+    ax, ay = line[..., :-1, 0], line[..., :-1, 1]
+    dx, dy = line[..., 1:, 0] - ax, line[..., 1:, 1] - ay
+    seg = torch.hypot(dx, dy)
+    cum = torch.cat([torch.zeros_like(seg[..., :1]), seg.cumsum(-1)[..., :-1]], -1)
+    skip = torch.where(seg > 1e-6, torch.zeros_like(seg), torch.full_like(seg, float("inf")))
+    return torch.stack([ax, ay, dx, dy, (dx * dx + dy * dy).clamp_min(1e-12), cum, seg, skip])
+
+
+def _project_pairs(seg: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project points ``q`` ``(2, P)`` each onto its own polyline, given by :func:`_segments` ``(8, P, W - 1)``.
+    Returns the arc length from the line's start and the distance (inf where the line has no piece), ``(P,)``;
+    the same numbers as :func:`_project`."""
+    ax, ay, dx, dy, dd, cum, ln, skip = seg.unbind(0)
+    rx, ry = q[0, :, None] - ax, q[1, :, None] - ay
+    t = ((rx * dx + ry * dy) / dd).clamp(0, 1)
+    ex, ey = rx - t * dx, ry - t * dy
+    dist2 = ex * ex + ey * ey + skip
+    best = dist2.argmin(-1, keepdim=True)
+    pick = lambda x: x.gather(-1, best)[:, 0]  # noqa: E731
+    return pick(cum) + pick(t) * pick(ln), pick(dist2).sqrt()
 
 
 def _start_curvature(pts: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
