@@ -157,54 +157,113 @@ def points_in_polygons_sparse(points: torch.Tensor, polygons: torch.Tensor, poin
     the point/polygon pairs whose bounding box holds the point (the same result, far cheaper on maps).
 
     Returns ``(B, M, G)`` bool.  ``bounds`` ``(B, G, 4)`` may be passed to reuse :func:`polygon_bounds`;
-    points where ``point_mask`` ``(B, M)`` is False are not tested (reported outside).
+    points where ``point_mask`` ``(B, M)`` is False are not tested (reported outside).  Candidate pairs
+    are found piece-wise: runs of ``PIECE`` consecutive points (paths) first select the polygons whose
+    bounding box meets the run's, then each point is tested against those only.
     """
     B, M, _ = points.shape
     G = polygons.shape[1]
     out = torch.zeros(B, M, G, dtype=torch.bool, device=points.device)
     if G == 0 or M == 0:
         return out
+    # work on x / y planes (B, G, Q): reductions and gathers run along the contiguous vertex dim
+    vx, vy = polygons[..., 0].contiguous(), polygons[..., 1].contiguous()
     if bounds is None:
-        bounds = polygon_bounds(polygons, point_valid)
-    px, py = points[..., 0, None], points[..., 1, None]  # (B, M, 1)
-    lo_x, lo_y, hi_x, hi_y = (bounds[:, None, :, i] for i in range(4))
-    cand = (px >= lo_x) & (px <= hi_x) & (py >= lo_y) & (py <= hi_y)  # (B, M, G)
-    if point_mask is not None:
-        cand &= point_mask[..., None]
-    b, m, g = cand.nonzero(as_tuple=True)
+        inf = torch.tensor(float("inf"), dtype=polygons.dtype, device=polygons.device)
+        bounds = torch.stack([torch.where(point_valid, vx, inf).amin(-1), torch.where(point_valid, vy, inf).amin(-1),
+                              torch.where(point_valid, vx, -inf).amax(-1), torch.where(point_valid, vy, -inf).amax(-1)], -1)
+    b, m, g, slot, run = _bbox_candidates(points, bounds, point_mask)
     if b.numel() == 0:
         return out
-    a, e = polygon_edges(polygons, point_valid)
     Q = polygons.shape[-2]
-    E = 16  # edges per group
+    n = point_valid.sum(-1, keepdim=True).clamp_min(1)
+    idx = torch.arange(Q, device=polygons.device)
+    nxt = torch.where(idx + 1 < n, idx + 1, torch.zeros_like(idx)).clamp_max(Q - 1)  # as polygon_edges
+    ex_, ey_ = torch.where(point_valid, vx.gather(-1, nxt), vx), torch.where(point_valid, vy.gather(-1, nxt), vy)
+    E = EDGE_GROUP
     C = -(-Q // E)
     pad = C * E - Q
 
     def grouped(x):  # (B, G, Q) -> (B, G, C, E), padding edges are degenerate (y0 == y1: never cross)
         return torch.nn.functional.pad(x, (0, pad)).view(*x.shape[:-1], C, E)
 
-    x0, y0, x1, y1 = grouped(a[..., 0]), grouped(a[..., 1]), grouped(e[..., 0]), grouped(e[..., 1])
+    x0, y0, x1, y1 = grouped(vx), grouped(vy), grouped(ex_), grouped(ey_)
     dy = y1 - y0
     slope = (x1 - x0) / torch.where(dy.abs() < 1e-12, torch.full_like(dy, 1e-12), dy)
-    edge = torch.stack([x0, y0, y1, slope], -1)  # (B, G, C, E, 4)
+    edge = torch.stack([x0, y0, y1, slope], -2).view(B * G * C, 4, E)  # (B G C, 4, E)
     # a horizontal ray to +x crosses an edge of a group only if the group's y-range holds the point's y
     # and the group reaches right of the point: most groups of a map polygon are skipped
-    g_ylo, g_yhi = torch.minimum(y0, y1).amin(-1), torch.maximum(y0, y1).amax(-1)  # (B, G, C)
-    g_xhi = torch.maximum(x0, x1).amax(-1)
-    for s in range(0, b.numel(), 16 * chunk):
-        bb, mm, gg = b[s : s + 16 * chunk], m[s : s + 16 * chunk], g[s : s + 16 * chunk]
-        qx, qy = points[bb, mm, 0], points[bb, mm, 1]  # (n,)
-        live = (g_ylo[bb, gg] <= qy[:, None]) & (g_yhi[bb, gg] > qy[:, None]) & (g_xhi[bb, gg] > qx[:, None])  # (n, C)
+    g_box = torch.stack([torch.minimum(y0, y1).amin(-1), torch.maximum(y0, y1).amax(-1), torch.maximum(x0, x1).amax(-1)], -1).view(B * G, C, 3)
+    # groups that can be live for some point of a run (the run's box meets the group's y-range and x-reach);
+    # every pair then tests only its run's groups
+    rbox, rpoly, rhas = run
+    rg = g_box.index_select(0, rpoly)  # (S, C, 3)
+    rlive = (rg[..., 0] <= rbox[:, None, 3]) & (rg[..., 1] > rbox[:, None, 1]) & (rg[..., 2] > rbox[:, None, 0]) & rhas[:, None]
+    rcount = rlive.sum(-1)
+    Cl = max(int(rcount.max()), 1)
+    rgroups = torch.sort((~rlive).to(torch.int8), dim=-1, stable=True).indices[:, :Cl]  # (S, Cl) live groups first
+    rgroups = torch.where(torch.arange(Cl, device=rgroups.device) < rcount[:, None], rgroups, -1)
+    n_pairs = 64 * chunk
+    for s in range(0, b.numel(), n_pairs):
+        bb, mm, gg, ss = b[s : s + n_pairs], m[s : s + n_pairs], g[s : s + n_pairs], slot[s : s + n_pairs]
+        q = points.reshape(B * M, 2).index_select(0, bb * M + mm)  # (n, 2)
+        qx, qy = q[:, 0], q[:, 1]
+        bg = bb * G + gg
+        grp = rgroups.index_select(0, ss)  # (n, Cl), -1 padding
+        gb = g_box.view(-1, 3).index_select(0, (bg[:, None] * C + grp.clamp_min(0)).view(-1)).view(*grp.shape, 3)  # (n, Cl, 3)
+        live = (gb[..., 0] <= qy[:, None]) & (gb[..., 1] > qy[:, None]) & (gb[..., 2] > qx[:, None]) & (grp >= 0)  # (n, Cl)
         p, c = live.nonzero(as_tuple=True)
-        count = torch.zeros(bb.numel(), dtype=torch.long, device=points.device)
-        for t in range(0, p.numel(), 4 * chunk):
-            pp, cc = p[t : t + 4 * chunk], c[t : t + 4 * chunk]
-            ex0, ey0, ey1, esl = edge[bb[pp], gg[pp], cc].unbind(-1)  # (k, E)
-            px_, py_ = qx[pp, None], qy[pp, None]
-            crosses = ((ey0 > py_) != (ey1 > py_)) & (px_ < esl * (py_ - ey0) + ex0)
-            count.index_add_(0, pp, crosses.sum(-1))
-        out[bb, mm, gg] = (count % 2) == 1
+        c = grp[p, c]
+        ex0, ey0, ey1, esl = edge.index_select(0, bg[p] * C + c).unbind(-2)  # (k, E)
+        px_, py_ = qx[p, None], qy[p, None]
+        crosses = ((ey0 > py_) != (ey1 > py_)) & (px_ < esl * (py_ - ey0) + ex0)
+        count = torch.zeros(bb.numel(), dtype=torch.int32, device=points.device)
+        count.index_add_(0, p, crosses.sum(-1, dtype=torch.int32))
+        out.view(-1)[(bb * M + mm) * G + gg] = (count % 2) == 1
     return out
+
+
+PIECE = 64
+"""Points per run in :func:`_bbox_candidates`."""
+EDGE_GROUP = 8
+"""Polygon edges per group in :func:`points_in_polygons_sparse`."""
+
+
+def _bbox_candidates(points: torch.Tensor, bounds: torch.Tensor, point_mask: torch.Tensor | None):
+    """Index triples ``(b, m, g)`` ``(n,)`` of the points ``(B, M, 2)`` lying in the boxes ``bounds`` ``(B, G, 4)``
+    (closed boxes; masked points left out), found through the boxes of runs of ``PIECE`` points; also each
+    pair's slot ``(n,)`` (its run and the run's candidate box) and per slot ``(S = B R Gc)``: the run's box
+    ``(S, 4)``, the candidate box's flat index ``b G + g`` ``(S,)`` and whether the slot is used ``(S,)``."""
+    B, M, _ = points.shape
+    G = bounds.shape[1]
+    R = -(-M // PIECE)
+    pad = R * PIECE - M
+    ok = torch.ones(B, M, dtype=torch.bool, device=points.device) if point_mask is None else point_mask
+    p = torch.nn.functional.pad(points, (0, 0, 0, pad)).view(B, R, PIECE, 2)
+    v = torch.nn.functional.pad(ok, (0, pad)).view(B, R, PIECE, 1)
+    inf = torch.tensor(float("inf"), dtype=points.dtype, device=points.device)
+    lo, hi = torch.where(v, p, inf).amin(2), torch.where(v, p, -inf).amax(2)  # (B, R, 2)
+    bnd = bounds.to(points.dtype)
+    meet = ((lo[:, :, None, 0] <= bnd[:, None, :, 2]) & (hi[:, :, None, 0] >= bnd[:, None, :, 0])
+            & (lo[:, :, None, 1] <= bnd[:, None, :, 3]) & (hi[:, :, None, 1] >= bnd[:, None, :, 1]))  # (B, R, G)
+    n = meet.sum(-1)
+    Gc = int(n.max()) if n.numel() else 0
+    if Gc == 0:
+        e = torch.zeros(0, dtype=torch.long, device=points.device)
+        return e, e, e, e, None
+    order = torch.sort((~meet).to(torch.int8), dim=-1, stable=True).indices[..., :Gc]  # (B, R, Gc) candidate boxes first
+    has = torch.arange(Gc, device=points.device) < n[..., None]
+    cb = torch.gather(bnd[:, None].expand(B, R, G, 4), 2, order[..., None].expand(B, R, Gc, 4))  # (B, R, Gc, 4)
+    px, py = p[..., 0, None], p[..., 1, None]  # (B, R, PIECE, 1)
+    cb = cb[:, :, None]
+    inside = ((px >= cb[..., 0]) & (px <= cb[..., 2]) & (py >= cb[..., 1]) & (py <= cb[..., 3]) & v & has[:, :, None])  # (B, R, PIECE, Gc)
+    fi = inside.view(-1).nonzero().squeeze(1)  # flat (b, r, i, j): one index column is cheaper than four
+    brp, j = fi // Gc, fi % Gc
+    br, i = brp // PIECE, brp % PIECE
+    g = order.reshape(-1).index_select(0, br * Gc + j)
+    # per slot (run, candidate box): the run's box and the box's index, for finer filters of the caller
+    run = (torch.cat([lo, hi], -1)[:, :, None].expand(B, R, Gc, 4).reshape(-1, 4), order.reshape(-1) + G * torch.arange(B, device=points.device).repeat_interleave(R * Gc), has.reshape(-1))
+    return br // R, (br % R) * PIECE + i, g, br * Gc + j, run
 
 
 def points_polygon_boundary_distance(points: torch.Tensor, polygons: torch.Tensor, point_valid: torch.Tensor) -> torch.Tensor:

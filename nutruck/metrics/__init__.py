@@ -19,7 +19,7 @@ from .config import MetricConfig
 from .direction import driving_direction_compliance
 from .drivable import drivable_area_compliance
 from .frame import build_frame
-from .lanes import corners_route, get_route, in_common_or_connected_route
+from .lanes import corners_route, get_route, in_common_or_connected_route, lane_subset, put_lanes, subset_graph, take_lanes
 from .progress import progress_along_expert_route
 from .score import ltr_stats, non_rollover_score, scenario_score, summarize
 from .speed import speed_limit_compliance
@@ -64,16 +64,23 @@ def compute_metrics(history: SimHistory, batch: ScenarioBatch, config: MetricCon
     if failed.any():  # keep failed rows computable: replace their non-finite values
         hist = _sanitized(history, failed)
     f = build_frame(hist, batch, config)
-    conn = f.map.lane_is_connector
+    # the sequential lane rules run on the lanes the paths touch (see lane_subset), then map back
+    L = f.map.lane_valid.shape[1]
+    touched = (f.corner_in_lane.any(2) | f.center_in_lane | f.expert_in_lane).any(1)
+    idx, kept = lane_subset(touched)
+    conn = take_lanes(f.map.lane_is_connector, idx) & kept
+    succ = subset_graph(f.successor, idx, kept)
+    poly = torch.gather(f.lane_polygon, 1, idx[..., None, None].expand(*idx.shape, *f.lane_polygon.shape[2:]))
+    poly_ok = torch.gather(f.lane_polygon_valid, 1, idx[..., None].expand(*idx.shape, f.lane_polygon_valid.shape[2])) & kept[..., None]
     # the ego's and the expert's get_route as one batch of 2B paths
     two = lambda a, b: torch.cat([a, b], 0)  # noqa: E731
-    routes = get_route(two(f.center_in_lane & f.valid[..., None], f.expert_in_lane), two(f.valid, f.expert_valid),
+    routes = get_route(two(take_lanes(f.center_in_lane, idx) & f.valid[..., None], take_lanes(f.expert_in_lane, idx)), two(f.valid, f.expert_valid),
                        two(f.center, f.expert_center), two(f.center_in_intersection, f.expert_in_intersection), two(conn, conn),
-                       (two(f.successor[0], f.successor[0]), two(f.successor[1], f.successor[1])),
-                       two(f.lane_polygon, f.lane_polygon), two(f.lane_polygon_valid, f.lane_polygon_valid), config.connector_proximity)
+                       (two(succ[0], succ[0]), two(succ[1], succ[1])), two(poly, poly), two(poly_ok, poly_ok), config.connector_proximity)
     B = f.valid.shape[0]
+    routes = put_lanes(routes, two(idx, idx), two(kept, kept), L)
     center_route, expert_route_sets = routes[:B], routes[B:]
-    corners = corners_route(f.corner_in_lane, f.valid, conn, f.successor)
+    corners = put_lanes(corners_route(take_lanes(f.corner_in_lane, idx), f.valid, conn, succ), idx, kept, L)
     in_common = in_common_or_connected_route(corners, f.successor) & f.valid
 
     out: dict[str, torch.Tensor] = {}

@@ -51,6 +51,28 @@ def relative_angle(origin: torch.Tensor, heading: torch.Tensor, target: torch.Te
     return torch.arccos(dot.clamp(-1.0, 1.0))
 
 
+class Rows:
+    """Gathers at index tuples ``(b, k)`` or ``(b, a, k)`` ``(n,)`` each: ``take(t)`` is ``t[b, a, k]`` for ``t``
+    with those leading dims, done as one 1-D gather on ``t``'s storage (no copy of strided history
+    tensors, no multi-index kernel); storage offsets are cached per stride pattern."""
+
+    def __init__(self, *idx: torch.Tensor):
+        self.idx = idx
+        self._off: dict[tuple[int, ...], torch.Tensor] = {}
+
+    def take(self, t: torch.Tensor) -> torch.Tensor:
+        lead = len(self.idx)
+        strides = t.stride()[:lead]
+        off = self._off.get(strides)
+        if off is None:
+            off = self.idx[0] * strides[0]
+            for i, st in zip(self.idx[1:], strides[1:]):
+                off = off + i * st
+            self._off[strides] = off
+        span = 1 + sum((s - 1) * st for s, st in zip(t.shape[:lead], strides))
+        return t.as_strided((span, *t.shape[lead:]), (1, *t.stride()[lead:])).index_select(0, off)
+
+
 def agent_corners(frame: MetricFrame) -> torch.Tensor:
     """``(B, A, K, 4, 2)`` track boxes."""
     s = frame.agent_size
@@ -69,15 +91,18 @@ def overlaps(frame: MetricFrame) -> torch.Tensor:
     out = torch.zeros(B, A, K, dtype=torch.bool, device=frame.center.device)
     if A == 0:
         return out
-    ego_r = 0.5 * torch.hypot(frame.length, frame.width)[:, None, None]
-    ag_r = 0.5 * torch.hypot(frame.agent_size[..., 0], frame.agent_size[..., 1])
-    dist = torch.linalg.norm(frame.agent_xy - frame.center[:, None], dim=-1)
-    cand = frame.agent_valid & (dist < ego_r + ag_r)
-    b, a, k = cand.nonzero(as_tuple=True)
+    b, a, k = frame.agent_valid.nonzero(as_tuple=True)
+    at, bk = Rows(b, a, k), Rows(b, k)
+    ego_r = 0.5 * torch.hypot(frame.length, frame.width)[b]
+    s = at.take(frame.agent_size)
+    ag_r = 0.5 * torch.hypot(s[:, 0], s[:, 1])
+    dist = torch.linalg.norm(at.take(frame.agent_xy) - bk.take(frame.center), dim=-1)
+    near = (dist < ego_r + ag_r).nonzero().squeeze(1)
+    b, a, k, s = b[near], a[near], k[near], s[near]
     if b.numel():
-        s = frame.agent_size[b, a, k]
-        track = box_corners(frame.agent_xy[b, a, k], frame.agent_heading[b, a, k], s[:, 0], s[:, 1])
-        out[b, a, k] = boxes_overlap(frame.corners[b, k], track)
+        at, bk = Rows(b, a, k), Rows(b, k)
+        track = box_corners(at.take(frame.agent_xy), at.take(frame.agent_heading), s[:, 0], s[:, 1])
+        out[b, a, k] = boxes_overlap(bk.take(frame.corners), track)
     return out
 
 

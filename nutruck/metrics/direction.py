@@ -18,16 +18,32 @@ from .frame import MapView, MetricFrame
 from .lanes import first_index
 
 
+BUCKETS = (8, 16, 32, 64)
+"""Centre-line lengths (points) by which :func:`baseline_arc` groups its points: each group is projected on
+lines cut to its longest valid prefix (the points after it are padding and never the nearest)."""
+
+
 def baseline_arc(points: torch.Tensor, lane: torch.Tensor, view: MapView) -> torch.Tensor:
     """Projection (arc length from the start) of ``points`` ``(B, ..., 2)`` onto the centre lines of the
     view's lanes ``lane`` ``(B, ...)`` long."""
-    B = points.shape[0]
-    flat = lane.reshape(B, -1)
-    P = view.lane_centerline.shape[2]
-    lines = torch.gather(view.lane_centerline.to(points.dtype), 1, flat[..., None, None].expand(B, flat.shape[1], P, 2))
-    pv = torch.gather(view.lane_point_valid, 1, flat[..., None].expand(B, flat.shape[1], P))
-    pr = project_on_polylines(points.reshape(B, -1, 1, 2), lines[:, :, None], pv[:, :, None])
-    return pr["arc"].reshape(lane.shape)
+    B, L, P, _ = view.lane_centerline.shape
+    flat = (lane.reshape(B, -1) + L * torch.arange(B, device=lane.device)[:, None]).reshape(-1)  # index into B * L
+    pts = points.reshape(-1, 2)
+    lines_all = view.lane_centerline.to(points.dtype).reshape(B * L, P, 2)
+    pv_all = view.lane_point_valid.reshape(B * L, P)
+    n = pv_all.sum(-1).index_select(0, flat)  # valid prefix length of each point's line
+    arc = torch.zeros(flat.shape[0], dtype=points.dtype, device=points.device)
+    lo = -1
+    for cap in (*[c for c in BUCKETS if c < P], P):
+        sel = ((n > lo) & (n <= cap)).nonzero().squeeze(1)
+        lo = cap
+        if sel.numel() == 0:
+            continue
+        rows = flat.index_select(0, sel)
+        lines, pv = lines_all.index_select(0, rows)[:, :cap], pv_all.index_select(0, rows)[:, :cap]
+        pr = project_on_polylines(pts.index_select(0, sel)[:, None], lines[:, None], pv[:, None])
+        arc[sel] = pr["arc"][:, 0, 0]
+    return arc.reshape(lane.shape)
 
 
 def driving_direction_compliance(frame: MetricFrame, center_route: torch.Tensor, config: MetricConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -37,17 +53,18 @@ def driving_direction_compliance(frame: MetricFrame, center_route: torch.Tensor,
     has = center_route.any(-1) & frame.valid
     obj = first_index(center_route)
     arc = baseline_arc(frame.center, obj, frame.map)
-    progress = torch.zeros(B, K, dtype=dtype, device=frame.center.device)
-    prev_id = torch.where(has[:, 0], obj[:, 0], -1)
-    prev_d = torch.full((B,), float("nan"), dtype=dtype, device=frame.center.device)  # NaN = None
-    for k in range(K):
-        h = has[:, k]
-        same = h & (prev_id >= 0) & (obj[:, k] == prev_id)
-        d = arc[:, k]
-        step = torch.where(~torch.isnan(prev_d) & (d != 0), d - prev_d, torch.zeros_like(d))
-        progress[:, k] = torch.where(same, step, torch.zeros_like(d))
-        prev_d = torch.where(same, d, torch.where(h, torch.full_like(d, float("nan")), prev_d))
-        prev_id = torch.where(h & ~same, obj[:, k], prev_id)
+    # the devkit's per-sample state (previous object id and projection) is the one left by the last sample
+    # with a route object: "same" = that object again (sample 0: itself), and the previous projection is
+    # that sample's when it was "same" too (else None, here NaN)
+    dev = frame.center.device
+    k = torch.arange(K, device=dev)
+    last = torch.cummax(torch.where(has, k, -1), -1).values
+    j = torch.cat([torch.zeros_like(last[:, :1]), last[:, :-1]], -1)  # (B, K): previous sample with an object; 0 at k = 0
+    jc = j.clamp_min(0)
+    same = has & (j >= 0) & has.gather(1, jc) & (obj.gather(1, jc) == obj)
+    prev_d = torch.where((k > 0) & (j >= 0) & same.gather(1, jc), arc.gather(1, jc), torch.full_like(arc, float("nan")))
+    step = torch.where(~torch.isnan(prev_d) & (arc != 0), arc - prev_d, torch.zeros_like(arc))
+    progress = torch.where(same, step, torch.zeros_like(arc))
     n = int(config.direction_time_horizon * 1e6 / (frame.dt * 1e6))
     c = torch.cat([torch.zeros_like(progress[:, :1]), progress.cumsum(-1)], -1)
     idx = torch.arange(K, device=frame.center.device)

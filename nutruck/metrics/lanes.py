@@ -92,18 +92,23 @@ def get_route(inside: torch.Tensor, valid: torch.Tensor, points: torch.Tensor, i
     conn = is_connector
     route = torch.zeros_like(inside)
     cur = torch.zeros(B, L, dtype=torch.bool, device=inside.device)
+    # everything that does not depend on the carried set, for all samples at once
+    fresh_all = current_route_objects(inside, conn)  # (B, K, L)
+    fresh_any = fresh_all.any(-1)
+    fresh_conn = fresh_any & conn.gather(1, first_index(fresh_all))
+    rule_base = fresh_conn | (~fresh_any & in_intersection)
+    rule_base[:, :2] = False
+    rule_rows = rule_base.any(0).tolist()
+    prev_conn = torch.zeros(B, dtype=torch.bool, device=inside.device)
     for k in range(K):
         ins = inside[:, k]
         cand = _with_candidates(ins, cur, successor)
         fresh_needed = ~cand.any(-1)
-        fresh = current_route_objects(ins, conn)
-        obj = torch.where(fresh_needed[:, None], fresh, cand)
-        if k > 1:
-            prev = route[:, k - 1]
-            prev_conn = prev.any(-1) & conn.gather(1, first_index(prev)[:, None])[:, 0]
-            fresh_conn = fresh.any(-1) & conn.gather(1, first_index(fresh)[:, None])[:, 0]
-            rule = fresh_needed & prev_conn & (fresh_conn | (~fresh.any(-1) & in_intersection[:, k]))
+        obj = torch.where(fresh_needed[:, None], fresh_all[:, k], cand)
+        if rule_rows[k]:
+            rule = fresh_needed & prev_conn & rule_base[:, k]
             if bool(rule.any()):
+                prev = route[:, k - 1]
                 rows = rule.nonzero().flatten()
                 dist = points_polygon_boundary_distance(points[rows, k][:, None], lane_polygon[rows], lane_polygon_valid[rows])[:, 0]
                 inside_prev = ins[rows]  # a pose inside a polygon is at distance 0
@@ -113,6 +118,8 @@ def get_route(inside: torch.Tensor, valid: torch.Tensor, points: torch.Tensor, i
         obj = obj & valid[:, k, None]
         route[:, k] = obj
         cur = obj
+        if k + 1 < K and rule_rows[k + 1]:
+            prev_conn = obj.any(-1) & conn.gather(1, first_index(obj)[:, None])[:, 0]
     return remove_extra_lane_connectors(route, valid, conn, successor)
 
 
@@ -121,14 +128,14 @@ def remove_extra_lane_connectors(route: torch.Tensor, valid: torch.Tensor, is_co
     path ends up in (including the devkit's behaviour of emptying a set whose successor sample is empty)."""
     K = route.shape[1]
     out = route.clone()
-    for k in range(K - 2, -1, -1):
+    n = route.sum(-1)
+    active_all = valid[:, :-1] & valid[:, 1:] & (n[:, :-1] > 1)  # (B, K - 1): only these samples are narrowed
+    for k in sorted(active_all.any(0).nonzero().flatten().tolist(), reverse=True):
         cur = route[:, k]
         nxt = out[:, k + 1]
-        active = valid[:, k] & valid[:, k + 1] & (cur.sum(-1) > 1)
-        if not bool(active.any()):  # only samples with several objects are narrowed
-            continue
+        active = active_all[:, k]
         subset = ~(nxt & ~cur).any(-1)
-        replace = active & (cur.sum(-1) > nxt.sum(-1)) & subset
+        replace = active & (n[:, k] > nxt.sum(-1)) & subset
         new = torch.where(replace[:, None], nxt, cur)
         nxt_first = first_index(nxt)
         nxt_is_lane = nxt.any(-1) & ~is_connector.gather(1, nxt_first[:, None])[:, 0]
@@ -186,3 +193,47 @@ def in_common_or_connected_route(corner_sets: torch.Tensor, successor) -> torch.
     fr_i = fr | incoming(fr, successor)
     connected = rear & ((fl_i & rr_o) & (fr_i & rl_o)).any(-1)
     return all_in & (common | connected)
+
+
+def lane_subset(touched: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The lanes each scenario's sequential rules can reach, in their original order: ``touched`` ``(B, L)``
+    -> indices ``(B, L')`` and whether each slot holds a touched lane ``(B, L')``.
+
+    Every route-object set of :func:`get_route` and :func:`corners_route` is made of lanes that hold one
+    of the path's points at some sample, so running them on those lanes only (with the graph restricted
+    to them, see :func:`subset_graph`) gives the same sets at a fraction of the per-step cost."""
+    order = torch.sort((~touched).to(torch.int8), dim=1, stable=True).indices
+    n = max(int(touched.sum(-1).max()) if touched.numel() else 0, 1)
+    idx = order[:, :n]
+    return idx, torch.gather(touched, 1, idx)
+
+
+def take_lanes(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x`` ``(B, ..., L)`` restricted to the subset ``idx`` ``(B, L')`` -> ``(B, ..., L')``."""
+    i = idx.reshape(idx.shape[0], *([1] * (x.dim() - 2)), idx.shape[1]).expand(*x.shape[:-1], idx.shape[1])
+    return torch.gather(x, -1, i)
+
+
+def put_lanes(x: torch.Tensor, idx: torch.Tensor, kept: torch.Tensor, L: int) -> torch.Tensor:
+    """Inverse of :func:`take_lanes` for sets: ``x`` ``(B, ..., L')`` bool -> ``(B, ..., L)`` (False off the subset)."""
+    shape = (idx.shape[0], *([1] * (x.dim() - 2)), idx.shape[1])
+    i = torch.where(kept, idx, L).reshape(shape).expand(x.shape)
+    out = torch.zeros(*x.shape[:-1], L + 1, dtype=x.dtype, device=x.device)
+    out.scatter_(-1, i, x & kept.reshape(shape))
+    return out[..., :L]
+
+
+def subset_graph(successor: tuple[torch.Tensor, torch.Tensor], idx: torch.Tensor, kept: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The lane graph ``(successor lists, predecessor lists)`` restricted to the subset ``idx`` / ``kept``
+    (local indices, -1 for edges leaving the subset)."""
+    B, L = successor[0].shape[:2]
+    Lt = idx.shape[1]
+    local = torch.full((B, L + 1), -1, dtype=torch.long, device=idx.device)
+    local.scatter_(1, torch.where(kept, idx, L), torch.where(kept, torch.arange(Lt, device=idx.device).expand(B, Lt), -1))
+    local[:, L] = -1
+    out = []
+    for lists in successor:
+        s = torch.gather(lists, 1, idx[..., None].expand(B, Lt, lists.shape[-1]))
+        s = torch.gather(local, 1, torch.where(s >= 0, s, L).reshape(B, -1)).reshape(s.shape)
+        out.append(torch.where(kept[..., None], s, -1))
+    return out[0], out[1]

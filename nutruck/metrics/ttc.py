@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from ..geometry import box_corners, boxes_overlap
-from .collisions import CollisionResult, relative_angle, track_speed
+from .collisions import MOVING_AGENT_TYPES, CollisionResult, Rows, _isin, relative_angle
 from .config import MetricConfig
 from .frame import MetricFrame
 
@@ -53,23 +53,27 @@ def time_to_collision(frame: MetricFrame, in_common: torch.Tensor, collisions: C
     if A:
         k = torch.arange(K, device=dev)
         collided = (collisions.first_sample[..., None] >= 0) & (collisions.first_sample[..., None] <= k)
-        ang = relative_angle(frame.rear_axle[:, None], frame.heading[:, None], frame.agent_xy)  # (B, A, K)
+        sample_ok = frame.valid & ~collisions.at_fault_sample & (frame.speed > config.ttc_stopped_speed_threshold)
+        b, a, kk = (frame.agent_valid & ~collided & sample_ok[:, None, :]).nonzero(as_tuple=True)
+        at, bk = Rows(b, a, kk), Rows(b, kk)
+        # the angle rules only on those (tracks ahead, or not behind while not in a common lane / in an intersection)
+        ang = relative_angle(bk.take(frame.rear_axle), bk.take(frame.heading), at.take(frame.agent_xy))
         ahead = ang < math.radians(config.ahead_angle_deg)
         not_behind = ~(ang > math.radians(config.behind_angle_deg))
-        lateral_ok = (~in_common | frame.rear_in_intersection)[:, None, :]
-        sample_ok = frame.valid & ~collisions.at_fault_sample & (frame.speed > config.ttc_stopped_speed_threshold)
-        sel = frame.agent_valid & ~collided & (ahead | (lateral_ok & not_behind)) & sample_ok[:, None, :]
-        b, a, kk = sel.nonzero(as_tuple=True)
+        lateral_ok = bk.take(~in_common | frame.rear_in_intersection)
+        keep = (ahead | (lateral_ok & not_behind)).nonzero().squeeze(1)
+        b, a, kk = b[keep], a[keep], kk[keep]
         if b.numel():
-            h = frame.heading[b, kk]
-            v = frame.speed[b, kk]
+            at, bk = Rows(b, a, kk), Rows(b, kk)
+            h = bk.take(frame.heading)
+            v = bk.take(frame.speed)
             e_d = torch.stack([h.cos() * v, h.sin() * v], -1) * config.ttc_time_step  # ego displacement per step
-            th = frame.agent_heading[b, a, kk]
-            tv = track_speed(frame)[b, a, kk]
+            th = at.take(frame.agent_heading)
+            tv = torch.linalg.norm(at.take(frame.agent_vel), dim=-1) * Rows(b, a).take(_isin(frame.agent_type, MOVING_AGENT_TYPES))  # track_speed
             t_d = torch.stack([th.cos() * tv, th.sin() * tv], -1) * config.ttc_time_step
-            e_c, t_c = frame.center[b, kk], frame.agent_xy[b, a, kk]
+            e_c, t_c = bk.take(frame.center), at.take(frame.agent_xy)
             e_l, e_w = frame.length[b], frame.width[b]
-            size = frame.agent_size[b, a, kk]
+            size = at.take(frame.agent_size)
             t_l, t_w = size[:, 0], size[:, 1]
             # elongated boxes over the horizon (a circle test first, then the exact one)
             e_mid, t_mid = e_c + half_steps * e_d, t_c + half_steps * t_d
@@ -77,7 +81,7 @@ def time_to_collision(frame: MetricFrame, in_common: torch.Tensor, collisions: C
             near = torch.linalg.norm(e_mid - t_mid, dim=-1) <= 0.5 * (torch.hypot(e_len, e_w) + torch.hypot(t_len, t_w))
             rel = near.clone()
             rel[near] = boxes_overlap(box_corners(e_mid[near], h[near], e_len[near], e_w[near]), box_corners(t_mid[near], th[near], t_len[near], t_w[near]))
-            b, a, kk, h, th, e_d, t_d, e_c, t_c = (x[rel] for x in (b, a, kk, h, th, e_d, t_d, e_c, t_c))
+            b, kk, h, th, e_d, t_d, e_c, t_c = (x[rel] for x in (b, kk, h, th, e_d, t_d, e_c, t_c))
             e_l, e_w, t_l, t_w = e_l[rel], e_w[rel], t_l[rel], t_w[rel]
             # boxes translate without turning, so overlap at step i is the ego box against the track box
             # shifted by i * (t_d - e_d): on each separating axis the projections move linearly in i
