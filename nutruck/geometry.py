@@ -168,32 +168,47 @@ def points_in_polygons_sparse(points: torch.Tensor, polygons: torch.Tensor, poin
         return out
     # work on x / y planes (B, G, Q): reductions and gathers run along the contiguous vertex dim
     vx, vy = polygons[..., 0].contiguous(), polygons[..., 1].contiguous()
-    if bounds is None:
-        inf = torch.tensor(float("inf"), dtype=polygons.dtype, device=polygons.device)
-        bounds = torch.stack([torch.where(point_valid, vx, inf).amin(-1), torch.where(point_valid, vy, inf).amin(-1),
-                              torch.where(point_valid, vx, -inf).amax(-1), torch.where(point_valid, vy, -inf).amax(-1)], -1)
+    Q = polygons.shape[-2]
+    E = EDGE_GROUP
+    C = -(-Q // E)
+    # edges in groups of E consecutive ones; only groups holding a valid vertex are built (map polygons are
+    # mostly padding), the others are all degenerate (never crossed) and get a box that is never live
+    cols = torch.arange(C * E, device=polygons.device).view(C, E)
+    has = torch.nn.functional.pad(point_valid, (0, C * E - Q)).view(B * G, C, E).any(-1)  # (B G, C)
+    kept = has.view(-1).nonzero().squeeze(1)  # flat b G C + c
+    pg, kc = kept // C, cols.index_select(0, kept % C)  # polygon (k,), columns (k, E)
+    inq = kc < Q
+    kq = kc.clamp_max(Q - 1)
+    fx, fy, fv = vx.view(B * G, Q), vy.view(B * G, Q), point_valid.reshape(B * G, Q)
+    rows = pg[:, None].expand_as(kq)
+    zero = torch.zeros((), dtype=polygons.dtype, device=polygons.device)
+    x0, y0 = torch.where(inq, fx[rows, kq], zero), torch.where(inq, fy[rows, kq], zero)
+    kv = inq & fv[rows, kq]
+    n = fv.sum(-1).clamp_min(1).index_select(0, pg)[:, None]
+    nxt = torch.where(kc + 1 < n, kc + 1, torch.zeros_like(kc)).clamp_max(Q - 1)  # as polygon_edges
+    x1, y1 = torch.where(kv, fx[rows, nxt], x0), torch.where(kv, fy[rows, nxt], y0)
+    if bounds is None:  # over the valid vertices, from the built groups (min / max are exact)
+        def reduce(w, how):  # (k, E) -> (B G,), empty polygons give +-inf
+            fill = float("inf") if how == "amin" else float("-inf")
+            part = torch.where(kv, w, torch.full_like(w, fill))
+            part = part.amin(-1) if how == "amin" else part.amax(-1)
+            return torch.full((B * G,), fill, dtype=w.dtype, device=w.device).scatter_reduce(0, pg, part, how)
+
+        bounds = torch.stack([reduce(x0, "amin"), reduce(y0, "amin"), reduce(x0, "amax"), reduce(y0, "amax")], -1).view(B, G, 4)
     b, m, g, slot, run = _bbox_candidates(points, bounds, point_mask)
     if b.numel() == 0:
         return out
-    Q = polygons.shape[-2]
-    n = point_valid.sum(-1, keepdim=True).clamp_min(1)
-    idx = torch.arange(Q, device=polygons.device)
-    nxt = torch.where(idx + 1 < n, idx + 1, torch.zeros_like(idx)).clamp_max(Q - 1)  # as polygon_edges
-    ex_, ey_ = torch.where(point_valid, vx.gather(-1, nxt), vx), torch.where(point_valid, vy.gather(-1, nxt), vy)
-    E = EDGE_GROUP
-    C = -(-Q // E)
-    pad = C * E - Q
-
-    def grouped(x):  # (B, G, Q) -> (B, G, C, E), padding edges are degenerate (y0 == y1: never cross)
-        return torch.nn.functional.pad(x, (0, pad)).view(*x.shape[:-1], C, E)
-
-    x0, y0, x1, y1 = grouped(vx), grouped(vy), grouped(ex_), grouped(ey_)
     dy = y1 - y0
     slope = (x1 - x0) / torch.where(dy.abs() < 1e-12, torch.full_like(dy, 1e-12), dy)
-    edge = torch.stack([x0, y0, y1, slope], -2).view(B * G * C, 4, E)  # (B G C, 4, E)
+    edge = torch.stack([x0, y0, y1, slope], -2)  # (k, 4, E)
+    slot_of = torch.full((B * G * C,), -1, dtype=torch.long, device=polygons.device)
+    slot_of[kept] = torch.arange(kept.numel(), device=polygons.device)
     # a horizontal ray to +x crosses an edge of a group only if the group's y-range holds the point's y
     # and the group reaches right of the point: most groups of a map polygon are skipped
-    g_box = torch.stack([torch.minimum(y0, y1).amin(-1), torch.maximum(y0, y1).amax(-1), torch.maximum(x0, x1).amax(-1)], -1).view(B * G, C, 3)
+    inf = torch.tensor(float("inf"), dtype=polygons.dtype, device=polygons.device)
+    g_box = torch.stack([inf, -inf, -inf]).repeat(B * G * C, 1)
+    g_box[kept] = torch.stack([torch.minimum(y0, y1).amin(-1), torch.maximum(y0, y1).amax(-1), torch.maximum(x0, x1).amax(-1)], -1)
+    g_box = g_box.view(B * G, C, 3)
     # groups that can be live for some point of a run (the run's box meets the group's y-range and x-reach);
     # every pair then tests only its run's groups
     rbox, rpoly, rhas = run
@@ -214,7 +229,7 @@ def points_in_polygons_sparse(points: torch.Tensor, polygons: torch.Tensor, poin
         live = (gb[..., 0] <= qy[:, None]) & (gb[..., 1] > qy[:, None]) & (gb[..., 2] > qx[:, None]) & (grp >= 0)  # (n, Cl)
         p, c = live.nonzero(as_tuple=True)
         c = grp[p, c]
-        ex0, ey0, ey1, esl = edge.index_select(0, bg[p] * C + c).unbind(-2)  # (k, E)
+        ex0, ey0, ey1, esl = edge.index_select(0, slot_of.index_select(0, bg[p] * C + c)).unbind(-2)  # (k, E)
         px_, py_ = qx[p, None], qy[p, None]
         crosses = ((ey0 > py_) != (ey1 > py_)) & (px_ < esl * (py_ - ey0) + ex0)
         count = torch.zeros(bb.numel(), dtype=torch.int32, device=points.device)

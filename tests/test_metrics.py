@@ -399,6 +399,31 @@ def test_sparse_point_in_polygon_matches_dense():
     assert dense.any() and not dense.all()
 
 
+
+def test_sparse_point_in_polygon_padding_and_empty_rings():
+    """Rings of a few vertices in a long padded vertex dim (not a multiple of the edge group), empty rings,
+    garbage in the padding, float64: the sparse test equals the dense one, with or without given bounds."""
+    from nutruck.geometry import points_in_polygons, points_in_polygons_sparse, polygon_bounds
+
+    g = torch.Generator().manual_seed(1)
+    B, G, Q, M = 2, 7, 45, 300
+    ang = torch.sort(torch.rand(B, G, Q, generator=g, dtype=torch.float64) * 2 * math.pi, -1).values
+    rad = 1 + 4 * torch.rand(B, G, Q, generator=g, dtype=torch.float64)
+    poly = 10 * torch.rand(B, G, 1, 2, generator=g, dtype=torch.float64) + torch.stack([rad * ang.cos(), rad * ang.sin()], -1)
+    n = torch.randint(3, 12, (B, G, 1), generator=g)
+    n[0, 2] = 0  # empty rings
+    n[1, 5] = 0
+    n[1, 0] = Q  # one full ring
+    valid = torch.arange(Q)[None, None] < n
+    poly = torch.where(valid[..., None], poly, torch.full_like(poly, 1e3))  # padding far away
+    pts = 16 * torch.rand(B, M, 2, generator=g, dtype=torch.float64) - 3
+    dense = points_in_polygons(pts, poly, valid)
+    assert torch.equal(points_in_polygons_sparse(pts, poly, valid), dense)
+    assert torch.equal(points_in_polygons_sparse(pts, poly, valid, bounds=polygon_bounds(poly, valid)), dense)
+    mask = torch.rand(B, M, generator=g) < 0.5
+    assert torch.equal(points_in_polygons_sparse(pts, poly, valid, point_mask=mask), dense & mask[..., None])
+    assert dense.any() and not dense[0, :, 2].any() and not dense[1, :, 5].any()
+
 def test_real_scenes_map_cropping_changes_nothing(monkeypatch):
     """On shipped nuScenes scenes (truck footprint on the recorded path): the metrics with the map cropped
     around the paths equal those on the whole map, and the replayed expert makes full progress."""
