@@ -287,30 +287,34 @@ def test_unknown_version(tmp_path):
         read_commonroad(_write(tmp_path, "noversion.xml", text))
 
 
-def test_missing_parts(tmp_path):
-    root = _xml("USA_US101-4_1_T-1")
+def _drop_planning_problem(root):
     root.remove(root.find("planningProblem"))
-    f = tmp_path / "noproblem.xml"
-    ET.ElementTree(root).write(f)
-    with pytest.raises(ScenarioError, match="noproblem.xml: no <planningProblem>"):
-        read_commonroad(f)
-    root = _xml("USA_US101-4_1_T-1")
+
+
+def _drop_left_bound(root):
     root.find("lanelet").remove(root.find("lanelet/leftBound"))
-    f = tmp_path / "nobound.xml"
-    ET.ElementTree(root).write(f)
-    with pytest.raises(ScenarioError, match="nobound.xml: missing lanelet 2 leftBound"):
-        read_commonroad(f)
-    root = _xml("USA_Peach-4_8_T-1")
+
+
+def _purple_light(root):
     root.find("trafficLight/cycle/cycleElement/color").text = "purple"
-    f = tmp_path / "badlight.xml"
-    ET.ElementTree(root).write(f)
-    with pytest.raises(ScenarioError, match="badlight.xml: trafficLight 43918 has unknown colour 'purple'"):
-        read_commonroad(f)
-    root = _xml("USA_Lanker-1_1_T-1")
+
+
+def _bad_number(root):
     root.find("obstacle/trajectory/state/position/point/x").text = "abc"
-    f = tmp_path / "badnum.xml"
+
+
+@pytest.mark.parametrize("scene, mutate, name, message", [
+    ("USA_US101-4_1_T-1", _drop_planning_problem, "noproblem.xml", "no <planningProblem>"),
+    ("USA_US101-4_1_T-1", _drop_left_bound, "nobound.xml", "missing lanelet 2 leftBound"),
+    ("USA_Peach-4_8_T-1", _purple_light, "badlight.xml", "trafficLight 43918 has unknown colour 'purple'"),
+    ("USA_Lanker-1_1_T-1", _bad_number, "badnum.xml", "obstacle 1213 position x is not a number"),
+])
+def test_missing_parts(tmp_path, scene, mutate, name, message):
+    root = _xml(scene)
+    mutate(root)
+    f = tmp_path / name
     ET.ElementTree(root).write(f)
-    with pytest.raises(ScenarioError, match="badnum.xml: obstacle 1213 position x is not a number"):
+    with pytest.raises(ScenarioError, match=f"{name}: {message}"):
         read_commonroad(f)
 
 
