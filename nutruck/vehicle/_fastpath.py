@@ -5,9 +5,7 @@ the GIL; no second OpenMP runtime next to torch's).
 
 The C source below is the same equations as :func:`nutruck.vehicle.det._forces` and
 :func:`nutruck.vehicle.det._advance_kernel`, written once per sample lane; it is compiled with the system C
-compiler (``cc``/``gcc``) on first use into ``$NUTRUCK_CACHE`` (default ``~/.cache/nutruck``), keyed by a hash
-of the source, the flags and the CPU's feature flags, and loaded with ctypes (no torch headers, so the
-build takes about a second).
+compiler on first use by :mod:`nutruck._cbuild` (cached, loaded with ctypes).
 Arithmetic shortcuts, all exact to rounding: the steering cosines/sines along the control ramp come from
 one angle-addition rotation per substep; ``atan2(y, x)`` with ``x >= v_floor > 0`` is ``atan(y / x)``.
 Where no compiler is found or the build fails, :func:`available` is False and the caller uses eager torch.
@@ -16,17 +14,12 @@ Where no compiler is found or the build fails, :func:`available` is False and th
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
 import threading
-import warnings
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import torch
+
+from .. import _cbuild
 
 _TEMPLATE = r"""
 /* k: x[6] y[6] fs[6] kx[6] ky[6] side[6] m iz B C D E Sh Sv inv_r cr drag v_floor v_fric  (49 doubles) */
@@ -193,42 +186,11 @@ _POOL: ThreadPoolExecutor | None = None
 _LOCK = threading.Lock()
 
 
-def _cache_dir() -> Path:
-    return Path(os.environ.get("NUTRUCK_CACHE", Path.home() / ".cache" / "nutruck"))
-
-
-def _cpu_flags() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next((line for line in f if line.startswith(("flags", "Features"))), "")
-    except OSError:
-        import platform
-
-        return platform.processor() + platform.machine()
-
-
 def _build() -> ctypes.CDLL | None:
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
+    # glibc without libmvec: scalar maths, still fused
+    lib = _cbuild.load("det_fast", _SOURCE, _FLAGS, [["-lmvec", "-lm"], ["-lm"]])
+    if lib is None:
         return None
-    # -march=native: the build is only valid on this CPU, so its flags are part of the cache key
-    tag = hashlib.sha256((_SOURCE + " ".join(_FLAGS) + cc + _cpu_flags()).encode()).hexdigest()[:16]
-    out = _cache_dir() / f"det_fast_{tag}.so"
-    if not out.exists():
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory() as tmp:
-            src = Path(tmp) / "det_fast.c"
-            src.write_text(_SOURCE)
-            so = Path(tmp) / "det_fast.so"
-            r = subprocess.run([cc, *_FLAGS, str(src), "-o", str(so), "-lmvec", "-lm"], capture_output=True, text=True)
-            if r.returncode != 0:
-                # glibc without libmvec: scalar maths, still fused
-                r = subprocess.run([cc, *_FLAGS, str(src), "-o", str(so), "-lm"], capture_output=True, text=True)
-            if r.returncode != 0:
-                warnings.warn(f"DET fast path: C build failed, using eager torch:\n{r.stderr[-2000:]}", RuntimeWarning)
-                return None
-            os.replace(so, out)  # atomic for concurrent builders
-    lib = ctypes.CDLL(str(out))
     for name, real in (("det_advance_f32", ctypes.c_float), ("det_advance_f64", ctypes.c_double)):
         fn = getattr(lib, name)
         p = ctypes.c_void_p
@@ -245,16 +207,12 @@ def library() -> ctypes.CDLL | None:
     """The compiled library (built on first call), or ``None`` where it cannot be built or
     ``NUTRUCK_NO_FASTPATH=1``."""
     global _LIB, _TRIED
-    if os.environ.get("NUTRUCK_NO_FASTPATH", "") not in ("", "0"):
+    if _cbuild.disabled():
         return None
     with _LOCK:
         if not _TRIED:
             _TRIED = True
-            try:
-                _LIB = _build()
-            except Exception as e:  # pragma: no cover - environment dependent
-                warnings.warn(f"DET fast path unavailable ({type(e).__name__}: {e}); using eager torch", RuntimeWarning)
-                _LIB = None
+            _LIB = _build()
     return _LIB
 
 

@@ -1,0 +1,110 @@
+"""Small C kernels for the CPU hot paths, built with the system C compiler on first use.
+
+A kernel is C source with plain pointer arguments (no torch headers, so a build takes about a second),
+compiled into ``$NUTRUCK_CACHE`` (default ``~/.cache/nutruck``) under a hash of the source, the flags, the
+compiler and the CPU's feature flags (``-march=native`` builds are only valid on this CPU), and loaded with
+ctypes, which releases the GIL during a call.  :func:`load` returns ``None`` where no compiler is found,
+the build fails (with a warning) or ``NUTRUCK_NO_FASTPATH=1``; every caller then runs its torch code.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+_LOCK = threading.Lock()
+_LOADED: dict[str, ctypes.CDLL | None] = {}
+
+
+def disabled() -> bool:
+    """``NUTRUCK_NO_FASTPATH`` is set (to anything but ``0``): use the torch code everywhere."""
+    return os.environ.get("NUTRUCK_NO_FASTPATH", "") not in ("", "0")
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("NUTRUCK_CACHE", Path.home() / ".cache" / "nutruck"))
+
+
+def _cpu_flags() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line for line in f if line.startswith(("flags", "Features"))), "")
+    except OSError:
+        import platform
+
+        return platform.processor() + platform.machine()
+
+
+def _compile(name: str, source: str, flags: list[str], libs: list[list[str]]) -> Path | None:
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        return None
+    tag = hashlib.sha256((source + " ".join(flags) + cc + _cpu_flags()).encode()).hexdigest()[:16]
+    out = cache_dir() / f"{name}_{tag}.so"
+    if out.exists():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        src, so = Path(tmp) / f"{name}.c", Path(tmp) / f"{name}.so"
+        src.write_text(source)
+        err = ""
+        for extra in libs:  # the first set of libraries that links wins
+            r = subprocess.run([cc, *flags, str(src), "-o", str(so), *extra], capture_output=True, text=True)
+            if r.returncode == 0:
+                os.replace(so, out)  # atomic for concurrent builders
+                return out
+            err = r.stderr
+        warnings.warn(f"{name}: C build failed, using the torch code:\n{err[-2000:]}", RuntimeWarning)
+        return None
+
+
+def load(name: str, source: str, flags: list[str], libs: list[list[str]] | None = None) -> ctypes.CDLL | None:
+    """The library built from ``source`` (once per process and ``name``), or ``None`` (see the module doc).
+
+    ``libs``: alternative link lines tried in order (default ``[["-lm"]]``).  Declare the functions'
+    ``argtypes`` on the result before calling them."""
+    if disabled():
+        return None
+    with _LOCK:
+        if name not in _LOADED:
+            try:
+                path = _compile(name, source, flags, libs or [["-lm"]])
+                _LOADED[name] = ctypes.CDLL(str(path)) if path is not None else None
+            except Exception as e:  # pragma: no cover - environment dependent
+                warnings.warn(f"{name}: C kernels unavailable ({type(e).__name__}: {e}); using the torch code", RuntimeWarning)
+                _LOADED[name] = None
+        return _LOADED[name]
+
+
+EXACT_FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-shared", "-fPIC"]
+"""Flags for kernels that must give the torch code's results bit for bit: IEEE arithmetic, no fused
+multiply-add contraction (``-march=native`` would otherwise allow it), no fast-math."""
+
+_POOL = None
+
+
+def parallel(fn, n: int, min_rows: int = 256) -> None:
+    """Run ``fn(lo, hi)`` over ``[0, n)`` split into ``torch.get_num_threads()`` contiguous chunks of at
+    least ``min_rows`` rows, one Python thread each (a ctypes call releases the GIL, so the chunks run in
+    parallel); in the calling thread when one chunk is enough."""
+    import torch
+    from concurrent.futures import ThreadPoolExecutor
+
+    global _POOL
+    workers = max(1, min(torch.get_num_threads(), n // max(min_rows, 1)))
+    if workers <= 1:
+        if n > 0:
+            fn(0, n)
+        return
+    with _LOCK:
+        if _POOL is None or _POOL._max_workers < workers:
+            _POOL = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="nutruck-c")
+    bounds = [n * i // workers for i in range(workers + 1)]
+    list(_POOL.map(fn, bounds[:-1], bounds[1:]))
