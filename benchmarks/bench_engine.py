@@ -1,11 +1,11 @@
 """Engine-only speed: closed-loop scenario-steps per second (expert planner + pure pursuit, the DET at 100 Hz).
 
     .venv/bin/python benchmarks/bench_engine.py                 # B = 1, 64, 256 on the shipped scenes, 2 threads
-    .venv/bin/python benchmarks/bench_engine.py --batch 256 --challenge reactive --threads 1 --no-compile
+    .venv/bin/python benchmarks/bench_engine.py --batch 256 --challenge reactive --threads 1 --eager
 
 The shipped scenes are repeated to fill each batch (real maps, real agents, windows of 40-150 steps).
 A scenario-step is one 0.1 s planner step of one scenario inside its own window (padding is not counted).
-Each size runs once to warm up (torch.compile of the DET model, allocator) and is then timed over
+Each size runs once to warm up (the DET fast path's C build, caches, allocator) and is then timed over
 ``--repeats`` runs; the best run is reported, by wall time and by this process's CPU time (on a machine
 shared with other jobs the CPU time is the steadier number; with one thread it is the compute time).
 Metrics are not included (see the benchmark runner).
@@ -26,7 +26,7 @@ def main() -> None:
     ap.add_argument("--vehicle", default="det", choices=["det", "car"])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--no-compile", action="store_true", help="eager DET model (no torch.compile)")
+    ap.add_argument("--eager", action="store_true", help="the DET model's eager torch reference instead of its fused C fast path")
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -39,13 +39,13 @@ def main() -> None:
 
     scenes = load_scenarios()
     dtype = getattr(torch, args.dtype)
-    print("| B | challenge | vehicle | threads | compile | scenario-steps | wall s | steps/s (wall) | CPU s | steps/s (CPU) |")
+    print("| B | challenge | vehicle | threads | DET fast path | scenario-steps | wall s | steps/s (wall) | CPU s | steps/s (CPU) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for B in args.batch:
         batch = collate([scenes[i % len(scenes)] for i in range(B)], dtype=dtype)
         steps = int(batch.sim_steps.sum().item())
         run = lambda: simulate(batch, ExpertPlanner(), PurePursuitController(), challenge=args.challenge,  # noqa: E731
-                               vehicle=args.vehicle, fast=not args.no_compile)
+                               vehicle=args.vehicle, fast=not args.eager)
         run()
         best, best_cpu = float("inf"), float("inf")
         for _ in range(args.repeats):
@@ -53,7 +53,7 @@ def main() -> None:
             h = run()
             best, best_cpu = min(best, time.perf_counter() - t), min(best_cpu, time.process_time() - c)
         assert not h.failed.any(), h.failure
-        print(f"| {B} | {args.challenge} | {args.vehicle} | {args.threads} | {not args.no_compile} | {steps} | {best:.2f} | "
+        print(f"| {B} | {args.challenge} | {args.vehicle} | {args.threads} | {not args.eager} | {steps} | {best:.2f} | "
               f"{steps / best:,.0f} | {best_cpu:.2f} | {steps / best_cpu:,.0f} |", flush=True)
 
 

@@ -3,7 +3,9 @@
 The expert planner drives the truck (DET, 100 Hz vehicle substeps) through a tracking controller on the
 shipped real scenes, cycled to fill B scenarios; the engine (``simulate``) and the metrics
 (``compute_metrics``) are timed separately and together.  A scenario-step is one 0.1 s planner step of one
-scenario inside its window.  Ratios are against B = 1 of the same run.
+scenario inside its window.  Each size runs once untimed (imports, kernel builds, caches), then the best
+of ``--repeats`` runs (by engine + metrics wall time) is reported.  Ratios are against the first size of
+the same run.
 
     .venv/bin/python benchmarks/bench_sim.py                      # B = 1, 64, 256 on 2 threads
     .venv/bin/python benchmarks/bench_sim.py --sizes 1 64 --profile   # plus a cProfile of the largest B
@@ -52,6 +54,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per size after one untimed run; the best is reported")
     ap.add_argument("--profile", action="store_true", help="cProfile the largest batch and print the top functions")
     args = ap.parse_args()
 
@@ -64,17 +67,18 @@ def main() -> None:
     print(f"{len(scenes)} shipped scenes, windows {min(s.sim_num_steps for s in scenes)}-{max(s.sim_num_steps for s in scenes)} steps; "
           f"planner {args.planner}, controller {args.controller}, challenge {args.challenge}, DET, "
           f"{args.threads} torch threads, {args.device}, {args.dtype}; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    run_once(collate(scenes[:1], dtype=dtype, device=args.device), args.planner, args.controller, args.challenge)  # warm-up
 
     rows = []
     for B in args.sizes:
         chosen = [scenes[i % len(scenes)] for i in range(B)]
         batch = collate(chosen, dtype=dtype, device=args.device)
         steps = int(batch.sim_steps.sum())
+        run_once(batch, args.planner, args.controller, args.challenge)  # untimed
         if args.profile and B == max(args.sizes):
             prof = cProfile.Profile()
             prof.enable()
-        t_sim, t_met = run_once(batch, args.planner, args.controller, args.challenge)
+        t_sim, t_met = min((run_once(batch, args.planner, args.controller, args.challenge) for _ in range(max(args.repeats, 1))),
+                           key=sum)
         if args.profile and B == max(args.sizes):
             prof.disable()
             s = io.StringIO()
@@ -86,7 +90,7 @@ def main() -> None:
 
     base = {k: rows[0][1] / v for k, v in (("sim", rows[0][2]), ("met", rows[0][3]), ("all", rows[0][2] + rows[0][3]))}
     print()
-    print("| B | scenario-steps | engine s | metrics s | engine steps/s | metrics steps/s | engine + metrics steps/s | ratio to B=1 |")
+    print("| B | scenario-steps | engine s | metrics s | engine steps/s | metrics steps/s | engine + metrics steps/s | ratio to first size |")
     print("|--:|--:|--:|--:|--:|--:|--:|--:|")
     for B, steps, t_sim, t_met in rows:
         allr = steps / (t_sim + t_met)

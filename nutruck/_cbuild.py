@@ -18,6 +18,7 @@ import tempfile
 import threading
 import warnings
 from pathlib import Path
+from typing import Callable
 
 _LOCK = threading.Lock()
 _LOADED: dict[str, ctypes.CDLL | None] = {}
@@ -65,27 +66,36 @@ def _compile(name: str, source: str, flags: list[str], libs: list[list[str]]) ->
         return None
 
 
-def load(name: str, source: str, flags: list[str], libs: list[list[str]] | None = None) -> ctypes.CDLL | None:
+def load(name: str, source: str, flags: list[str], libs: list[list[str]] | None = None,
+         declare: Callable[[ctypes.CDLL], None] | None = None) -> ctypes.CDLL | None:
     """The library built from ``source`` (once per process and ``name``), or ``None`` (see the module doc).
 
-    ``libs``: alternative link lines tried in order (default ``[["-lm"]]``).  Declare the functions'
-    ``argtypes`` on the result before calling them."""
+    ``libs``: alternative link lines tried in order (default ``[["-lm"]]``).  ``declare(lib)`` runs once
+    after loading, to set the functions' ``argtypes`` / ``restype``."""
     if disabled():
         return None
+    if name in _LOADED:
+        return _LOADED[name]
     with _LOCK:
         if name not in _LOADED:
             try:
                 path = _compile(name, source, flags, libs or [["-lm"]])
-                _LOADED[name] = ctypes.CDLL(str(path)) if path is not None else None
+                lib = ctypes.CDLL(str(path)) if path is not None else None
+                if lib is not None and declare is not None:
+                    declare(lib)
+                _LOADED[name] = lib
             except Exception as e:  # pragma: no cover - environment dependent
                 warnings.warn(f"{name}: C kernels unavailable ({type(e).__name__}: {e}); using the torch code", RuntimeWarning)
                 _LOADED[name] = None
         return _LOADED[name]
 
 
-EXACT_FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-shared", "-fPIC"]
-"""Flags for kernels that must give the torch code's results bit for bit: IEEE arithmetic, no fused
-multiply-add contraction (``-march=native`` would otherwise allow it), no fast-math."""
+EXACT_FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-tree-slp-vectorize", "-fno-math-errno", "-shared", "-fPIC"]
+"""Flags for kernels that must give the torch code's results bit for bit: IEEE arithmetic, no fast-math,
+no fused multiply-add contraction (``-march=native`` would otherwise allow it).  GCC 12's straight-line
+(SLP) vectoriser still fuses rotation pairs ``(c x - s y, s x + c y)`` into ``vfmaddsub`` despite
+``-ffp-contract=off`` (1-ulp differences on touching boxes), hence ``-fno-tree-slp-vectorize``; loop
+vectorisation stays on."""
 
 _POOL = None
 

@@ -9,6 +9,8 @@ import math
 
 import torch
 
+from . import _pip_kernel
+
 
 def wrap_angle(a: torch.Tensor) -> torch.Tensor:
     """Angles wrapped to ``[-pi, pi)``."""
@@ -159,8 +161,12 @@ def points_in_polygons_sparse(points: torch.Tensor, polygons: torch.Tensor, poin
     Returns ``(B, M, G)`` bool.  ``bounds`` ``(B, G, 4)`` may be passed to reuse :func:`polygon_bounds`;
     points where ``point_mask`` ``(B, M)`` is False are not tested (reported outside).  Candidate pairs
     are found piece-wise: runs of ``PIECE`` consecutive points (paths) first select the polygons whose
-    bounding box meets the run's, then each point is tested against those only.
+    bounding box meets the run's, then each point is tested against those only.  On the CPU a C kernel runs
+    the same filters and test (:mod:`nutruck._pip_kernel`).
     """
+    fast = _pip_kernel.points_in_polygons_sparse(points, polygons, point_valid, bounds, point_mask, PIECE, EDGE_GROUP)
+    if fast is not None:
+        return fast
     B, M, _ = points.shape
     G = polygons.shape[1]
     out = torch.zeros(B, M, G, dtype=torch.bool, device=points.device)
@@ -284,8 +290,12 @@ def _bbox_candidates(points: torch.Tensor, bounds: torch.Tensor, point_mask: tor
 def points_polygon_boundary_distance(points: torch.Tensor, polygons: torch.Tensor, point_valid: torch.Tensor) -> torch.Tensor:
     """Distance from each point to each ring's boundary: ``points`` ``(..., M, 2)``, ``polygons``
     ``(..., G, Q, 2)`` padded rings, ``point_valid`` ``(..., G, Q)``; returns ``(..., M, G)`` (inf for empty
-    rings).  For a point outside a polygon this is shapely's ``polygon.distance(point)``.
+    rings).  For a point outside a polygon this is shapely's ``polygon.distance(point)``.  On the CPU a C kernel
+    computes the same floats (:mod:`nutruck._pip_kernel`).
     """
+    fast = _pip_kernel.points_polygon_boundary_distance(points, polygons, point_valid)
+    if fast is not None:
+        return fast
     Q = polygons.shape[-2]
     n = point_valid.sum(-1, keepdim=True).clamp_min(1)
     idx = torch.arange(Q, device=polygons.device)

@@ -336,7 +336,6 @@ class IDMAgents:
         obj_dense = torch.zeros(n * max(Jmax, 1), dtype=torch.long, device=dev)
         obj_dense[self.pair_dense] = po
         self.obj_dense = obj_dense.reshape(n, max(Jmax, 1))
-        self.cols = torch.arange(max(Jmax, 1), device=dev).expand(n, -1)
         # rows of the (B * A)-flattened buffers: the agents, then the open-loop objects
         self.lin = ab * A + self.slot
         self.obj_lin = torch.cat([self.lin, olb * A + ols])
@@ -475,7 +474,9 @@ class IDMAgents:
         raw_arc = start[:, None] + torch.arange(W, dtype=dt_, device=dev) * p.window_spacing  # (n, W)
         warc = torch.minimum(raw_arc, route_end[:, None])
         widx = (warc / p.path_spacing).round().long().clamp(0, self.M - 1)
-        win = self.path.gather(1, widx[..., None].expand(n, W, 2))  # (n, W, 2)
+        # (n, W, 2): rows of the flattened paths (one index_select; a gather with an expanded index is slower)
+        rows = widx + torch.arange(n, device=dev)[:, None] * self.M
+        win = self.path.reshape(n * self.M, 2).index_select(0, rows.reshape(-1)).reshape(n, W, 2)
         back = start - self.s
         half_w = 0.5 * self.size[:, 1]
 
@@ -500,10 +501,12 @@ class IDMAgents:
         eq = key == kth
         tie = eq & (eq.cumsum(-1) <= k_fine - less.sum(-1, keepdim=True))
         take = (less | tie) & torch.isfinite(key)
-        # the taken columns in object order: column c goes to place (taken before c); the rest to a spare place k
-        place = torch.where(take, take.cumsum(-1) - 1, torch.full_like(self.cols, k_fine))
-        pick = torch.zeros(n, k_fine + 1, dtype=torch.long, device=dev).scatter_(1, place, self.cols)[:, :k_fine]
-        sel_ok = torch.arange(k_fine, device=dev) < take.sum(-1, keepdim=True)
+        # the taken columns in object order: place i holds the first column where i + 1 are taken (0 past the
+        # last taken one)
+        taken = take.cumsum(-1)
+        place = torch.arange(1, k_fine + 1, device=dev).expand(n, k_fine).contiguous()
+        sel_ok = place <= taken[:, -1:]
+        pick = torch.where(sel_ok, torch.searchsorted(taken, place), torch.zeros_like(place))
         sel_key = key.gather(1, pick)
         obj = self.obj_dense.gather(1, pick)  # (n, k)
         # fine: the candidates against the full window

@@ -12,6 +12,8 @@ import torch
 
 from ..scenario.batch import ScenarioBatch
 
+_FIELDS = ("xy", "heading", "vel", "size", "valid")
+
 
 def window_index(batch: ScenarioBatch, num_samples: int, history: int) -> tuple[torch.Tensor, torch.Tensor]:
     """``(B, history + num_samples)`` log indices ``sim_start - history + j`` clamped into the log, and a
@@ -23,6 +25,29 @@ def window_index(batch: ScenarioBatch, num_samples: int, history: int) -> tuple[
     return t.clamp(0, T - 1), inside
 
 
+def track_counts(agent_type: torch.Tensor) -> list[int]:
+    """Per scenario, the track slots up to its last real track (type not -1); the slots after it are the
+    batch's padding, zero and invalid throughout (:mod:`nutruck.scenario.batch`)."""
+    A = agent_type.shape[1]
+    slot = torch.arange(1, A + 1, device=agent_type.device)
+    return torch.where(agent_type != -1, slot, torch.zeros_like(slot)).amax(1).tolist() if A else [0] * agent_type.shape[0]
+
+
+def lazy_zeros(shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+    """Zeros of ``like``'s dtype and device.  On the CPU from calloc'd memory (numpy's zeros), whose pages
+    the kernel maps on first touch: most of a replay buffer is padding that stays zero, and
+    ``torch.zeros`` would write every page of it (the engine's other large records are written once, step
+    by step, and need no zero pass either)."""
+    if like.device.type == "cpu":
+        try:
+            import numpy as np
+
+            return torch.from_numpy(np.zeros(shape, dtype=torch.empty(0, dtype=like.dtype).numpy().dtype))
+        except (TypeError, RuntimeError, ImportError):  # a dtype numpy lacks (bfloat16): torch's own zeros
+            pass
+    return torch.zeros(shape, dtype=like.dtype, device=like.device)
+
+
 def replay_agents(batch: ScenarioBatch, num_samples: int, history: int, copy: bool = False) -> dict[str, torch.Tensor]:
     """Every track replayed from the log over ``history + num_samples`` samples: ``xy (B, A, K', 2)``,
     ``heading (B, A, K')``, ``vel (B, A, K', 2)``, ``size (B, A, K', 3)``, ``valid (B, A, K')`` bool, with
@@ -30,7 +55,8 @@ def replay_agents(batch: ScenarioBatch, num_samples: int, history: int, copy: bo
 
     When every scenario starts at the same index with enough log on both sides, the values are views into
     the batch (no copy; ``valid`` is always a fresh tensor); ``copy=True`` forces copies (for callers that
-    edit them in place)."""
+    edit them in place).  Otherwise they are fresh buffers, into which only each scenario's real tracks
+    are copied (:func:`track_counts`): the padding slots after them are zero and invalid in the batch too."""
     K2 = history + num_samples
     start = batch.sim_start
     T = batch.agent_valid.shape[2]
@@ -43,21 +69,16 @@ def replay_agents(batch: ScenarioBatch, num_samples: int, history: int, copy: bo
             out = {k: v.clone() for k, v in out.items()}
         out["valid"] = batch.agent_valid[:, :, w].clone()  # padding past a scenario's own end is already invalid
         return out
-    # scenarios grouped by their start index: one slice copy per group (few groups: one per source)
+    # zero buffers, then per scenario one slice copy of its real tracks over the part of the window that
+    # lies inside the log (the rest, and the padding slots, stay zero)
     B, A = batch.agent_valid.shape[:2]
-    names = ("xy", "heading", "vel", "size", "valid")
-    out = {k: getattr(batch, f"agent_{k}").new_empty(B, A, K2, *getattr(batch, f"agent_{k}").shape[3:]) for k in names}
-    starts = start.tolist()
-    for s in sorted(set(starts)):
-        rows = torch.tensor([b for b, x in enumerate(starts) if x == s], device=start.device)
+    src = {k: getattr(batch, f"agent_{k}") for k in _FIELDS}
+    out = {k: lazy_zeros((B, A, K2, *v.shape[3:]), v) for k, v in src.items()}
+    for b, (s, n) in enumerate(zip(start.tolist(), track_counts(batch.agent_type))):
         lo = s - history
-        src_lo, src_hi = max(lo, 0), max(min(lo + K2, T), max(lo, 0))
-        d0, d1 = src_lo - lo, src_hi - lo  # covered part of the window; the rest lies outside the log
-        for k in names:
-            src = getattr(batch, f"agent_{k}")
-            out[k][rows, :, d0:d1] = src[rows, :, src_lo:src_hi]
-            if d0 > 0:
-                out[k][rows, :, :d0] = 0
-            if d1 < K2:
-                out[k][rows, :, d1:] = 0
+        src_lo, src_hi = max(lo, 0), min(lo + K2, T)
+        if n == 0 or src_hi <= src_lo:
+            continue
+        for k in _FIELDS:
+            out[k][b, :n, src_lo - lo : src_hi - lo] = src[k][b, :n, src_lo:src_hi]
     return out

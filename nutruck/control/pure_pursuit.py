@@ -23,8 +23,7 @@ import torch
 
 from ..scenario.batch import ScenarioBatch
 from ..sim.interfaces import Controller, Observation
-from ..sim.placement import body_velocity, unit
-from .tracking import DT, lookahead_point, planned_speed, reference_points
+from .tracking import DT, lookahead_point_xy, plan_heading_unit, planned_speed_xy, reference_xy
 
 
 @dataclass
@@ -79,24 +78,28 @@ class PurePursuitController(Controller):
         point's position ahead of the box centre."""
         g = self.gains
         heading = obs.ego_heading
-        point = obs.ego_xy + offset * unit(heading)
-        v = body_velocity(obs.ego_vel, heading)[:, 0]
-        ref = reference_points(plan, offset)
-        ld = (g.lookahead_gain * v.abs() + g.lookahead_base).clamp(g.lookahead_min, g.lookahead_max)
-        target, dist = lookahead_point(ref, point, heading, ld)
-        self._ki = g.k_cross * v.abs() / ld**3
-        speeds = planned_speed(ref)
+        c, s = torch.cos(heading), torch.sin(heading)
+        point = obs.ego_xy + offset * torch.stack([c, s], -1)
+        v = c * obs.ego_vel[:, 0] + s * obs.ego_vel[:, 1]  # longitudinal (body_velocity's first component)
+        v_abs = v.abs()
+        cu, su = plan_heading_unit(plan)
+        rx, ry = reference_xy(plan, offset, (cu, su))
+        ld = (g.lookahead_gain * v_abs + g.lookahead_base).clamp(g.lookahead_min, g.lookahead_max)
+        target, dist = lookahead_point_xy(rx, ry, point, c, s, ld)
+        self._ki = g.k_cross * v_abs / ld**3
         n = g.speed_preview
+        m = min(plan.shape[1], max(2 * n, 1) + 1)  # only the first 2 n speeds are used: cut before the norm
+        speeds = planned_speed_xy(rx[:, :m], ry[:, :m])
         v_ref = speeds[:, :n].mean(1)
         a_ff = (speeds[:, n : 2 * n].mean(1) - v_ref) / (n * DT) if speeds.shape[1] >= 2 * n else torch.zeros_like(v_ref)
         # along-track error: where the plan expects the point now (first pose moved back by one step)
-        expected = ref[:, 0] - speeds[:, 0, None] * DT * unit(plan[:, 0, 2])
-        h0 = unit(plan[:, 0, 2])
+        h0 = torch.stack([cu[:, 0], su[:, 0]], -1)
+        expected = torch.stack([rx[:, 0], ry[:, 0]], -1) - speeds[:, 0, None] * DT * h0
         station = ((expected - point) * h0).sum(-1)
         cross = ((point - expected) * torch.stack([-h0[:, 1], h0[:, 0]], -1)).sum(-1)  # left of the plan positive
         v_cmd = (v_ref + g.k_station * station).clamp_min(0.0)
-        stopping = (v_ref <= g.stop_speed) & (v.abs() <= g.stop_speed + 0.3)
-        moving = obs.active & (v.abs() > 0.5)
+        stopping = (v_ref <= g.stop_speed) & (v_abs <= g.stop_speed + 0.3)
+        moving = obs.active & (v_abs > 0.5)
         self._cross = torch.where(moving, (self._cross + cross * DT).clamp(-g.cross_integral_max, g.cross_integral_max), self._cross)
         return target, dist, v, v_cmd, a_ff, stopping
 

@@ -18,8 +18,8 @@ from .comfort import comfort
 from .config import MetricConfig
 from .direction import driving_direction_compliance
 from .drivable import drivable_area_compliance
-from .frame import build_frame
-from .lanes import corners_route, get_route, in_common_or_connected_route, lane_subset, put_lanes, subset_graph, take_lanes
+from .frame import build_frame, take_rows
+from .lanes import corners_route, get_route, in_common_or_connected_route, lane_subset, lanes_touched, put_lanes, subset_graph, take_lanes
 from .progress import progress_along_expert_route
 from .score import ltr_stats, non_rollover_score, scenario_score, summarize
 from .speed import speed_limit_compliance
@@ -66,12 +66,12 @@ def compute_metrics(history: SimHistory, batch: ScenarioBatch, config: MetricCon
     f = build_frame(hist, batch, config)
     # the sequential lane rules run on the lanes the paths touch (see lane_subset), then map back
     L = f.map.lane_valid.shape[1]
-    touched = (f.corner_in_lane.any(2) | f.center_in_lane | f.expert_in_lane).any(1)
+    touched = lanes_touched(f.corner_in_lane, f.center_in_lane, f.expert_in_lane)
     idx, kept = lane_subset(touched)
     conn = take_lanes(f.map.lane_is_connector, idx) & kept
     succ = subset_graph(f.successor, idx, kept)
-    poly = torch.gather(f.lane_polygon, 1, idx[..., None, None].expand(*idx.shape, *f.lane_polygon.shape[2:]))
-    poly_ok = torch.gather(f.lane_polygon_valid, 1, idx[..., None].expand(*idx.shape, f.lane_polygon_valid.shape[2])) & kept[..., None]
+    poly = take_rows(f.lane_polygon, idx)
+    poly_ok = take_rows(f.lane_polygon_valid, idx) & kept[..., None]
     # the ego's and the expert's get_route as one batch of 2B paths
     two = lambda a, b: torch.cat([a, b], 0)  # noqa: E731
     routes = get_route(two(take_lanes(f.center_in_lane, idx) & f.valid[..., None], take_lanes(f.expert_in_lane, idx)), two(f.valid, f.expert_valid),

@@ -19,6 +19,7 @@ import torch
 
 from ..geometry import box_corners, boxes_overlap, segment_box_overlap
 from ..scenario.schema import ObjectType
+from . import _box_kernels
 from .config import MetricConfig
 from .frame import MetricFrame
 
@@ -85,9 +86,18 @@ def track_speed(frame: MetricFrame) -> torch.Tensor:
     return torch.linalg.norm(frame.agent_vel, dim=-1) * moving
 
 
+def _kernel_ready(frame: MetricFrame) -> bool:
+    """The C kernels of :mod:`._box_kernels` can take this frame."""
+    return frame.agent_valid.shape[1] > 0 and _box_kernels.supports(
+        frame.agent_xy, frame.agent_heading, frame.agent_vel, frame.agent_size, frame.center, frame.heading, frame.corners,
+        frame.speed, frame.rear_axle, frame.length, frame.width, frame.agent_valid, frame.valid)
+
+
 def overlaps(frame: MetricFrame) -> torch.Tensor:
     """``(B, A, K)`` bool: ego box and track box overlap at the sample (circle pre-check, then the exact test)."""
     B, A, K = frame.agent_valid.shape
+    if _kernel_ready(frame):
+        return _box_kernels.overlaps(frame, want_hit=True)[0]
     out = torch.zeros(B, A, K, dtype=torch.bool, device=frame.center.device)
     if A == 0:
         return out
@@ -104,6 +114,15 @@ def overlaps(frame: MetricFrame) -> torch.Tensor:
         track = box_corners(at.take(frame.agent_xy), at.take(frame.agent_heading), s[:, 0], s[:, 1])
         out[b, a, k] = boxes_overlap(bk.take(frame.corners), track)
     return out
+
+
+def first_overlap(frame: MetricFrame) -> torch.Tensor:
+    """``(B, A)`` long: the first valid sample at which the track's box overlaps the ego's, -1 without."""
+    if _kernel_ready(frame):
+        return _box_kernels.overlaps(frame, want_hit=False)[1]
+    hit = overlaps(frame) & frame.valid[:, None, :]
+    B, A, _ = hit.shape
+    return torch.where(hit.any(-1), hit.float().argmax(-1), torch.full((B, A), -1, device=hit.device, dtype=torch.long))
 
 
 @dataclass
@@ -126,34 +145,33 @@ def classify_collisions(frame: MetricFrame, in_common: torch.Tensor, config: Met
     """nuPlan ``find_new_collisions`` + ``classify_at_fault_collisions``; ``in_common`` ``(B, K)``."""
     B, A, K = frame.agent_valid.shape
     dev = frame.center.device
-    hit = overlaps(frame) & frame.valid[:, None, :]
-    has = hit.any(-1)
-    first = torch.where(has, hit.float().argmax(-1), torch.full((B, A), -1, device=dev, dtype=torch.long))
+    first = first_overlap(frame)
+    has = first >= 0
     kk = first.clamp_min(0)
-    bi = torch.arange(B, device=dev)[:, None].expand(B, A)
-    ai = torch.arange(A, device=dev)[None].expand(B, A)
-
-    ego_speed = frame.speed[bi, kk]
-    static = ~_isin(frame.agent_type, MOVING_AGENT_TYPES)
-    tr_speed = torch.linalg.norm(frame.agent_vel[bi, ai, kk], dim=-1)
+    # the type of each collision, on the colliding (b, a) only
+    bi, ai = has.nonzero(as_tuple=True)
+    ki = first[bi, ai]
+    ego_speed = frame.speed[bi, ki]
+    static = ~_isin(frame.agent_type[bi, ai], MOVING_AGENT_TYPES)
+    tr_speed = torch.linalg.norm(frame.agent_vel[bi, ai, ki], dim=-1)
     stopped_ego = ego_speed <= config.stopped_speed_threshold
     stopped_track = static | (tr_speed <= config.stopped_speed_threshold)
-    behind = relative_angle(frame.rear_axle[bi, kk], frame.heading[bi, kk], frame.agent_xy[bi, ai, kk]) > math.radians(config.behind_angle_deg)
-    ego_c = frame.corners[bi, kk]  # (B, A, 4, 2)
-    s = frame.agent_size[bi, ai, kk]
-    tr_c = box_corners(frame.agent_xy[bi, ai, kk], frame.agent_heading[bi, ai, kk], s[..., 0], s[..., 1])
+    behind = relative_angle(frame.rear_axle[bi, ki], frame.heading[bi, ki], frame.agent_xy[bi, ai, ki]) > math.radians(config.behind_angle_deg)
+    ego_c = frame.corners[bi, ki]  # (n, 4, 2)
+    s = frame.agent_size[bi, ai, ki]
+    tr_c = box_corners(frame.agent_xy[bi, ai, ki], frame.agent_heading[bi, ai, ki], s[..., 0], s[..., 1])
     front = segment_box_overlap(ego_c[..., 0, :], ego_c[..., 3, :], tr_c)
-    kind = torch.full((B, A), int(CollisionType.ACTIVE_LATERAL), device=dev, dtype=torch.long)
-    kind = torch.where(front, int(CollisionType.ACTIVE_FRONT), kind)
-    kind = torch.where(behind, int(CollisionType.ACTIVE_REAR), kind)
-    kind = torch.where(stopped_track, int(CollisionType.STOPPED_TRACK), kind)
-    kind = torch.where(stopped_ego, int(CollisionType.STOPPED_EGO), kind)
-    kind = torch.where(has, kind, -1)
-
-    common_at = in_common[bi, kk]
-    at_fault = has & (
-        (kind == CollisionType.ACTIVE_FRONT) | (kind == CollisionType.STOPPED_TRACK) | ((kind == CollisionType.ACTIVE_LATERAL) & ~common_at)
-    )
+    kind_n = torch.full_like(ki, int(CollisionType.ACTIVE_LATERAL))
+    kind_n = torch.where(front, int(CollisionType.ACTIVE_FRONT), kind_n)
+    kind_n = torch.where(behind, int(CollisionType.ACTIVE_REAR), kind_n)
+    kind_n = torch.where(stopped_track, int(CollisionType.STOPPED_TRACK), kind_n)
+    kind_n = torch.where(stopped_ego, int(CollisionType.STOPPED_EGO), kind_n)
+    fault_n = (kind_n == CollisionType.ACTIVE_FRONT) | (kind_n == CollisionType.STOPPED_TRACK) | (
+        (kind_n == CollisionType.ACTIVE_LATERAL) & ~in_common[bi, ki])
+    kind = torch.full((B, A), -1, device=dev, dtype=torch.long)
+    kind[bi, ai] = kind_n
+    at_fault = torch.zeros((B, A), device=dev, dtype=torch.bool)
+    at_fault[bi, ai] = fault_n
     counts = torch.stack([(at_fault & _isin(frame.agent_type, t)).sum(-1) for t in (VRU_TYPES, VEHICLE_TYPES, OBJECT_TYPES)], -1)
     thr = torch.tensor(
         [config.max_violation_threshold_vru, config.max_violation_threshold_vehicle, config.max_violation_threshold_object],

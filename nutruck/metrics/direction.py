@@ -6,6 +6,7 @@ off-lane sample, on the sample the object changes and on the first sample after 
 bookkeeping), and 0 when the projection is exactly 0.  Progress is summed over windows of the last
 ``n = int(horizon / mean dt)`` + 1 samples; with ``m = |min(window sums)|``: score 1 if ``m < 2`` m,
 0.5 if ``m < 6`` m, else 0.
+On CPU the projections run as a C kernel (:mod:`nutruck.metrics._lane_kernels`, same results).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import torch
 
 from ..geometry import project_on_polylines
+from . import _lane_kernels
 from .config import MetricConfig
 from .frame import MapView, MetricFrame
 from .lanes import first_index
@@ -31,6 +33,10 @@ def baseline_arc(points: torch.Tensor, lane: torch.Tensor, view: MapView) -> tor
     pts = points.reshape(-1, 2)
     lines_all = view.lane_centerline.to(points.dtype).reshape(B * L, P, 2)
     pv_all = view.lane_point_valid.reshape(B * L, P)
+    if _lane_kernels.usable(pts, lines_all):
+        arc = _lane_kernels.polyline_arc(pts, lines_all, pv_all, flat)
+        if arc is not None:
+            return arc.reshape(lane.shape)
     n = pv_all.sum(-1).index_select(0, flat)  # valid prefix length of each point's line
     arc = torch.zeros(flat.shape[0], dtype=points.dtype, device=points.device)
     lo = -1

@@ -3,6 +3,7 @@ expert over the same window, the agents, and where each point lies on the map.
 
 Shapes: B scenarios, K samples (the history's N + 1), A agents, L lanes.  Every per-sample tensor is
 masked by ``valid``; map memberships use the map's own lane polygons (``batch.lane_polygon``), as the devkit.
+The map view's box-distance test runs as a C kernel on CPU (:mod:`nutruck.metrics._lane_kernels`, same results).
 """
 
 from __future__ import annotations
@@ -15,18 +16,19 @@ from ..geometry import box_corners, points_in_polygons_sparse, polygon_bounds
 from ..scenario.batch import ScenarioBatch
 from ..sim.history import SimHistory
 from ..sim.placement import log_offset, place_on_log
+from . import _lane_kernels
 from .config import MetricConfig
+from .lanes import nonempty
 
 
 @dataclass
 class MapView:
     """The part of the batch's map near the evaluated paths, with the batch's field names: the lanes whose
     bounding box comes within ``RELEVANCE_MARGIN`` of the ego's or the expert's path (plus their graph
-    neighbours), and the drivable and intersection polygons likewise.  Lane indices are local to the view."""
+    neighbours), and the drivable and intersection polygons likewise.  Lane indices are local to the view.
+    The metrics use the centre lines, not the lane boundaries, so the view leaves those out."""
 
     lane_centerline: torch.Tensor
-    lane_left: torch.Tensor
-    lane_right: torch.Tensor
     lane_point_valid: torch.Tensor
     lane_valid: torch.Tensor
     lane_speed_limit: torch.Tensor
@@ -63,6 +65,10 @@ def path_boxes(points: torch.Tensor, valid: torch.Tensor, piece: int = 10) -> tu
 
 def _near(bounds: torch.Tensor, boxes: torch.Tensor, boxes_ok: torch.Tensor, margin: float) -> torch.Tensor:
     """``(B, G)``: the bounding box ``(B, G, 4)`` comes within ``margin`` of a valid box ``(B, M, 4)``."""
+    if _lane_kernels.usable(bounds, boxes):
+        out = _lane_kernels.near_boxes(bounds, boxes, boxes_ok, margin)
+        if out is not None:
+            return out
     dx = torch.clamp(torch.maximum(bounds[:, None, :, 0] - boxes[:, :, None, 2], boxes[:, :, None, 0] - bounds[:, None, :, 2]), min=0)
     dy = torch.clamp(torch.maximum(bounds[:, None, :, 1] - boxes[:, :, None, 3], boxes[:, :, None, 1] - bounds[:, None, :, 3]), min=0)
     return ((dx * dx + dy * dy <= margin * margin) & boxes_ok[..., None]).any(1)
@@ -74,9 +80,12 @@ def _compact(keep: torch.Tensor) -> tuple[torch.Tensor, int]:
     return order, max(int(keep.sum(-1).max()) if keep.numel() else 0, 1)
 
 
-def _take(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+def take_rows(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """``t[b, idx[b, j], ...]``."""
-    return torch.gather(t, 1, idx.reshape(*idx.shape, *([1] * (t.dim() - 2))).expand(*idx.shape, *t.shape[2:]))
+    # one row copy per entry (index_select on the flattened rows) instead of an element-wise gather
+    B, G = t.shape[:2]
+    flat = (idx + G * torch.arange(B, device=idx.device)[:, None]).reshape(-1)
+    return t.reshape(B * G, *t.shape[2:]).index_select(0, flat).reshape(*idx.shape, *t.shape[2:])
 
 
 def _polygons_view(polys, valid, pts, pts_ok, margin, bounds=None):
@@ -86,7 +95,7 @@ def _polygons_view(polys, valid, pts, pts_ok, margin, bounds=None):
     order, G = _compact(near)
     idx = order[:, :G]
     kept = torch.gather(near, 1, idx)
-    return _take(polys, idx), _take(valid, idx) & kept[..., None]
+    return take_rows(polys, idx), take_rows(valid, idx) & kept[..., None]
 
 
 def map_view(batch: ScenarioBatch, pts: torch.Tensor, pts_ok: torch.Tensor, dtype: torch.dtype, margin: float | None = None) -> MapView:
@@ -94,10 +103,10 @@ def map_view(batch: ScenarioBatch, pts: torch.Tensor, pts_ok: torch.Tensor, dtyp
     ``pts_ok``, from :func:`path_boxes`); ``margin`` defaults to ``RELEVANCE_MARGIN``."""
     margin = RELEVANCE_MARGIN if margin is None else margin
     B, L = batch.lane_valid.shape
-    lane_pts_ok = batch.lane_point_valid & batch.lane_valid[..., None]
     if batch.lane_bounds is not None:
         bounds = batch.lane_bounds.to(dtype)
     else:
+        lane_pts_ok = batch.lane_point_valid & batch.lane_valid[..., None]
         bounds = polygon_bounds(torch.cat([batch.lane_left, batch.lane_right], 2).to(dtype), torch.cat([lane_pts_ok, lane_pts_ok], 2))
     near = _near(bounds, pts, pts_ok, margin) & batch.lane_valid
     # graph neighbours of near lanes stay (their speed limits serve connectors): successors of near lanes,
@@ -115,7 +124,7 @@ def map_view(batch: ScenarioBatch, pts: torch.Tensor, pts_ok: torch.Tensor, dtyp
     pos = torch.arange(Lk, device=near.device).expand(B, Lk)
     new_of_old.scatter_(1, torch.where(kept, idx, L), torch.where(kept, pos, -1))
     new_of_old[:, L] = -1
-    s_old = _take(batch.lane_successors, idx)
+    s_old = take_rows(batch.lane_successors, idx)
     s_new = torch.gather(new_of_old, 1, torch.where(s_old >= 0, s_old, L).reshape(B, -1)).reshape(s_old.shape)
     s_new = torch.where(kept[..., None], s_new, -1)
     dp, dv = _polygons_view(batch.drivable_polygons.to(dtype), batch.drivable_point_valid, pts, pts_ok, margin, batch.drivable_bounds)
@@ -126,12 +135,11 @@ def map_view(batch: ScenarioBatch, pts: torch.Tensor, pts_ok: torch.Tensor, dtyp
     if batch.lane_polygon is None or batch.lane_polygon_valid is None:
         raise ValueError("ScenarioBatch has no lane_polygon: build it with nutruck.scenario.batch.collate")
     return MapView(
-        lane_centerline=_take(batch.lane_centerline.to(dtype), idx), lane_left=_take(batch.lane_left.to(dtype), idx),
-        lane_right=_take(batch.lane_right.to(dtype), idx), lane_point_valid=_take(batch.lane_point_valid, idx) & kept[..., None],
-        lane_valid=kept, lane_speed_limit=_take(batch.lane_speed_limit.to(dtype), idx),
-        lane_speed_limit_is_default=_take(batch.lane_speed_limit_is_default, idx), lane_is_connector=_take(batch.lane_is_connector, idx) & kept,
-        lane_roadblock=torch.where(kept, _take(batch.lane_roadblock, idx), -1), lane_successors=s_new,
-        lane_polygon=_take(batch.lane_polygon.to(dtype), idx), lane_polygon_valid=_take(batch.lane_polygon_valid, idx) & kept[..., None],
+        lane_centerline=take_rows(batch.lane_centerline, idx).to(dtype), lane_point_valid=take_rows(batch.lane_point_valid, idx) & kept[..., None],
+        lane_valid=kept, lane_speed_limit=take_rows(batch.lane_speed_limit, idx).to(dtype),
+        lane_speed_limit_is_default=take_rows(batch.lane_speed_limit_is_default, idx), lane_is_connector=take_rows(batch.lane_is_connector, idx) & kept,
+        lane_roadblock=torch.where(kept, take_rows(batch.lane_roadblock, idx), -1), lane_successors=s_new,
+        lane_polygon=take_rows(batch.lane_polygon, idx).to(dtype), lane_polygon_valid=take_rows(batch.lane_polygon_valid, idx) & kept[..., None],
         drivable_polygons=dp, drivable_point_valid=dv, intersection_polygons=ip, intersection_point_valid=iv,
     )
 
@@ -268,11 +276,12 @@ def build_frame(history: SimHistory, batch: ScenarioBatch, config: MetricConfig)
     pts = torch.cat([corners, center[:, :, None], expert_center[:, :, None]], dim=2).reshape(B, K * 6, 2)
     inl = points_in_polygons_sparse(pts, poly, poly_valid).reshape(B, K, 6, L)
     corner_in_lane, center_in_lane = inl[:, :, :4], inl[:, :, 4]
-    off_lane = ~corner_in_lane.any(-1)  # only these corners need the drivable-area polygons
+    corner_on_lane = nonempty(corner_in_lane)
+    off_lane = ~corner_on_lane  # only these corners need the drivable-area polygons
     in_da = _in_any(corners.reshape(B, K * 4, 2), mv.drivable_polygons, mv.drivable_point_valid, off_lane.reshape(B, K * 4)).reshape(B, K, 4)
     ip, iv = mv.intersection_polygons, mv.intersection_point_valid
     in_da |= _in_any(corners.reshape(B, K * 4, 2), ip, iv, (off_lane.reshape(B, K * 4) & ~in_da.reshape(B, K * 4))).reshape(B, K, 4)
-    corner_in_drivable = in_da | corner_in_lane.any(-1)
+    corner_in_drivable = in_da | corner_on_lane
     both = _in_any(torch.cat([center, rear_axle], 1), ip, iv)
     center_in_intersection, rear_in_intersection = both[:, :K], both[:, K:]
 

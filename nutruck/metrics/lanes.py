@@ -10,6 +10,9 @@ scenarios and loops only over time, as the devkit's rules are sequential.
 * :func:`corners_route`: the same per box corner (``extract_corners_route``);
 * :func:`in_common_or_connected_route`: all four corners in one lane, or in lanes connected rear to front
   (``extract_common_or_connecting_route_objs``); False when a corner is off-lane.
+
+On CPU the sequential rules run as C kernels (:mod:`nutruck.metrics._lane_kernels`, same results); the
+torch code below is the reference and the fallback.
 """
 
 from __future__ import annotations
@@ -17,13 +20,13 @@ from __future__ import annotations
 import torch
 
 from ..geometry import points_polygon_boundary_distance
+from . import _lane_kernels
 
 
 def first_index(mask: torch.Tensor) -> torch.Tensor:
     """Index of the first True along the last dim (0 where none)."""
-    L = mask.shape[-1]
-    ar = torch.arange(L, 0, -1, device=mask.device)
-    return (mask.long() * ar).argmax(-1)
+    # argmax returns the first maximum; bytes, as argmax takes no bool
+    return (mask if mask.dtype == torch.bool else mask != 0).view(torch.uint8).argmax(-1)
 
 
 def one_hot_first(mask: torch.Tensor) -> torch.Tensor:
@@ -88,6 +91,9 @@ def get_route(inside: torch.Tensor, valid: torch.Tensor, points: torch.Tensor, i
     ``inside`` ``(B, K, L)`` point-in-lane, ``valid`` ``(B, K)``, ``points`` ``(B, K, 2)``,
     ``in_intersection`` ``(B, K)``.  Invalid samples (only after a scenario's end) get empty sets.
     """
+    if _lane_kernels.usable(inside, points, lane_polygon):
+        return _lane_kernels.get_route(inside, valid, points, in_intersection, is_connector, successor, lane_polygon,
+                                       lane_polygon_valid, proximity)
     B, K, L = inside.shape
     conn = is_connector
     route = torch.zeros_like(inside)
@@ -126,7 +132,8 @@ def get_route(inside: torch.Tensor, valid: torch.Tensor, points: torch.Tensor, i
 def remove_extra_lane_connectors(route: torch.Tensor, valid: torch.Tensor, is_connector: torch.Tensor, successor) -> torch.Tensor:
     """nuPlan ``remove_extra_lane_connectors``: a backward pass that narrows multi-object sets to the one the
     path ends up in (including the devkit's behaviour of emptying a set whose successor sample is empty)."""
-    K = route.shape[1]
+    if _lane_kernels.usable(route):
+        return _lane_kernels.remove_extra_lane_connectors(route, valid, is_connector, successor)
     out = route.clone()
     n = route.sum(-1)
     active_all = valid[:, :-1] & valid[:, 1:] & (n[:, :-1] > 1)  # (B, K - 1): only these samples are narrowed
@@ -150,6 +157,8 @@ def remove_extra_lane_connectors(route: torch.Tensor, valid: torch.Tensor, is_co
 def corners_route(inside: torch.Tensor, valid: torch.Tensor, is_connector: torch.Tensor, successor) -> torch.Tensor:
     """nuPlan ``extract_corners_route``: ``inside`` ``(B, K, 4, L)`` -> route-object sets ``(B, K, 4, L)``,
     with the candidate set carried from one sample to the next (and its sample-1 update quirk)."""
+    if _lane_kernels.usable(inside):
+        return _lane_kernels.corners_route(inside, valid, is_connector, successor)
     B, K, C, L = inside.shape
     out = torch.zeros_like(inside)
     cand = torch.zeros(B, L, dtype=torch.bool, device=inside.device)
@@ -183,6 +192,8 @@ def in_common_or_connected_route(corner_sets: torch.Tensor, successor) -> torch.
     """``(B, K)`` bool: nuPlan's ``timestamps_in_common_or_connected_route_objs`` membership.
 
     ``corner_sets`` ``(B, K, 4, L)`` in FL, RL, RR, FR order."""
+    if _lane_kernels.usable(corner_sets):
+        return _lane_kernels.in_common_or_connected_route(corner_sets, successor)
     fl, rl, rr, fr = corner_sets.unbind(2)
     all_in = corner_sets.any(-1).all(-1)
     common = (fl & rl & rr & fr).any(-1)
@@ -193,6 +204,23 @@ def in_common_or_connected_route(corner_sets: torch.Tensor, successor) -> torch.
     fr_i = fr | incoming(fr, successor)
     connected = rear & ((fl_i & rr_o) & (fr_i & rl_o)).any(-1)
     return all_in & (common | connected)
+
+
+def nonempty(sets: torch.Tensor) -> torch.Tensor:
+    """``(B, ...)``: whether each set ``(B, ..., L)`` holds a lane (``sets.any(-1)``)."""
+    if sets.dtype == torch.bool and sets.dim() >= 2 and _lane_kernels.usable(sets):
+        return _lane_kernels.nonempty(sets)
+    return sets.any(-1)
+
+
+def lanes_touched(*sets: torch.Tensor) -> torch.Tensor:
+    """``(B, L)``: the lanes that belong to at least one of the sets ``(B, ..., L)`` (any sample, any point)."""
+    if _lane_kernels.usable(*sets) and all(s.dtype == torch.bool for s in sets):
+        return _lane_kernels.lanes_touched(*sets)
+    out = torch.zeros(sets[0].shape[0], sets[0].shape[-1], dtype=torch.bool, device=sets[0].device)
+    for s in sets:
+        out |= s.reshape(s.shape[0], -1, s.shape[-1]).any(1)
+    return out
 
 
 def lane_subset(touched: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -210,12 +238,16 @@ def lane_subset(touched: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 def take_lanes(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """``x`` ``(B, ..., L)`` restricted to the subset ``idx`` ``(B, L')`` -> ``(B, ..., L')``."""
+    if x.dtype == torch.bool and _lane_kernels.usable(x, idx):
+        return _lane_kernels.take_lanes(x, idx)
     i = idx.reshape(idx.shape[0], *([1] * (x.dim() - 2)), idx.shape[1]).expand(*x.shape[:-1], idx.shape[1])
     return torch.gather(x, -1, i)
 
 
 def put_lanes(x: torch.Tensor, idx: torch.Tensor, kept: torch.Tensor, L: int) -> torch.Tensor:
     """Inverse of :func:`take_lanes` for sets: ``x`` ``(B, ..., L')`` bool -> ``(B, ..., L)`` (False off the subset)."""
+    if x.dtype == torch.bool and _lane_kernels.usable(x, idx):
+        return _lane_kernels.put_lanes(x, idx, kept, L)
     shape = (idx.shape[0], *([1] * (x.dim() - 2)), idx.shape[1])
     i = torch.where(kept, idx, L).reshape(shape).expand(x.shape)
     out = torch.zeros(*x.shape[:-1], L + 1, dtype=x.dtype, device=x.device)

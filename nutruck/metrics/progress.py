@@ -11,16 +11,19 @@ ahead makes no progress.  A roadblock holds a pose when one of its lanes / conne
 the lane-group polygon, which is the union of its lanes on nuPlan maps).
 ratio = 0 if ego progress < -2 m, else ``min(1, max(ego, 2) / max(expert, 2))``; 1 without an expert route.
 ``ego_is_making_progress`` = ratio >= 0.2.
+
+The sequential parts (the route's linked list, the roadblock walk) and the projections run as C kernels
+on CPU (:mod:`nutruck.metrics._lane_kernels`, same results), else as the torch loops below.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from types import SimpleNamespace
 
 import torch
 
 from ..geometry import project_on_polylines
+from . import _lane_kernels
 from .config import MetricConfig
 from .frame import MapView, MetricFrame
 from .lanes import first_index, get_route
@@ -42,9 +45,18 @@ def expert_route(frame: MetricFrame, config: MetricConfig, route: torch.Tensor |
     if route is None:
         route = get_route(frame.expert_in_lane, frame.expert_valid, frame.expert_center, frame.expert_in_intersection,
                           frame.map.lane_is_connector, frame.successor, frame.lane_polygon, frame.lane_polygon_valid, config.connector_proximity)
+    out_rb, out_lane, count = _route_entries(route, frame.map.lane_roadblock)
+    R = max(int(count.max()), 1)
+    return ExpertRoute(out_rb[:, :R], out_lane[:, :R], count)
+
+
+def _route_entries(route: torch.Tensor, rb_of: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The linked list of :func:`expert_route` before trimming: roadblock and lane per entry ``(B, K)``, and
+    the entry count ``(B,)``."""
+    if _lane_kernels.usable(route, rb_of):
+        return _lane_kernels.expert_route_entries(route, rb_of)
     B, K, L = route.shape
     dev = route.device
-    rb_of = frame.map.lane_roadblock
     out_rb = torch.full((B, K), -1, dtype=torch.long, device=dev)
     out_lane = torch.zeros((B, K), dtype=torch.long, device=dev)
     count = torch.zeros(B, dtype=torch.long, device=dev)
@@ -66,24 +78,31 @@ def expert_route(frame: MetricFrame, config: MetricConfig, route: torch.Tensor |
         out_rb[rows[new], pos[new]] = rb[new]
         out_lane[rows[new], pos[new]] = lane[new]
         count = count + new.long()
-    R = max(int(count.max()), 1)
-    return ExpertRoute(out_rb[:, :R], out_lane[:, :R], count)
+    return out_rb, out_lane, count
 
 
 def _project(points: torch.Tensor, lines: torch.Tensor, pv: torch.Tensor) -> torch.Tensor:
     """Arc of ``points`` ``(B, 2)`` on polylines ``(B, P, 2)``."""
+    if _lane_kernels.usable(points, lines):
+        arc = _lane_kernels.polyline_arc(points, lines, pv)
+        if arc is not None:
+            return arc
     return project_on_polylines(points[:, None], lines[:, None], pv[:, None])["arc"][:, 0, 0]
 
 
-def route_progress(points: torch.Tensor, valid: torch.Tensor, inside: torch.Tensor, route: ExpertRoute, view: MapView) -> torch.Tensor:
+def route_progress(points: torch.Tensor, valid: torch.Tensor, inside: torch.Tensor, route: ExpertRoute, view: MapView,
+                   map_row: torch.Tensor | None = None) -> torch.Tensor:
     """Total progress ``(B,)`` of a path ``points`` ``(B, K, 2)`` (``inside`` ``(B, K, L)`` its lane membership)
-    along ``route``; ``view`` supplies ``lane_centerline``, ``lane_point_valid``, ``lane_roadblock``, ``lane_valid``."""
+    along ``route``; ``view`` supplies ``lane_centerline``, ``lane_point_valid``, ``lane_roadblock``, ``lane_valid``,
+    path ``i`` using its row ``map_row[i]`` (default ``i``)."""
     B, K, _ = points.shape
     dev, dtype = points.device, points.dtype
     R = route.roadblock.shape[1]
-    P = view.lane_centerline.shape[2]
-    lines = torch.gather(view.lane_centerline.to(dtype), 1, route.lane[..., None, None].expand(B, R, P, 2))  # (B, R, P, 2)
-    pv = torch.gather(view.lane_point_valid, 1, route.lane[..., None].expand(B, R, P))
+    Bm, L, P = view.lane_centerline.shape[:3]
+    map_row = torch.arange(B, device=dev) if map_row is None else map_row
+    flat = (map_row[:, None] * L + route.lane).reshape(-1)
+    lines = view.lane_centerline.to(dtype).reshape(Bm * L, P, 2).index_select(0, flat).view(B, R, P, 2)
+    pv = view.lane_point_valid.reshape(Bm * L, P).index_select(0, flat).view(B, R, P)
     n_pts = pv.sum(-1).clamp_min(1)
     first_pt = lines[:, :, 0]
     last_pt = torch.gather(lines, 2, (n_pts - 1)[..., None, None].expand(B, R, 1, 2))[:, :, 0]
@@ -99,14 +118,37 @@ def route_progress(points: torch.Tensor, valid: torch.Tensor, inside: torch.Tens
         gain[:, 1:-1] = (a - b).view(B, R - 2)
     cgain = gain.cumsum(-1)
     # membership of each route entry's roadblock, per sample
-    member = (view.lane_roadblock[:, None, :] == route.roadblock[:, :, None]) & view.lane_valid[:, None, :] & entry_ok[..., None]  # (B, R, L)
-    in_rb = torch.bmm(inside.to(torch.float32), member.transpose(1, 2).to(torch.float32)) > 0  # (B, K, R)
+    member = (view.lane_roadblock[map_row, None, :] == route.roadblock[:, :, None]) & view.lane_valid[map_row, None, :] & entry_ok[..., None]  # (B, R, L)
 
     # Only the visited entry changes sequentially; the per-frame increments telescope to
     #   total = d_last - d_first + sum over transitions e -> m of (len[e] - proj(last[e] on m) + skipped(e, m)),
     # with d_first the start projection on entry 0 and d_last the projection at the last sample that
     # updated the state (in the current roadblock, or entering a new one).
     has_route = route.count > 0
+    from_e, to_e, moved, last_update, cur = _walk(inside, member, valid, has_route)
+    rows = torch.arange(B, device=dev)
+    d_first = _project(points[:, 0], lines[:, 0], pv[:, 0])
+    p_last = points[rows, last_update]
+    d_last = _project(p_last, lines[rows, cur], pv[rows, cur])
+    rr, kk = moved.nonzero(as_tuple=True)
+    fl, tl = from_e[rr, kk], to_e[rr, kk]
+    last_on_m = _project(last_pt[rr, fl], lines[rr, tl], pv[rr, tl])
+    skipped = cgain[rr, (tl - 1).clamp_min(0)] - cgain[rr, fl]
+    trans = torch.zeros(B, dtype=dtype, device=dev).index_add_(0, rr, length[rr, fl] - last_on_m + skipped)
+    total = d_last - d_first + trans
+    return torch.where(has_route, total, torch.zeros_like(total))
+
+
+def _walk(inside: torch.Tensor, member: torch.Tensor, valid: torch.Tensor, has_route: torch.Tensor):
+    """The sequential roadblock walk of :func:`route_progress` over ``inside`` ``(B, K, L)`` with the route
+    entries' lanes ``member`` ``(B, R, L)``: per sample the entry left and the one entered and whether the
+    walk moved ``(B, K)``, the last sample that updated the state and the final entry ``(B,)``."""
+    if _lane_kernels.usable(inside, member):
+        return _lane_kernels.route_walk(inside, member, valid, has_route)
+    B, K, _ = inside.shape
+    R = member.shape[1]
+    dev = inside.device
+    in_rb = torch.bmm(inside.to(torch.float32), member.transpose(1, 2).to(torch.float32)) > 0  # (B, K, R)
     ar = torch.arange(R, device=dev)
     cur = torch.zeros(B, dtype=torch.long, device=dev)
     last_update = torch.zeros(B, dtype=torch.long, device=dev)
@@ -124,17 +166,7 @@ def route_progress(points: torch.Tensor, valid: torch.Tensor, inside: torch.Tens
         from_e[:, k], to_e[:, k], moved[:, k] = cur, m, go
         last_update = torch.where(ok & (in_cur | go), kk[k], last_update)
         cur = torch.where(go, m, cur)
-    rows = torch.arange(B, device=dev)
-    d_first = _project(points[:, 0], lines[:, 0], pv[:, 0])
-    p_last = points[rows, last_update]
-    d_last = _project(p_last, lines[rows, cur], pv[rows, cur])
-    rr, kk = moved.nonzero(as_tuple=True)
-    fl, tl = from_e[rr, kk], to_e[rr, kk]
-    last_on_m = _project(last_pt[rr, fl], lines[rr, tl], pv[rr, tl])
-    skipped = cgain[rr, (tl - 1).clamp_min(0)] - cgain[rr, fl]
-    trans = torch.zeros(B, dtype=dtype, device=dev).index_add_(0, rr, length[rr, fl] - last_on_m + skipped)
-    total = d_last - d_first + trans
-    return torch.where(has_route, total, torch.zeros_like(total))
+    return from_e, to_e, moved, last_update, cur
 
 
 def progress_along_expert_route(frame: MetricFrame, config: MetricConfig, expert_route_sets: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
@@ -144,13 +176,12 @@ def progress_along_expert_route(frame: MetricFrame, config: MetricConfig, expert
     route = expert_route(frame, config, expert_route_sets)
     B = frame.valid.shape[0]
     two = lambda a, b: torch.cat([a, b], 0)  # noqa: E731
-    m = frame.map
+    rows = torch.arange(B, device=frame.valid.device)
     both = route_progress(
         two(frame.center, frame.expert_center), two(frame.valid, frame.expert_valid),
         two(frame.center_in_lane & frame.valid[..., None], frame.expert_in_lane),
         ExpertRoute(two(route.roadblock, route.roadblock), two(route.lane, route.lane), two(route.count, route.count)),
-        SimpleNamespace(lane_centerline=two(m.lane_centerline, m.lane_centerline), lane_point_valid=two(m.lane_point_valid, m.lane_point_valid),
-                        lane_roadblock=two(m.lane_roadblock, m.lane_roadblock), lane_valid=two(m.lane_valid, m.lane_valid)),
+        frame.map, two(rows, rows),
     )
     ego, expert = both[:B], both[B:]
     thr = config.score_progress_threshold

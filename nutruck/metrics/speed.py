@@ -5,12 +5,14 @@ largest limit among the incoming and outgoing lanes of every connector (the conn
 used).  If one of those limits is missing (a default limit, unless ``config.use_default_speed_limits``)
 or zero, there is no check.  overspeed = max(0, speed - limit), speed = rear-axle speed.  Score 1 without
 overspeed, else ``max(0, 1 - sum(overspeed) * mean dt / (2.23 * (t_last - t_first)))``.
+The per-sample limit runs as a C kernel on CPU (:mod:`nutruck.metrics._lane_kernels`, same results).
 """
 
 from __future__ import annotations
 
 import torch
 
+from . import _lane_kernels
 from .config import MetricConfig
 from .frame import MetricFrame
 from .lanes import first_index, incoming, outgoing
@@ -24,6 +26,10 @@ def speed_limits(frame: MetricFrame, center_route: torch.Tensor, config: MetricC
     usable = frame.map.lane_valid & (limit != 0)
     if not config.use_default_speed_limits:
         usable = usable & ~frame.map.lane_speed_limit_is_default
+    if _lane_kernels.usable(center_route, limit):
+        out = _lane_kernels.speed_limits(center_route, frame.valid, frame.map.lane_is_connector, usable, limit, frame.successor)
+        if out is not None:
+            return out
     first = first_index(center_route)
     first_conn = frame.map.lane_is_connector.gather(1, first)
     lane_limit = limit.gather(1, first)

@@ -18,7 +18,8 @@ import numpy as np
 import torch
 
 from ..geometry import box_corners, boxes_overlap
-from .collisions import MOVING_AGENT_TYPES, CollisionResult, Rows, _isin, relative_angle
+from . import _box_kernels
+from .collisions import MOVING_AGENT_TYPES, CollisionResult, Rows, _isin, _kernel_ready, relative_angle
 from .config import MetricConfig
 from .frame import MetricFrame
 
@@ -50,17 +51,26 @@ def time_to_collision(frame: MetricFrame, in_common: torch.Tensor, collisions: C
     times = np.arange(config.ttc_time_step, config.ttc_time_horizon, config.ttc_time_step)
     half_steps = (config.ttc_time_horizon / config.ttc_time_step) / 2
     full_steps = config.ttc_time_horizon / config.ttc_time_step
-    if A:
+    step_time = torch.as_tensor(np.append(times, np.inf), device=dev, dtype=dtype)  # inf: no overlap
+    ahead_angle, behind_angle = math.radians(config.ahead_angle_deg), math.radians(config.behind_angle_deg)
+    sample_ok = frame.valid & ~collisions.at_fault_sample & (frame.speed > config.ttc_stopped_speed_threshold)
+    lateral_ok = ~in_common | frame.rear_in_intersection
+    # the C kernels take the angle rules as bounds on the cosine (None where they cannot be found)
+    bounds = (_box_kernels.dot_threshold(dtype, ahead_angle, "lt"), _box_kernels.dot_threshold(dtype, behind_angle, "gt")) \
+        if _kernel_ready(frame) else (None, None)
+    if None not in bounds:  # the same rules in C, straight on the (B, A, K) tensors
+        ttc = _box_kernels.time_to_collision(frame, collisions.first_sample, sample_ok, lateral_ok, _isin(frame.agent_type, MOVING_AGENT_TYPES),
+                                             *bounds, config.ttc_time_step, half_steps, full_steps, step_time)
+    elif A:
         k = torch.arange(K, device=dev)
         collided = (collisions.first_sample[..., None] >= 0) & (collisions.first_sample[..., None] <= k)
-        sample_ok = frame.valid & ~collisions.at_fault_sample & (frame.speed > config.ttc_stopped_speed_threshold)
         b, a, kk = (frame.agent_valid & ~collided & sample_ok[:, None, :]).nonzero(as_tuple=True)
         at, bk = Rows(b, a, kk), Rows(b, kk)
         # the angle rules only on those (tracks ahead, or not behind while not in a common lane / in an intersection)
         ang = relative_angle(bk.take(frame.rear_axle), bk.take(frame.heading), at.take(frame.agent_xy))
-        ahead = ang < math.radians(config.ahead_angle_deg)
-        not_behind = ~(ang > math.radians(config.behind_angle_deg))
-        lateral_ok = bk.take(~in_common | frame.rear_in_intersection)
+        ahead = ang < ahead_angle
+        not_behind = ~(ang > behind_angle)
+        lateral_ok = bk.take(lateral_ok)
         keep = (ahead | (lateral_ok & not_behind)).nonzero().squeeze(1)
         b, a, kk = b[keep], a[keep], kk[keep]
         if b.numel():
@@ -86,7 +96,7 @@ def time_to_collision(frame: MetricFrame, in_common: torch.Tensor, collisions: C
             # boxes translate without turning, so overlap at step i is the ego box against the track box
             # shifted by i * (t_d - e_d): on each separating axis the projections move linearly in i
             first = first_overlap_step(box_corners(e_c, h, e_l, e_w), box_corners(t_c, th, t_l, t_w), t_d - e_d, len(times))
-            tt = torch.as_tensor(np.append(times, np.inf), device=dev, dtype=dtype)[first]
+            tt = step_time[first]
             flat = torch.full((B * K,), float("inf"), device=dev, dtype=dtype)
             flat.scatter_reduce_(0, b * K + kk, tt, reduce="amin")
             ttc = flat.view(B, K)

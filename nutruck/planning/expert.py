@@ -3,6 +3,10 @@
 At log index t it returns the recorded poses at ``t + 1 .. t + H`` (``Observation.expert_*``: the recorded
 ego moved to the simulated ego's box centre, see :mod:`nutruck.sim.placement`).  Past the last valid
 recorded sample, and across gaps, the last valid pose is extended at its constant velocity (heading held).
+
+The pose at a log index depends only on the record, so the poses at every index a batch's episode can ask
+for are computed once (:meth:`ExpertPlanner._poses` over the whole log and a horizon past it); a step
+gathers its ``H`` rows from that table.
 """
 
 from __future__ import annotations
@@ -21,9 +25,12 @@ class ExpertPlanner(TrajectoryPlanner):
             raise ValueError(f"horizon must be at least {MIN_HORIZON} poses (8 s), got {horizon}")
         self.horizon = horizon
         self._last_valid = None
+        self._table = None  # (B, L, 3) poses at log indices 0 .. L - 1
+        self._table_of = None  # the expert_xy tensor the table (and _last_valid) were built from
 
     def reset(self, batch: ScenarioBatch) -> None:
         self._last_valid = None
+        self._table = self._table_of = None
 
     def _previous_valid(self, valid: torch.Tensor) -> torch.Tensor:
         """``(B, T)`` index of the last valid sample at or before each t (0 where there is none)."""
@@ -31,15 +38,30 @@ class ExpertPlanner(TrajectoryPlanner):
         idx = torch.arange(T, device=valid.device).expand_as(valid)
         return torch.where(valid, idx, torch.zeros_like(idx)).cummax(dim=1).values
 
-    def plan(self, obs: Observation) -> torch.Tensor:
-        if self._last_valid is None or self._last_valid.shape != obs.expert_valid.shape:
-            self._last_valid = self._previous_valid(obs.expert_valid)
+    def _poses(self, obs: Observation, t: torch.Tensor) -> torch.Tensor:
+        """``(B, M, 3)`` expert poses at log indices ``t`` ``(B, M)`` (any ``t >= 0``)."""
         B, T = obs.expert_valid.shape
-        t = obs.log_index[:, None] + torch.arange(1, self.horizon + 1, device=obs.log_index.device)  # (B, H)
+        M = t.shape[1]
         src = self._last_valid.gather(1, t.clamp_max(T - 1))  # last valid sample at or before t
-        src_xy = obs.expert_xy.gather(1, src[..., None].expand(B, self.horizon, 2))
+        src_xy = obs.expert_xy.gather(1, src[..., None].expand(B, M, 2))
         src_h = obs.expert_heading.gather(1, src)
-        src_v = obs.expert_vel.gather(1, src[..., None].expand(B, self.horizon, 2))
+        src_v = obs.expert_vel.gather(1, src[..., None].expand(B, M, 2))
         dt = ((t - src).to(src_xy.dtype) * 0.1)[..., None]
         xy = src_xy + dt * src_v
         return torch.cat([xy, src_h[..., None]], dim=-1)
+
+    def plan(self, obs: Observation) -> torch.Tensor:
+        if self._table_of is not obs.expert_xy or self._last_valid is None or self._last_valid.shape != obs.expert_valid.shape:
+            self._last_valid = self._previous_valid(obs.expert_valid)
+            self._table, self._table_of = None, obs.expert_xy
+        B, T = obs.expert_valid.shape
+        H, dev = self.horizon, obs.log_index.device
+        t = obs.log_index[:, None] + torch.arange(1, H + 1, device=dev)  # (B, H)
+        last = int(obs.log_index.max()) + H if B else H
+        if self._table is None or last >= self._table.shape[1]:
+            # every index an engine episode of this batch reaches: the log, and the horizon past the last
+            # step of the longest window from the latest start
+            end = int(obs.batch.sim_start.max()) + int(obs.batch.sim_steps.max()) + H if B else 0
+            L = max(T, last, end) + 1
+            self._table = self._poses(obs, torch.arange(L, device=dev).expand(B, L))
+        return self._table.gather(1, t[..., None].expand(B, H, 3))

@@ -6,7 +6,7 @@ import numpy as np
 import shapely
 from shapely import STRtree
 
-from .schema import DT, EgoTrack, Lane, MapData, Route
+from .schema import DT, EgoTrack, MapData, Route
 
 
 def lane_polygon(left: np.ndarray, right: np.ndarray) -> np.ndarray:

@@ -30,7 +30,7 @@ import numpy as np
 from . import mapgeom
 from .common import default_window, derive_route, unwrap_heading, velocity_from_positions
 from .schema import (
-    DEFAULT_SPEED_LIMITS, Area, EgoTrack, Lane, LaneType, MapData, Metadata, ObjectType, Route, Scenario, ScenarioError,
+    DEFAULT_SPEED_LIMITS, Area, EgoTrack, Lane, LaneType, MapData, Metadata, ObjectType, Scenario, ScenarioError,
     StopLine, TrafficLights, TrafficLightState, Tracks, validate,
 )
 

@@ -18,9 +18,11 @@ Everything is a tensor over the batch; the only Python loop is over planner step
 
 from __future__ import annotations
 
+import math
+
 import torch
 
-from ..agents.replay import replay_agents, window_index
+from ..agents.replay import lazy_zeros, replay_agents, window_index
 from ..scenario.batch import ScenarioBatch
 from ..scenario.schema import DT
 from .history import SimHistory
@@ -71,7 +73,15 @@ class Simulation:
         self.S = S = self.veh.substeps
         self.steps = batch.sim_steps.to(self.device)
         self.k = 0
+        self._window_k, self._window = -1, None  # (k < steps) of step _window_k
         f = dict(dtype=self.dtype, device=self.device)
+        self._ego_size = torch.tensor([self.veh.length, self.veh.width, self.veh.height], **f).expand(B, 3)
+        self._rear_axle_to_center = torch.full((B,), self.veh.rear_axle_to_center, **f)
+        # the lights as rows of a (B * T, L) table: a step picks B rows (index_select) instead of a (B, L)
+        # advanced-index gather
+        T_tl, L_tl = batch.lane_traffic_light.shape[1:]
+        self._tl_rows = batch.lane_traffic_light.reshape(B * T_tl, L_tl)
+        self._tl_base = torch.arange(B, device=self.device) * T_tl
 
         # the recorded ego placed with the simulated ego's footprint, over the whole log
         self.expert = place_on_log(batch, log_offset(batch, vehicle, getattr(self.veh.params, "rear_axle_to_center", 0.0)))
@@ -109,7 +119,7 @@ class Simulation:
         self.control = torch.zeros(B, N, self.veh.control_dim, **f)
         self.plan = None  # (B, N, H, 3), allocated at the first plan
         self.ltr = torch.zeros(B, N * S, **f)
-        self.wheel_load = torch.zeros(B, N * S, 6, **f)
+        self.wheel_load = lazy_zeros((B, N * S, 6), self.ego_xy)
         self.substep_valid = torch.zeros(B, N * S, dtype=torch.bool, device=self.device)
         self.sample_valid = torch.zeros(B, N + 1, dtype=torch.bool, device=self.device)
         self.sample_valid[:, 0] = ~self.failed
@@ -154,7 +164,7 @@ class Simulation:
 
     def _fail(self, bad: torch.Tensor, reason: str) -> None:
         """Mark the running scenarios where ``bad`` ``(B,)`` as failed with ``reason``."""
-        new = bad & ~self.failed & self.active
+        new = bad & self.active
         if bool(new.any()):
             for i in torch.nonzero(new).flatten().tolist():
                 self._fail_one(i, reason)
@@ -172,7 +182,9 @@ class Simulation:
     @property
     def active(self) -> torch.Tensor:
         """``(B,)`` bool: inside its window and not failed, at the current step."""
-        return (self.k < self.steps) & ~self.failed
+        if self._window_k != self.k:
+            self._window_k, self._window = self.k, self.k < self.steps
+        return self._window & ~self.failed
 
     @property
     def done(self) -> bool:
@@ -184,7 +196,7 @@ class Simulation:
         batch = self.batch
         log_index = batch.sim_start + k
         T = batch.lane_traffic_light.shape[1]
-        tl = batch.lane_traffic_light[torch.arange(self.B, device=self.device), log_index.clamp_max(T - 1)]
+        tl = self._tl_rows.index_select(0, log_index.clamp_max(T - 1) + self._tl_base)
         return Observation(
             step=k,
             time_s=torch.full((self.B,), k * DT, dtype=self.dtype, device=self.device),
@@ -208,11 +220,11 @@ class Simulation:
 
     @property
     def ego_size(self) -> torch.Tensor:
-        return torch.tensor([self.veh.length, self.veh.width, self.veh.height], dtype=self.dtype, device=self.device).expand(self.B, 3)
+        return self._ego_size
 
     @property
     def rear_axle_to_center(self) -> torch.Tensor:
-        return torch.full((self.B,), self.veh.rear_axle_to_center, dtype=self.dtype, device=self.device)
+        return self._rear_axle_to_center
 
     def step(self) -> None:
         """Advance every running scenario by one planner step (0.1 s)."""
@@ -229,18 +241,18 @@ class Simulation:
         if self.playback:
             nxt, applied, ltr, fz, acc = self._playback(k)
         else:
-            r = self.veh.advance(self.state, self.u_prev, u)
+            r = self.veh.advance(self.state, self.u_prev, u, start_accel=k == 0)
             nxt, applied, ltr, fz, acc = r.state, r.control, r.ltr, r.fz, r.accel
-        self._fail(~torch.isfinite(nxt).all(-1) | ~torch.isfinite(acc).all(-1), f"vehicle state became non-finite at step {k}")
+        if not _all_finite(nxt, acc):
+            self._fail(~torch.isfinite(nxt).all(-1) | ~torch.isfinite(acc).all(-1), f"vehicle state became non-finite at step {k}")
         ok = active & ~self.failed
         self.state = torch.where(ok[:, None], nxt, self.state)
         self.u_prev = torch.where(ok[:, None], applied, self.u_prev)
         self.vehicle_state[:, k + 1] = self.state
-        self.control[:, k] = torch.where(ok[:, None], applied, torch.zeros_like(applied))
-        ltr = torch.where(torch.isfinite(ltr), ltr, torch.zeros_like(ltr))
-        fz = torch.where(torch.isfinite(fz), fz, torch.zeros_like(fz))
-        self.ltr[:, k * S : (k + 1) * S] = torch.where(ok[:, None], ltr, torch.zeros_like(ltr))
-        self.wheel_load[:, k * S : (k + 1) * S] = torch.where(ok[:, None, None], fz, torch.zeros_like(fz))
+        self.control[:, k] = torch.where(ok[:, None], applied, 0.0)
+        # non-finite loads (a failed scenario's) are recorded as 0
+        self.ltr[:, k * S : (k + 1) * S] = torch.where(ok[:, None], ltr.nan_to_num(0.0, 0.0, 0.0), 0.0)
+        self.wheel_load[:, k * S : (k + 1) * S] = torch.where(ok[:, None, None], fz.nan_to_num(0.0, 0.0, 0.0), 0.0)
         self.substep_valid[:, k * S : (k + 1) * S] = ok[:, None]
         prev = self.K + k
         if k == 0 and not self.playback and r.accel_start is not None:
@@ -279,15 +291,18 @@ class Simulation:
             if self.plan is None:
                 if plan.shape[1] < 80:
                     raise ValueError(f"{type(self.planner).__name__}.plan returned {plan.shape[1]} poses; at least 80 (8 s) are required")
-                self.plan = torch.zeros(self.B, self.N, plan.shape[1], 3, dtype=self.dtype, device=self.device)
+                self.plan = lazy_zeros((self.B, self.N, plan.shape[1], 3), self.ego_xy)
             plan = plan.to(self.dtype)
-            bad = ~torch.isfinite(plan).reshape(self.B, -1).all(-1)
-            self._fail(bad, f"planner returned non-finite trajectory at step {k}")
-            hold = torch.cat([obs.ego_xy, obs.ego_heading[:, None]], -1)[:, None].expand_as(plan)
-            plan = torch.where(bad[:, None, None], hold, plan)
-            self.plan[:, k] = torch.where((active & ~self.failed)[:, None, None], plan, torch.zeros_like(plan))
+            if not _all_finite(plan):
+                bad = ~torch.isfinite(plan).reshape(self.B, -1).all(-1)
+                self._fail(bad, f"planner returned non-finite trajectory at step {k}")
+                hold = torch.cat([obs.ego_xy, obs.ego_heading[:, None]], -1)[:, None].expand_as(plan)
+                plan = torch.where(bad[:, None, None], hold, plan)
+            self.plan[:, k] = torch.where((active & ~self.failed)[:, None, None], plan, 0.0)
             u = self.controller.control(obs, plan)
         u = u.to(self.dtype)
+        if _all_finite(u):
+            return u
         bad = ~torch.isfinite(u).all(-1)
         self._fail(bad, f"controller returned a non-finite control at step {k}")
         return torch.where(bad[:, None], self.u_prev, u)
@@ -355,12 +370,21 @@ class Simulation:
             sample_valid=self.sample_valid,
             ego_xy=self.ego_xy[:, K:], ego_heading=self.ego_heading[:, K:], ego_vel=self.ego_vel[:, K:],
             ego_accel=self.ego_accel[:, K:], ego_yaw_rate=self.ego_yaw_rate[:, K:], ego_size=self.ego_size.clone(),
-            rear_axle_to_center=self.rear_axle_to_center, vehicle_state=self.vehicle_state, control=self.control, plan=plan,
+            rear_axle_to_center=self.rear_axle_to_center.clone(), vehicle_state=self.vehicle_state, control=self.control, plan=plan,
             agent_xy=self.agent_xy[:, :, K:], agent_heading=self.agent_heading[:, :, K:], agent_vel=self.agent_vel[:, :, K:],
             agent_size=self.agent_size[:, :, K:], agent_type=self.agent_type, agent_valid=self.agent_valid[:, :, K:],
             ltr=self.ltr, wheel_load=self.wheel_load, substep_valid=self.substep_valid,
             failed=self.failed.clone(), failure=list(self.failure),
         )
+
+
+def _all_finite(*tensors: torch.Tensor) -> bool:
+    """Every element of ``tensors`` is finite.  One sum per tensor: a sum is finite only when all its terms
+    are, so a finite sum settles it; a non-finite one (a NaN, an infinity, or an overflow of huge finite
+    terms) goes to the exact elementwise test."""
+    if all(math.isfinite(t.sum().item()) for t in tensors):
+        return True
+    return all(bool(torch.isfinite(t).all()) for t in tensors)
 
 
 def simulate(batch: ScenarioBatch, planner, controller=None, challenge: str = "nonreactive", vehicle: str = "det",
@@ -371,7 +395,7 @@ def simulate(batch: ScenarioBatch, planner, controller=None, challenge: str = "n
     ``reactive`` (vehicles present at the first sample driven by IDM, pedestrians and static objects
     replayed, bicycles dropped).  ``vehicle``: ``det`` (the truck, :class:`~nutruck.vehicle.det.DETModel`
     at 100 Hz) or ``car`` (nuPlan's kinematic bicycle with the Pacifica at 10 Hz).  ``fast`` lets the
-    DET model use ``torch.compile``.  Returns the filled :class:`~nutruck.sim.history.SimHistory`.
+    DET model use its fused C fast path (``fast=False``: the eager torch reference).  Returns the filled :class:`~nutruck.sim.history.SimHistory`.
     """
     sim = Simulation(batch, planner, controller, challenge, vehicle, det_params, car_params, fast=fast)
     while not sim.done:

@@ -115,9 +115,11 @@ def det_pose_from_state(state: torch.Tensor, cog_to_center: float) -> dict[str, 
     """Box-centre ``xy (..., 2)``, ``heading (...)``, map-frame ``vel (..., 2)``, ``yaw_rate (...)`` of
     DET states ``(..., 6)``."""
     vx, vy, wz, psi = state[..., 0], state[..., 1], state[..., 2], state[..., 5]
-    xy = state[..., 3:5] + cog_to_center * unit(psi)
-    vb = torch.stack([vx, vy + wz * cog_to_center], dim=-1)
-    return {"xy": xy, "heading": psi, "vel": map_velocity(vb, psi), "yaw_rate": wz}
+    c, s = torch.cos(psi), torch.sin(psi)
+    xy = state[..., 3:5] + cog_to_center * torch.stack([c, s], dim=-1)
+    vy_c = vy + wz * cog_to_center  # body-frame velocity of the box centre: (vx, vy_c)
+    vel = torch.stack([c * vx - s * vy_c, s * vx + c * vy_c], dim=-1)  # map_velocity with the cosines at hand
+    return {"xy": xy, "heading": psi, "vel": vel, "yaw_rate": wz}
 
 
 # ----- car: rear-axle state <-> box-centre pose ---------------------------------------------------------

@@ -8,6 +8,7 @@ S the substeps per interval (DET ``params.substeps`` = 10, car 1).
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import NamedTuple
 
 import torch
@@ -30,7 +31,28 @@ class Step(NamedTuple):
     accel: torch.Tensor
     """``(B, 2)`` longitudinal, lateral acceleration of the box centre at the end of the interval."""
     accel_start: torch.Tensor | None = None
-    """``(B, 2)`` the same at the start of the interval (the first substep), for the history's first sample."""
+    """``(B, 2)`` the same at the start of the interval (the first substep), for the history's first sample
+    (only when asked for: ``advance(..., start_accel=True)``)."""
+
+
+_SHIPPED: tuple | None = None
+
+
+def _shipped_params() -> DETParams:
+    """The shipped ``det_params.yaml``, parsed once per process (a YAML parse costs as much as tens of
+    simulated steps) and again only when the file changes; :class:`DETParams` is frozen, so one instance
+    can be shared."""
+    global _SHIPPED
+    from ..vehicle.params import DEFAULT_PARAMS_PATH, load_params
+
+    try:
+        st = Path(DEFAULT_PARAMS_PATH).stat()
+    except OSError:
+        return load_params()  # raises its own error naming the file
+    key = (str(DEFAULT_PARAMS_PATH), st.st_mtime_ns, st.st_size)
+    if _SHIPPED is None or _SHIPPED[0] != key:
+        _SHIPPED = (key, load_params())
+    return _SHIPPED[1]
 
 
 class DETVehicle:
@@ -41,9 +63,8 @@ class DETVehicle:
 
     def __init__(self, params: DETParams | None = None, fast: bool = True):
         from ..vehicle.det import DETModel
-        from ..vehicle.params import load_params
 
-        self.params = params if params is not None else load_params()
+        self.params = params if params is not None else _shipped_params()
         self.model = DETModel(self.params, fast=fast)
         self.substeps = int(self.params.substeps)
         self.length, self.width, self.height = self.params.length, self.params.width, self.params.height
@@ -55,7 +76,7 @@ class DETVehicle:
 
     state_from_pose = initial_state
 
-    def advance(self, state: torch.Tensor, u_prev: torch.Tensor, u: torch.Tensor) -> Step:
+    def advance(self, state: torch.Tensor, u_prev: torch.Tensor, u: torch.Tensor, start_accel: bool = True) -> Step:
         r = self.model.advance(state, u_prev, u)
         c2c = self.params.cog_to_center
         dt = self.params.dt
@@ -66,7 +87,7 @@ class DETVehicle:
         wz = r.states[:, -1, 2]
         wz_prev = r.states[:, -2, 2] if r.states.shape[1] > 1 else state[:, 2]
         acc = box_accel(r.accel[:, -1], wz, (wz - wz_prev) / dt)
-        acc0 = box_accel(r.accel[:, 0], state[:, 2], (r.states[:, 0, 2] - state[:, 2]) / dt)
+        acc0 = box_accel(r.accel[:, 0], state[:, 2], (r.states[:, 0, 2] - state[:, 2]) / dt) if start_accel else None
         return Step(r.state, r.control, r.ltr, r.fz, acc, acc0)
 
     def pose(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -103,7 +124,7 @@ class CarVehicle:
         steer = torch.where(v.abs() > 0.1, torch.atan(yaw_rate * self.params.wheelbase / safe_v), torch.zeros_like(v))
         return torch.cat([s[:, :4], steer[:, None], s[:, 5:]], dim=-1)
 
-    def advance(self, state: torch.Tensor, u_prev: torch.Tensor, u: torch.Tensor) -> Step:
+    def advance(self, state: torch.Tensor, u_prev: torch.Tensor, u: torch.Tensor, start_accel: bool = True) -> Step:
         nxt = self.model.step(state, u, self.dt)
         z = state.new_zeros(state.shape[0], 1)
         v, a = nxt[:, 3], nxt[:, 5]

@@ -14,8 +14,6 @@ Where no compiler is found or the build fails, :func:`available` is False and th
 from __future__ import annotations
 
 import ctypes
-import threading
-from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
@@ -180,17 +178,9 @@ _SOURCE = _HEADER + "".join(
 # -ffast-math (finite maths included) is what makes glibc declare its SIMD atan/sin variants
 _FLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp-simd", "-shared", "-fPIC"]
 _MIN_ROWS_PER_THREAD = 512
-_LIB = None
-_TRIED = False
-_POOL: ThreadPoolExecutor | None = None
-_LOCK = threading.Lock()
 
 
-def _build() -> ctypes.CDLL | None:
-    # glibc without libmvec: scalar maths, still fused
-    lib = _cbuild.load("det_fast", _SOURCE, _FLAGS, [["-lmvec", "-lm"], ["-lm"]])
-    if lib is None:
-        return None
+def _declare(lib: ctypes.CDLL) -> None:
     for name, real in (("det_advance_f32", ctypes.c_float), ("det_advance_f64", ctypes.c_double)):
         fn = getattr(lib, name)
         p = ctypes.c_void_p
@@ -200,27 +190,12 @@ def _build() -> ctypes.CDLL | None:
         fin.argtypes, fin.restype = [p, ctypes.c_long], ctypes.c_int
         clip = getattr(lib, name + "_clip")
         clip.argtypes, clip.restype = [ctypes.c_long, p, p, p, real, real, real, real], None
-    return lib
 
 
 def library() -> ctypes.CDLL | None:
     """The compiled library (built on first call), or ``None`` where it cannot be built or
-    ``NUTRUCK_NO_FASTPATH=1``."""
-    global _LIB, _TRIED
-    if _cbuild.disabled():
-        return None
-    with _LOCK:
-        if not _TRIED:
-            _TRIED = True
-            _LIB = _build()
-    return _LIB
-
-
-def _pool(workers: int) -> ThreadPoolExecutor:
-    global _POOL
-    if _POOL is None or _POOL._max_workers < workers:
-        _POOL = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="nutruck-det")
-    return _POOL
+    ``NUTRUCK_NO_FASTPATH=1``.  Without libmvec (non-glibc) the maths is scalar, still fused."""
+    return _cbuild.load("det_fast", _SOURCE, _FLAGS, [["-lmvec", "-lm"], ["-lm"]], declare=_declare)
 
 
 def available() -> bool:
@@ -281,12 +256,6 @@ def advance(state: torch.Tensor, u_prev: torch.Tensor, u_next: torch.Tensor, con
         p = [ptr + lo * w * size for ptr, w in zip(ptrs, per_row)]
         fn(hi - lo, substeps, p[0], p[1], p[2], consts.data_ptr(), dt, int(ramp), int(allow_reverse), p[3], p[4], p[5], p[6])
 
-    workers = min(torch.get_num_threads(), b // _MIN_ROWS_PER_THREAD)
-    if workers <= 1:
-        if b > 0:
-            run(0, b)
-    else:
-        bounds = [b * i // workers for i in range(workers + 1)]
-        list(_pool(workers).map(run, bounds[:-1], bounds[1:]))
+    _cbuild.parallel(run, b, _MIN_ROWS_PER_THREAD)
     return (o_s.reshape(*lead, substeps, 6), o_ltr.reshape(*lead, substeps), o_fz.reshape(*lead, substeps, 6),
             o_acc.reshape(*lead, substeps, 2))
