@@ -10,6 +10,11 @@ beside the project, never a dependency of it) on the same logs: its NuPlanScenar
 with LogFuturePlanner + LogPlaybackController + TracksObservation, the closed-loop metrics built from its own
 YAML configs and its closed_loop_nonreactive_agents_weighted_average aggregator.  docs/parity.md says exactly
 how, with the commands, the adaptations and the full comparison table.
+
+The shipped scenes carry no speed limits (every limit is a default, which nuPlan does not check), so
+``speed_limit_compliance`` is 1 there.  A second set of the same scenes is given real limits (``with_speed_limits``:
+20, 9, 6 and 3 m/s in turn over the lanes and connectors of each map), written and read back the same way, and
+checked against the devkit's numbers on those logs (``DEVKIT_SPEED``).
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from nutruck.scenario.batch import collate
 from nutruck.scenario.nuplan import read_nuplan
 from nutruck.scenario.nuplan_writer import log_name_for, write_nuplan
 from nutruck.scenario.scenarionet import read_scenarionet
+from nutruck.scenario.schema import Scenario
 from nutruck.sim.engine import simulate
 
 DATA = Path(__file__).resolve().parent.parent / "data" / "scenarionet_nuscenes"
@@ -79,25 +85,53 @@ DEVKIT_SHIFTED = {
         "scene-1077": (0.5, 0.0, 1.0, 1.0, 0.9801636, 0.0, 1.0, 0.0, 0.0),
     },
 }
+# The speed-limited variant (docs/parity.md, "Real speed limits"): the i-th lane or connector of each map, in the
+# map's own order, carries SPEED_LIMITS[i % 4] m/s as a real (non-default) limit; /work/parity/write_logs_speed.py
+# wrote the devkit's logs with the same rule.  Devkit numbers on those logs, plain log playback and shifted -1.5 m.
+SPEED_LIMITS = (20.0, 9.0, 6.0, 3.0)
+DEVKIT_SPEED = {
+    0.0: {
+        "scene-0061": (1.0, 1.0, 1.0, 1.0, 0.9967236, 0.0, 0.878894, 1.0, 0.6561996),
+        "scene-0103": (1.0, 1.0, 1.0, 1.0, 0.9903888, 1.0, 0.5604649, 1.0, 0.8871127),
+        "scene-0553": (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0),
+        "scene-0655": (1.0, 1.0, 1.0, 1.0, 0.9926787, 1.0, 0.8407519, 0.0, 0.8329001),
+        "scene-0757": (1.0, 1.0, 1.0, 1.0, 0.9999999, 1.0, 0.9945871, 1.0, 0.9986468),
+        "scene-0796": (1.0, 1.0, 1.0, 1.0, 0.9932519, 1.0, 0.0, 0.0, 0.6228912),
+        "scene-0916": (1.0, 1.0, 1.0, 1.0, 0.9937181, 1.0, 0.3234945, 1.0, 0.8289105),
+        "scene-1077": (1.0, 1.0, 1.0, 1.0, 0.992423, 1.0, 0.0, 0.0, 0.6226322),
+    },
+    -1.5: {
+        "scene-0061": (0.0, 0.0, 1.0, 1.0, 0.9959284, 0.0, 0.7344332, 1.0, 0.0),
+        "scene-0103": (1.0, 1.0, 1.0, 1.0, 0.9902531, 1.0, 0.5511325, 1.0, 0.8847372),
+        "scene-0553": (1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0),
+        "scene-0655": (1.0, 1.0, 1.0, 1.0, 0.9925695, 1.0, 0.8407519, 0.0, 0.8328659),
+        "scene-0757": (0.5, 1.0, 1.0, 1.0, 0.8009994, 0.0, 0.93067, 1.0, 0.3039899),
+        "scene-0796": (1.0, 1.0, 1.0, 1.0, 0.9932469, 1.0, 0.0, 0.0, 0.6228896),
+        "scene-0916": (0.0, 0.0, 1.0, 1.0, 0.9899332, 0.0, 0.3234945, 1.0, 0.0),
+        "scene-1077": (1.0, 1.0, 1.0, 1.0, 0.9928648, 1.0, 0.0, 0.0, 0.6227702),
+    },
+}
 COMFORT = ("ego_lon_acceleration", "ego_lat_acceleration", "ego_jerk", "ego_lon_jerk", "ego_yaw_rate", "ego_yaw_acceleration")
 TOL = 1e-3
 
 
-@pytest.fixture(scope="module")
-def parity(tmp_path_factory):
-    """``{offset: {scene: {metric: value}}}`` of nuTruck on the nuPlan logs it wrote and read back (offset 0:
-    plain log playback; the others: the played-back ego shifted sideways by that many metres)."""
-    scenes = [read_scenarionet(p)[0] for p in sorted(DATA.glob("*.pkl"))]
-    assert len(scenes) == len(DEVKIT)
-    out = tmp_path_factory.mktemp("nuplan_logs")
+def with_speed_limits(scene: Scenario) -> Scenario:
+    """``scene`` with a real speed limit on every lane and connector: SPEED_LIMITS[i % 4] for the i-th of its map."""
+    lanes = {k: replace(lane, speed_limit=SPEED_LIMITS[i % len(SPEED_LIMITS)], speed_limit_is_default=False)
+             for i, (k, lane) in enumerate(scene.map.lanes.items())}
+    return replace(scene, map=replace(scene.map, lanes=lanes))
+
+
+def evaluate(scenes: list[Scenario], out: Path, offsets: tuple[float, ...]) -> dict:
+    """``{offset: {scene: {metric: value}}}`` of nuTruck on the nuPlan logs it wrote of ``scenes`` and read back
+    (offset 0: plain log playback; the others: the played-back ego shifted sideways by that many metres)."""
     write_nuplan(scenes, out, strict=True)  # strict: every scene has the full 2 s + 15 s
     back = []
     for s in scenes:
         got = read_nuplan(out / f"{log_name_for(s)}.db")
         assert len(got) == 1
         back.append(got[0])
-    # one batch: the log-playback scenes, then a copy per shifted variant (the metrics loop over time, not scenes)
-    offsets = (0.0, *DEVKIT_SHIFTED)
+    # one batch: a copy of the scenes per variant (the metrics loop over time, not scenes)
     batch = collate(back * len(offsets), dtype=torch.float64)
     history = simulate(batch, ExpertPlanner(), LogPlaybackController(), challenge="nonreactive", vehicle="car")
     shift = torch.tensor(offsets, dtype=torch.float64).repeat_interleave(len(back))[:, None, None]
@@ -107,6 +141,25 @@ def parity(tmp_path_factory):
     keys = COLUMNS + COMFORT + ("min_time_to_collision",)
     return {off: {name: {k: float(m[k][j * len(back) + i]) for k in keys} for i, name in enumerate(names)}
             for j, off in enumerate(offsets)}
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    got = [read_scenarionet(p)[0] for p in sorted(DATA.glob("*.pkl"))]
+    assert len(got) == len(DEVKIT)
+    return got
+
+
+@pytest.fixture(scope="module")
+def parity(scenes, tmp_path_factory):
+    """nuTruck on the shipped scenes (default speed limits): log playback and the shifted variants."""
+    return evaluate(scenes, tmp_path_factory.mktemp("nuplan_logs"), (0.0, *DEVKIT_SHIFTED))
+
+
+@pytest.fixture(scope="module")
+def parity_speed(scenes, tmp_path_factory):
+    """nuTruck on the speed-limited scenes: log playback and the -1.5 m shift."""
+    return evaluate([with_speed_limits(s) for s in scenes], tmp_path_factory.mktemp("nuplan_logs_speed"), tuple(DEVKIT_SPEED))
 
 
 @pytest.mark.parametrize("scene", sorted(DEVKIT))
@@ -143,3 +196,31 @@ def test_shifted_ego_equals_the_devkit(parity, offset, scene):
     bad = {c: (ours[c], want) for c, want in zip(COLUMNS, DEVKIT_SHIFTED[offset][scene]) if abs(ours[c] - want) > TOL}
     assert not bad, f"{scene} shifted {offset} m: (nuTruck, devkit) differ by more than {TOL}: {bad}"
 
+
+def test_speed_limits_are_written_as_real_limits(scenes, tmp_path):
+    """The writer stores the limits as real ones (a default limit would be read back as a default, i.e. unchecked)."""
+    s = with_speed_limits(scenes[0])
+    write_nuplan([s], tmp_path, strict=True)
+    back = read_nuplan(tmp_path / f"{log_name_for(s)}.db")[0]
+    assert not any(lane.speed_limit_is_default for lane in back.map.lanes.values())
+    assert {lane.speed_limit for lane in back.map.lanes.values()} == set(SPEED_LIMITS)
+    assert {k: v.speed_limit for k, v in back.map.lanes.items()} == {k: v.speed_limit for k, v in s.map.lanes.items()}
+
+
+@pytest.mark.parametrize("offset, scene", [(o, s) for o in DEVKIT_SPEED for s in sorted(DEVKIT_SPEED[o])])
+def test_speed_limited_scenes_equal_the_devkit(parity_speed, offset, scene):
+    ours = parity_speed[offset][scene]
+    bad = {c: (ours[c], want) for c, want in zip(COLUMNS, DEVKIT_SPEED[offset][scene]) if abs(ours[c] - want) > TOL}
+    assert not bad, f"{scene} with speed limits, shifted {offset} m: (nuTruck, devkit) differ by more than {TOL}: {bad}"
+
+
+def test_the_speed_limit_comparison_is_not_vacuous(parity_speed):
+    """Every moving scene overspeeds somewhere (scene-0553 stands still), by varied amounts: scores of 0, of
+    strictly between 0 and 1, and ones that the shift changes (the shifted ego is on other lanes)."""
+    for off, devkit in DEVKIT_SPEED.items():
+        values = [parity_speed[off][s]["speed_limit_compliance"] for s in sorted(devkit)]
+        assert sum(v < 1.0 for v in values) == 7, off
+        assert sum(0.0 < v < 0.99 for v in values) >= 4 and 0.0 in values, off
+    plain, shifted = parity_speed[0.0], parity_speed[-1.5]
+    moved = [s for s in sorted(plain) if abs(plain[s]["speed_limit_compliance"] - shifted[s]["speed_limit_compliance"]) > TOL]
+    assert moved == ["scene-0061", "scene-0103", "scene-0757"]
