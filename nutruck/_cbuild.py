@@ -118,3 +118,15 @@ def parallel(fn, n: int, min_rows: int = 256) -> None:
             _POOL = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="nutruck-c")
     bounds = [n * i // workers for i in range(workers + 1)]
     list(_POOL.map(fn, bounds[:-1], bounds[1:]))
+
+
+def takes(*tensors) -> bool:
+    """Whether a kernel can take these tensors: all on the CPU, none needing a gradient, the floating ones
+    of one dtype, float32 or float64 (the kernels come in those two variants)."""
+    import torch
+
+    floats = [t for t in tensors if t.is_floating_point()]
+    if not floats or floats[0].dtype not in (torch.float32, torch.float64):
+        return False
+    grad = torch.is_grad_enabled()
+    return all(t.device.type == "cpu" and not (grad and t.requires_grad) for t in tensors) and all(t.dtype == floats[0].dtype for t in floats)

@@ -28,7 +28,9 @@ Layout: after placement the agents are one flat list over the batch (``n`` agent
 ``slot``), with everything fixed per episode precomputed (path, its headings and speed limits, lane
 starts and ends along it) and a fixed list of (agent, object) pairs: each agent with its scenario's ego,
 other agents, and the open-loop objects whose logged boxes ever come near its path.  A step is a fixed
-sequence of batched tensor ops on those (no Python loop over agents or scenarios, no host sync).
+sequence of batched tensor ops on those (no Python loop over agents or scenarios, no host sync).  On CPU
+the leader search runs agent by agent (and the placement's lane boxes) in the C kernels of
+:mod:`._idm_kernels` (the same numbers; the torch code is the reference and the fallback).
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ import torch
 
 from ..geometry import box_corners, boxes_overlap, lane_polygons, points_in_polygons, project_on_polylines, wrap_angle
 from ..scenario.schema import DT, ObjectType, TrafficLightState
+from . import _idm_kernels
 
 
 @dataclass(frozen=True)
@@ -137,7 +140,8 @@ class IDMAgents:
 
         # edit the simulation's buffers over the window: only IDM agents and open-loop objects remain
         self._keep_open_loop_only()
-        self._write(K, *self._pose(self.s))
+        self._posed = (self.s, *self._pose(self.s))
+        self._write(K, *self._posed[1:])
 
     # ----- construction --------------------------------------------------------------------------------------
     def _keep_open_loop_only(self) -> None:
@@ -161,11 +165,16 @@ class IDMAgents:
             return lane, arc
         # lanes whose bounding box (grown by the snap distance) holds a candidate; the rest cannot match
         pts, pv_all = batch.lane_centerline, batch.lane_point_valid
-        big = torch.finfo(pts.dtype).max
-        ext = torch.stack([batch.lane_left, batch.lane_right, pts], 2)  # (B, L, 3, P, 2)
-        m = pv_all[:, :, None, :, None].expand_as(ext)
-        lo = torch.where(m, ext, torch.full_like(ext, big)).amin((2, 3)) - p.connector_snap
-        hi = torch.where(m, ext, torch.full_like(ext, -big)).amax((2, 3)) + p.connector_snap
+        if _idm_kernels.supports(pts, batch.lane_left, batch.lane_right):
+            lo, hi = _idm_kernels.lane_boxes(batch.lane_left, batch.lane_right, pts, pv_all, p.connector_snap)
+        else:
+            big = torch.finfo(pts.dtype).max
+            P = pts.shape[2]
+            # (B, L, 2, 3 P): x and y of the three polylines apart, reduced along the last dimension (fast)
+            ext = torch.stack([batch.lane_left, batch.lane_right, pts], 2).permute(0, 1, 4, 2, 3).reshape(B, L, 2, 3 * P)
+            m = pv_all[:, :, None, None, :].expand(B, L, 2, 3, P).reshape(B, L, 2, 3 * P)
+            lo = torch.where(m, ext, big).amin(-1) - p.connector_snap
+            hi = torch.where(m, ext, -big).amax(-1) + p.connector_snap
         # every (candidate, lane) pair whose box holds the candidate, as one flat list
         near = ((xy[:, :, None] >= lo[:, None]) & (xy[:, :, None] <= hi[:, None])).all(-1) & cand[..., None]
         near &= batch.lane_valid[:, None, :]
@@ -175,7 +184,11 @@ class IDMAgents:
         q = xy[pb, pv][:, None]  # (np, 1, 2): each pair a batch of one point and one lane
         sub = lambda x: x[pb, pl][:, None]  # noqa: E731
         proj = {k: v[:, 0, 0] for k, v in project_on_polylines(q, sub(pts), sub(pv_all)).items() if k != "length"}
-        poly, ppv = lane_polygons(sub(batch.lane_left), sub(batch.lane_right), sub(pv_all))
+        # each lane's polygon once (pure data movement, so the same entries as per pair), then per pair
+        lanes, inv = torch.unique(pb * L + pl, return_inverse=True)
+        usub = lambda x: x[lanes // L, lanes % L][:, None]  # noqa: E731
+        poly, ppv = lane_polygons(usub(batch.lane_left), usub(batch.lane_right), usub(pv_all))
+        poly, ppv = poly[inv], ppv[inv]
         inside = points_in_polygons(q, poly, ppv)[:, 0, 0]
         conn = batch.lane_is_connector[pb, pl]
         ok = inside | (conn & (proj["distance"] <= p.connector_snap))
@@ -279,7 +292,7 @@ class IDMAgents:
         """``(n,)`` whether each placed agent's snapped box (centre ``(n, 2)``, heading ``(n,)``) overlaps the
         ego, an open-loop object ``ol`` ``(B, A)`` or an earlier placed agent of its scenario; only pairs whose
         circumscribed circles meet are tested."""
-        sim, K, n, dev = self.sim, self.sim.K, self.n, xy.device
+        sim, K = self.sim, self.sim.K
         size, b = self.size, self.b
         corners = box_corners(xy, hd, size[:, 0], size[:, 1])  # (n, 4, 2)
         ego_c = box_corners(sim.ego_xy[:, K], sim.ego_heading[:, K], sim.ego_size[:, 0], sim.ego_size[:, 1])  # (B, 4, 2)
@@ -288,15 +301,17 @@ class IDMAgents:
         ob, os_ = torch.nonzero(ol, as_tuple=True)
         o_xy, o_h, o_size = sim.agent_xy[ob, os_, K], sim.agent_heading[ob, os_, K], sim.agent_size[ob, os_, K]
         o_rad = 0.5 * torch.hypot(o_size[:, 0], o_size[:, 1])
-        idx = torch.arange(n, device=dev)
-        # (agent, object) and (agent, earlier agent) pairs of a scenario whose circles meet
-        near_o = (b[:, None] == ob[None, :]) & (torch.cdist(xy, o_xy, compute_mode="donot_use_mm_for_euclid_dist") <= rad[:, None] + o_rad[None, :] + 1e-3)
-        near_a = (b[:, None] == b[None, :]) & (idx[None, :] < idx[:, None]) & (torch.cdist(xy, xy, compute_mode="donot_use_mm_for_euclid_dist") <= rad[:, None] + rad[None, :] + 1e-3)
-        i, o = torch.nonzero(near_o, as_tuple=True)
+        # (agent, object) and (agent, earlier agent) pairs of a scenario whose circles meet (the 1 mm of slack
+        # is far above rounding, so the distance's rounding cannot drop a pair whose boxes overlap)
+        i, o = _pairs_by_group(b, ob, self.B)
+        near = torch.linalg.norm(xy[i] - o_xy[o], dim=-1) <= rad[i] + o_rad[o] + 1e-3
+        i, o = i[near], o[near]
         if i.numel():
             oc = box_corners(o_xy[o], o_h[o], o_size[o, 0], o_size[o, 1])
             hit[i[boxes_overlap(corners[i], oc)]] = True
-        i, e = torch.nonzero(near_a, as_tuple=True)
+        i, e = _pairs_by_group(b, b, self.B)
+        near = (e < i) & (torch.linalg.norm(xy[i] - xy[e], dim=-1) <= rad[i] + rad[e] + 1e-3)
+        i, e = i[near], e[near]
         if i.numel():
             hit[i[boxes_overlap(corners[i], corners[e])]] = True
         return hit
@@ -322,16 +337,16 @@ class IDMAgents:
         self.ol_b, self.ol_slot = olb, ols
         # object o: ego (o < B), agent o - B (o < B + n), open-loop slot o - B - n
         obj_b = torch.cat([torch.arange(B, device=dev), ab, olb])
-        n_o = obj_b.numel()
-        self_obj = torch.arange(n, device=dev) + B
-        pair = (obj_b[None, :] == ab[:, None]) & (torch.arange(n_o, device=dev)[None, :] != self_obj[:, None])  # (n, n_o)
-        pa, po = torch.nonzero(pair, as_tuple=True)  # row-major: grouped by agent, objects in order
+        pa, po = _pairs_by_group(ab, obj_b, B)  # grouped by agent, objects in order
+        other = po != pa + B
+        pa, po = pa[other], po[other]
         keep = self._may_lead(pa, po)
         pa, po = pa[keep], po[keep]
         count = torch.bincount(pa, minlength=n)
         first = torch.cumsum(count, 0) - count
         col = torch.arange(pa.numel(), device=dev) - first[pa]
         self.Jmax = Jmax = int(count.max().item()) if n else 0
+        self.pair_count = count
         self.pair_agent, self.pair_obj, self.pair_dense = pa, po, pa * max(Jmax, 1) + col
         obj_dense = torch.zeros(n * max(Jmax, 1), dtype=torch.long, device=dev)
         obj_dense[self.pair_dense] = po
@@ -405,7 +420,10 @@ class IDMAgents:
             return
         p, sim = self.p, self.sim
         j = sim.K + k
-        xy, hd = self._pose(self.s)
+        # the pose written at the end of the previous step (or the build), unless s was changed since
+        posed_s, xy, hd = self._posed
+        if posed_s is not self.s:
+            xy, hd = self._pose(self.s)
         far = torch.linalg.norm(xy - sim.ego_xy[self.b, j], dim=-1) > p.radius
         self.alive = self.alive & ~far
         i, _ = self._index(self.s)
@@ -420,6 +438,7 @@ class IDMAgents:
         self.s = torch.where(run, (self.s + v * DT).clamp_max(self.length), self.s)
         self.v = torch.where(run, (v + acc * DT).clamp_min(0.0), v)
         nxy, nhd = self._pose(self.s)
+        self._posed = (self.s, nxy, nhd)
         self._write(j + 1, nxy, nhd)
 
     def _objects(self, j):
@@ -439,6 +458,8 @@ class IDMAgents:
     def _leaders(self, j, v0):
         """Gap to the leader (front bumper to its nearest point, m) and its speed along the path, ``(n,)``;
         ``v0`` ``(n,)`` the speed limit where each agent is."""
+        if _idm_kernels.supports(self.s, self.path, self.sim.ego_xy):
+            return self._leaders_c(j, v0)
         p, sim, batch = self.p, self.sim, self.batch
         n, dev, dt_ = self.n, self.s.device, self.s.dtype
         half_len = 0.5 * self.size[:, 0]
@@ -526,6 +547,51 @@ class IDMAgents:
         bv = (o_speed[obj] * torch.cos(dpsi)).gather(-1, best)[:, 0]
         use = bg < gap
         return torch.where(use, bg, gap), torch.where(use, bv, v_lead)
+
+    def _leaders_c(self, j, v0):
+        """:meth:`_leaders` by the C kernels of :mod:`._idm_kernels` (the same numbers)."""
+        p, sim, batch = self.p, self.sim, self.batch
+        t = (batch.sim_start + (j - sim.K)).clamp_max(batch.lane_traffic_light.shape[1] - 1)
+        tl = batch.lane_traffic_light[torch.arange(self.B, device=t.device), t].to(torch.int8)  # (B, L)
+        o_xy, o_h, o_len, o_wid, o_speed, o_valid = self._objects(j)
+        o_rad = 0.5 * torch.hypot(o_len, o_wid)
+        k = min(FINE_CANDIDATES, self.Jmax)
+        c = lambda x: x.contiguous()  # noqa: E731
+        gap, v_lead, ahead, back, win = _idm_kernels.window(
+            s=c(self.s), length=c(self.length), v0=c(v0), size=c(self.size), seq=c(self.seq), seg_end=c(self.seg_end),
+            seg_start=c(self.seg_start), b=c(self.b), tl=c(tl), red_state=int(TrafficLightState.RED), path=c(self.path),
+            min_len=p.minimum_path_length, headway=p.headway_time, back_len=p.window_back, spacing=p.path_spacing,
+            wspacing=p.window_spacing, points=p.window_points)
+        if k == 0:
+            return gap, v_lead
+        # the pieces' lengths by torch, on tensors laid out as the torch code's (its vectorised float64 hypot
+        # is not libm's, and which entries take the vector lanes depends on the layout)
+        coarse = win[:, ::COARSE_STRIDE]
+        coarse_len = torch.hypot(coarse[:, 1:, 0] - coarse[:, :-1, 0], coarse[:, 1:, 1] - coarse[:, :-1, 1])
+        fine_len = torch.hypot(win[:, 1:, 0] - win[:, :-1, 0], win[:, 1:, 1] - win[:, :-1, 1])
+        cnt, fine = _idm_kernels.candidates(
+            size=c(self.size), alive=c(self.alive), ahead=ahead, back=back, win=win, coarse_len=coarse_len, fine_len=fine_len,
+            stride=COARSE_STRIDE, count=self.pair_count, objs=self.obj_dense, o_xy=c(o_xy), o_rad=c(o_rad),
+            o_valid=c(o_valid), o_h=c(o_h), margin=COARSE_MARGIN, k=k)
+        fobj, fkey, farc, flat, fdx, fdy, foh = fine
+        # the heading differences in the (n, k) layout of the torch code, so that torch's vectorised and
+        # scalar lanes of atan2 / cos / sin see the same entries
+        dpsi = foh - torch.atan2(fdy, fdx)
+        _idm_kernels.choose(size=c(self.size), ahead=ahead, cnt=cnt, fine=fine, cos=torch.cos(dpsi), sin=torch.sin(dpsi),
+                            o_len=c(o_len), o_wid=c(o_wid), o_speed=c(o_speed), gap=gap, vlead=v_lead)
+        return gap, v_lead
+
+
+def _pairs_by_group(left: torch.Tensor, right: torch.Tensor, groups: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every ``(i, j)`` with ``left[i] == right[j]`` (group indices in ``[0, groups)``), ordered by ``i`` then
+    ``j``: ``torch.nonzero(left[:, None] == right[None, :])`` without the dense matrix."""
+    order = torch.argsort(right, stable=True)  # j ascending within each group
+    cnt = torch.bincount(right, minlength=groups)
+    off = torch.cumsum(cnt, 0) - cnt
+    per = cnt[left]
+    i = torch.repeat_interleave(torch.arange(left.numel(), device=left.device), per)
+    col = torch.arange(i.numel(), device=left.device) - (torch.cumsum(per, 0) - per)[i]
+    return i, order[off[left[i]] + col]
 
 
 def _at(buf: torch.Tensor, j: int) -> torch.Tensor:

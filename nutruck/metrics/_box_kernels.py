@@ -8,8 +8,11 @@ elongated-box pre-check and :func:`nutruck.metrics.ttc.first_overlap_step` of
 :func:`nutruck.metrics.ttc.time_to_collision`.
 
 Only exact IEEE operations run in C (``+ - * /``, ``sqrt``, ``fma``, ``hypot``), in torch's order:
-``torch.linalg.norm`` of a 2-vector ``(x, y)`` is ``sqrt(fma(y, y, x * x))``, ``torch.hypot`` is libm's
-``hypot``, a 2-long ``einsum`` / ``sum`` is ``a0 * b0 + a1 * b1``.  The transcendental parts stay in
+``torch.linalg.norm`` of a 2-vector ``(x, y)`` is ``sqrt(fma(y, y, x * x))``, a 2-long ``einsum`` / ``sum``
+is ``a0 * b0 + a1 * b1``; float32 ``torch.hypot`` is libm's ``hypot``, float64 ``torch.hypot`` differs from
+it by an ulp for about 0.5 % of inputs (its vectorised variant).  The kernels' ``hypot`` only enters the
+circumscribed-circle pre-checks (collisions, TTC's elongated boxes), where an ulp changes the outcome only
+when two boxes' circumscribed circles touch within an ulp, i.e. corners meeting exactly on the centre line.  The transcendental parts stay in
 torch, whose vectorised ``cos`` / ``sin`` / ``arccos`` need not match libm's: each kernel runs in two
 passes, the first lists the entries that need the cosine and sine of the track heading (and their
 headings), torch computes those on the short list, the second pass uses them.  The angle rules compare
@@ -278,14 +281,7 @@ def _fn(dtype: torch.dtype, name: str):
 
 def supports(*tensors: torch.Tensor) -> bool:
     """The kernels run on CPU tensors without autograd whose floating ones share one dtype, float32 or float64."""
-    if library() is None:
-        return False
-    floats = [t for t in tensors if t.is_floating_point()]
-    dtype = floats[0].dtype
-    if dtype not in (torch.float32, torch.float64):
-        return False
-    grad = torch.is_grad_enabled()
-    return all(t.device.type == "cpu" and not (grad and t.requires_grad) for t in tensors) and all(t.dtype == dtype for t in floats)
+    return library() is not None and _cbuild.takes(*tensors)
 
 
 def _agent(t: torch.Tensor) -> torch.Tensor:
