@@ -130,3 +130,42 @@ def takes(*tensors) -> bool:
         return False
     grad = torch.is_grad_enabled()
     return all(t.device.type == "cpu" and not (grad and t.requires_grad) for t in tensors) and all(t.dtype == floats[0].dtype for t in floats)
+
+
+_NORM_SOURCE = r"""
+#include <math.h>
+void norm2_f32(long n, const float* xy, int fused, float* out) {
+  for (long i = 0; i < n; i++) { float x = xy[2 * i], y = xy[2 * i + 1]; out[i] = sqrtf(fused ? fmaf(y, y, x * x) : x * x + y * y); }
+}
+void norm2_f64(long n, const double* xy, int fused, double* out) {
+  for (long i = 0; i < n; i++) { double x = xy[2 * i], y = xy[2 * i + 1]; out[i] = sqrt(fused ? fma(y, y, x * x) : x * x + y * y); }
+}
+"""
+_NORM_MODE: dict = {}
+
+
+def norm2_mode(dtype) -> int | None:
+    """How this torch build computes ``torch.linalg.norm`` of contiguous 2-vectors in ``dtype``:
+    1 as ``sqrt(fma(y, y, x*x))`` (CPU kernels built with FMA), 0 as ``sqrt(x*x + y*y)``, ``None`` neither
+    or no compiler (then kernels that need the norm decline).  Found once per process by comparing both
+    C forms with torch on fixed random vectors of many magnitudes."""
+    import torch
+
+    if dtype not in _NORM_MODE:
+        lib = load("norm2_probe", _NORM_SOURCE, EXACT_FLAGS)
+        if lib is None:  # not remembered: the kernels are off for now (NUTRUCK_NO_FASTPATH), maybe not later
+            return None
+        _NORM_MODE[dtype] = None
+        if dtype in (torch.float32, torch.float64):
+            fn = lib.norm2_f32 if dtype == torch.float32 else lib.norm2_f64
+            fn.argtypes, fn.restype = [ctypes.c_long, ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p], None
+            g = torch.Generator().manual_seed(0)
+            xy = (torch.randn(4096, 2, generator=g, dtype=torch.float64) * 10.0 ** torch.randint(-4, 6, (4096, 1), generator=g)).to(dtype)
+            want = torch.linalg.norm(xy, dim=-1)
+            for fused in (1, 0):
+                got = torch.empty_like(want)
+                fn(xy.shape[0], xy.data_ptr(), fused, got.data_ptr())
+                if torch.equal(got, want):
+                    _NORM_MODE[dtype] = fused
+                    break
+    return _NORM_MODE[dtype]

@@ -195,11 +195,6 @@ void dist_R(const REAL* pts, const REAL* poly, const unsigned char* valid, long 
     }
   }
 }
-
-/* norms of n vectors (n, 2), for the probe of torch's variant */
-void norms_R(const REAL* xy, long n, int fused, REAL* out) {
-  for (long i = 0; i < n; i++) out[i] = norm_R(xy[2 * i], xy[2 * i + 1], fused);
-}
 """
 
 _SUFFIX = {torch.float32: "f32", torch.float64: "f64"}
@@ -213,7 +208,6 @@ def _source() -> str:
 
 
 _SOURCE = _source()
-_FUSED: dict[torch.dtype, int | None] = {}
 
 
 def _declare(lib: ctypes.CDLL) -> None:
@@ -223,8 +217,6 @@ def _declare(lib: ctypes.CDLL) -> None:
         getattr(lib, f"pip_{s}").restype = ctypes.c_int
         getattr(lib, f"dist_{s}").argtypes = [p, p, p, i64, i64, i64, i64, i32, i64, i64, p]
         getattr(lib, f"dist_{s}").restype = None
-        getattr(lib, f"norms_{s}").argtypes = [p, i64, i32, p]
-        getattr(lib, f"norms_{s}").restype = None
 
 
 def library() -> ctypes.CDLL | None:
@@ -276,23 +268,6 @@ def points_in_polygons_sparse(points: torch.Tensor, polygons: torch.Tensor, poin
     return None if failed else out
 
 
-def _fused(lib: ctypes.CDLL, dt: torch.dtype) -> int | None:
-    """Whether torch's norm of a contiguous ``(..., 2)`` tensor is ``sqrt(fma(y, y, x * x))`` (1) or
-    ``sqrt(x * x + y * y)`` (0) here, or ``None`` (neither: the distance kernel is not used)."""
-    if dt not in _FUSED:
-        g = torch.Generator().manual_seed(0)
-        xy = (torch.randn(4096, 2, generator=g, dtype=torch.float64) * torch.randn(4096, 2, generator=g, dtype=torch.float64).exp()).to(dt)
-        want = torch.linalg.norm(xy, dim=-1)
-        _FUSED[dt] = None
-        for fused in (1, 0):
-            got = torch.empty_like(want)
-            getattr(lib, f"norms_{_SUFFIX[dt]}")(xy.data_ptr(), xy.shape[0], fused, got.data_ptr())
-            if torch.equal(got, want):
-                _FUSED[dt] = fused
-                break
-    return _FUSED[dt]
-
-
 def points_polygon_boundary_distance(points: torch.Tensor, polygons: torch.Tensor, point_valid: torch.Tensor) -> torch.Tensor | None:
     """The ``(..., M, G)`` result of :func:`nutruck.geometry.points_polygon_boundary_distance`, or ``None`` where the
     caller must run the torch code (see the module doc)."""
@@ -302,7 +277,7 @@ def points_polygon_boundary_distance(points: torch.Tensor, polygons: torch.Tenso
         return None
     if torch.is_grad_enabled() and (points.requires_grad or polygons.requires_grad):
         return None
-    fused = _fused(lib, dt)
+    fused = _cbuild.norm2_mode(dt)
     if fused is None:
         return None
     lead = torch.broadcast_shapes(points.shape[:-2], polygons.shape[:-3], point_valid.shape[:-2])

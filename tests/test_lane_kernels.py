@@ -8,6 +8,8 @@ from types import SimpleNamespace
 import pytest
 import torch
 
+from nutruck import _cbuild
+
 import nutruck.geometry as geometry
 from metrics_fixtures import make_history, make_scenario, straight_path, local
 from nutruck.metrics import MetricConfig, compute_metrics
@@ -272,7 +274,7 @@ def test_lane_subset_plumbing_matches_torch(monkeypatch):
 
 
 def test_norm_mode_found():
-    assert lk._norm_mode("float") is not None and lk._norm_mode("double") is not None
+    assert _cbuild.norm2_mode(torch.float32) is not None and _cbuild.norm2_mode(torch.float64) is not None
 
 
 def test_fallback_when_library_unavailable(monkeypatch):

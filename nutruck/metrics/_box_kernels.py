@@ -281,7 +281,10 @@ def _fn(dtype: torch.dtype, name: str):
 
 def supports(*tensors: torch.Tensor) -> bool:
     """The kernels run on CPU tensors without autograd whose floating ones share one dtype, float32 or float64."""
-    return library() is not None and _cbuild.takes(*tensors)
+    if library() is None or not _cbuild.takes(*tensors):
+        return False
+    # the kernels compute torch.linalg.norm as sqrt(fma(y, y, x * x)): only where torch does the same
+    return _cbuild.norm2_mode(next(t.dtype for t in tensors if t.is_floating_point())) == 1
 
 
 def _agent(t: torch.Tensor) -> torch.Tensor:

@@ -9,7 +9,7 @@ floating-point kernels transcribe the torch code operation by operation (built w
 ``_cbuild.EXACT_FLAGS``): :func:`near_boxes` the map view's box distances and :func:`polyline_arc`
 :func:`nutruck.geometry.project_on_polylines`, with its cumulative sums accumulated in double as torch's
 CPU ``cumsum`` does for float32, and ``torch.linalg.norm`` of 2-vectors as ``sqrt(fma(y, y, x * x))``
-where torch's own kernels fuse it (checked against torch once per process, see :func:`_norm_mode`), so
+where torch's own kernels fuse it (checked against torch once per process, see :func:`nutruck._cbuild.norm2_mode`), so
 every result is bit-identical to the torch code.
 
 The torch code stays the reference and the fallback: every entry point here is only called when
@@ -359,12 +359,8 @@ void lk_near_REAL(i64 b0, i64 b1, i64 G, i64 M, const REAL* bounds, const REAL* 
 }
 
 /* torch.linalg.norm of a 2-vector: torch's reduction is sqrt(y * y + x * x) with the sum fused into an fma
-   on CPUs whose kernels are built with FMA (fused = 1), plain otherwise (see _norm_mode) */
+   on CPUs whose kernels are built with FMA (fused = 1), plain otherwise (see nutruck._cbuild.norm2_mode) */
 static inline REAL norm2_REAL(REAL x, REAL y, int fused) { return SQRT(fused ? FMA(y, y, x * x) : x * x + y * y); }
-
-void lk_norm2_REAL(i64 n, const REAL* xy, int fused, REAL* out) {
-  for (i64 i = 0; i < n; i++) out[i] = norm2_REAL(xy[2 * i], xy[2 * i + 1], fused);
-}
 
 /* project_on_polylines' arc for one point per line: points (n, 2) on lines[rows[i]] (rows NULL: line i)
    of lines (., P, 2), pv (., P) */
@@ -429,8 +425,6 @@ _SIGNATURES = {
     "lk_speed_limits_double": [_I] * 6 + [_P] * 8,
     "lk_polyline_arc_float": [_I] * 3 + [ctypes.c_int] + [_P] * 5,
     "lk_polyline_arc_double": [_I] * 3 + [ctypes.c_int] + [_P] * 5,
-    "lk_norm2_float": [_I, _P, ctypes.c_int, _P],
-    "lk_norm2_double": [_I, _P, ctypes.c_int, _P],
     "lk_near_float": [_I] * 4 + [_P] * 3 + [ctypes.c_float, _P],
     "lk_near_double": [_I] * 4 + [_P] * 3 + [ctypes.c_double, _P],
 }
@@ -656,29 +650,6 @@ def near_boxes(bounds: torch.Tensor, boxes: torch.Tensor, boxes_ok: torch.Tensor
     return out
 
 
-_NORM_MODE: dict[str, int | None] = {}
-
-
-def _norm_mode(real: str) -> int | None:
-    """How this torch build computes ``torch.linalg.norm`` of 2-vectors in dtype ``real``: 1 fused (fma),
-    0 plain, ``None`` neither (then :func:`polyline_arc` declines).  Found once by comparing both C
-    variants with torch on fixed random vectors of many magnitudes."""
-    if real not in _NORM_MODE:
-        dtype = torch.float32 if real == "float" else torch.float64
-        g = torch.Generator().manual_seed(0)
-        xy = (torch.randn(4096, 2, generator=g, dtype=torch.float64) * 10.0 ** torch.randint(-4, 6, (4096, 1), generator=g)).to(dtype)
-        ref = torch.linalg.norm(xy, dim=-1)
-        fn = getattr(library(), f"lk_norm2_{real}")
-        _NORM_MODE[real] = None
-        for fused in (1, 0):
-            out = torch.empty(4096, dtype=dtype)
-            fn(4096, xy.data_ptr(), fused, out.data_ptr())
-            if torch.equal(out, ref):
-                _NORM_MODE[real] = fused
-                break
-    return _NORM_MODE[real]
-
-
 def polyline_arc(points: torch.Tensor, lines: torch.Tensor, point_valid: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor | None:
     """``project_on_polylines(points[:, None], lines[:, None], point_valid[:, None])["arc"][:, 0, 0]``:
     ``points`` ``(n, 2)``, ``lines`` ``(n, P, 2)``, ``point_valid`` ``(n, P)`` -> ``(n,)`` (with ``rows``
@@ -686,7 +657,7 @@ def polyline_arc(points: torch.Tensor, lines: torch.Tensor, point_valid: torch.T
     real = _real(points.dtype)
     if real is None or lines.dtype != points.dtype:
         return None
-    fused = _norm_mode(real)
+    fused = _cbuild.norm2_mode(points.dtype)
     if fused is None:
         return None
     fn = getattr(library(), f"lk_polyline_arc_{real}")
