@@ -16,8 +16,32 @@ console = Console(width=None if sys.stdout.isatty() else 160)  # full rows when 
 
 
 def _fail(msg: str) -> None:
-    console.print(f"[red]error:[/red] {msg}")
+    console.print(f"[red]error:[/red] {msg}", markup=True, highlight=False)
     raise typer.Exit(1)
+
+
+def _check_device(device: str) -> None:
+    """Fail before any work on a torch device that does not exist here (``cuda`` without CUDA, a typo)."""
+    import torch
+
+    try:
+        torch.empty(1, device=device)
+    except (RuntimeError, AssertionError, ValueError) as e:
+        _fail(f"--device {device!r} is not usable here: {str(e).splitlines()[0]}")
+
+
+def _report_filter_errors(entries) -> None:
+    """Print the scenarios whose feasibility filtering raised (no verdict; they are not cached)."""
+    from .benchmark.kept_list import filter_errors
+
+    errors = filter_errors(entries)
+    if errors:
+        console.print(f"[yellow]the feasibility filter raised on {len(errors)} scenario(s); they are left out of this "
+                      f"run and filtered again next time:[/yellow]")
+        for e in errors[:10]:
+            console.print(f"  {e['id']}: {e['error']}", markup=False, highlight=False)
+        if len(errors) > 10:
+            console.print(f"  ... and {len(errors) - 10} more")
 
 
 @scenarios_app.command("list")
@@ -137,21 +161,23 @@ def benchmark(
     out: Path = typer.Option(..., "--out", help="Run directory (results.parquet, summary.md, rollouts/); rerun to resume."),
     scenario_ids: Optional[List[str]] = typer.Option(None, "--scenarios", help="Only these scenario ids (repeatable)."),
     paths: Optional[List[Path]] = typer.Option(None, "--data", help="Where to look (default: data/)."),
-    reassign_ego: int = typer.Option(0, "--reassign-ego", help="Add up to N scenarios per scene by ego re-assignment."),
+    reassign_ego: int = typer.Option(0, "--reassign-ego", min=0, help="Add up to N scenarios per scene by ego re-assignment."),
     no_filter: bool = typer.Option(False, "--no-filter", help="Run every scenario, not only the feasibility filter's kept list."),
     kept: Optional[Path] = typer.Option(None, "--kept", help="Kept list from `nutruck filter` (default: computed and cached in the run directory)."),
     vehicle: str = typer.Option("det", "--vehicle", help="det (the truck) or car (the nuPlan car reference)."),
-    batch_size: int = typer.Option(64, "--batch-size", help="Scenarios simulated together."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Run batches on N Ray workers (default: this process, no Ray)."),
+    batch_size: int = typer.Option(64, "--batch-size", min=1, help="Scenarios simulated together."),
+    workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Run batches on N Ray workers (default: this process, no Ray)."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="An existing Ray cluster (with --workers)."),
     device: str = typer.Option("cpu", "--device", help="Torch device."),
     dtype: str = typer.Option("float32", "--dtype", help="float32 or float64."),
     no_rollouts: bool = typer.Option(False, "--no-rollouts", help="Do not save the per-scenario rollouts."),
 ) -> None:
     """Simulate and score a planner (and controller) on the challenges; resumes an interrupted run."""
+    from .benchmark.kept_list import apply_kept_list, cached_entries, read_kept_list
+    from .benchmark.runner import RunConfigError, check_names, run_benchmark
+    from .datatypes import CHALLENGES
+    from .report.tables import write_summary
     from .scenario.schema import ScenarioError
-    from .sim.kept_list import apply_kept_list, cached_entries, read_kept_list
-    from .sim.runner import CHALLENGES, RunConfigError, run_benchmark
 
     challenges = list(CHALLENGES) if "all" in challenge else challenge
     bad = [c for c in challenges if c not in CHALLENGES]
@@ -159,6 +185,15 @@ def benchmark(
         _fail(f"unknown challenge {bad[0]!r}; choose from {', '.join(CHALLENGES)} or all")
     if ray_address and not workers:
         _fail("--ray-address needs --workers N")
+    if vehicle not in ("det", "car"):
+        _fail(f"unknown vehicle {vehicle!r}; choose det or car")
+    if dtype not in ("float32", "float64"):
+        _fail(f"unknown dtype {dtype!r}; choose float32 or float64")
+    try:
+        check_names(planner, controller)
+    except KeyError as e:
+        _fail(str(e.args[0]))
+    _check_device(device)
     try:
         scenarios, files = _benchmark_scenarios(paths, scenario_ids, reassign_ego)
         total = len(scenarios)
@@ -168,6 +203,7 @@ def benchmark(
             else:
                 console.print(f"feasibility filter over {total} scenarios (cached in {out / 'kept.json'})")
                 entries, where = cached_entries(scenarios, out / "kept.json", batch_size, device), str(out / "kept.json")
+                _report_filter_errors(entries)
             scenarios = apply_kept_list(scenarios, entries, where)
             console.print(f"{len(scenarios)} of {total} scenarios kept by the feasibility filter")
         if not scenarios:
@@ -183,8 +219,9 @@ def benchmark(
         _fail(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
     if result.resumed:
         console.print(f"resumed: {result.resumed} finished (challenge, scenario) pairs found in {out}, {result.computed} computed now")
-    console.print(result.table, markup=False, highlight=False, soft_wrap=True)
-    console.print(f"wrote {out / 'results.parquet'} and {out / 'summary.md'}")
+    summary = write_summary(out, planner, controller, result.summary, vehicle)
+    console.print(summary.read_text(), markup=False, highlight=False, soft_wrap=True)
+    console.print(f"wrote {out / 'results.parquet'} and {summary}")
 
 
 @app.command("filter")
@@ -192,25 +229,31 @@ def filter_cmd(
     out: Path = typer.Option(..., "--out", help="Kept list to write (.json or .csv)."),
     paths: Optional[List[Path]] = typer.Option(None, "--data", help="Where to look (default: data/)."),
     scenario_ids: Optional[List[str]] = typer.Option(None, "--scenarios", help="Only these scenario ids."),
-    reassign_ego: int = typer.Option(0, "--reassign-ego", help="Add up to N scenarios per scene by ego re-assignment."),
-    batch_size: int = typer.Option(64, "--batch-size", help="Scenarios filtered together."),
+    reassign_ego: int = typer.Option(0, "--reassign-ego", min=0, help="Add up to N scenarios per scene by ego re-assignment."),
+    batch_size: int = typer.Option(64, "--batch-size", min=1, help="Scenarios filtered together."),
+    device: str = typer.Option("cpu", "--device", help="Torch device."),
 ) -> None:
     """The DET feasibility filter: the truck on the expert's recorded path; drop the scenarios where it collides."""
+    from .benchmark.kept_list import feasibility_entries, filter_errors, write_kept_list
     from .scenario.schema import ScenarioError
-    from .sim.kept_list import feasibility_entries, write_kept_list
 
     if out.suffix not in (".json", ".csv"):
         _fail(f"{out}: the kept list is written as .json or .csv")
+    _check_device(device)
     try:
         scenarios, _ = _benchmark_scenarios(paths, scenario_ids, reassign_ego)
     except ScenarioError as e:
         _fail(str(e))
-    entries = feasibility_entries(scenarios, batch_size)
-    write_kept_list(entries, out)
-    dropped = [e for e in entries if not e["kept"]]
+    entries = feasibility_entries(scenarios, batch_size, device)
+    verdicts = [e for e in entries if not e.get("error")]
+    write_kept_list(verdicts, out)
+    dropped = [e for e in verdicts if not e["kept"]]
     for e in dropped:
-        console.print(f"dropped {e['id']}: {e['reason']}")
-    console.print(f"kept {len(entries) - len(dropped)} of {len(entries)} scenarios; wrote {out}")
+        console.print(f"dropped {e['id']}: {e['reason']}", markup=False, highlight=False)
+    console.print(f"kept {len(verdicts) - len(dropped)} of {len(entries)} scenarios; wrote {out}")
+    if filter_errors(entries):
+        _report_filter_errors(entries)
+        _fail(f"the filter raised on {len(filter_errors(entries))} scenario(s), which {out} does not list")
 
 
 @app.command("render-rollout")
@@ -220,19 +263,19 @@ def render_rollout_cmd(
     out: Path = typer.Option(..., "--out", help="Animation to write (.gif, or .mp4 where ffmpeg is installed)."),
     challenge: Optional[str] = typer.Option(None, "--challenge", help="Which challenge's rollout (default: the first saved)."),
     paths: Optional[List[Path]] = typer.Option(None, "--data", help="Where the scenario's map is (default: as in the run's run.json)."),
-    every: int = typer.Option(2, "--every", help="Draw every n-th planner step."),
+    every: int = typer.Option(2, "--every", min=1, help="Draw every n-th planner step."),
 ) -> None:
     """Animate a saved rollout: map, agents, the truck with its planned trajectory, and its LTR over time."""
+    from .benchmark.runner import RunConfigError, load_rollout, read_run_config
     from .report.rollout import render_rollout
     from .scenario.schema import ScenarioError
-    from .sim.runner import load_rollout, read_run_config
 
     try:
         info = read_run_config(run_dir)
         rollout = load_rollout(run_dir, scenario_id, challenge)
         data = paths or ([Path(p) for p in info["data"]] if info.get("data") else None)
         scenario = _find_lazy(data, scenario_id, None if paths else info.get("sources", {}).get(scenario_id))
-    except (FileNotFoundError, ScenarioError) as e:
+    except (FileNotFoundError, ScenarioError, RunConfigError) as e:
         _fail(str(e))
     out.parent.mkdir(parents=True, exist_ok=True)
     render_rollout(rollout, scenario, out, every=every, title=f"{info['planner']} + {info.get('controller') or '-'}")
@@ -260,7 +303,7 @@ def _find_lazy(paths, scenario_id: str, source_file: str | None = None):
 @app.command("fidelity")
 def fidelity_cmd(
     out: Path = typer.Option(..., "--out", help="Folder for fidelity.md, fidelity.csv and s_curve.png."),
-    clips: int = typer.Option(124, "--clips", help="Number of sine-curve clips (batched in one rollout)."),
+    clips: int = typer.Option(124, "--clips", min=1, help="Number of sine-curve clips (batched in one rollout)."),
     duration: float = typer.Option(15.0, "--duration", help="Clip length, s (a multiple of 0.1)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the clip signals."),
     ablation: bool = typer.Option(True, "--ablation/--no-ablation", help="Also one hi-fi reference per single effect."),
@@ -268,8 +311,6 @@ def fidelity_cmd(
     """Prediction accuracy of the DET model (Euler, 100 Hz) against RK4 at 1 kHz and a higher-fidelity variant."""
     from .vehicle.fidelity import markdown_table, run_fidelity
 
-    if clips < 1:
-        _fail(f"--clips must be positive, got {clips}")
     try:
         result = run_fidelity(out, num_clips=clips, duration_s=duration, seed=seed, ablation=ablation)
     except ValueError as e:

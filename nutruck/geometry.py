@@ -17,6 +17,11 @@ def wrap_angle(a: torch.Tensor) -> torch.Tensor:
     return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
 
 
+def unit(heading: torch.Tensor) -> torch.Tensor:
+    """``(..., 2)`` unit vectors of headings ``(...)``."""
+    return torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
+
+
 def rotate(xy: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     """Rotate ``(..., 2)`` vectors counter-clockwise by ``angle`` ``(...)``."""
     c, s = torch.cos(angle), torch.sin(angle)

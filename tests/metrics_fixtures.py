@@ -8,7 +8,7 @@ import torch
 from nutruck.scenario.schema import (
     Area, EgoTrack, Lane, MapData, Metadata, ObjectType, Route, Scenario, Tracks, TrafficLights,
 )
-from nutruck.sim.history import SimHistory
+from nutruck.datatypes.history import SimHistory
 
 DT = 0.1
 LANE_W = 3.6

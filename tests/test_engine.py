@@ -14,8 +14,8 @@ from nutruck.control import CONTROLLERS, LogPlaybackController, PurePursuitContr
 from nutruck.planning import PLANNERS, ConstantVelocityPlanner, ExpertPlanner
 from nutruck.scenario.batch import collate
 from nutruck.scenario.schema import ObjectType, TrafficLightState
+from nutruck.datatypes.interfaces import ActionPlanner, TrajectoryPlanner
 from nutruck.sim.engine import Simulation, expert_history, simulate
-from nutruck.sim.interfaces import ActionPlanner, TrajectoryPlanner
 from nutruck.vehicle.det import DETModel
 from nutruck.vehicle.params import load_params
 
@@ -23,7 +23,11 @@ K0 = 20  # sim_start of the hand-made scenarios
 
 
 def run(batch, planner=None, **kw):
-    return simulate(batch, planner or ExpertPlanner(), **kw)
+    """Closed loop with the expert (default) tracked by pure pursuit (default), or an action planner alone."""
+    planner = planner or ExpertPlanner()
+    if isinstance(planner, TrajectoryPlanner):
+        kw.setdefault("controller", PurePursuitController())
+    return simulate(batch, planner, **kw)
 
 
 def recorded_rear_axle(batch, b, n):
@@ -311,8 +315,8 @@ def test_registries_and_interfaces():
     assert set(PLANNERS) >= {"expert", "constant-velocity"}
     assert set(CONTROLLERS) >= {"pure-pursuit", "log-playback"}
     with pytest.raises(ValueError, match="challenge"):
-        Simulation(collate([straight_scenario()]), ExpertPlanner(), challenge="bogus")
-    sim = Simulation(collate([straight_scenario(), straight_scenario("b", sim_steps=30)]), ExpertPlanner())
+        Simulation(collate([straight_scenario()]), ExpertPlanner(), PurePursuitController(), challenge="bogus")
+    sim = Simulation(collate([straight_scenario(), straight_scenario("b", sim_steps=30)]), ExpertPlanner(), PurePursuitController())
     obs = sim.observe()
     assert obs.ego_history_xy.shape == (2, 21, 2) and obs.ego_history_valid[:, -1].all()
     assert obs.ego_history_valid.all()  # the 2 s before the window come from the log

@@ -19,8 +19,8 @@ from nutruck.control.tracking import lookahead_point, planned_speed, reference_p
 from nutruck.planning import ExpertPlanner
 from nutruck.scenario.batch import collate
 from nutruck.sim import vehicles
+from nutruck.geometry import unit
 from nutruck.sim.engine import Simulation, _all_finite
-from nutruck.sim.placement import unit
 
 
 # ----- replay ---------------------------------------------------------------------------------------------
@@ -74,27 +74,28 @@ def test_replay_equals_the_direct_cut(starts, num_samples, history, dtype):
     batch = fake_batch(starts, real=[6, 2, 0, 4][: len(starts)], dtype=dtype)
     got, want = replay_agents(batch, num_samples, history), direct_cut(batch, num_samples, history)
     for k in want:
-        assert got[k].shape == want[k].shape and got[k].dtype == want[k].dtype, k
-        assert torch.equal(got[k], want[k]), k
+        g = getattr(got, k)
+        assert g.shape == want[k].shape and g.dtype == want[k].dtype, k
+        assert torch.equal(g, want[k]), k
 
 
 def test_replay_buffers_are_fresh_and_writable():
     batch = fake_batch([0, 5, 3])
     before = batch.agent_xy.clone()
     out = replay_agents(batch, 8, 2)
-    for v in out.values():
-        v.zero_()
+    for k in ("xy", "heading", "vel", "size", "valid"):
+        getattr(out, k).zero_()
     assert torch.equal(batch.agent_xy, before)
     same = fake_batch([5, 5])
     out = replay_agents(same, 8, 2, copy=True)
-    out["xy"].zero_()
+    out.xy.zero_()
     assert batch.agent_xy.abs().sum() > 0 and same.agent_xy.abs().sum() > 0
 
 
 def test_replay_without_tracks_and_track_counts():
     batch = fake_batch([0, 4], A=0)
     out = replay_agents(batch, 5, 2)
-    assert out["xy"].shape == (2, 0, 7, 2) and out["valid"].shape == (2, 0, 7)
+    assert out.xy.shape == (2, 0, 7, 2) and out.valid.shape == (2, 0, 7)
     types = torch.tensor([[0, 3, -1, -1], [-1, -1, -1, -1], [1, -1, 2, -1]])
     assert track_counts(types) == [2, 0, 3]  # a padding slot before a real track is copied like a track
 
@@ -103,9 +104,9 @@ def test_nonreactive_history_agents_equal_the_cut_log():
     scenes = [straight_scenario("a", speed=5.0, sim_steps=30), straight_scenario("b", speed=6.0, sim_steps=20)]
     scenes[1] = dataclasses.replace(scenes[1], sim_start_index=10)
     batch = collate(scenes)
-    sim = Simulation(batch, ExpertPlanner(), challenge="nonreactive")
+    sim = Simulation(batch, ExpertPlanner(), PurePursuitController(), challenge="nonreactive")
     want = direct_cut(batch, sim.N + 1, sim.K)
-    assert torch.equal(sim.agent_xy, want["xy"]) and torch.equal(sim.agent_valid, want["valid"])
+    assert torch.equal(sim.tracks.xy, want["xy"]) and torch.equal(sim.tracks.valid, want["valid"])
 
 
 # ----- expert planner -------------------------------------------------------------------------------------
@@ -113,7 +114,7 @@ def test_nonreactive_history_agents_equal_the_cut_log():
 
 def test_expert_planner_table_equals_the_direct_poses():
     batch = collate([straight_scenario("a", speed=5.0, sim_steps=30), straight_scenario("b", speed=0.0, sim_steps=10)])
-    sim = Simulation(batch, ExpertPlanner(), challenge="static")
+    sim = Simulation(batch, ExpertPlanner(), PurePursuitController(), challenge="static")
     planner = sim.planner
     H = planner.horizon
     for _ in range(5):
@@ -127,7 +128,7 @@ def test_expert_planner_table_equals_the_direct_poses():
     assert torch.equal(planner.plan(far), planner._poses(far, t))
     # another batch without reset: rebuilt from its own record
     other = collate([straight_scenario("c", speed=9.0, sim_steps=30), straight_scenario("d", speed=2.0, sim_steps=30)])
-    obs2 = Simulation(other, ExpertPlanner(), challenge="static").observe()
+    obs2 = Simulation(other, ExpertPlanner(), PurePursuitController(), challenge="static").observe()
     fresh = ExpertPlanner()
     assert torch.equal(planner.plan(obs2), fresh.plan(obs2))
 
@@ -172,7 +173,7 @@ def test_tracking_helpers_equal_their_definitions(dtype):
 def test_pure_pursuit_speed_preview_is_cut_exactly():
     """The controller computes only the planned speeds it uses: the same values as from the whole plan."""
     batch = collate([straight_scenario("a", speed=5.0, sim_steps=30), straight_scenario("b", speed=0.0, sim_steps=30)])
-    sim = Simulation(batch, ExpertPlanner(), challenge="static")
+    sim = Simulation(batch, ExpertPlanner(), PurePursuitController(), challenge="static")
     for _ in range(3):
         sim.step()
     obs = sim.observe()

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from nutruck.agents import _idm_kernels
+from nutruck.control import PurePursuitController
 from nutruck.planning.expert import ExpertPlanner
 from nutruck.scenario.batch import collate
 from nutruck.scenario.io import load_scenarios
@@ -23,12 +24,13 @@ from engine_scenarios import straight_scenario
 pytestmark = pytest.mark.skipif(_idm_kernels.library() is None, reason="no C compiler (the torch code runs)")
 
 
-def leaders_both(idm, j, v0, monkeypatch):
-    """``_leaders`` by the kernels and by the torch code."""
-    fast = idm._leaders(j, v0)
+def leaders_both(idm, sim, j, v0, monkeypatch):
+    """``_leaders`` by the kernels and by the torch code, with the ego of ``sim`` at buffer sample ``j``."""
+    ego = (sim.ego_xy[:, j], sim.ego_heading[:, j], sim.ego_vel[:, j])
+    fast = idm._leaders(j, v0, ego)
     with monkeypatch.context() as m:
         m.setattr(_idm_kernels, "supports", lambda *t: False)
-        ref = idm._leaders(j, v0)
+        ref = idm._leaders(j, v0, ego)
     return fast, ref
 
 
@@ -53,13 +55,13 @@ def scenes(which: str, dtype: torch.dtype):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("which", ["shipped", "few"])
 def test_leaders_match_torch_along_a_run(which, dtype, monkeypatch):
-    sim = Simulation(scenes(which, dtype), ExpertPlanner(), challenge="reactive")
+    sim = Simulation(scenes(which, dtype), ExpertPlanner(), PurePursuitController(), challenge="reactive")
     idm = sim.idm
     assert idm.n > 0
     steps = 0
     while not sim.done and steps < 40:
         if steps % 3 == 0:
-            assert_same(*leaders_both(idm, sim.K + sim.k, current_v0(idm), monkeypatch))
+            assert_same(*leaders_both(idm, sim, sim.K + sim.k, current_v0(idm), monkeypatch))
         sim.step()
         steps += 1
 
@@ -68,7 +70,7 @@ def test_leaders_match_torch_along_a_run(which, dtype, monkeypatch):
 @pytest.mark.parametrize("which", ["shipped", "few"])
 def test_leaders_match_torch_on_scrambled_states(which, dtype, monkeypatch):
     batch = scenes(which, dtype)
-    sim = Simulation(batch, ExpertPlanner(), challenge="reactive")
+    sim = Simulation(batch, ExpertPlanner(), PurePursuitController(), challenge="reactive")
     for _ in range(5):
         sim.step()
     idm, j = sim.idm, sim.K + sim.k
@@ -87,9 +89,9 @@ def test_leaders_match_torch_on_scrambled_states(which, dtype, monkeypatch):
         # point), near them, or where they were; headings axis-aligned or random
         rows = idm.obj_lin
         no = rows.numel()
-        xy = sim.agent_xy.select(2, j).reshape(-1, 2)
-        hd = sim.agent_heading.select(2, j).reshape(-1)
-        valid = sim.agent_valid.select(2, j).reshape(-1)
+        xy = sim.tracks.xy.select(2, j).reshape(-1, 2)
+        hd = sim.tracks.heading.select(2, j).reshape(-1)
+        valid = sim.tracks.valid.select(2, j).reshape(-1)
         host = torch.randint(n, (no,), generator=g)
         arc = (idm.s[host] + (torch.randint(-3, 25, (no,), generator=g) * 4).to(dtype)).clamp(0, None)
         pidx = (arc / idm.p.path_spacing).round().long().clamp(0, idm.M - 1)
@@ -110,20 +112,20 @@ def test_leaders_match_torch_on_scrambled_states(which, dtype, monkeypatch):
         bi = torch.arange(batch.batch_size)
         red = torch.rand(tl.shape[0], tl.shape[2], generator=g) < 0.3
         tl[bi, t] = torch.where(red, torch.full_like(tl[bi, t], int(TrafficLightState.RED)), tl[bi, t])
-        assert_same(*leaders_both(idm, j, current_v0(idm), monkeypatch))
+        assert_same(*leaders_both(idm, sim, j, current_v0(idm), monkeypatch))
     idm.s, idm.v, idm.alive = s0, v0_, alive0
 
 
 def test_falls_back_to_torch_without_the_library(monkeypatch):
     batch = scenes("few", torch.float32)
-    fast = simulate(batch, ExpertPlanner(), challenge="reactive")
+    fast = simulate(batch, ExpertPlanner(), PurePursuitController(), challenge="reactive")
     monkeypatch.setattr(_idm_kernels, "library", lambda: None)
 
     def fail(**kw):
         raise AssertionError("the kernels ran without the library")
 
     monkeypatch.setattr(_idm_kernels, "candidates", fail)
-    ref = simulate(batch, ExpertPlanner(), challenge="reactive")
+    ref = simulate(batch, ExpertPlanner(), PurePursuitController(), challenge="reactive")
     for name in ("agent_xy", "agent_heading", "agent_vel", "agent_valid"):
         assert torch.equal(getattr(fast, name), getattr(ref, name))
 

@@ -18,9 +18,11 @@ from nutruck.planning import PLANNERS
 from nutruck.scenario.schema import (
     Area, EgoTrack, Lane, MapData, Metadata, Route, Scenario, TrafficLights, Tracks, validate,
 )
-from nutruck.sim.interfaces import TrajectoryPlanner
-from nutruck.sim.kept_list import feasibility_entries, read_kept_list, write_kept_list
-from nutruck.sim.runner import CHALLENGES, RunConfigError, load_rollout, run_benchmark, safe_id, summary_table
+from nutruck.benchmark.kept_list import feasibility_entries, read_kept_list, write_kept_list
+from nutruck.benchmark.runner import RunConfigError, load_rollout, run_benchmark, safe_id
+from nutruck.datatypes import CHALLENGES
+from nutruck.datatypes.interfaces import TrajectoryPlanner
+from nutruck.report.tables import summary_table, write_summary
 
 CONTROLLER = "pure-pursuit"
 
@@ -182,7 +184,8 @@ def test_rows_summary_and_rollouts(tmp_path, scenes):
         assert res.summary[c]["CLS"] == pytest.approx(100 * sub["score"].mean(), abs=1e-6)
         assert res.summary[c]["CLS-Safe"] == pytest.approx(100 * sub["cls_safe"].mean(), abs=1e-6)
     np.testing.assert_allclose(res.rows["cls_safe"], res.rows["score"] * res.rows["nrs"], atol=1e-6)
-    assert (tmp_path / "summary.md").read_text() == res.table
+    path = write_summary(tmp_path, "expert", CONTROLLER, res.summary)
+    assert path.read_text() == summary_table("expert", CONTROLLER, res.summary)
     ro = load_rollout(tmp_path, scenes[1].id, "static")
     assert str(ro["scenario_id"]) == scenes[1].id and ro["ego_xy"].shape == (scenes[1].sim_num_steps + 1, 2)
     assert ro["ltr"].shape[0] == scenes[1].sim_num_steps * int(ro["substeps"])

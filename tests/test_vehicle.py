@@ -12,6 +12,7 @@ from nutruck.vehicle import (ACTION_DIMS, BicycleParams, DETModel, DETParams, Ki
                              expand_action, load_params, reduce_control)
 from nutruck.vehicle import _fastpath
 from nutruck.vehicle.params import DEFAULT_PARAMS_PATH
+from nutruck.vehicle.poses import car_pose_from_state, car_state_from_pose, det_pose_from_state, det_state_from_pose
 
 F64 = torch.float64
 
@@ -406,16 +407,21 @@ def test_cuda_matches_cpu():
     torch.testing.assert_close(gpu.states.cpu(), cpu.states, rtol=1e-4, atol=1e-3)
 
 
-def test_box_pose_round_trip():
-    m = DETModel(fast=False)
+def test_pose_state_round_trip():
+    """DET: box-centre pose and velocity -> CoG state -> the same pose and velocity (rigid body)."""
+    p = DETParams()
     xy = torch.tensor([[3.0, 4.0]], dtype=F64)
     hd = torch.tensor([0.8], dtype=F64)
-    st = m.state_from_box(xy, hd, torch.tensor([5.0], dtype=F64))
-    bxy, bh = m.box_pose(st)
-    torch.testing.assert_close(bxy, xy)
+    vel = torch.tensor([[4.0, 3.5]], dtype=F64)
+    wz = torch.tensor([0.3], dtype=F64)
+    st = det_state_from_pose(xy, hd, vel, wz, p.cog_to_center)
+    back = det_pose_from_state(st, p.cog_to_center)
+    torch.testing.assert_close(back["xy"], xy)
+    torch.testing.assert_close(back["vel"], vel)
+    torch.testing.assert_close(back["yaw_rate"], wz)
     # the CoG lies ahead of the box centre by -cog_to_center
     assert torch.dot(st[0, 3:5] - xy[0], torch.tensor([math.cos(0.8), math.sin(0.8)], dtype=F64)) == pytest.approx(
-        -m.params.cog_to_center)
+        -p.cog_to_center)
 
 
 # ----- kinematic bicycle -----------------------------------------------------------------------------------
@@ -446,9 +452,10 @@ def test_bicycle_circle_and_centre_conversion():
     centre = torch.tensor([0.0, radius], dtype=F64)
     torch.testing.assert_close((states[0, :, :2] - centre).norm(dim=-1), torch.full((401,), radius, dtype=F64),
                                rtol=2e-3, atol=0)
-    xy, hd = car.center_pose(states[:, -1])
-    back = car.state_from_center(xy, hd)
-    torch.testing.assert_close(back[:, :3], states[:, -1, :3])
+    end = states[:, -1]
+    pose = car_pose_from_state(end, 3.089, BicycleParams().rear_axle_to_center)
+    back = car_state_from_pose(pose["xy"], pose["heading"], pose["vel"], BicycleParams().rear_axle_to_center)
+    torch.testing.assert_close(back[:, :4], end[:, :4])
     assert BicycleParams().rear_axle_to_center == pytest.approx(5.176 / 2 - 1.127)
     assert BicycleParams.for_det(DETParams()).wheelbase == pytest.approx(5.0)
 

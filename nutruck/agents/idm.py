@@ -43,6 +43,7 @@ import torch
 from ..geometry import box_corners, boxes_overlap, lane_polygons, points_in_polygons, project_on_polylines, wrap_angle
 from ..scenario.schema import DT, ObjectType, TrafficLightState
 from . import _idm_kernels
+from .replay import AgentTracks
 
 
 @dataclass(frozen=True)
@@ -76,23 +77,28 @@ OPEN_LOOP_TYPES = (ObjectType.PEDESTRIAN, ObjectType.TRAFFIC_CONE, ObjectType.BA
 
 
 class IDMAgents:
-    """The reactive agents of one :class:`nutruck.sim.engine.Simulation`.
+    """The reactive agents of a run: they own its :class:`~nutruck.agents.replay.AgentTracks`.
 
-    Built from the simulation's replayed buffers (which it edits in place: IDM slots get the snapped
-    poses, dropped slots become invalid over the window); :meth:`step` writes sample ``k + 1``.
+    Built from the replayed ``tracks`` (which it then edits in place: IDM slots get the snapped poses,
+    dropped slots become invalid over the window) and the ego at the window's first sample (``ego_xy``
+    ``(B, 2)``, ``ego_heading`` ``(B,)``, ``ego_size`` ``(B, 3)``); ``num_steps`` is the run's number of
+    planner steps N.  :meth:`step` writes sample ``k + 1`` from the states at sample ``k``.
     Shapes: B scenarios, A track slots, V the most candidate vehicles of a scenario (placement only), n the
     agents kept (flat over the batch), M path points, G lanes per path, P (agent, object) pairs.
     """
 
-    def __init__(self, batch, sim, params: IDMParams | None = None):
+    def __init__(self, batch, tracks: AgentTracks, num_steps: int, ego_xy: torch.Tensor, ego_heading: torch.Tensor,
+                 ego_size: torch.Tensor, params: IDMParams | None = None):
         self.p = params or IDMParams()
-        self.batch, self.sim = batch, sim
-        dev, dt_ = sim.device, sim.dtype
-        K = sim.K
+        self.batch, self.tracks = batch, tracks
+        K = self.K = tracks.history
+        self.N = num_steps
+        self.ego_size, self._ego0 = ego_size, (ego_xy, ego_heading)
+        dev, dt_ = tracks.xy.device, tracks.xy.dtype
         B, A = batch.agent_type.shape
         self.B, self.A = B, A
         types = batch.agent_type
-        valid0 = sim.agent_valid[:, :, K]
+        valid0 = tracks.valid[:, :, K]
         vehicle = (types == int(ObjectType.VEHICLE)) & valid0
         open_loop = torch.zeros_like(vehicle)
         for t in OPEN_LOOP_TYPES:
@@ -110,10 +116,10 @@ class IDMAgents:
         slot = order
         cand = vehicle.gather(1, slot) if V else torch.zeros(B, 0, dtype=torch.bool, device=dev)
         bi = torch.arange(B, device=dev)[:, None]
-        xy0 = sim.agent_xy[bi, slot, K]  # (B, V, 2)
-        h0 = sim.agent_heading[bi, slot, K]
-        v0 = torch.linalg.norm(sim.agent_vel[bi, slot, K], dim=-1)
-        size = sim.agent_size[bi, slot, K]  # (B, V, 3)
+        xy0 = tracks.xy[bi, slot, K]  # (B, V, 2)
+        h0 = tracks.heading[bi, slot, K]
+        v0 = torch.linalg.norm(tracks.vel[bi, slot, K], dim=-1)
+        size = tracks.size[bi, slot, K]  # (B, V, 3)
 
         start_lane, start_arc = self._start_lanes(xy0, h0, cand)
         placed = cand & (start_lane >= 0)
@@ -138,7 +144,7 @@ class IDMAgents:
         self.alive = ~self._overlapping(xy, hd, open_loop & valid0)
         self._flatten()
 
-        # edit the simulation's buffers over the window: only IDM agents and open-loop objects remain
+        # edit the tracks over the window: only IDM agents and open-loop objects remain
         self._keep_open_loop_only()
         self._posed = (self.s, *self._pose(self.s))
         self._write(K, *self._posed[1:])
@@ -147,10 +153,10 @@ class IDMAgents:
     def _keep_open_loop_only(self) -> None:
         """Over the window, invalidate (and zero) every slot but the open-loop objects; IDM slots are then
         written sample by sample."""
-        sim, K = self.sim, self.sim.K
-        sim.agent_valid[:, :, K:] &= self.open_loop[:, :, None]
-        gone = ~sim.agent_valid[:, :, K:]
-        for buf in (sim.agent_xy, sim.agent_heading, sim.agent_vel, sim.agent_size):
+        tr, K = self.tracks, self.K
+        tr.valid[:, :, K:] &= self.open_loop[:, :, None]
+        gone = ~tr.valid[:, :, K:]
+        for buf in (tr.xy, tr.heading, tr.vel, tr.size):
             w = buf[:, :, K:]
             w.masked_fill_(gone if w.dim() == 3 else gone[..., None], 0.0)
 
@@ -209,7 +215,7 @@ class IDMAgents:
 
         Agents ``(B', V')`` (here the flat list of placed agents, ``V' = 1``) in scenarios ``bi`` ``(B', 1)``;
         ``vmax`` the speed the path must last the window at."""
-        batch, p, sim = self.batch, self.p, self.sim
+        batch, p = self.batch, self.p
         B, V = start_lane.shape
         dev, dt_ = start_arc.device, start_arc.dtype
         pts, pvalid = batch.lane_centerline, batch.lane_point_valid
@@ -217,7 +223,7 @@ class IDMAgents:
         kappa0 = _start_curvature(pts, pvalid)  # (B, L)
         t0 = (batch.sim_start).clamp_max(batch.lane_traffic_light.shape[1] - 1)
         tl0 = batch.lane_traffic_light[torch.arange(self.B, device=dev), t0].long()  # (B, L)
-        need = start_arc + 1.1 * vmax * sim.N * DT + p.minimum_path_length + p.headway_time * vmax  # (B, V)
+        need = start_arc + 1.1 * vmax * self.N * DT + p.minimum_path_length + p.headway_time * vmax  # (B, V)
 
         lanes = [torch.where(placed, start_lane, torch.full_like(start_lane, -1))]
         total = torch.where(placed, seglen[bi, start_lane], torch.zeros_like(start_arc))
@@ -292,14 +298,15 @@ class IDMAgents:
         """``(n,)`` whether each placed agent's snapped box (centre ``(n, 2)``, heading ``(n,)``) overlaps the
         ego, an open-loop object ``ol`` ``(B, A)`` or an earlier placed agent of its scenario; only pairs whose
         circumscribed circles meet are tested."""
-        sim, K = self.sim, self.sim.K
+        tr, K = self.tracks, self.K
         size, b = self.size, self.b
         corners = box_corners(xy, hd, size[:, 0], size[:, 1])  # (n, 4, 2)
-        ego_c = box_corners(sim.ego_xy[:, K], sim.ego_heading[:, K], sim.ego_size[:, 0], sim.ego_size[:, 1])  # (B, 4, 2)
+        ego_xy, ego_heading = self._ego0
+        ego_c = box_corners(ego_xy, ego_heading, self.ego_size[:, 0], self.ego_size[:, 1])  # (B, 4, 2)
         hit = boxes_overlap(corners, ego_c[b])
         rad = 0.5 * torch.hypot(size[:, 0], size[:, 1])
         ob, os_ = torch.nonzero(ol, as_tuple=True)
-        o_xy, o_h, o_size = sim.agent_xy[ob, os_, K], sim.agent_heading[ob, os_, K], sim.agent_size[ob, os_, K]
+        o_xy, o_h, o_size = tr.xy[ob, os_, K], tr.heading[ob, os_, K], tr.size[ob, os_, K]
         o_rad = 0.5 * torch.hypot(o_size[:, 0], o_size[:, 1])
         # (agent, object) and (agent, earlier agent) pairs of a scenario whose circles meet (the 1 mm of slack
         # is far above rounding, so the distance's rounding cannot drop a pair whose boxes overlap)
@@ -324,7 +331,7 @@ class IDMAgents:
         Objects: each scenario's ego, every agent, every open-loop slot valid at some sample of the window.
         Pairs: every agent with every object of its scenario but itself, grouped by agent (``Jmax`` at most
         per agent); the dense ``(n, Jmax)`` tables hold pair ``q`` at flat position ``pair_dense[q]``."""
-        sim, dev, K = self.sim, self.sim.device, self.sim.K
+        dev, K = self.tracks.xy.device, self.K
         B, A = self.B, self.A
         keep = torch.nonzero(self.alive).flatten()
         for name in ("b", "slot", "s", "v", "size", "seq", "seg_end", "seg_start", "length", "path", "path_heading", "point_v0"):
@@ -332,7 +339,7 @@ class IDMAgents:
         self.n = n = keep.numel()
         ab = self.b
         self.alive = torch.ones(n, dtype=torch.bool, device=dev)
-        ol_any = self.open_loop & sim.agent_valid[:, :, K:].any(-1)
+        ol_any = self.open_loop & self.tracks.valid[:, :, K:].any(-1)
         olb, ols = torch.nonzero(ol_any, as_tuple=True)
         self.ol_b, self.ol_slot = olb, ols
         # object o: ego (o < B), agent o - B (o < B + n), open-loop slot o - B - n
@@ -363,19 +370,19 @@ class IDMAgents:
         of at most ``COARSE_STRIDE * window_spacing`` between two path points, so within that plus half the chord
         of a path point: compared here bounding box (of the object's positions) to bounding box (of ``piece``
         path points), which never rejects a candidate."""
-        sim, K, B, n, p = self.sim, self.sim.K, self.B, self.n, self.p
+        tr, K, B, n, p = self.tracks, self.K, self.B, self.n, self.p
         keep = po < B + n
         ol = torch.nonzero(~keep).flatten()
         if ol.numel() == 0:
             return keep
         o = po[ol] - B - n
         ob, os_ = self.ol_b, self.ol_slot
-        valid = sim.agent_valid[ob, os_, K:]
-        xy = sim.agent_xy[ob, os_, K:]
+        valid = tr.valid[ob, os_, K:]
+        xy = tr.xy[ob, os_, K:]
         inf = torch.tensor(float("inf"), dtype=xy.dtype, device=xy.device)
         o_lo = torch.where(valid[..., None], xy, inf).amin(1)  # (n_ol, 2)
         o_hi = torch.where(valid[..., None], xy, -inf).amax(1)
-        size = sim.agent_size[ob, os_, K:]
+        size = tr.size[ob, os_, K:]
         o_rad = torch.where(valid, 0.5 * torch.hypot(size[..., 0], size[..., 1]), torch.zeros_like(inf)).amax(1)
         M = self.M
         pad = (-M) % piece
@@ -402,65 +409,69 @@ class IDMAgents:
         return p0 + w[:, None] * (p1 - p0), self.path_heading.gather(1, i[:, None])[:, 0]
 
     def _write(self, j, xy, hd):
-        """Write the agents' poses into the simulation's buffers at buffer sample ``j``: the alive ones valid,
+        """Write the agents' poses into the tracks at buffer sample ``j``: the alive ones valid,
         the removed ones invalid and zero (as the window was cleared at the build)."""
         a = self.alive
         m = a[:, None]
         vel = self.v[:, None] * torch.stack([torch.cos(hd), torch.sin(hd)], -1)
         zero = torch.zeros((), dtype=xy.dtype, device=xy.device)
-        for buf, val in ((self.sim.agent_xy, torch.where(m, xy, zero)), (self.sim.agent_heading, torch.where(a, hd, zero)),
-                         (self.sim.agent_vel, torch.where(m, vel, zero)), (self.sim.agent_size, torch.where(m, self.size, zero)),
-                         (self.sim.agent_valid, a)):
+        tr = self.tracks
+        for buf, val in ((tr.xy, torch.where(m, xy, zero)), (tr.heading, torch.where(a, hd, zero)),
+                         (tr.vel, torch.where(m, vel, zero)), (tr.size, torch.where(m, self.size, zero)), (tr.valid, a)):
             _at(buf, j).index_copy_(0, self.lin, val)
 
     # ----- one step -------------------------------------------------------------------------------------------
-    def step(self, k: int) -> None:
-        """Move every IDM agent from sample ``k`` to ``k + 1`` (the ego and the objects at sample k)."""
+    def step(self, k: int, ego_xy: torch.Tensor, ego_heading: torch.Tensor, ego_vel: torch.Tensor, active: torch.Tensor) -> None:
+        """Move every IDM agent from sample ``k`` to ``k + 1``, from the objects and the ego at sample k
+        (``ego_xy`` ``(B, 2)``, ``ego_heading`` ``(B,)``, ``ego_vel`` ``(B, 2)``); agents of scenarios not
+        ``active`` ``(B,)`` stand still."""
         if self.n == 0:
             return
-        p, sim = self.p, self.sim
-        j = sim.K + k
+        p = self.p
+        j = self.K + k
+        ego = (ego_xy, ego_heading, ego_vel)
         # the pose written at the end of the previous step (or the build), unless s was changed since
         posed_s, xy, hd = self._posed
         if posed_s is not self.s:
             xy, hd = self._pose(self.s)
-        far = torch.linalg.norm(xy - sim.ego_xy[self.b, j], dim=-1) > p.radius
+        far = torch.linalg.norm(xy - ego_xy[self.b], dim=-1) > p.radius
         self.alive = self.alive & ~far
         i, _ = self._index(self.s)
         v0 = self.point_v0.gather(1, i[:, None])[:, 0]
-        gap, v_lead = self._leaders(j, v0)
+        gap, v_lead = self._leaders(j, v0, ego)
         v = self.v
         s0, T, a, b = p.min_gap_to_lead_agent, p.headway_time, p.accel_max, p.decel_max
         s_star = s0 + v * T + v * (v - v_lead) / (2.0 * math.sqrt(a * b))
         s_gap = gap.clamp_min(s0)
         acc = (a * (1.0 - (v / v0) ** p.exponent - (s_star / s_gap) ** 2)).clamp(-b, a)
-        run = self.alive & sim.active[self.b]
+        run = self.alive & active[self.b]
         self.s = torch.where(run, (self.s + v * DT).clamp_max(self.length), self.s)
         self.v = torch.where(run, (v + acc * DT).clamp_min(0.0), v)
         nxy, nhd = self._pose(self.s)
         self._posed = (self.s, nxy, nhd)
         self._write(j + 1, nxy, nhd)
 
-    def _objects(self, j):
+    def _objects(self, j, ego):
         """The objects at buffer sample ``j``: centre ``(n_o, 2)``, heading, length, width, speed, valid ``(n_o,)``
-        (agents with their footprint extended ``v T`` ahead)."""
-        sim, B, n = self.sim, self.B, self.n
+        (the ego ``(xy, heading, vel)`` first, then the agents with their footprint extended ``v T`` ahead)."""
+        tr, B, n = self.tracks, self.B, self.n
+        ego_xy, ego_heading, ego_vel = ego
         get = lambda buf: _at(buf, j).index_select(0, self.obj_lin)  # noqa: E731  agents, then open-loop objects
-        xy, h, size, vel, valid = (get(x) for x in (sim.agent_xy, sim.agent_heading, sim.agent_size, sim.agent_vel, sim.agent_valid))
+        xy, h, size, vel, valid = (get(x) for x in (tr.xy, tr.heading, tr.size, tr.vel, tr.valid))
         ext = torch.cat([self.v * self.p.headway_time, torch.zeros_like(h[n:])])
         xy = xy + (0.5 * ext)[:, None] * torch.stack([torch.cos(h), torch.sin(h)], -1)
         valid = torch.cat([self.alive, valid[n:]])
-        return (torch.cat([sim.ego_xy[:, j], xy]), torch.cat([sim.ego_heading[:, j], h]),
-                torch.cat([sim.ego_size[:, 0], size[:, 0] + ext]), torch.cat([sim.ego_size[:, 1], size[:, 1]]),
-                torch.cat([torch.linalg.norm(sim.ego_vel[:, j], dim=-1), torch.linalg.norm(vel, dim=-1)]),
+        return (torch.cat([ego_xy, xy]), torch.cat([ego_heading, h]),
+                torch.cat([self.ego_size[:, 0], size[:, 0] + ext]), torch.cat([self.ego_size[:, 1], size[:, 1]]),
+                torch.cat([torch.linalg.norm(ego_vel, dim=-1), torch.linalg.norm(vel, dim=-1)]),
                 torch.cat([torch.ones(B, dtype=torch.bool, device=xy.device), valid]))
 
-    def _leaders(self, j, v0):
+    def _leaders(self, j, v0, ego):
         """Gap to the leader (front bumper to its nearest point, m) and its speed along the path, ``(n,)``;
-        ``v0`` ``(n,)`` the speed limit where each agent is."""
-        if _idm_kernels.supports(self.s, self.path, self.sim.ego_xy):
-            return self._leaders_c(j, v0)
-        p, sim, batch = self.p, self.sim, self.batch
+        ``v0`` ``(n,)`` the speed limit where each agent is, ``ego`` as for :meth:`_objects`."""
+        if _idm_kernels.supports(self.s, self.path, ego[0]):
+            return self._leaders_c(j, v0, ego)
+        p, batch = self.p, self.batch
         n, dev, dt_ = self.n, self.s.device, self.s.dtype
         half_len = 0.5 * self.size[:, 0]
         # route end: the end of the first lane finishing at least 20 + 1.5 v0 ahead (nuPlan's route extension)
@@ -474,7 +485,7 @@ class IDMAgents:
         v_lead = torch.zeros_like(gap)
 
         # red lights: the start of a RED lane on the path, ahead of the centre and before the route end
-        t = (batch.sim_start + (j - sim.K)).clamp_max(batch.lane_traffic_light.shape[1] - 1)
+        t = (batch.sim_start + (j - self.K)).clamp_max(batch.lane_traffic_light.shape[1] - 1)
         tl = batch.lane_traffic_light[torch.arange(self.B, device=dev), t]  # (B, L)
         red = (tl[self.b[:, None], self.seq.clamp_min(0)] == int(TrafficLightState.RED)) & (self.seq >= 0)
         rel = self.seg_start - self.s[:, None]
@@ -487,7 +498,7 @@ class IDMAgents:
             return gap, v_lead
 
         # the path window of each agent: W points every window_spacing from window_back behind (repeats past the end)
-        o_xy, o_h, o_len, o_wid, o_speed, o_valid = self._objects(j)
+        o_xy, o_h, o_len, o_wid, o_speed, o_valid = self._objects(j, ego)
         o_rad = 0.5 * torch.hypot(o_len, o_wid)
         W, step = p.window_points, COARSE_STRIDE
         start = (self.s - p.window_back).clamp_min(0.0)
@@ -548,12 +559,12 @@ class IDMAgents:
         use = bg < gap
         return torch.where(use, bg, gap), torch.where(use, bv, v_lead)
 
-    def _leaders_c(self, j, v0):
+    def _leaders_c(self, j, v0, ego):
         """:meth:`_leaders` by the C kernels of :mod:`._idm_kernels` (the same numbers)."""
-        p, sim, batch = self.p, self.sim, self.batch
-        t = (batch.sim_start + (j - sim.K)).clamp_max(batch.lane_traffic_light.shape[1] - 1)
+        p, batch = self.p, self.batch
+        t = (batch.sim_start + (j - self.K)).clamp_max(batch.lane_traffic_light.shape[1] - 1)
         tl = batch.lane_traffic_light[torch.arange(self.B, device=t.device), t].to(torch.int8)  # (B, L)
-        o_xy, o_h, o_len, o_wid, o_speed, o_valid = self._objects(j)
+        o_xy, o_h, o_len, o_wid, o_speed, o_valid = self._objects(j, ego)
         o_rad = 0.5 * torch.hypot(o_len, o_wid)
         k = min(FINE_CANDIDATES, self.Jmax)
         c = lambda x: x.contiguous()  # noqa: E731

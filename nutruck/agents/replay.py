@@ -8,11 +8,37 @@ log index of each buffer sample; :func:`replay_agents` cuts the tracks to it.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from ..scenario.batch import ScenarioBatch
 
 _FIELDS = ("xy", "heading", "vel", "size", "valid")
+
+
+@dataclass
+class AgentTracks:
+    """The objects of a run over its buffer samples ``J = history + N + 1`` (the ``history`` samples before
+    the window, then the window's N + 1), every track slot of the batch: what the observation shows and the
+    history records.  Log replay fills them once; reactive agents (:class:`nutruck.agents.idm.IDMAgents`)
+    own them and write each next sample.  Samples outside the log, and padding slots, are invalid and zero.
+    """
+
+    xy: torch.Tensor
+    """``(B, A, J, 2)``."""
+    heading: torch.Tensor
+    """``(B, A, J)``."""
+    vel: torch.Tensor
+    """``(B, A, J, 2)`` map frame."""
+    size: torch.Tensor
+    """``(B, A, J, 3)`` length, width, height."""
+    valid: torch.Tensor
+    """``(B, A, J)`` bool."""
+    type: torch.Tensor
+    """``(B, A)`` long :class:`~nutruck.scenario.schema.ObjectType`, -1 for padding."""
+    history: int
+    """K: the buffer index of the window's first sample."""
 
 
 def window_index(batch: ScenarioBatch, num_samples: int, history: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -48,10 +74,9 @@ def lazy_zeros(shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
     return torch.zeros(shape, dtype=like.dtype, device=like.device)
 
 
-def replay_agents(batch: ScenarioBatch, num_samples: int, history: int, copy: bool = False) -> dict[str, torch.Tensor]:
-    """Every track replayed from the log over ``history + num_samples`` samples: ``xy (B, A, K', 2)``,
-    ``heading (B, A, K')``, ``vel (B, A, K', 2)``, ``size (B, A, K', 3)``, ``valid (B, A, K')`` bool, with
-    ``K' = history + num_samples``.  Samples outside the log are invalid and zero.
+def replay_agents(batch: ScenarioBatch, num_samples: int, history: int, copy: bool = False) -> AgentTracks:
+    """Every track replayed from the log over ``K' = history + num_samples`` samples (:class:`AgentTracks`).
+    Samples outside the log are invalid and zero.
 
     When every scenario starts at the same index with enough log on both sides, the values are views into
     the batch (no copy; ``valid`` is always a fresh tensor); ``copy=True`` forces copies (for callers that
@@ -68,7 +93,7 @@ def replay_agents(batch: ScenarioBatch, num_samples: int, history: int, copy: bo
         if copy:
             out = {k: v.clone() for k, v in out.items()}
         out["valid"] = batch.agent_valid[:, :, w].clone()  # padding past a scenario's own end is already invalid
-        return out
+        return AgentTracks(**out, type=batch.agent_type, history=history)
     # zero buffers, then per scenario one slice copy of its real tracks over the part of the window that
     # lies inside the log (the rest, and the padding slots, stay zero)
     B, A = batch.agent_valid.shape[:2]
@@ -81,4 +106,4 @@ def replay_agents(batch: ScenarioBatch, num_samples: int, history: int, copy: bo
             continue
         for k in _FIELDS:
             out[k][b, :n, src_lo - lo : src_hi - lo] = src[k][b, :n, src_lo:src_hi]
-    return out
+    return AgentTracks(**out, type=batch.agent_type, history=history)

@@ -1,4 +1,4 @@
-"""Controllers: from a planned trajectory to the vehicle's control (see :mod:`nutruck.sim.interfaces`).
+"""Controllers: from a planned trajectory to the vehicle's control (see :mod:`nutruck.datatypes.interfaces`).
 
 ``CONTROLLERS`` maps the names the command line accepts to controller classes (constructed without
 arguments).  ``pure-pursuit`` and ``log-playback`` work for both vehicles (they dispatch on

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from ..sim.interfaces import Controller, Observation
+from ..datatypes.interfaces import Controller, Observation
 
 
 class LogPlaybackController(Controller):

@@ -22,7 +22,8 @@ from dataclasses import dataclass
 import torch
 
 from ..scenario.batch import ScenarioBatch
-from ..sim.interfaces import Controller, Observation
+from ..datatypes.interfaces import Controller, Observation
+from ..vehicle.actions import expand_action
 from .tracking import DT, lookahead_point_xy, plan_heading_unit, planned_speed_xy, reference_xy
 
 
@@ -135,8 +136,6 @@ class PurePursuitController(Controller):
         torque = torch.where(stopping, torch.full_like(torque, -0.5 * p.torque_brake_max), torque)
         self._integral = torch.where(stopping, torch.zeros_like(self._integral), self._integral)
         z = torch.zeros_like(delta)
-        from ..vehicle.actions import expand_action
-
         return expand_action("A4", torch.stack([torque, delta, z, -delta], dim=-1))
 
     # ----- car -----------------------------------------------------------------------------------------

@@ -2,16 +2,15 @@
 and reference DET states for model-based trackers.
 
 ``plan`` is always ``(B, H, 3)`` box-centre poses at ``t + 0.1 (j + 1)`` (see
-:class:`nutruck.sim.interfaces.TrajectoryPlanner`).
+:class:`nutruck.datatypes.interfaces.TrajectoryPlanner`).
 """
 
 from __future__ import annotations
 
 import torch
 
-from ..sim.placement import det_state_from_pose
-
-DT = 0.1
+from ..scenario.schema import DT
+from ..vehicle.poses import det_state_from_pose
 
 
 def _pair(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

@@ -43,15 +43,21 @@ def savgol_matrix(n: int, window: int, polyorder: int, deriv: int = 0, delta: fl
     return savgol_filter(np.eye(n), window_length=window, polyorder=polyorder, deriv=deriv, delta=delta, axis=0)
 
 
+MIN_SAMPLES = 4
+"""The fewest valid samples the six filters can take (the yaw acceleration's polynomial of order 3 needs 4);
+a scenario with fewer gets NaN comfort checks (the runner reports it as a failed row)."""
+
+
 def savgol(y: torch.Tensor, n: torch.Tensor, window: int, polyorder: int, deriv: int = 0, delta: float = 1.0) -> torch.Tensor:
     """Savitzky-Golay filter (``mode='interp'``) of the first ``n[b]`` samples of each row of ``y`` ``(B, K)``;
-    the window is ``min(window, n)`` as in the devkit.  Entries past ``n`` are 0."""
+    the window is ``min(window, n)`` as in the devkit.  Entries past ``n`` are 0, and so are rows too short
+    for ``polyorder`` (which :func:`comfort` marks NaN)."""
     out = torch.zeros_like(y)
     for length in torch.unique(n).tolist():
         rows = (n == length).nonzero().flatten()
         w = min(window, length)
         if polyorder >= w:
-            raise ValueError(f"comfort filter: polyorder {polyorder} needs more than {length} samples")
+            continue
         M = torch.as_tensor(savgol_matrix(int(length), int(w), polyorder, deriv, float(delta)), dtype=y.dtype, device=y.device)
         out[rows, :length] = y[rows, :length] @ M.T
     return out
@@ -112,4 +118,7 @@ def comfort(frame: MetricFrame, config: MetricConfig, nuplan_lateral: bool) -> d
         "ego_yaw_acceleration": within(yaw_acc, -config.max_abs_yaw_accel, config.max_abs_yaw_accel),
     }
     out["ego_is_comfortable"] = torch.stack([out[c] for c in CHECKS], -1).prod(-1)
+    short = n < MIN_SAMPLES
+    if bool(short.any()):
+        out = {k: torch.where(short, torch.full_like(x, float("nan")), x) for k, x in out.items()}
     return out

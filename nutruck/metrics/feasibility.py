@@ -12,7 +12,7 @@ import torch
 
 from ..scenario.batch import ScenarioBatch
 from ..scenario.schema import ObjectType
-from ..sim.history import SimHistory
+from ..datatypes.history import SimHistory
 from .collisions import overlaps
 from .config import MetricConfig
 from .frame import build_frame

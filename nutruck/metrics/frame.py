@@ -14,8 +14,8 @@ import torch
 
 from ..geometry import box_corners, points_in_polygons_sparse, polygon_bounds
 from ..scenario.batch import ScenarioBatch
-from ..sim.history import SimHistory
-from ..sim.placement import log_offset, place_on_log
+from ..datatypes.history import SimHistory
+from ..datatypes.placement import log_offset, place_on_log
 from . import _lane_kernels
 from .config import MetricConfig
 from .lanes import nonempty

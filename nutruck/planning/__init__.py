@@ -1,4 +1,4 @@
-"""Trajectory planners: they return box-centre poses over at least 8 s (see :mod:`nutruck.sim.interfaces`).
+"""Trajectory planners: they return box-centre poses over at least 8 s (see :mod:`nutruck.datatypes.interfaces`).
 
 ``PLANNERS`` maps the names the command line accepts to planner classes (constructed without arguments).
 """

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ..sim.interfaces import MIN_HORIZON, Observation, TrajectoryPlanner
+from ..datatypes.interfaces import MIN_HORIZON, Observation, TrajectoryPlanner
 
 
 class ConstantVelocityPlanner(TrajectoryPlanner):

@@ -1,7 +1,7 @@
 """The log-replay (expert) planner: the recorded ego's future, placed with the simulated ego's footprint.
 
 At log index t it returns the recorded poses at ``t + 1 .. t + H`` (``Observation.expert_*``: the recorded
-ego moved to the simulated ego's box centre, see :mod:`nutruck.sim.placement`).  Past the last valid
+ego moved to the simulated ego's box centre, see :mod:`nutruck.datatypes.placement`).  Past the last valid
 recorded sample, and across gaps, the last valid pose is extended at its constant velocity (heading held).
 
 The pose at a log index depends only on the record, so the poses at every index a batch's episode can ask
@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 
 from ..scenario.batch import ScenarioBatch
-from ..sim.interfaces import MIN_HORIZON, Observation, TrajectoryPlanner
+from ..datatypes.interfaces import MIN_HORIZON, Observation, TrajectoryPlanner
 
 
 class ExpertPlanner(TrajectoryPlanner):

@@ -1,6 +1,6 @@
 """Animations of saved closed-loop rollouts: what ``nutruck render-rollout`` draws.
 
-A rollout is the dict that :func:`nutruck.sim.runner.load_rollout` returns (positions local to its
+A rollout is the dict that :func:`nutruck.benchmark.runner.load_rollout` returns (positions local to its
 ``origin``, ``n`` samples, ``n - 1`` plans, ``S`` substeps of LTR).  Each frame shows, left, the map (drawn by
 :func:`nutruck.report.scene.draw_map`), the agents as boxes, the truck with its trail and its planned
 trajectory, in a window that follows the truck; right, an LTR gauge with the NRS thresholds and the 100 Hz

@@ -2,7 +2,7 @@
 
 One planner step k (``0 <= k < N``, N the longest window of the batch):
 
-1. :meth:`Simulation.observe` builds the :class:`~nutruck.sim.interfaces.Observation` of sample k;
+1. :meth:`Simulation.observe` builds the :class:`~nutruck.datatypes.interfaces.Observation` of sample k;
 2. the planner returns poses (then the controller a control) or an action (expanded through its pattern);
 3. the vehicle advances one 0.1 s interval (DET: ``substeps`` Euler substeps with the control ramped
    from the previous command; car: one kinematic-bicycle step), or is set onto the log (log playback);
@@ -22,15 +22,18 @@ import math
 
 import torch
 
+from ..agents.idm import IDMAgents
 from ..agents.replay import lazy_zeros, replay_agents, window_index
+from ..control.log_playback import LogPlaybackController
+from ..datatypes import CHALLENGES
+from ..datatypes.history import SimHistory
+from ..datatypes.interfaces import HISTORY, MIN_HORIZON, ActionPlanner, Controller, Observation, TrajectoryPlanner
+from ..datatypes.placement import log_offset, log_yaw_rate, place_on_log
+from ..planning.expert import ExpertPlanner
 from ..scenario.batch import ScenarioBatch
 from ..scenario.schema import DT
-from .history import SimHistory
-from .interfaces import HISTORY, ActionPlanner, Controller, Observation, TrajectoryPlanner
-from .placement import log_offset, log_yaw_rate, place_on_log
+from ..vehicle.actions import expand_action
 from .vehicles import DETVehicle, make_vehicle
-
-CHALLENGES = ("static", "nonreactive", "reactive")
 
 STANDSTILL_SPEED = 0.3
 """m/s: below this recorded speed the initial yaw rate and lateral velocity are set to 0 (heading jitter
@@ -53,9 +56,9 @@ class Simulation:
         if isinstance(planner, ActionPlanner) and vehicle != "det":
             raise ValueError("an action planner drives the DET through an action pattern; vehicle must be 'det'")
         if isinstance(planner, TrajectoryPlanner) and controller is None:
-            from ..control.pure_pursuit import PurePursuitController
-
-            controller = PurePursuitController()
+            raise ValueError(f"the trajectory planner {type(planner).__name__} needs a controller (nutruck.control.CONTROLLERS)")
+        if isinstance(planner, ActionPlanner) and controller is not None:
+            raise ValueError(f"the action planner {type(planner).__name__} drives the wheels itself; pass no controller")
         if controller is not None and not isinstance(controller, Controller):
             raise TypeError(f"controller must be a Controller, got {type(controller).__name__}")
         if controller is not None and getattr(controller, "vehicle", None) not in (None, vehicle):
@@ -129,18 +132,13 @@ class Simulation:
         else:
             self._write_ego(0, self.state, acc0, torch.ones(B, dtype=torch.bool, device=self.device))
 
-        # agents
-        ag = replay_agents(batch, N + 1, self.K, copy=challenge == "reactive")  # IDM edits the buffers in place
-        self.agent_xy, self.agent_heading, self.agent_vel = ag["xy"], ag["heading"], ag["vel"]
-        self.agent_size, self.agent_valid = ag["size"], ag["valid"]
-        self.agent_type = batch.agent_type
+        # agents: the log replayed; none over the window (static); IDM agents that own the tracks (reactive)
+        self.tracks = replay_agents(batch, N + 1, self.K, copy=challenge == "reactive")  # IDM edits them in place
         self.idm = None
         if challenge == "static":
-            self.agent_valid[:, :, self.K :] = False
+            self.tracks.valid[:, :, self.K :] = False
         elif challenge == "reactive":
-            from ..agents.idm import IDMAgents
-
-            self.idm = IDMAgents(batch, self)
+            self.idm = IDMAgents(batch, self.tracks, N, self.ego_xy[:, self.K], self.ego_heading[:, self.K], self.ego_size)
 
         self.planner.reset(batch)
         if self.controller is not None:
@@ -148,7 +146,7 @@ class Simulation:
 
     def _robust_start(self, v0: torch.Tensor, w0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The truck's initial velocity ``(B, 2)`` and yaw rate ``(B,)`` with the yaw rate measured over
-        +-0.3 s (:func:`~nutruck.sim.placement.log_yaw_rate` with ``span=3``) and the recorded velocity moved
+        +-0.3 s (:func:`~nutruck.datatypes.placement.log_yaw_rate` with ``span=3``) and the recorded velocity moved
         rigidly to the truck's box centre with it (``v + w x r``)."""
         batch, b = self.batch, torch.arange(self.B, device=self.device)
         w = log_yaw_rate(batch.ego_heading, batch.ego_valid, span=3)[b, batch.sim_start]
@@ -192,7 +190,7 @@ class Simulation:
 
     # ----- one step ----------------------------------------------------------------------------------------
     def observe(self) -> Observation:
-        k, K, j = self.k, self.K, self.K + self.k
+        k, K, j, tr = self.k, self.K, self.K + self.k, self.tracks
         batch = self.batch
         log_index = batch.sim_start + k
         T = batch.lane_traffic_light.shape[1]
@@ -209,10 +207,10 @@ class Simulation:
             ego_history_vel=self.ego_vel[:, j - K : j + 1], ego_history_valid=self.ego_valid[:, j - K : j + 1],
             vehicle=self.vehicle_name, vehicle_params=self.veh.params,
             vehicle_state=self.state, control_prev=self.u_prev,
-            agent_xy=self.agent_xy[:, :, j], agent_heading=self.agent_heading[:, :, j], agent_vel=self.agent_vel[:, :, j],
-            agent_size=self.agent_size[:, :, j], agent_type=self.agent_type, agent_valid=self.agent_valid[:, :, j],
-            agent_history_xy=self.agent_xy[:, :, j - K : j + 1], agent_history_heading=self.agent_heading[:, :, j - K : j + 1],
-            agent_history_vel=self.agent_vel[:, :, j - K : j + 1], agent_history_valid=self.agent_valid[:, :, j - K : j + 1],
+            agent_xy=tr.xy[:, :, j], agent_heading=tr.heading[:, :, j], agent_vel=tr.vel[:, :, j],
+            agent_size=tr.size[:, :, j], agent_type=tr.type, agent_valid=tr.valid[:, :, j],
+            agent_history_xy=tr.xy[:, :, j - K : j + 1], agent_history_heading=tr.heading[:, :, j - K : j + 1],
+            agent_history_vel=tr.vel[:, :, j - K : j + 1], agent_history_valid=tr.valid[:, :, j - K : j + 1],
             traffic_light=tl, batch=batch,
             expert_xy=self.expert["xy"], expert_heading=self.expert["heading"], expert_vel=self.expert["vel"],
             expert_valid=self.expert["valid"],
@@ -270,7 +268,8 @@ class Simulation:
             self._write_ego(k + 1, self.state, acc, ok)
         self.sample_valid[:, k + 1] = ok
         if self.idm is not None:
-            self.idm.step(k)
+            j = self.K + k
+            self.idm.step(k, self.ego_xy[:, j], self.ego_heading[:, j], self.ego_vel[:, j], self.active)
         self.k += 1
 
     def _decide(self, obs: Observation) -> torch.Tensor:
@@ -278,8 +277,6 @@ class Simulation:
         k = self.k
         active = obs.active
         if isinstance(self.planner, ActionPlanner):
-            from ..vehicle.actions import expand_action
-
             a = self.planner.act(obs)
             bad = ~torch.isfinite(a).reshape(self.B, -1).all(-1)
             self._fail(bad, f"action planner returned a non-finite action at step {k}")
@@ -289,8 +286,9 @@ class Simulation:
             if plan.dim() != 3 or plan.shape[0] != self.B or plan.shape[2] != 3:
                 raise ValueError(f"{type(self.planner).__name__}.plan returned shape {tuple(plan.shape)}, expected ({self.B}, H, 3)")
             if self.plan is None:
-                if plan.shape[1] < 80:
-                    raise ValueError(f"{type(self.planner).__name__}.plan returned {plan.shape[1]} poses; at least 80 (8 s) are required")
+                if plan.shape[1] < MIN_HORIZON:
+                    raise ValueError(f"{type(self.planner).__name__}.plan returned {plan.shape[1]} poses; at least "
+                                     f"{MIN_HORIZON} ({MIN_HORIZON * DT:g} s) are required")
                 self.plan = lazy_zeros((self.B, self.N, plan.shape[1], 3), self.ego_xy)
             plan = plan.to(self.dtype)
             if not _all_finite(plan):
@@ -358,21 +356,21 @@ class Simulation:
 
     # ----- the record ----------------------------------------------------------------------------------------
     def history(self) -> SimHistory:
-        K = self.K
+        K, tr = self.K, self.tracks
         if self.k < self.N:  # stopped early (nothing left running): freeze the remaining samples
             off = torch.zeros(self.B, dtype=torch.bool, device=self.device)
             for s in range(self.k + 1, self.N + 1):
                 self._write_ego(s, self.state, self.ego_accel[:, K + s - 1], off)
                 self.vehicle_state[:, s] = self.state
-        plan = self.plan if self.plan is not None else torch.zeros(self.B, self.N, 80, 3, dtype=self.dtype, device=self.device)
+        plan = self.plan if self.plan is not None else torch.zeros(self.B, self.N, MIN_HORIZON, 3, dtype=self.dtype, device=self.device)
         return SimHistory(
             ids=list(self.batch.ids), origin=self.batch.origin, dt=DT, substeps=self.S, vehicle=self.vehicle_name,
             sample_valid=self.sample_valid,
             ego_xy=self.ego_xy[:, K:], ego_heading=self.ego_heading[:, K:], ego_vel=self.ego_vel[:, K:],
             ego_accel=self.ego_accel[:, K:], ego_yaw_rate=self.ego_yaw_rate[:, K:], ego_size=self.ego_size.clone(),
             rear_axle_to_center=self.rear_axle_to_center.clone(), vehicle_state=self.vehicle_state, control=self.control, plan=plan,
-            agent_xy=self.agent_xy[:, :, K:], agent_heading=self.agent_heading[:, :, K:], agent_vel=self.agent_vel[:, :, K:],
-            agent_size=self.agent_size[:, :, K:], agent_type=self.agent_type, agent_valid=self.agent_valid[:, :, K:],
+            agent_xy=tr.xy[:, :, K:], agent_heading=tr.heading[:, :, K:], agent_vel=tr.vel[:, :, K:],
+            agent_size=tr.size[:, :, K:], agent_type=tr.type, agent_valid=tr.valid[:, :, K:],
             ltr=self.ltr, wheel_load=self.wheel_load, substep_valid=self.substep_valid,
             failed=self.failed.clone(), failure=list(self.failure),
         )
@@ -389,13 +387,15 @@ def _all_finite(*tensors: torch.Tensor) -> bool:
 
 def simulate(batch: ScenarioBatch, planner, controller=None, challenge: str = "nonreactive", vehicle: str = "det",
              det_params=None, car_params=None, fast: bool = True) -> SimHistory:
-    """Run ``planner`` (and ``controller``; default: pure pursuit) closed-loop on every scenario of ``batch``.
+    """Run ``planner`` closed-loop on every scenario of ``batch``: a trajectory planner through ``controller``
+    (one of :data:`nutruck.control.CONTROLLERS`), an action planner with ``controller=None``.
 
     ``challenge``: ``static`` (no agents), ``nonreactive`` (every object replayed from the log) or
     ``reactive`` (vehicles present at the first sample driven by IDM, pedestrians and static objects
     replayed, bicycles dropped).  ``vehicle``: ``det`` (the truck, :class:`~nutruck.vehicle.det.DETModel`
     at 100 Hz) or ``car`` (nuPlan's kinematic bicycle with the Pacifica at 10 Hz).  ``fast`` lets the
-    DET model use its fused C fast path (``fast=False``: the eager torch reference).  Returns the filled :class:`~nutruck.sim.history.SimHistory`.
+    DET model use its fused C fast path (``fast=False``: the eager torch reference).
+    Returns the filled :class:`~nutruck.datatypes.history.SimHistory`.
     """
     sim = Simulation(batch, planner, controller, challenge, vehicle, det_params, car_params, fast=fast)
     while not sim.done:
@@ -410,8 +410,5 @@ def expert_history(batch: ScenarioBatch, vehicle: str = "det", det_params=None, 
     No dynamics are integrated, so ``ltr`` and ``wheel_load`` are zeros (unknown); ``control`` is zero for
     the DET and the recorded (acceleration, steering rate) for the car.
     """
-    from ..control.log_playback import LogPlaybackController
-    from ..planning.expert import ExpertPlanner
-
     return simulate(batch, ExpertPlanner(), LogPlaybackController(), challenge="nonreactive", vehicle=vehicle,
                     det_params=det_params, car_params=car_params)

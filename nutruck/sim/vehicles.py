@@ -13,8 +13,11 @@ from typing import NamedTuple
 
 import torch
 
+from ..vehicle import poses
+from ..vehicle.bicycle import KinematicBicycle
+from ..vehicle.det import DETModel
+from ..vehicle import params as params_file
 from ..vehicle.params import BicycleParams, DETParams
-from . import placement
 
 
 class Step(NamedTuple):
@@ -43,15 +46,13 @@ def _shipped_params() -> DETParams:
     simulated steps) and again only when the file changes; :class:`DETParams` is frozen, so one instance
     can be shared."""
     global _SHIPPED
-    from ..vehicle.params import DEFAULT_PARAMS_PATH, load_params
-
     try:
-        st = Path(DEFAULT_PARAMS_PATH).stat()
+        st = Path(params_file.DEFAULT_PARAMS_PATH).stat()
     except OSError:
-        return load_params()  # raises its own error naming the file
-    key = (str(DEFAULT_PARAMS_PATH), st.st_mtime_ns, st.st_size)
+        return params_file.load_params()  # raises its own error naming the file
+    key = (str(params_file.DEFAULT_PARAMS_PATH), st.st_mtime_ns, st.st_size)
     if _SHIPPED is None or _SHIPPED[0] != key:
-        _SHIPPED = (key, load_params())
+        _SHIPPED = (key, params_file.load_params())
     return _SHIPPED[1]
 
 
@@ -62,8 +63,6 @@ class DETVehicle:
     control_dim = 12
 
     def __init__(self, params: DETParams | None = None, fast: bool = True):
-        from ..vehicle.det import DETModel
-
         self.params = params if params is not None else _shipped_params()
         self.model = DETModel(self.params, fast=fast)
         self.substeps = int(self.params.substeps)
@@ -72,7 +71,7 @@ class DETVehicle:
 
     def initial_state(self, xy, heading, vel, yaw_rate) -> torch.Tensor:
         """``(B, 6)`` CoG state from the box-centre pose, map-frame velocity and yaw rate."""
-        return placement.det_state_from_pose(xy, heading, vel, yaw_rate, self.params.cog_to_center)
+        return poses.det_state_from_pose(xy, heading, vel, yaw_rate, self.params.cog_to_center)
 
     state_from_pose = initial_state
 
@@ -91,7 +90,7 @@ class DETVehicle:
         return Step(r.state, r.control, r.ltr, r.fz, acc, acc0)
 
     def pose(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
-        return placement.det_pose_from_state(state, self.params.cog_to_center)
+        return poses.det_pose_from_state(state, self.params.cog_to_center)
 
 
 class CarVehicle:
@@ -103,8 +102,6 @@ class CarVehicle:
     substeps = 1
 
     def __init__(self, params: BicycleParams | None = None, dt: float = 0.1):
-        from ..vehicle.bicycle import KinematicBicycle
-
         self.params = params if params is not None else BicycleParams()
         self.model = KinematicBicycle(self.params, wrap_heading=False)  # continuous heading, as the schema keeps it
         self.dt = dt
@@ -113,7 +110,7 @@ class CarVehicle:
 
     def initial_state(self, xy, heading, vel, yaw_rate) -> torch.Tensor:
         """``(B, 6)`` rear-axle state [x, y, heading, v, steering, accel]; steering and acceleration 0."""
-        return placement.car_state_from_pose(xy, heading, vel, self.rear_axle_to_center)
+        return poses.car_state_from_pose(xy, heading, vel, self.rear_axle_to_center)
 
     def state_from_pose(self, xy, heading, vel, yaw_rate) -> torch.Tensor:
         """As :meth:`initial_state`, with the steering angle that gives ``yaw_rate`` at that speed (log
@@ -133,7 +130,7 @@ class CarVehicle:
         return Step(nxt, u, z, state.new_zeros(state.shape[0], 1, 6), acc)
 
     def pose(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
-        return placement.car_pose_from_state(state, self.params.wheelbase, self.rear_axle_to_center)
+        return poses.car_pose_from_state(state, self.params.wheelbase, self.rear_axle_to_center)
 
 
 def make_vehicle(vehicle: str, det_params: DETParams | None = None, car_params: BicycleParams | None = None, fast: bool = True):

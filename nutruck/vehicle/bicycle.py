@@ -18,18 +18,12 @@ There is no velocity clipping (v can become negative), as in nuPlan.
 
 from __future__ import annotations
 
-import math
-
 import torch
 
+from ..geometry import wrap_angle
 from .params import BicycleParams
 
 X, Y, HEADING, V, STEER, ACCEL = range(6)
-
-
-def wrap_angle(a: torch.Tensor) -> torch.Tensor:
-    """Angles into [-pi, pi)."""
-    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
 
 
 class KinematicBicycle:
@@ -72,26 +66,3 @@ class KinematicBicycle:
         for n in range(commands.shape[-2]):
             states.append(self.step(states[-1], commands[..., n, :], dt))
         return torch.stack(states, -2)
-
-    # ----- rear axle <-> box centre ----------------------------------------------------------------
-    def center_pose(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Box-centre position ``(..., 2)`` and heading ``(...)`` of a state."""
-        return rear_to_center(state[..., X:Y + 1], state[..., HEADING], self.params.rear_axle_to_center), state[..., HEADING]
-
-    def state_from_center(self, xy: torch.Tensor, heading: torch.Tensor, speed: torch.Tensor | None = None,
-                          steer: torch.Tensor | None = None, accel: torch.Tensor | None = None) -> torch.Tensor:
-        """A state ``(..., 6)`` from a box-centre pose; speed, steering and acceleration default to 0."""
-        zero = torch.zeros_like(heading)
-        rear = center_to_rear(xy, heading, self.params.rear_axle_to_center)
-        return torch.stack((rear[..., 0], rear[..., 1], heading, zero if speed is None else speed,
-                            zero if steer is None else steer, zero if accel is None else accel), -1)
-
-
-def rear_to_center(xy: torch.Tensor, heading: torch.Tensor, rear_axle_to_center: float) -> torch.Tensor:
-    """Box centre ``(..., 2)`` from the rear-axle position ``(..., 2)`` and heading ``(...)``."""
-    return xy + rear_axle_to_center * torch.stack((torch.cos(heading), torch.sin(heading)), -1)
-
-
-def center_to_rear(xy: torch.Tensor, heading: torch.Tensor, rear_axle_to_center: float) -> torch.Tensor:
-    """Rear-axle position ``(..., 2)`` from the box centre ``(..., 2)`` and heading ``(...)``."""
-    return xy - rear_axle_to_center * torch.stack((torch.cos(heading), torch.sin(heading)), -1)

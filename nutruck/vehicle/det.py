@@ -363,33 +363,6 @@ class DETModel:
 
         return torch.vmap(torch.func.jacrev(f, argnums=(0, 1, 2)))(state, u_prev, u_next)
 
-    # ----- poses ------------------------------------------------------------------------------------
-    def box_pose(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Box-centre position ``(..., 2)`` and heading ``(...)`` from a state ``(..., 6)``."""
-        psi = state[..., PSI]
-        off = self.params.cog_to_center
-        xy = state[..., PX:PY + 1] + off * torch.stack((torch.cos(psi), torch.sin(psi)), -1)
-        return xy, psi
-
-    def box_velocity(self, state: torch.Tensor) -> torch.Tensor:
-        """Global-frame velocity of the box centre ``(..., 2)`` (CoG velocity plus ``wz x r``)."""
-        psi = state[..., PSI]
-        vx = state[..., VX]
-        vy = state[..., VY] + state[..., WZ] * self.params.cog_to_center
-        c, s = torch.cos(psi), torch.sin(psi)
-        return torch.stack((vx * c - vy * s, vx * s + vy * c), -1)
-
-    def state_from_box(self, xy: torch.Tensor, heading: torch.Tensor, speed: torch.Tensor | None = None,
-                       yaw_rate: torch.Tensor | None = None) -> torch.Tensor:
-        """A state ``(..., 6)`` from a box-centre pose (``xy`` ``(..., 2)``, ``heading`` ``(...)``), the forward
-        speed of the CoG (default 0) and yaw rate (default 0); lateral velocity 0."""
-        zero = torch.zeros_like(heading)
-        speed = zero if speed is None else speed
-        yaw_rate = zero if yaw_rate is None else yaw_rate
-        off = self.params.cog_to_center
-        c, s = torch.cos(heading), torch.sin(heading)
-        return torch.stack((speed, zero, yaw_rate, xy[..., 0] - off * c, xy[..., 1] - off * s, heading), -1)
-
     def rollover(self, ltr: torch.Tensor) -> torch.Tensor:
         """Rollover events: ``ltr > params.ltr_max`` (bool, same shape)."""
         return ltr > self.params.ltr_max

@@ -1,4 +1,4 @@
-"""Where the simulated ego stands relative to the recorded ego, and the conversions between poses and states.
+"""Where the simulated ego stands relative to the recorded ego: the placement rule shared by the engine and the metrics.
 
 The recorded ego of every source is a passenger car; the simulated ego is the 8 m truck (or the reference
 car).  The placement rule (``docs/simulation.md``):
@@ -22,13 +22,9 @@ from __future__ import annotations
 
 import torch
 
+from ..geometry import unit
 from ..scenario.batch import ScenarioBatch
 from ..scenario.schema import DT
-
-
-def unit(heading: torch.Tensor) -> torch.Tensor:
-    """``(..., 2)`` heading unit vectors."""
-    return torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
 
 
 def log_yaw_rate(heading: torch.Tensor, valid: torch.Tensor, dt: float = DT, span: int = 1) -> torch.Tensor:
@@ -85,61 +81,3 @@ def place_on_log(batch: ScenarioBatch, offset: torch.Tensor) -> dict[str, torch.
         "yaw_rate": torch.where(valid, yaw_rate, torch.zeros_like(yaw_rate)),
         "valid": valid,
     }
-
-
-def body_velocity(vel: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
-    """``(..., 2)`` map-frame velocity expressed in the vehicle frame (longitudinal, lateral)."""
-    c, s = torch.cos(heading), torch.sin(heading)
-    return torch.stack([c * vel[..., 0] + s * vel[..., 1], -s * vel[..., 0] + c * vel[..., 1]], dim=-1)
-
-
-def map_velocity(vel_body: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
-    """Inverse of :func:`body_velocity`."""
-    c, s = torch.cos(heading), torch.sin(heading)
-    return torch.stack([c * vel_body[..., 0] - s * vel_body[..., 1], s * vel_body[..., 0] + c * vel_body[..., 1]], dim=-1)
-
-
-# ----- DET: state at the CoG <-> box-centre pose --------------------------------------------------------
-
-
-def det_state_from_pose(xy: torch.Tensor, heading: torch.Tensor, vel: torch.Tensor, yaw_rate: torch.Tensor, cog_to_center: float) -> torch.Tensor:
-    """``(..., 6)`` DET state [vx, vy, wz, px, py, psi] at the CoG from a box-centre pose and velocity
-    (rigid body: v_cog = v_centre + w x (cog - centre), cog = centre - cog_to_center * heading)."""
-    vb = body_velocity(vel, heading)
-    vy = vb[..., 1] - yaw_rate * cog_to_center
-    cog = xy - cog_to_center * unit(heading)
-    return torch.stack([vb[..., 0], vy, yaw_rate, cog[..., 0], cog[..., 1], heading], dim=-1)
-
-
-def det_pose_from_state(state: torch.Tensor, cog_to_center: float) -> dict[str, torch.Tensor]:
-    """Box-centre ``xy (..., 2)``, ``heading (...)``, map-frame ``vel (..., 2)``, ``yaw_rate (...)`` of
-    DET states ``(..., 6)``."""
-    vx, vy, wz, psi = state[..., 0], state[..., 1], state[..., 2], state[..., 5]
-    c, s = torch.cos(psi), torch.sin(psi)
-    xy = state[..., 3:5] + cog_to_center * torch.stack([c, s], dim=-1)
-    vy_c = vy + wz * cog_to_center  # body-frame velocity of the box centre: (vx, vy_c)
-    vel = torch.stack([c * vx - s * vy_c, s * vx + c * vy_c], dim=-1)  # map_velocity with the cosines at hand
-    return {"xy": xy, "heading": psi, "vel": vel, "yaw_rate": wz}
-
-
-# ----- car: rear-axle state <-> box-centre pose ---------------------------------------------------------
-
-
-def car_state_from_pose(xy: torch.Tensor, heading: torch.Tensor, vel: torch.Tensor, rear_axle_to_center: float) -> torch.Tensor:
-    """``(..., 6)`` kinematic-bicycle state [x, y, heading, v, steering, accel] at the rear axle from a
-    box-centre pose (v: the longitudinal velocity; steering and acceleration 0, as nuPlan starts)."""
-    rear = xy - rear_axle_to_center * unit(heading)
-    v = body_velocity(vel, heading)[..., 0]
-    z = torch.zeros_like(v)
-    return torch.stack([rear[..., 0], rear[..., 1], heading, v, z, z], dim=-1)
-
-
-def car_pose_from_state(state: torch.Tensor, wheelbase: float, rear_axle_to_center: float) -> dict[str, torch.Tensor]:
-    """Box-centre pose, map-frame velocity (no slip at the rear axle) and yaw rate ``v tan(delta) / L``."""
-    psi, v, delta = state[..., 2], state[..., 3], state[..., 4]
-    wz = v * torch.tan(delta) / wheelbase
-    h = unit(psi)
-    n = torch.stack([-h[..., 1], h[..., 0]], dim=-1)
-    xy = state[..., 0:2] + rear_axle_to_center * h
-    vel = v[..., None] * h + (wz * rear_axle_to_center)[..., None] * n
-    return {"xy": xy, "heading": psi, "vel": vel, "yaw_rate": wz}

@@ -7,6 +7,9 @@ in batches, writes the result as JSON or CSV, reads it back and applies it.
 A kept list is one entry per scenario: ``{"id", "source", "kept", "reason"}``; ``reason`` is empty for a
 kept scenario.  JSON files hold ``{"vehicle": "det", "scenarios": [entry, ...]}``; CSV files the columns
 ``id, source, kept, reason``.
+
+A scenario whose filtering raises gets no verdict: its entry carries ``"error"`` (the exception) instead,
+is never written to a kept list or a cache, and the callers report it.
 """
 
 from __future__ import annotations
@@ -16,14 +19,13 @@ import io
 import json
 from pathlib import Path
 
+from ..metrics.feasibility import feasibility
+from ..scenario.batch import collate
 from ..scenario.schema import Scenario, ScenarioError
+from ..sim.engine import expert_history
 
 
 def _filter_batch(scenarios: list[Scenario], device: str) -> list[dict]:
-    from ..metrics.feasibility import feasibility
-    from ..scenario.batch import collate
-    from .engine import expert_history
-
     batch = collate(scenarios, device=device)
     keep, reasons = feasibility(expert_history(batch, vehicle="det"), batch)
     keep = [bool(k) for k in keep.tolist()]
@@ -34,8 +36,11 @@ def _filter_batch(scenarios: list[Scenario], device: str) -> list[dict]:
 
 
 def feasibility_entries(scenarios: list[Scenario], batch_size: int = 64, device: str = "cpu", progress=None) -> list[dict]:
-    """Run the feasibility filter over ``scenarios`` (in batches); a scenario whose filtering raises is
-    dropped with the error as its reason.  ``progress(n)`` is called after each batch."""
+    """Run the feasibility filter over ``scenarios`` (in batches).  A batch that raises is filtered again one
+    scenario at a time; a scenario whose filtering still raises gets an entry with ``"error"`` (not a
+    verdict, see the module doc).  ``progress(n)`` is called after each batch."""
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be at least 1, got {batch_size}")
     out: list[dict] = []
     for i in range(0, len(scenarios), batch_size):
         chunk = scenarios[i : i + batch_size]
@@ -46,15 +51,24 @@ def feasibility_entries(scenarios: list[Scenario], batch_size: int = 64, device:
                 try:
                     out += _filter_batch([s], device)
                 except Exception as e:  # noqa: BLE001
-                    out.append({"id": s.id, "source": s.metadata.source, "kept": False, "reason": f"filter error: {type(e).__name__}: {e}"})
+                    out.append({"id": s.id, "source": s.metadata.source, "kept": False, "reason": "",
+                                "error": f"{type(e).__name__}: {e}"})
         if progress:
             progress(len(chunk))
     return out
 
 
+def filter_errors(entries) -> list[dict]:
+    """The entries of ``entries`` (a list, or a dict by id) whose filtering raised."""
+    return [e for e in (entries.values() if isinstance(entries, dict) else entries) if e.get("error")]
+
+
 def write_kept_list(entries: list[dict], path: Path) -> None:
-    """JSON (``.json``) or CSV (``.csv``) by the file's suffix."""
+    """JSON (``.json``) or CSV (``.csv``) by the file's suffix.  Entries with an ``error`` are not verdicts and
+    are refused."""
     path = Path(path)
+    if filter_errors(entries):
+        raise ValueError(f"{path}: a kept list holds verdicts only, not filter errors ({filter_errors(entries)[0]['id']})")
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix == ".csv":
         buf = io.StringIO()
@@ -93,18 +107,25 @@ def read_kept_list(path: Path) -> dict[str, dict]:
 
 
 def cached_entries(scenarios: list[Scenario], cache: Path, batch_size: int = 64, device: str = "cpu", progress=None) -> dict[str, dict]:
-    """The kept list of ``scenarios``, reading ``cache`` and filtering only the scenarios it lacks."""
+    """The kept list of ``scenarios``, reading ``cache`` and filtering only the scenarios it lacks.  Only
+    verdicts are cached: the entries of scenarios whose filtering raised are returned (with ``error``) but
+    not written, so a later call filters them again."""
     known = read_kept_list(cache) if Path(cache).exists() else {}
+    # caches written before errors were kept apart recorded them as drops: filter those scenarios again
+    known = {i: e for i, e in known.items() if not str(e.get("reason", "")).startswith("filter error:")}
     missing = [s for s in scenarios if s.id not in known]
     if missing:
-        for e in feasibility_entries(missing, batch_size, device, progress):
-            known[e["id"]] = e
-        write_kept_list(list(known.values()), cache)
+        new = feasibility_entries(missing, batch_size, device, progress)
+        verdicts = [e for e in new if not e.get("error")]
+        if verdicts:
+            write_kept_list(list(known.values()) + verdicts, cache)
+        known.update({e["id"]: e for e in new})
     return known
 
 
 def apply_kept_list(scenarios: list[Scenario], entries: dict[str, dict], source: str = "the kept list") -> list[Scenario]:
-    """The kept scenarios; a scenario the list does not mention is an error (the list is for other data)."""
+    """The kept scenarios (not those whose filtering raised); a scenario the list does not mention is an
+    error (the list is for other data)."""
     missing = [s.id for s in scenarios if s.id not in entries]
     if missing:
         more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""

@@ -38,7 +38,7 @@ class Observation:
 
     History tensors cover the last 2 s: index ``-1`` is the current sample.  Samples before the start of
     the simulated window come from the log (the recorded ego placed with the simulated ego's footprint,
-    see :mod:`nutruck.sim.placement`); samples before the log's start are invalid.
+    see :mod:`nutruck.datatypes.placement`); samples before the log's start are invalid.
     """
 
     step: int

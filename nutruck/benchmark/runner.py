@@ -1,15 +1,18 @@
-"""The benchmark runner: scenarios in, per-scenario rows and a summary table out, resumable and scalable.
+"""The benchmark runner: scenarios in, per-scenario rows and the per-challenge summary out, resumable and scalable.
 
 ``run_benchmark`` splits the scenarios into batches, simulates and scores each batch (one process, or Ray
 workers), and writes as it goes:
 
-* ``out_dir/run.json``: the run's configuration (planner, controller, vehicle, challenges, data paths);
-  a later call with the same ``out_dir`` must use the same planner, controller and vehicle;
+* ``out_dir/run.json``: the run's configuration (planner, controller, vehicle, dtype, challenges, data
+  paths) and what produced it (nuTruck commit, torch version, CPU, threads, the fast kernels in use);
+  a later call with the same ``out_dir`` must use the same planner, controller, vehicle and dtype;
 * ``out_dir/results/<challenge>-<first id>-<n>.parquet``: one file per finished batch, written atomically.
   These parts are the run's record: on a rerun every (challenge, scenario) pair found in them is skipped;
 * ``out_dir/results.parquet``: every part merged, written at the end of each call;
 * ``out_dir/rollouts/<challenge>/<safe id>.npz``: one compact rollout per scenario (for render-rollout);
-* ``out_dir/summary.md``: the paper's main table (CLS, CLS-Safe, NRS, EPAR per challenge) and counts.
+
+The per-challenge summary (CLS, CLS-Safe, NRS, EPAR) is returned with the rows; the Markdown table of the
+paper's layout is written by :func:`nutruck.report.tables.write_summary` (``summary.md``).
 
 A scenario that fails (an exception inside its batch, NaN from the planner or in its metrics) becomes a row
 with ``failed = True`` and its reason; when a batch raises, its scenarios are rerun one by one so that only
@@ -23,7 +26,9 @@ import hashlib
 import json
 import math
 import os
+import platform
 import re
+import subprocess
 import time
 import traceback
 from collections import Counter
@@ -34,15 +39,13 @@ import numpy as np
 import pandas as pd
 import torch
 
+from ..control import CONTROLLERS
+from ..datatypes import CHALLENGES
+from ..metrics import ZERO_WHEN_FAILED, compute_metrics, summarize
+from ..planning import PLANNERS
+from ..scenario.batch import collate
 from ..scenario.schema import Scenario
-
-CHALLENGES = ("static", "nonreactive", "reactive")
-"""The paper's three challenges, in the order of its main table."""
-
-CHALLENGE_TITLES = {"static": "Static", "nonreactive": "Nonreactive", "reactive": "Reactive"}
-
-HEADLINE = ("CLS", "CLS-Safe", "NRS", "EPAR")
-"""The four summary columns per challenge (means of ``score``, ``cls_safe``, ``nrs``, ``epar``)."""
+from ..sim.engine import simulate
 
 ID_COLUMNS = ("scenario_id", "source", "challenge", "planner", "controller", "vehicle")
 STATUS_COLUMNS = ("failed", "failure", "batch_wall_s", "batch_size")
@@ -57,8 +60,8 @@ class BenchmarkResult:
     """One row per requested (challenge, scenario), computed now or found from an earlier call."""
     summary: dict[str, dict[str, float]]
     """Per challenge: CLS, CLS-Safe, NRS, EPAR (x100), scenarios, failed."""
-    table: str
-    """The Markdown summary (as in ``summary.md``)."""
+    config: dict
+    """The run's ``run.json``."""
     computed: int = 0
     """(challenge, scenario) pairs simulated by this call."""
     resumed: int = 0
@@ -70,7 +73,7 @@ class BenchmarkResult:
 
 
 class RunConfigError(ValueError):
-    """``out_dir`` holds a run with another planner, controller or vehicle."""
+    """``out_dir`` holds a run with another planner, controller, vehicle or dtype, or a broken ``run.json``."""
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -102,15 +105,61 @@ def _atomic_write_bytes(path: Path, write) -> None:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# run.json: one planner / controller / vehicle per run directory
+# run.json: one planner / controller / vehicle / dtype per run directory, and what produced it
+
+RUN_KEYS = ("planner", "controller", "vehicle", "dtype")
+"""What every row of a run directory shares; a later call with other values is refused."""
+
+
+def provenance() -> dict:
+    """What produces a run: the nuTruck commit (with ``+dirty`` for uncommitted changes; ``None`` outside a git
+    checkout), the torch and Python versions, the CPU, torch's thread count, and the fast C kernels that
+    are built and enabled (``nutruck`` falls back to its torch code without them)."""
+    root = Path(__file__).resolve().parents[2]
+
+    def git(*args):
+        try:
+            r = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return r.stdout.strip() if r.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    if commit and git("status", "--porcelain", "--untracked-files=no"):
+        commit += "+dirty"
+    return {"nutruck_commit": commit, "torch": torch.__version__, "python": platform.python_version(), "cpu": _cpu_name(),
+            "threads": torch.get_num_threads(), "kernels": _kernel_status()}
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _kernel_status() -> dict[str, bool]:
+    from .. import _pip_kernel
+    from ..agents import _idm_kernels
+    from ..metrics import _box_kernels, _lane_kernels
+    from ..vehicle import _fastpath
+
+    return {name: mod.library() is not None for name, mod in (("det", _fastpath), ("point_in_polygon", _pip_kernel),
+                                                            ("boxes", _box_kernels), ("lanes", _lane_kernels), ("idm", _idm_kernels))}
 
 
 def _check_run_config(out_dir: Path, config: dict) -> dict:
-    """Create ``run.json`` or check it against ``config``; new challenges are added to the stored list."""
+    """Create ``run.json`` or check it against ``config``; new challenges are added to the stored list, and the
+    provenance of every call is appended to ``calls``."""
     path = out_dir / "run.json"
     if path.exists():
-        stored = json.loads(path.read_text())
-        for key in ("planner", "controller", "vehicle"):
+        stored = read_run_config(out_dir)
+        stored.setdefault("dtype", "float32")  # run directories written before the dtype was recorded
+        for key in RUN_KEYS:
             if stored.get(key) != config[key]:
                 raise RunConfigError(
                     f"{out_dir} holds a run with {key} = {stored.get(key)!r}, not {config[key]!r}; "
@@ -125,16 +174,25 @@ def _check_run_config(out_dir: Path, config: dict) -> dict:
             merged["sources"] = {**stored.get("sources", {}), **config["sources"]}
     else:
         merged = dict(config)
+    merged["calls"] = list(merged.get("calls", [])) + [{"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **provenance()}]
     out_dir.mkdir(parents=True, exist_ok=True)
     _atomic_write_bytes(path, lambda p: p.write_text(json.dumps(merged, indent=2) + "\n"))
     return merged
 
 
 def read_run_config(run_dir: Path) -> dict:
+    """The run's ``run.json``; a missing file is ``FileNotFoundError``, an unreadable one ``RunConfigError``
+    (both naming the file)."""
     path = Path(run_dir) / "run.json"
     if not path.exists():
         raise FileNotFoundError(f"{run_dir}: no run.json (not a benchmark run directory)")
-    return json.loads(path.read_text())
+    try:
+        config = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise RunConfigError(f"{path}: cannot read the run's configuration ({e}); repair or delete it") from e
+    if not isinstance(config, dict) or "planner" not in config:
+        raise RunConfigError(f"{path}: not a benchmark run configuration (no planner)")
+    return config
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -150,11 +208,8 @@ def _build(registry: dict, name: str | None, what: str):
     return entry() if callable(entry) else entry
 
 
-def _check_names(planner: str, controller: str | None) -> None:
+def check_names(planner: str, controller: str | None) -> None:
     """Fail before the run (not once per scenario) on a planner or controller name that does not exist."""
-    from ..control import CONTROLLERS
-    from ..planning import PLANNERS
-
     for name, registry, what in ((planner, PLANNERS, "planner"), (controller, CONTROLLERS, "controller")):
         if name is not None and name not in registry:
             raise KeyError(f"unknown {what} {name!r}; known: {', '.join(sorted(registry))}")
@@ -168,16 +223,10 @@ def _to_numpy(v) -> np.ndarray:
 
 def _simulate_and_score(scenarios: list[Scenario], spec: dict) -> tuple[dict[str, np.ndarray], object]:
     """Simulate one batch and compute its metrics: ``{metric: (B,) float64}`` and the SimHistory."""
-    from ..control import CONTROLLERS
-    from ..metrics import compute_metrics
-    from ..planning import PLANNERS
-    from ..scenario.batch import collate
-    from . import engine
-
     batch = collate(scenarios, dtype=getattr(torch, spec.get("dtype", "float32")), device=spec["device"])
     planner = _build(PLANNERS, spec["planner"], "planner")
     controller = _build(CONTROLLERS, spec["controller"], "controller")
-    history = engine.simulate(batch, planner, controller, challenge=spec["challenge"], vehicle=spec["vehicle"])
+    history = simulate(batch, planner, controller, challenge=spec["challenge"], vehicle=spec["vehicle"])
     metrics = {k: _to_numpy(v) for k, v in compute_metrics(history, batch).items()}
     for k, v in metrics.items():
         if v.shape != (len(scenarios),):
@@ -217,10 +266,6 @@ def _rollout_arrays(history, i: int) -> dict[str, np.ndarray]:
         "ltr": f32(history.ltr)[:s],
         "wheel_load": f32(history.wheel_load)[:s],
     }
-
-
-ZERO_WHEN_FAILED = ("score", "cls_safe", "nrs")
-"""Columns that hold 0 (not NaN) in a failed row, as :func:`nutruck.metrics.compute_metrics` does."""
 
 
 def _rows(scenarios, spec, metrics, history, wall: float) -> tuple[list[dict], dict[str, dict]]:
@@ -358,38 +403,11 @@ def _ordered_columns(df: pd.DataFrame) -> pd.DataFrame:
 def summarize_rows(rows: pd.DataFrame, challenges: list[str]) -> dict[str, dict[str, float]]:
     """Per challenge, :func:`nutruck.metrics.summarize` of its rows: CLS, CLS-Safe, NRS, EPAR (x100 means
     over every requested scenario, a failed one counting 0), ``scenarios`` and ``failed``."""
-    from ..metrics import summarize
-
     rows = rows.copy()
     for col in ("score", "cls_safe", "nrs", "ego_progress_along_expert_route"):  # absent when every row failed
         if col not in rows:
             rows[col] = math.nan
     return {c: summarize(rows[rows["challenge"] == c].reset_index(drop=True)) for c in challenges if (rows["challenge"] == c).any()}
-
-
-def _fmt(v) -> str:
-    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.2f}"
-
-
-def summary_table(planner: str, controller: str | None, summary: dict[str, dict[str, float]], vehicle: str = "det") -> str:
-    """The paper's main-table layout in Markdown: Planner | Controller | per challenge CLS, CLS-Safe, NRS,
-    EPAR (the x100 values of ``summary``), followed by the counts of scenarios and failures."""
-    challenges = [c for c in CHALLENGES if c in summary]
-    head = ["Planner", "Controller"] + [f"{CHALLENGE_TITLES[c]} {name}" for c in challenges for name in HEADLINE]
-    row = [planner, controller or "-"] + [_fmt(summary[c].get(name)) for c in challenges for name in HEADLINE]
-    lines = [
-        "| " + " | ".join(head) + " |",
-        "|" + "|".join([":--", ":--"] + ["--:"] * (len(head) - 2)) + "|",
-        "| " + " | ".join(row) + " |",
-        "",
-    ]
-    vname = {"det": "DET", "car": "car"}.get(vehicle, vehicle)
-    def n(k: int) -> str:
-        return f"{k} scenario" + ("" if k == 1 else "s")
-
-    counts = ", ".join(f"{c}: {n(summary[c]['scenarios'])}, {summary[c]['failed']} failed" for c in challenges)
-    lines.append(f"Vehicle: {vname}. Scores x100; a failed scenario counts 0. {counts}.")
-    return "\n".join(lines) + "\n"
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -422,7 +440,7 @@ def run_benchmark(
     ``workers=N`` runs batches as Ray tasks (``ray.init(address=ray_address)``, or a local Ray with N CPUs);
     without it everything runs in this process and Ray is never imported.  ``run_info`` (data paths,
     re-assignment) is stored in ``run.json`` for ``render-rollout``.  Returns the rows of the requested
-    pairs and the summary, which is also written to ``out_dir/summary.md``.
+    pairs and their summary (:func:`nutruck.report.tables.write_summary` turns it into ``summary.md``).
     """
     out_dir = Path(out_dir)
     unknown = [c for c in challenges if c not in CHALLENGES]
@@ -439,9 +457,10 @@ def run_benchmark(
         raise ValueError(f"unknown vehicle {vehicle!r}; choose det or car")
     if dtype not in ("float32", "float64"):
         raise ValueError(f"unknown dtype {dtype!r}; choose float32 or float64")
-    _check_names(planner, controller)
-    config = {"planner": planner, "controller": controller, "vehicle": vehicle, "challenges": challenges, **(run_info or {})}
-    _check_run_config(out_dir, config)
+    check_names(planner, controller)
+    config = {"planner": planner, "controller": controller, "vehicle": vehicle, "dtype": dtype, "challenges": challenges,
+              **(run_info or {})}
+    stored = _check_run_config(out_dir, config)
 
     done = read_results(out_dir)
     finished = set(zip(done["challenge"], done["scenario_id"]))
@@ -468,9 +487,7 @@ def run_benchmark(
     wanted = set((c, i) for c in challenges for i in ids)
     mine = everything[[(c, i) in wanted for c, i in zip(everything["challenge"], everything["scenario_id"])]].reset_index(drop=True)
     summary = summarize_rows(mine, challenges)
-    table = summary_table(planner, controller, summary, vehicle)
-    _atomic_write_bytes(out_dir / "summary.md", lambda p: p.write_text(table))
-    return BenchmarkResult(out_dir, mine, summary, table, computed=total - resumed, resumed=resumed)
+    return BenchmarkResult(out_dir, mine, summary, stored, computed=total - resumed, resumed=resumed)
 
 
 def _run_ray(tasks, out_dir: Path, workers: int, ray_address: str | None, advance) -> None:
