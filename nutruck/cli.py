@@ -157,6 +157,7 @@ CHALLENGE_HELP = "static | nonreactive | reactive | all (repeatable)."
 def benchmark(
     planner: str = typer.Option(..., "--planner", help="Planner name (nutruck.planning.PLANNERS)."),
     controller: Optional[str] = typer.Option(None, "--controller", help="Controller name (nutruck.control.CONTROLLERS); none for action planners."),
+    controller_param: Optional[List[str]] = typer.Option(None, "--controller-param", help="KEY=VALUE overriding a parameter of nutruck/control/controllers.yaml (repeatable; lists comma-separated)."),
     challenge: List[str] = typer.Option(["all"], "--challenge", help=CHALLENGE_HELP),
     out: Path = typer.Option(..., "--out", help="Run directory (results.parquet, summary.md, rollouts/); rerun to resume."),
     scenario_ids: Optional[List[str]] = typer.Option(None, "--scenarios", help="Only these scenario ids (repeatable)."),
@@ -175,6 +176,8 @@ def benchmark(
     """Simulate and score a planner (and controller) on the challenges; resumes an interrupted run."""
     from .benchmark.kept_list import apply_kept_list, cached_entries, read_kept_list
     from .benchmark.runner import RunConfigError, check_names, run_benchmark
+    from .control import ControllerConfigError
+    from .control.config import parse_overrides
     from .datatypes import CHALLENGES
     from .report.tables import write_summary
     from .scenario.schema import ScenarioError
@@ -190,9 +193,12 @@ def benchmark(
     if dtype not in ("float32", "float64"):
         _fail(f"unknown dtype {dtype!r}; choose float32 or float64")
     try:
-        check_names(planner, controller)
+        overrides = parse_overrides(controller_param)
+        check_names(planner, controller, vehicle, overrides)
     except KeyError as e:
         _fail(str(e.args[0]))
+    except (ControllerConfigError, ValueError) as e:
+        _fail(str(e))
     _check_device(device)
     try:
         scenarios, files = _benchmark_scenarios(paths, scenario_ids, reassign_ego)
@@ -213,7 +219,7 @@ def benchmark(
         result = run_benchmark(
             planner, controller, challenges, scenarios, out, batch_size=batch_size, workers=workers,
             ray_address=ray_address, device=device, save_rollouts=not no_rollouts, vehicle=vehicle, dtype=dtype,
-            run_info=run_info, console=console,
+            run_info=run_info, console=console, controller_params=overrides,
         )
     except (ScenarioError, RunConfigError, KeyError, ValueError) as e:
         _fail(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))

@@ -79,3 +79,32 @@ def light_states(T: int, state: TrafficLightState, from_step: int = 0) -> np.nda
     s = np.full(T, TrafficLightState.GREEN, np.int8)
     s[from_step:] = state
     return s
+
+
+def turn_scenario(sid: str = "turn", speed: float = 12.0, radius: float = 30.0, angle: float = np.pi / 2, lead_in: float = 30.0,
+                  num_steps: int = 171, sim_start: int = 20) -> Scenario:
+    """The recorded rear axle at constant ``speed`` along +x for ``lead_in`` metres from the origin (at the window's
+    start), then a left arc of ``radius`` through ``angle``, then straight on; no objects.  The map is the straight
+    road (the truck's metrics off it are not the point: tracking and LTR are)."""
+    s = straight_scenario(sid, speed=speed, num_steps=num_steps, sim_start=sim_start)
+    arc = speed * (np.arange(num_steps) - sim_start) * 0.1  # distance along the path from the window's start
+    arc_len = radius * angle
+    x = np.where(arc < lead_in, arc, 0.0)
+    y = np.zeros(num_steps)
+    h = np.zeros(num_steps)
+    on_arc = (arc >= lead_in) & (arc < lead_in + arc_len)
+    th = (arc - lead_in) / radius
+    x = np.where(on_arc, lead_in + radius * np.sin(th), x)
+    y = np.where(on_arc, radius * (1 - np.cos(th)), y)
+    h = np.where(on_arc, th, h)
+    after = arc >= lead_in + arc_len
+    rest = arc - lead_in - arc_len
+    x = np.where(after, lead_in + radius * np.sin(angle) + rest * np.cos(angle), x)
+    y = np.where(after, radius * (1 - np.cos(angle)) + rest * np.sin(angle), y)
+    h = np.where(after, angle, h)
+    w = np.where(on_arc, speed / radius, 0.0)
+    d = PACIFICA["rear_axle_to_center"]
+    s.ego.x, s.ego.y, s.ego.heading = x + d * np.cos(h), y + d * np.sin(h), h
+    s.ego.vx = speed * np.cos(h) - w * d * np.sin(h)
+    s.ego.vy = speed * np.sin(h) + w * d * np.cos(h)
+    return s

@@ -22,6 +22,7 @@ stay on disk for the next call.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -39,7 +40,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from ..control import CONTROLLERS
+from ..control import build_controller
 from ..datatypes import CHALLENGES
 from ..metrics import ZERO_WHEN_FAILED, compute_metrics, summarize
 from ..planning import PLANNERS
@@ -107,8 +108,13 @@ def _atomic_write_bytes(path: Path, write) -> None:
 # ----------------------------------------------------------------------------------------------------------
 # run.json: one planner / controller / vehicle / dtype per run directory, and what produced it
 
-RUN_KEYS = ("planner", "controller", "vehicle", "dtype")
+RUN_KEYS = ("planner", "controller", "controller_params", "vehicle", "dtype")
 """What every row of a run directory shares; a later call with other values is refused."""
+
+
+def _jsonable(values: dict) -> dict:
+    """Parameter values as JSON keeps them (tuples as lists), so that a stored run compares equal."""
+    return json.loads(json.dumps(values))
 
 
 def provenance() -> dict:
@@ -159,6 +165,7 @@ def _check_run_config(out_dir: Path, config: dict) -> dict:
     if path.exists():
         stored = read_run_config(out_dir)
         stored.setdefault("dtype", "float32")  # run directories written before the dtype was recorded
+        stored.setdefault("controller_params", config["controller_params"])  # ... and before the controller parameters
         for key in RUN_KEYS:
             if stored.get(key) != config[key]:
                 raise RunConfigError(
@@ -199,20 +206,28 @@ def read_run_config(run_dir: Path) -> dict:
 # one batch: simulate, score, turn into rows and rollouts (runs in the driver or in a Ray worker)
 
 
-def _build(registry: dict, name: str | None, what: str):
-    if name is None:
-        return None
-    if name not in registry:
-        raise KeyError(f"unknown {what} {name!r}; known: {', '.join(sorted(registry))}")
-    entry = registry[name]
+def _build_planner(name: str):
+    if name not in PLANNERS:
+        raise KeyError(f"unknown planner {name!r}; known: {', '.join(sorted(PLANNERS))}")
+    entry = PLANNERS[name]
     return entry() if callable(entry) else entry
 
 
-def check_names(planner: str, controller: str | None) -> None:
-    """Fail before the run (not once per scenario) on a planner or controller name that does not exist."""
-    for name, registry, what in ((planner, PLANNERS, "planner"), (controller, CONTROLLERS, "controller")):
-        if name is not None and name not in registry:
-            raise KeyError(f"unknown {what} {name!r}; known: {', '.join(sorted(registry))}")
+def check_names(planner: str, controller: str | None, vehicle: str = "det", controller_params: dict | None = None) -> dict:
+    """Fail before the run (not once per scenario) on a planner or controller that does not exist, a controller
+    for the other vehicle, or a controller parameter that does not exist or has a bad value.  Returns the
+    controller's parameters in use (``{}`` for none)."""
+    if planner not in PLANNERS:
+        raise KeyError(f"unknown planner {planner!r}; known: {', '.join(sorted(PLANNERS))}")
+    if controller is None:
+        if controller_params:
+            raise ValueError("controller parameters given without a controller")
+        return {}
+    ctl = build_controller(controller, controller_params)  # raises on an unknown name or parameter
+    if getattr(ctl, "vehicle", None) not in (None, vehicle):
+        raise ValueError(f"controller {controller!r} drives the {ctl.vehicle}, not the {vehicle} (--vehicle {ctl.vehicle})")
+    params = getattr(ctl, "params", None) or getattr(ctl, "gains", None)
+    return dataclasses.asdict(params) if params is not None else {}
 
 
 def _to_numpy(v) -> np.ndarray:
@@ -224,8 +239,8 @@ def _to_numpy(v) -> np.ndarray:
 def _simulate_and_score(scenarios: list[Scenario], spec: dict) -> tuple[dict[str, np.ndarray], object]:
     """Simulate one batch and compute its metrics: ``{metric: (B,) float64}`` and the SimHistory."""
     batch = collate(scenarios, dtype=getattr(torch, spec.get("dtype", "float32")), device=spec["device"])
-    planner = _build(PLANNERS, spec["planner"], "planner")
-    controller = _build(CONTROLLERS, spec["controller"], "controller")
+    planner = _build_planner(spec["planner"])
+    controller = build_controller(spec["controller"], spec.get("controller_params")) if spec["controller"] else None
     history = simulate(batch, planner, controller, challenge=spec["challenge"], vehicle=spec["vehicle"])
     metrics = {k: _to_numpy(v) for k, v in compute_metrics(history, batch).items()}
     for k, v in metrics.items():
@@ -434,12 +449,14 @@ def run_benchmark(
     dtype: str = "float32",
     run_info: dict | None = None,
     console=None,
+    controller_params: dict | None = None,
 ) -> BenchmarkResult:
     """Simulate and score every (challenge, scenario) pair not yet finished in ``out_dir``.
 
     ``workers=N`` runs batches as Ray tasks (``ray.init(address=ray_address)``, or a local Ray with N CPUs);
     without it everything runs in this process and Ray is never imported.  ``run_info`` (data paths,
-    re-assignment) is stored in ``run.json`` for ``render-rollout``.  Returns the rows of the requested
+    re-assignment) is stored in ``run.json`` for ``render-rollout``; ``controller_params`` overrides the
+    controller's parameters of ``controllers.yaml`` (the values in use go to ``run.json``).  Returns the rows of the requested
     pairs and their summary (:func:`nutruck.report.tables.write_summary` turns it into ``summary.md``).
     """
     out_dir = Path(out_dir)
@@ -457,9 +474,9 @@ def run_benchmark(
         raise ValueError(f"unknown vehicle {vehicle!r}; choose det or car")
     if dtype not in ("float32", "float64"):
         raise ValueError(f"unknown dtype {dtype!r}; choose float32 or float64")
-    check_names(planner, controller)
-    config = {"planner": planner, "controller": controller, "vehicle": vehicle, "dtype": dtype, "challenges": challenges,
-              **(run_info or {})}
+    used = check_names(planner, controller, vehicle, controller_params)
+    config = {"planner": planner, "controller": controller, "controller_params": _jsonable(used), "vehicle": vehicle,
+              "dtype": dtype, "challenges": challenges, **(run_info or {})}
     stored = _check_run_config(out_dir, config)
 
     done = read_results(out_dir)
@@ -467,8 +484,8 @@ def run_benchmark(
     tasks = []
     for c in challenges:
         pending = [s for s in scenarios if (c, s.id) not in finished]
-        spec = {"planner": planner, "controller": controller, "challenge": c, "vehicle": vehicle, "device": device,
-                "dtype": dtype, "save_rollouts": save_rollouts}
+        spec = {"planner": planner, "controller": controller, "controller_params": dict(controller_params or {}), "challenge": c,
+                "vehicle": vehicle, "device": device, "dtype": dtype, "save_rollouts": save_rollouts}
         tasks += [(spec, b) for b in _batches(pending, batch_size)]
     total = len(scenarios) * len(challenges)
     resumed = total - sum(len(b) for _, b in tasks)

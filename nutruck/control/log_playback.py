@@ -17,5 +17,5 @@ class LogPlaybackController(Controller):
     vehicle = None  # either
     plays_back_log = True
 
-    def control(self, obs: Observation, plan: torch.Tensor) -> torch.Tensor:
+    def control(self, obs: Observation, plan: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
         return torch.zeros_like(obs.control_prev)

@@ -24,28 +24,29 @@ import torch
 from ..scenario.batch import ScenarioBatch
 from ..datatypes.interfaces import Controller, Observation
 from ..vehicle.actions import expand_action
+from .config import controller_params
 from .tracking import DT, lookahead_point_xy, plan_heading_unit, planned_speed_xy, reference_xy
 
 
-@dataclass
+@dataclass(frozen=True)
 class PurePursuitGains:
-    lookahead_gain: float = 0.8  # s
-    lookahead_min: float = 4.0  # m
-    lookahead_base: float = 3.0  # m
-    lookahead_max: float = 20.0  # m
-    kp: float = 2.0  # 1/s
-    ki: float = 0.1  # 1/s^2
-    k_station: float = 1.0  # 1/s, along-track position error to speed
-    k_cross: float = 0.3  # cross-track integral gain: k v / l_d^3 (1/(m^2 s)), slower than pure pursuit itself;
-    # it removes the steady offset of the tyres' understeer
-    cross_integral_max: float = 2.0  # m s
-    integral_max: float = 2.0  # m/s
-    accel_min: float = -5.0  # m/s^2
-    accel_max: float = 2.0  # m/s^2
-    jerk_max: float = 2.5  # m/s^3, rate limit on the commanded acceleration (nuPlan's comfort bound on the
-    # longitudinal jerk is 4.13): the recorded plans' speeds are noisy, and an unlimited PI passes that on
-    speed_preview: int = 5  # planned poses averaged for the reference speed (0.5 s)
-    stop_speed: float = 0.2  # m/s
+    """The gains of :class:`PurePursuitController` (values, units and notes in ``controllers.yaml``)."""
+
+    lookahead_gain: float
+    lookahead_min: float
+    lookahead_base: float
+    lookahead_max: float
+    kp: float
+    ki: float
+    k_station: float
+    k_cross: float
+    cross_integral_max: float
+    integral_max: float
+    accel_min: float
+    accel_max: float
+    jerk_max: float
+    speed_preview: int
+    stop_speed: float
 
 
 class PurePursuitController(Controller):
@@ -53,20 +54,24 @@ class PurePursuitController(Controller):
 
     vehicle = None  # either; dispatched on obs.vehicle
 
+    name = "pure-pursuit"
+
     def __init__(self, gains: PurePursuitGains | None = None):
-        self.gains = gains or PurePursuitGains()
+        self.gains = gains if gains is not None else controller_params(self.name, PurePursuitGains)
         self._integral = None
         self._cross = None
-        self._a_prev = None  # (B,) commanded acceleration of the previous step, NaN before the first
+        self._a_prev = None  # (B,) commanded acceleration of the previous step (the ego's own before the first)
 
     def reset(self, batch: ScenarioBatch) -> None:
         self._integral = torch.zeros(batch.batch_size, dtype=batch.ego_xy.dtype, device=batch.ego_xy.device)
         self._cross = torch.zeros_like(self._integral)
-        self._a_prev = torch.full_like(self._integral, float("nan"))
+        self._a_prev = torch.zeros_like(self._integral)
 
-    def control(self, obs: Observation, plan: torch.Tensor) -> torch.Tensor:
+    def control(self, obs: Observation, plan: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
         if self._integral is None or self._integral.shape[0] != obs.batch_size:
             self.reset(obs.batch)
+        if obs.step == 0:  # the jerk limit starts from the acceleration the ego has (the recorded one)
+            self._a_prev = obs.ego_accel[:, 0].to(self._a_prev.dtype).clone()
         if obs.vehicle == "det":
             return self._det(obs, plan)
         if obs.vehicle == "car":
@@ -98,7 +103,11 @@ class PurePursuitController(Controller):
         expected = torch.stack([rx[:, 0], ry[:, 0]], -1) - speeds[:, 0, None] * DT * h0
         station = ((expected - point) * h0).sum(-1)
         cross = ((point - expected) * torch.stack([-h0[:, 1], h0[:, 0]], -1)).sum(-1)  # left of the plan positive
-        v_cmd = (v_ref + g.k_station * station).clamp_min(0.0)
+        # the speed loop compares the ego's speed now with the plan's speed now: the preview mean v_ref lies
+        # (n / 2 + 1) steps ahead (speeds[j] is the speed between poses j and j + 1), and a_ff already acts on
+        # the change from here to there (comparing with v_ref itself counted the planned braking twice)
+        v_now = (v_ref - a_ff * (n / 2 + 1) * DT).clamp_min(0.0)
+        v_cmd = (v_now + g.k_station * station).clamp_min(0.0)
         stopping = (v_ref <= g.stop_speed) & (v_abs <= g.stop_speed + 0.3)
         moving = obs.active & (v_abs > 0.5)
         self._cross = torch.where(moving, (self._cross + cross * DT).clamp(-g.cross_integral_max, g.cross_integral_max), self._cross)
@@ -110,7 +119,7 @@ class PurePursuitController(Controller):
         self._integral = torch.where(active, (self._integral + err * DT).clamp(-g.integral_max, g.integral_max), self._integral)
         a = (g.kp * err + g.ki * self._integral + a_ff).clamp(g.accel_min, g.accel_max)
         step = g.jerk_max * DT
-        a = torch.where(torch.isnan(self._a_prev), a, torch.minimum(torch.maximum(a, self._a_prev - step), self._a_prev + step))
+        a = torch.minimum(torch.maximum(a, self._a_prev - step), self._a_prev + step)
         self._a_prev = torch.where(active, a, self._a_prev)
         return a
 

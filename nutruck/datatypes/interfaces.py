@@ -145,6 +145,12 @@ class TrajectoryPlanner(ABC):
         Rows of inactive scenarios are ignored.  A non-finite row marks that scenario failed.
         """
 
+    def anchor(self, obs: Observation) -> torch.Tensor:
+        """``(B, 3)`` the trajectory's own pose at the current time t, where the plan starts: the ego's pose for a
+        planner that plans from the ego (the default), the recorded pose for the expert.  Controllers that fit
+        the whole trajectory (nuPlan's LQR, the iLQR reference) start it there, as nuPlan's trajectories do."""
+        return torch.cat([obs.ego_xy, obs.ego_heading[:, None]], -1)
+
 
 class Controller(ABC):
     """Turns a planned trajectory into the vehicle's control at 10 Hz.
@@ -162,9 +168,10 @@ class Controller(ABC):
         """Called once before the first step of a batch."""
 
     @abstractmethod
-    def control(self, obs: Observation, plan: torch.Tensor) -> torch.Tensor:
-        """``(B, C)`` control to apply over the next 0.1 s, from the observation and ``plan`` ``(B, H, 3)``
-        (as returned by :meth:`TrajectoryPlanner.plan`)."""
+    def control(self, obs: Observation, plan: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
+        """``(B, C)`` control to apply over the next 0.1 s, from the observation, ``plan`` ``(B, H, 3)`` (as
+        returned by :meth:`TrajectoryPlanner.plan`) and the plan's pose now, ``anchor`` ``(B, 3)``
+        (:meth:`TrajectoryPlanner.anchor`).  A non-finite row fails that scenario."""
 
 
 class ActionPlanner(ABC):

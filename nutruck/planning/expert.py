@@ -50,6 +50,12 @@ class ExpertPlanner(TrajectoryPlanner):
         xy = src_xy + dt * src_v
         return torch.cat([xy, src_h[..., None]], dim=-1)
 
+    def anchor(self, obs: Observation) -> torch.Tensor:
+        """The recorded pose at the current log index (nuPlan's log-future planner starts there too)."""
+        b = torch.arange(obs.batch_size, device=obs.log_index.device)
+        t = obs.log_index.clamp_max(obs.expert_xy.shape[1] - 1)
+        return torch.cat([obs.expert_xy[b, t], obs.expert_heading[b, t, None]], -1)
+
     def plan(self, obs: Observation) -> torch.Tensor:
         if self._table_of is not obs.expert_xy or self._last_valid is None or self._last_valid.shape != obs.expert_valid.shape:
             self._last_valid = self._previous_valid(obs.expert_valid)

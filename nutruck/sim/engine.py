@@ -126,10 +126,16 @@ class Simulation:
         self.substep_valid = torch.zeros(B, N * S, dtype=torch.bool, device=self.device)
         self.sample_valid = torch.zeros(B, N + 1, dtype=torch.bool, device=self.device)
         self.sample_valid[:, 0] = ~self.failed
-        acc0 = self._log_accel(self.K) if self.playback and vehicle == "car" else torch.zeros(B, 2, **f)  # parity: see _log_accel
+        # the acceleration the ego has as the window starts: the recorded one (every tracker sees it at step 0,
+        # and the car starts from it, as nuPlan's does); the truck's own replaces it in the history's first
+        # sample once its first command is known (step)
+        acc0 = self._log_accel(self.K)
         if self.playback:  # keep the placed log's exact pose and velocity at sample 0 too
-            self.ego_accel[:, self.K] = acc0
+            self.ego_accel[:, self.K] = acc0 if vehicle == "car" else torch.zeros(B, 2, **f)  # parity: see _log_accel
         else:
+            if vehicle == "car":
+                self.state = torch.cat([self.state[:, :5], acc0[:, :1]], -1)
+                self.vehicle_state[:, 0] = self.state
             self._write_ego(0, self.state, acc0, torch.ones(B, dtype=torch.bool, device=self.device))
 
         # agents: the log replayed; none over the window (static); IDM agents that own the tracks (reactive)
@@ -297,7 +303,8 @@ class Simulation:
                 hold = torch.cat([obs.ego_xy, obs.ego_heading[:, None]], -1)[:, None].expand_as(plan)
                 plan = torch.where(bad[:, None, None], hold, plan)
             self.plan[:, k] = torch.where((active & ~self.failed)[:, None, None], plan, 0.0)
-            u = self.controller.control(obs, plan)
+            anchor = self.planner.anchor(obs).to(self.dtype)
+            u = self.controller.control(obs, plan, anchor)
         u = u.to(self.dtype)
         if _all_finite(u):
             return u
@@ -332,10 +339,11 @@ class Simulation:
         return nxt, applied, z, torch.zeros(B, self.S, 6, dtype=self.dtype, device=self.device), acc
 
     def _log_accel(self, j: int) -> torch.Tensor:
-        """``(B, 2)`` the recorded rear-axle acceleration at buffer sample ``j``, vehicle frame (longitudinal,
-        lateral): central differences of the recorded rear-axle velocity over the neighbouring log samples
-        (one-sided at the ends of the log).  What a nuPlan log's ``ego_pose`` holds (the nuPlan writer computes
-        it the same way) and so what the devkit's log playback evaluates; docs/parity.md."""
+        """``(B, 2)`` the recorded acceleration at buffer sample ``j``, vehicle frame (longitudinal, lateral), of the
+        car's rear axle (the truck: of its box centre, which lies on the recorded rear axle): central
+        differences of that point's recorded velocity over the neighbouring log samples (one-sided at the ends
+        of the log).  For the car what a nuPlan log's ``ego_pose`` holds (the nuPlan writer computes it the
+        same way) and so what the devkit's log playback evaluates; docs/parity.md."""
         b = torch.arange(self.B, device=self.device)
         t = self.buf_index[:, j]
         ev = self.expert["valid"]
@@ -343,7 +351,7 @@ class Simulation:
         lo = torch.where((t > 0) & ev[b, (t - 1).clamp_min(0)], t - 1, t)
         hi = torch.where((t < T - 1) & ev[b, (t + 1).clamp_max(T - 1)], t + 1, t)
         h = self.expert["heading"]
-        d = self.veh.rear_axle_to_center
+        d = self.veh.rear_axle_to_center if self.vehicle_name == "car" else 0.0
 
         def rear_vel(i):
             n = torch.stack([-torch.sin(h[b, i]), torch.cos(h[b, i])], -1)
