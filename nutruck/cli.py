@@ -230,6 +230,41 @@ def benchmark(
     console.print(f"wrote {out / 'results.parquet'} and {summary}")
 
 
+@app.command("paper-tables")
+def paper_tables_cmd(
+    out: Path = typer.Option(..., "--out", help="Folder for the tables (Markdown, CSV, PNG) and their runs (runs/; rerun to resume)."),
+    tables: Optional[List[str]] = typer.Option(None, "--table", help="Which tables (repeatable; default all: intro)."),
+    paths: Optional[List[Path]] = typer.Option(None, "--data", help="Where to look (default: data/)."),
+    reassign_ego: int = typer.Option(1000, "--reassign-ego", min=0, help="Re-assigned scenarios per scene in the 'reassigned' set (0: no such set)."),
+    batch_size: int = typer.Option(64, "--batch-size", min=1, help="Scenarios simulated together."),
+    workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Run batches on N Ray workers."),
+) -> None:
+    """The paper's tables on the shipped scenes (the DET filter's kept set) and on the ego-reassigned scenarios."""
+    from .benchmark.kept_list import apply_kept_list, cached_entries
+    from .report.paper import paper_tables
+    from .scenario.reassign import reassigned_scenarios
+    from .scenario.schema import ScenarioError
+
+    try:
+        base, files = _benchmark_scenarios(paths, None, 0)
+        extra = [r for s in base for r in reassigned_scenarios(s, max_per_scene=reassign_ego)] if reassign_ego else []
+        console.print(f"feasibility filter over {len(base) + len(extra)} scenarios (cached in {out / 'kept.json'})")
+        entries = cached_entries(base + extra, out / "kept.json")
+        _report_filter_errors(entries)
+        sets = {"kept": apply_kept_list(base, entries), "reassigned": apply_kept_list(extra, entries)}
+        for k, v in sets.items():
+            console.print(f"scenario set {k}: {len(v)} scenarios")
+        run_info = {"data": [str(p) for p in paths] if paths else None, "reassign_ego": reassign_ego}
+        written = paper_tables(out, sets, tables, batch_size=batch_size, workers=workers, console=console, run_info=run_info)
+    except (ScenarioError, KeyError, ValueError) as e:
+        _fail(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
+    for p in written:
+        if p.suffix == ".md":
+            console.print(p.read_text(), markup=False, highlight=False, soft_wrap=True)
+    for p in written:
+        console.print(f"wrote {p}")
+
+
 @app.command("filter")
 def filter_cmd(
     out: Path = typer.Option(..., "--out", help="Kept list to write (.json or .csv)."),

@@ -8,7 +8,6 @@ call (built, not disabled, finite float64 CPU tensors).
 from __future__ import annotations
 
 import ctypes
-import math
 from pathlib import Path
 
 import torch
@@ -39,7 +38,7 @@ def library():
     def declare(lib):
         p = ctypes.c_void_p
         fn = lib.ilqr_solve_f64
-        fn.argtypes = [ctypes.c_long, ctypes.POINTER(_Config), p, p, p, p, p, p, p, p, p, p]
+        fn.argtypes = [ctypes.c_long, ctypes.POINTER(_Config), p, p, p, p, p, p, p, p, p, p, p]
         fn.restype = None
 
     lib = _cbuild.load("ilqr_kernel", src, ["-O3", "-march=native", "-fno-math-errno", "-shared", "-fPIC"], declare=declare)
@@ -49,11 +48,12 @@ def library():
 
 
 def takes(*tensors: torch.Tensor) -> bool:
-    return (all(t.dtype == torch.float64 for t in tensors) and _cbuild.takes(*tensors) and library() is not None
-            and all(math.isfinite(t.sum().item()) for t in tensors))
+    """float64 CPU tensors without autograd and a built library (non-finite rows are fine: they come back with
+    a NaN cost and their initial actions, as from the torch code)."""
+    return all(t.dtype == torch.float64 for t in tensors) and _cbuild.takes(*tensors) and library() is not None
 
 
-def solve(solver, s0, a_cur, ref, init, first, iterations: int):
+def solve(solver, s0, a_cur, ref, init, first, iterations: int, alternative=None):
     """:meth:`ILQRSolver.solve` by the C kernel (the solver gives the parameters and constants)."""
     from .ilqr import ARMIJO, LINE_SEARCH, MU_DOWN, MU_MAX, MU_MIN, MU_UP, Solution
 
@@ -73,6 +73,7 @@ def solve(solver, s0, a_cur, ref, init, first, iterations: int):
     if N > 16 or S > 64:
         raise ValueError(f"the C iLQR takes horizons up to 16 and 64 substeps, got {N} and {S}")
     ins = [t.contiguous() for t in (s0, a_cur, ref, init)]
+    alt = alternative.contiguous() if alternative is not None else None
     fst = first.to(torch.uint8).contiguous()
     actions = s0.new_empty(B, N, 4)
     cost = s0.new_empty(B)
@@ -86,7 +87,8 @@ def solve(solver, s0, a_cur, ref, init, first, iterations: int):
     def run(lo: int, hi: int) -> None:
         a = [t.data_ptr() + lo * w * 8 for t, w in zip(ins, rows)]
         o = [t.data_ptr() + lo * w * sz for t, w, sz in outs]
-        lib.ilqr_solve_f64(hi - lo, ctypes.byref(cfg), a[0], a[1], a[2], a[3], fst.data_ptr() + lo, o[0], o[1], o[2], o[3], o[4])
+        a2 = alt.data_ptr() + lo * N * 4 * 8 if alt is not None else None
+        lib.ilqr_solve_f64(hi - lo, ctypes.byref(cfg), a[0], a[1], a[2], a[3], a2, fst.data_ptr() + lo, o[0], o[1], o[2], o[3], o[4])
 
     _cbuild.parallel(run, B, 8)
     return Solution(actions, cost, iters, states, ratio.abs())

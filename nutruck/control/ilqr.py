@@ -229,19 +229,29 @@ class ILQRSolver:
         return J
 
     def solve(self, s0: torch.Tensor, a_cur: torch.Tensor, ref: torch.Tensor, init: torch.Tensor, first: torch.Tensor,
-              max_iterations: int | None = None) -> Solution:
+              max_iterations: int | None = None, alternative: torch.Tensor | None = None) -> Solution:
         """Optimise ``init`` ``(B, N, 4)`` from state ``s0`` ``(B, 6)`` with ``a_cur`` ``(B, 4)`` in force, tracking
-        ``ref`` ``(B, N, 6)``; ``first`` ``(B,)`` bool marks a window's first step.  All float64."""
+        ``ref`` ``(B, N, 6)``; ``first`` ``(B,)`` bool marks a window's first step.  With ``alternative`` ``(B, N, 4)``
+        each scenario starts from the cheaper of the two guesses.  All float64."""
         p, c = self.params, self._const(s0.device)
         B, N = init.shape[:2]
         iters = p.max_iterations if max_iterations is None else max_iterations
         if self.backend != "torch" and _ilqr_kernel.takes(s0, a_cur, ref, init):
-            return _ilqr_kernel.solve(self, s0, a_cur, ref, init, first, iters)
+            return _ilqr_kernel.solve(self, s0, a_cur, ref, init, first, iters, alternative)
         if self.backend == "c":
             raise RuntimeError("the C iLQR kernel does not take this call (no compiler, or non-CPU/float64 tensors)")
         a = self._project(init, a_cur, first)
         states, ltr = self.rollout(s0, a_cur, a, first)
         J = self.cost(states, ltr, a, a_cur, ref)
+        if alternative is not None:
+            a2 = self._project(alternative, a_cur, first)
+            states2, ltr2 = self.rollout(s0, a_cur, a2, first)
+            J2 = self.cost(states2, ltr2, a2, a_cur, ref)
+            use = (J2 < J) | (~torch.isfinite(J) & torch.isfinite(J2))
+            a = torch.where(use[:, None, None], a2, a)
+            states = torch.where(use[:, None, None], states2, states)
+            ltr = torch.where(use[:, None, None], ltr2, ltr)
+            J = torch.where(use, J2, J)
         mu = torch.full((B,), p.mu_init, dtype=torch.float64, device=s0.device)
         done = ~torch.isfinite(J)
         count = torch.zeros(B, dtype=torch.long, device=s0.device)
@@ -498,16 +508,13 @@ class ILQRController(Controller):
         a_cur = reduce_control("A4", obs.control_prev.to(**f64))
         if obs.step == 0:
             a_cur = guess[:, 0]  # nothing is in force yet: the R penalty pulls towards the feed-forward guess
-        init = guess
+        init, alternative = guess, None
         if self._warm is not None and self._warm.shape[0] == B and obs.step > 0:
             # the previous solution shifted by one interval, unless the feed-forward guess is cheaper: a truck
             # braked to a standstill has no gradient out of it (friction and vx >= 0), so only a fresh guess
             # gets it going again
-            warm = torch.cat([self._warm[:, 1:], self._warm[:, -1:]], 1)
-            j_warm = solver.solve(s0, a_cur, ref, warm, first, max_iterations=0).cost
-            j_ff = solver.solve(s0, a_cur, ref, guess, first, max_iterations=0).cost
-            init = torch.where((j_warm <= j_ff)[:, None, None], warm, guess)
-        sol = solver.solve(s0, a_cur, ref, init, first)
+            init, alternative = torch.cat([self._warm[:, 1:], self._warm[:, -1:]], 1), guess
+        sol = solver.solve(s0, a_cur, ref, init, first, alternative=alternative)
         self._warm = sol.actions
         self.iterations.append(sol.iterations)
         u = expand_action("A4", sol.actions[:, 0])

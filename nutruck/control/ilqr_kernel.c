@@ -368,26 +368,40 @@ static int backward(const problem* pb, const double* a, double mu, double* kff, 
   return 1;
 }
 
+/* the initial guess g (N, 4) made feasible into a, with its rollout and cost */
+static double start_from(const problem* pb, const double* g, double* a, double* X, double* R) {
+  const double* prev = pb->a_cur;
+  for (int t = 0; t < pb->N; t++) {
+    int fr = pb->first && t == 0;
+    double w[NA];
+    for (int i = 0; i < NA; i++) w[i] = g[t * NA + i] - carry(fr, i) * prev[i];
+    apply_action(pb->cfg, prev, w, fr, a + t * NA);
+    prev = a + t * NA;
+  }
+  rollout(pb, a, X, R);
+  return cost(pb, a, X, R);
+}
+
 void ilqr_solve_f64(long nb, const ilqr_config* cfg, const double* s0, const double* a_cur, const double* ref,
-                    const double* init, const unsigned char* first, double* o_actions, double* o_cost, long* o_iters,
-                    double* o_states, double* o_ratio) {
+                    const double* init, const double* init2, const unsigned char* first, double* o_actions, double* o_cost,
+                    long* o_iters, double* o_states, double* o_ratio) {
   const int N = cfg->horizon, S = cfg->substeps;
   for (long b = 0; b < nb; b++) {
     problem pb = {cfg, {cfg->consts, cfg->basis, NA, S, cfg->ramp, cfg->allow_rev, cfg->dt}, s0 + b * 6, a_cur + b * NA,
                   ref + b * N * 6, first[b], N, S};
     double a[NMAX * NA], na[NMAX * NA], X[(NMAX + 1) * 6], nX[(NMAX + 1) * 6], R[NMAX * SMAX], nR[NMAX * SMAX];
     double kff[NMAX * NA], Kfb[NMAX * NA * NX];
-    /* the initial guess made feasible */
-    const double* prev = pb.a_cur;
-    for (int t = 0; t < N; t++) {
-      int fr = pb.first && t == 0;
-      double w[NA];
-      for (int i = 0; i < NA; i++) w[i] = init[(b * N + t) * NA + i] - carry(fr, i) * prev[i];
-      apply_action(cfg, prev, w, fr, a + t * NA);
-      prev = a + t * NA;
+    /* the initial guess made feasible; of two guesses the cheaper (the first on a tie) */
+    double J = start_from(&pb, init + b * N * NA, a, X, R), mu = cfg->mu_init;
+    if (init2) {
+      double J2 = start_from(&pb, init2 + b * N * NA, na, nX, nR);
+      if (J2 < J || (!isfinite(J) && isfinite(J2))) {
+        J = J2;
+        memcpy(a, na, sizeof(double) * N * NA);
+        memcpy(X, nX, sizeof(double) * (N + 1) * 6);
+        memcpy(R, nR, sizeof(double) * N * S);
+      }
     }
-    rollout(&pb, a, X, R);
-    double J = cost(&pb, a, X, R), mu = cfg->mu_init;
     int done = !isfinite(J);
     long count = 0;
     for (int it = 0; it < cfg->max_iterations && !done; it++) {

@@ -11,10 +11,11 @@ typedef struct {
   const double* basis;  /* (12, 4): the A4 pattern */
 } ilqr_config;
 
-/* nb scenarios: s0 (nb, 6), a_cur (nb, 4), ref (nb, N, 6), init (nb, N, 4), first (nb) -> o_actions (nb, N, 4),
- * o_cost (nb), o_iters (nb), o_states (nb, N + 1, 6), o_ratio (nb, N, S) */
+/* nb scenarios: s0 (nb, 6), a_cur (nb, 4), ref (nb, N, 6), init (nb, N, 4), init2 (nb, N, 4) or NULL (a second
+ * guess: the cheaper starts), first (nb) -> o_actions (nb, N, 4), o_cost (nb), o_iters (nb), o_states (nb, N + 1, 6),
+ * o_ratio (nb, N, S) */
 void ilqr_solve_f64(long nb, const ilqr_config* cfg, const double* s0, const double* a_cur, const double* ref,
-                    const double* init, const unsigned char* first, double* o_actions, double* o_cost, long* o_iters,
-                    double* o_states, double* o_ratio);
+                    const double* init, const double* init2, const unsigned char* first, double* o_actions, double* o_cost,
+                    long* o_iters, double* o_states, double* o_ratio);
 
 #endif

@@ -4,11 +4,12 @@
 """
 
 from .constant_velocity import ConstantVelocityPlanner
-from .expert import ExpertPlanner
+from .expert import ExpertPlanner, LogFuturePlanner
 
 PLANNERS = {
     "expert": ExpertPlanner,
+    "log-future": LogFuturePlanner,
     "constant-velocity": ConstantVelocityPlanner,
 }
 
-__all__ = ["PLANNERS", "ConstantVelocityPlanner", "ExpertPlanner"]
+__all__ = ["PLANNERS", "ConstantVelocityPlanner", "ExpertPlanner", "LogFuturePlanner"]

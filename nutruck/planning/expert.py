@@ -13,17 +13,21 @@ from __future__ import annotations
 
 import torch
 
-from ..scenario.batch import ScenarioBatch
 from ..datatypes.interfaces import MIN_HORIZON, Observation, TrajectoryPlanner
+from ..datatypes.placement import log_offset
+from ..scenario.batch import ScenarioBatch
 
 
 class ExpertPlanner(TrajectoryPlanner):
     """Replays the expert; ``horizon`` poses at 0.1 s (default 80 = 8 s)."""
 
-    def __init__(self, horizon: int = MIN_HORIZON):
+    def __init__(self, horizon: int = MIN_HORIZON, sample_every: int = 1):
         if horizon < MIN_HORIZON:
             raise ValueError(f"horizon must be at least {MIN_HORIZON} poses (8 s), got {horizon}")
+        if sample_every < 1 or horizon % sample_every:
+            raise ValueError(f"sample_every must be a positive divisor of the horizon {horizon}, got {sample_every}")
         self.horizon = horizon
+        self.sample_every = sample_every
         self._last_valid = None
         self._table = None  # (B, L, 3) poses at log indices 0 .. L - 1
         self._table_of = None  # the expert_xy tensor the table (and _last_valid) were built from
@@ -70,4 +74,32 @@ class ExpertPlanner(TrajectoryPlanner):
             end = int(obs.batch.sim_start.max()) + int(obs.batch.sim_steps.max()) + H if B else 0
             L = max(T, last, end) + 1
             self._table = self._poses(obs, torch.arange(L, device=dev).expand(B, L))
-        return self._table.gather(1, t[..., None].expand(B, H, 3))
+        poses = self._table.gather(1, t[..., None].expand(B, H, 3))
+        if self.sample_every > 1:
+            poses = self._resampled(obs, poses)
+        return poses
+
+    def _resampled(self, obs: Observation, poses: torch.Tensor) -> torch.Tensor:
+        """The plan as nuPlan's log-future planner gives it to a tracker: the recorded poses every
+        ``sample_every`` samples (from the pose now), linearly interpolated in between, positions of the
+        recorded rear axle and headings (``InterpolatedTrajectory``), the simulated vehicle placed on them."""
+        m = self.sample_every
+        knots = torch.cat([self.anchor(obs)[:, None], poses[:, m - 1 :: m]], 1)  # (B, H / m + 1, 3)
+        d = (log_offset(obs.batch, obs.vehicle, obs.rear_axle_to_center.to(poses.dtype)) + obs.batch.ego_rear_axle_to_center.to(poses.dtype))
+        u = torch.stack([torch.cos(knots[..., 2]), torch.sin(knots[..., 2])], -1)
+        rear = knots[..., :2] - d[:, None, None] * u
+        w = torch.arange(1, m + 1, dtype=poses.dtype, device=poses.device) / m  # (m,)
+        lerp = lambda a: a[:, :-1, None] + w[None, None, :, None] * (a[:, 1:, None] - a[:, :-1, None])  # noqa: E731
+        r = lerp(rear).reshape(poses.shape[0], -1, 2)
+        h = lerp(knots[..., 2:]).reshape(poses.shape[0], -1)
+        xy = r + d[:, None, None] * torch.stack([torch.cos(h), torch.sin(h)], -1)
+        return torch.cat([xy, h[..., None]], -1)
+
+
+class LogFuturePlanner(ExpertPlanner):
+    """The expert as nuPlan's ``LogFuturePlanner`` hands it to a tracker with its default configuration (16 poses
+    over 8 s): the recorded poses every 0.5 s, linearly interpolated in between (``sample_every = 5``).  What the
+    devkit's closed loop with its log-future planner tracks (docs/parity.md)."""
+
+    def __init__(self, horizon: int = MIN_HORIZON):
+        super().__init__(horizon, sample_every=5)

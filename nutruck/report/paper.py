@@ -1,0 +1,164 @@
+"""The paper's tables on the scenes at hand: what ``nutruck paper-tables`` writes.
+
+A table is a list of rows, each row one benchmark run (planner, controller, vehicle) over the table's
+challenges, kept in ``out/runs/<scenario set>/<row>/`` so that a rerun computes only what is missing (the
+runner's resume).  The scenario sets: ``kept``, the shipped scenes the DET feasibility filter keeps, and
+``reassigned``, the ego-reassigned scenarios it keeps.  Per table and set: ``<table>-<set>.md`` and
+``.csv`` with the paper's numbers beside ours, and ``<table>-<set>.png``, per row the scenarios' max LTR
+against their score.
+
+Tables (:data:`TABLES`): ``intro``, the paper's introductory table (the nuPlan car with nuPlan's tracker,
+the DET with iLQR and with iLQR-S, all tracking the expert, non-reactive).  Later tables join the mapping.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from ..benchmark.runner import run_benchmark  # noqa: E402
+from ..scenario.schema import Scenario  # noqa: E402
+from .tables import CHALLENGE_TITLES, write_summary  # noqa: E402
+
+METRIC_COLUMNS = {"CLS": "score", "CLS-Safe": "cls_safe", "NRS": "nrs", "EPAR": "ego_progress_along_expert_route"}
+"""Summary name -> per-scenario column."""
+
+
+@dataclass(frozen=True)
+class Row:
+    label: dict[str, str]
+    """The row's label columns, as the paper writes them."""
+    planner: str
+    controller: str | None
+    vehicle: str = "det"
+    paper: dict[str, float] = field(default_factory=dict)
+    """The paper's numbers, ``{"<challenge> <metric>": value}`` (or ``{"<metric>": value}`` for one challenge)."""
+
+    @property
+    def key(self) -> str:
+        return "-".join(x for x in (self.planner, self.controller or "none", self.vehicle))
+
+
+@dataclass(frozen=True)
+class Table:
+    name: str
+    title: str
+    challenges: tuple[str, ...]
+    metrics: tuple[str, ...]
+    rows: tuple[Row, ...]
+
+
+TABLES = {
+    "intro": Table(
+        "intro", "The closed-loop performance of tracking collision-free trajectories (the expert's) in nuPlan and nuTruck",
+        ("nonreactive",), ("CLS", "CLS-Safe", "NRS"),
+        (Row({"Benchmark": "nuPlan", "Vehicle": "Car", "Controller": "LQR (nuPlan's)"}, "expert", "lqr", "car",
+             {"CLS": 96.24}),
+         Row({"Benchmark": "nuTruck", "Vehicle": "DET", "Controller": "iLQR"}, "expert", "ilqr", "det",
+             {"CLS": 77.55, "CLS-Safe": 65.75, "NRS": 83.76}),
+         Row({"Benchmark": "nuTruck", "Vehicle": "DET", "Controller": "iLQR-S"}, "expert", "ilqr-s", "det",
+             {"CLS": 74.36, "CLS-Safe": 70.25, "NRS": 92.10}))),
+}
+
+
+def paper_tables(out: Path, scenario_sets: dict[str, list[Scenario]], names: list[str] | None = None, batch_size: int = 64,
+                 workers: int | None = None, progress: bool = True, console=None, run_info: dict | None = None) -> list[Path]:
+    """Run (or resume) every row of the tables ``names`` (default: all) on every scenario set and write the
+    tables; returns the written files."""
+    out = Path(out)
+    written = []
+    for name in names or list(TABLES):
+        if name not in TABLES:
+            raise KeyError(f"unknown paper table {name!r}; known: {', '.join(TABLES)}")
+        table = TABLES[name]
+        for set_name, scenarios in scenario_sets.items():
+            if not scenarios:
+                continue
+            results = {}
+            for row in table.rows:
+                run_dir = out / "runs" / set_name / row.key
+                res = run_benchmark(row.planner, row.controller, list(table.challenges), scenarios, run_dir, batch_size=batch_size,
+                                    workers=workers, progress=progress, vehicle=row.vehicle, run_info=run_info, console=console)
+                write_summary(run_dir, row.planner, row.controller, res.summary, row.vehicle)
+                results[row.key] = res
+            stem = out / f"{name}-{set_name}"
+            frame = _frame(table, results)
+            frame.to_csv(stem.with_suffix(".csv"), index=False)
+            stem.with_suffix(".md").write_text(_markdown(table, frame, set_name, len(scenarios)))
+            _plot(table, results, stem.with_suffix(".png"), set_name)
+            written += [stem.with_suffix(s) for s in (".md", ".csv", ".png")]
+    return written
+
+
+def _frame(table: Table, results: dict) -> pd.DataFrame:
+    """One row per table row: the labels, then ours and the paper's per (challenge, metric), then counts."""
+    recs = []
+    one = len(table.challenges) == 1
+    for row in table.rows:
+        res = results[row.key]
+        rec = dict(row.label)
+        for c in table.challenges:
+            s = res.summary.get(c, {})
+            for m in table.metrics:
+                key = m if one else f"{CHALLENGE_TITLES[c]} {m}"
+                ours = s.get(m, math.nan)
+                if row.vehicle == "car" and m in ("CLS-Safe", "NRS"):
+                    ours = math.nan  # the car has no rollover model: nuPlan has no such column either
+                rec[key] = ours
+                rec[f"{key} (paper)"] = row.paper.get(key, math.nan)
+        rec["scenarios"] = sum(res.summary.get(c, {}).get("scenarios", 0) for c in table.challenges)
+        rec["failed"] = sum(res.summary.get(c, {}).get("failed", 0) for c in table.challenges)
+        rec["max LTR (max over scenarios)"] = float(res.rows["max_ltr"].max()) if row.vehicle == "det" and len(res.rows) else math.nan
+        recs.append(rec)
+    return pd.DataFrame(recs)
+
+
+def _fmt(v) -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.2f}"
+
+
+def _markdown(table: Table, frame: pd.DataFrame, set_name: str, n: int) -> str:
+    labels = list(table.rows[0].label)
+    values = [c for c in frame.columns if c not in labels and not c.endswith("(paper)") and c not in ("scenarios", "failed")]
+    head = labels + [f"{c} ours / paper" if f"{c} (paper)" in frame else c for c in values] + ["scenarios", "failed"]
+    lines = [f"**{table.title}** (scenario set `{set_name}`: {n} scenarios; scores x100, a failed scenario counts 0)", "",
+             "| " + " | ".join(head) + " |", "|" + "|".join([":--"] * len(labels) + ["--:"] * (len(head) - len(labels))) + "|"]
+    for _, r in frame.iterrows():
+        cells = [str(r[c]) for c in labels]
+        for c in values:
+            paper = r.get(f"{c} (paper)", math.nan)
+            cells.append(f"{_fmt(r[c])} / {_fmt(paper)}" if f"{c} (paper)" in frame else _fmt(r[c]))
+        cells += [str(int(r["scenarios"])), str(int(r["failed"]))]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _plot(table: Table, results: dict, path: Path, set_name: str) -> None:
+    rows = [r for r in table.rows if r.vehicle == "det"]
+    if not rows:
+        return
+    fig, axes = plt.subplots(1, len(rows), figsize=(4.2 * len(rows), 3.8), squeeze=False)
+    for ax, row in zip(axes[0], rows):
+        df = results[row.key].rows
+        ok = ~df["failed"].astype(bool)
+        ax.scatter(df.loc[ok, "max_ltr"], 100 * df.loc[ok, "score"], s=14, alpha=0.7, label="scenario")
+        ax.axvline(0.9, color="tab:red", lw=1, ls="--", label="s_max (rollover)")
+        ax.axvline(0.5, color="tab:orange", lw=1, ls=":", label="s_safe")
+        ax.set_xlabel("max LTR")
+        ax.set_ylabel("scenario score x100")
+        ax.set_xlim(0, max(1.05, float(df["max_ltr"].max()) + 0.05) if len(df) else 1.05)
+        ax.set_ylim(-5, 105)
+        ax.set_title(f"{row.planner} + {row.controller} ({ok.sum()} scenarios)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(loc="lower left", fontsize=7)
+    fig.suptitle(f"{table.name}: max LTR against the scenario score ({set_name})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

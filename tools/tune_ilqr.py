@@ -1,0 +1,92 @@
+"""Tune the iLQR weights: the expert's plans tracked by the truck with candidate Q and R, on the shipped
+scenes the feasibility filter keeps and on ego-reassigned scenarios, non-reactive.
+
+    .venv/bin/python tools/tune_ilqr.py [--reassign 2] [--out tuning.md]
+
+Prints (and writes) one row per candidate: the tracking errors against the recorded ego (lateral, heading,
+speed; mean over all samples and max over the scenarios, tracking_errors), the share of scenarios where the
+truck is comfortable wherever the expert was (per comfort check), CLS and the mean iterations.  The table in
+docs/control.md ("Tuning") is this script's output; the candidates are the ones listed below.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import torch
+
+from nutruck.benchmark.kept_list import feasibility_entries
+from nutruck.control import ILQRController, controller_params
+from nutruck.control.ilqr import ILQRParams
+from nutruck.metrics import COMFORT_CHECKS, compute_metrics
+from nutruck.metrics.tracking import tracking_errors
+from nutruck.planning import ExpertPlanner
+from nutruck.scenario.batch import collate
+from nutruck.scenario.io import load_scenarios
+from nutruck.scenario.reassign import reassigned_scenarios
+from nutruck.sim.engine import expert_history, simulate
+
+CANDIDATES = {
+    # name: overrides of controllers.yaml's ilqr section
+    "chosen": {},
+    "Q/4": {"q": (1.0, 1.0, 1.0, 5.0, 5.0, 50.0)},
+    "Q*4": {"q": (1.0, 1.0, 1.0, 80.0, 80.0, 800.0)},
+    "q_v x10": {"q": (10.0, 1.0, 1.0, 20.0, 20.0, 200.0)},
+    "R_T x10": {"r": (2e-6, 20.0, 20.0, 20.0)},
+    "R_T /10": {"r": (2e-8, 20.0, 20.0, 20.0)},
+    "R_d x10": {"r": (2e-7, 200.0, 200.0, 200.0)},
+    "R_d /10": {"r": (2e-7, 2.0, 2.0, 2.0)},
+}
+
+
+def scenes(reassign: int) -> list:
+    base = load_scenarios()
+    kept = {e["id"] for e in feasibility_entries(base) if e["kept"]}
+    out = [s for s in base if s.id in kept]
+    if reassign:
+        extra = [r for s in base for r in reassigned_scenarios(s, max_per_scene=reassign)]
+        kept_extra = {e["id"] for e in feasibility_entries(extra) if e["kept"]}
+        out += [s for s in extra if s.id in kept_extra]
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--reassign", type=int, default=2, help="ego-reassigned scenarios per scene (0: shipped only)")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    sc = scenes(args.reassign)
+    batch = collate(sc)
+    expert = compute_metrics(expert_history(batch, vehicle="det"), batch)
+    base = controller_params("ilqr", ILQRParams)
+    head = ("| candidate | lateral mean / max (m) | heading mean / max (rad) | speed mean / max (m/s) | comfortable where the expert is | CLS | iterations |\n"
+            "|:--|--:|--:|--:|--:|--:|--:|")
+    lines = [f"{len(sc)} scenarios ({args.reassign} re-assigned per scene), expert plans, non-reactive, DET.", "", head]
+    print("\n".join(lines), flush=True)
+    for name, kw in CANDIDATES.items():
+        ctl = ILQRController(base.replace(**kw))
+        t = time.perf_counter()
+        h = simulate(batch, ExpertPlanner(), ctl, challenge="nonreactive")
+        wall = time.perf_counter() - t
+        m, e = compute_metrics(h, batch), tracking_errors(h, batch)
+        ok = torch.ones(len(sc), dtype=torch.bool)
+        for c in COMFORT_CHECKS:
+            ok &= ~((expert[c] == 1) & (m[c] != 1))
+        its = torch.stack(ctl.iterations).double().mean().item()
+        row = (f"| {name} {kw or ''} | {e['lateral_mean'].nanmean():.3f} / {e['lateral_max'].nan_to_num(0).max():.3f} "
+               f"| {e['heading_mean'].nanmean():.4f} / {e['heading_max'].nan_to_num(0).max():.3f} "
+               f"| {e['speed_mean'].nanmean():.3f} / {e['speed_max'].nan_to_num(0).max():.2f} "
+               f"| {ok.double().mean():.2f} | {100 * m['score'].mean():.2f} | {its:.2f} |")
+        lines.append(row)
+        print(row, f"({wall:.0f} s)", flush=True)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write("\n".join(lines) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
