@@ -10,9 +10,10 @@ import pytest
 import shapely
 
 from nutruck.scenario import mapgeom
-from nutruck.scenario.commonroad import IDM, LICENCE, PULL_AWAY_SPEED, expand_cycle, read_commonroad
+from nutruck.scenario.commonroad import LICENCE, expand_cycle, read_commonroad
 from nutruck.scenario.io import detect, load_scenarios
 from nutruck.scenario.schema import DEFAULT_SPEED_LIMITS, LaneType, ObjectType, ScenarioError, TrafficLightState
+from nutruck.scenario.synthetic_expert import IDM, PULL_AWAY_SPEED
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "commonroad"
 FILES = sorted(DATA.glob("*.xml"))
