@@ -309,15 +309,17 @@ def fidelity_cmd(
     ablation: bool = typer.Option(True, "--ablation/--no-ablation", help="Also one hi-fi reference per single effect."),
 ) -> None:
     """Prediction accuracy of the DET model (Euler, 100 Hz) against RK4 at 1 kHz and a higher-fidelity variant."""
-    from .vehicle.fidelity import markdown_table, run_fidelity
+    from .report.fidelity import markdown_table, write_fidelity
+    from .vehicle.fidelity import run_fidelity
 
     try:
-        result = run_fidelity(out, num_clips=clips, duration_s=duration, seed=seed, ablation=ablation)
+        result = run_fidelity(num_clips=clips, duration_s=duration, seed=seed, ablation=ablation)
     except ValueError as e:
         _fail(str(e))
+    files = write_fidelity(result, out)
     for ref in ("rk4-1kHz", "hifi"):
         console.print(f"against {ref}:\n{markdown_table(result.table[ref])}")
-    for p in result.files.values():
+    for p in files.values():
         console.print(f"wrote {p}")
 
 

@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from nutruck.vehicle.det import DETModel
-from nutruck.vehicle.fidelity import CSV_COLUMNS, Trajectory, errors, run_fidelity, sine_clips
+from nutruck.report.fidelity import CSV_COLUMNS, write_fidelity
+from nutruck.vehicle.fidelity import QUANTITIES, Trajectory, errors, run_fidelity, sine_clips
 from nutruck.vehicle.hifi import HiFiDETModel, HiFiParams, rk4_rollout, substep_controls
 
 F64 = torch.float64
@@ -192,10 +193,12 @@ def test_hifi_fixed_point_converges_on_clip_states(model, clips, inputs):
 
 
 def test_run_fidelity_writes_the_table_and_figure(tmp_path):
-    res = run_fidelity(tmp_path, num_clips=3, duration_s=0.5, ablation=False, refine=2)
-    assert set(res.table) == {"rk4-1kHz", "hifi"}
-    for f in ("fidelity.md", "fidelity.csv", "s_curve.png"):
-        assert (tmp_path / f).is_file()
+    res = run_fidelity(num_clips=3, duration_s=0.5, ablation=False, refine=2)
+    assert set(res.table) == {"rk4-1kHz", "hifi"} and not any(tmp_path.iterdir())  # measuring writes nothing
+    files = write_fidelity(res, tmp_path)
+    assert files == {"md": tmp_path / "fidelity.md", "csv": tmp_path / "fidelity.csv", "png": tmp_path / "s_curve.png"}
+    for f in files.values():
+        assert f.is_file()
     with open(tmp_path / "fidelity.csv") as f:
         rows = list(csv.reader(f))
     assert tuple(rows[0]) == CSV_COLUMNS
@@ -203,6 +206,8 @@ def test_run_fidelity_writes_the_table_and_figure(tmp_path):
     vals = np.array([[float(v) for v in r[2:]] for r in rows[1:]])
     assert np.isfinite(vals).all() and (vals >= 0).all()
     assert (vals[1] >= vals[0] - 1e-12).all()  # RMSE >= MAE
+    measured = [[res.table[ref][m][q] for q in QUANTITIES] for ref in ("rk4-1kHz", "hifi") for m in ("MAE", "RMSE")]
+    np.testing.assert_allclose(vals, measured, rtol=1e-5)  # the measured numbers, to the CSV's 6 digits
     md = (tmp_path / "fidelity.md").read_text()
     assert "| State | p_x | p_y | psi_z | v_x | v_y | omega_z | LTR |" in md and "| RMSE |" in md
     assert (tmp_path / "s_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
