@@ -18,12 +18,14 @@ import time
 
 import torch
 
+from nutruck.datatypes import CHALLENGES, VEHICLES
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 64, 256])
-    ap.add_argument("--challenge", default="nonreactive", choices=["static", "nonreactive", "reactive"])
-    ap.add_argument("--vehicle", default="det", choices=["det", "car"])
+    ap.add_argument("--challenge", default="nonreactive", choices=CHALLENGES)
+    ap.add_argument("--vehicle", default="det", choices=VEHICLES)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--eager", action="store_true", help="the DET model's eager torch reference instead of its fused C fast path")

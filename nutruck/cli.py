@@ -169,13 +169,13 @@ def benchmark(
     workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Run batches on N Ray workers (default: this process, no Ray)."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="An existing Ray cluster (with --workers)."),
     device: str = typer.Option("cpu", "--device", help="Torch device."),
-    dtype: str = typer.Option("float32", "--dtype", help="float32 or float64."),
+    dtype: str = typer.Option("float32", "--dtype", help="float32 or float64 (nutruck.benchmark.runner.DTYPES)."),
     no_rollouts: bool = typer.Option(False, "--no-rollouts", help="Do not save the per-scenario rollouts."),
 ) -> None:
     """Simulate and score a planner (and controller) on the challenges; resumes an interrupted run."""
     from .benchmark.kept_list import apply_kept_list, cached_entries, read_kept_list
-    from .benchmark.runner import RunConfigError, check_names, run_benchmark
-    from .datatypes import CHALLENGES
+    from .benchmark.runner import DTYPES, RunConfigError, check_names, run_benchmark
+    from .datatypes import CHALLENGES, VEHICLES
     from .report.tables import write_summary
     from .scenario.schema import ScenarioError
 
@@ -185,10 +185,10 @@ def benchmark(
         _fail(f"unknown challenge {bad[0]!r}; choose from {', '.join(CHALLENGES)} or all")
     if ray_address and not workers:
         _fail("--ray-address needs --workers N")
-    if vehicle not in ("det", "car"):
-        _fail(f"unknown vehicle {vehicle!r}; choose det or car")
-    if dtype not in ("float32", "float64"):
-        _fail(f"unknown dtype {dtype!r}; choose float32 or float64")
+    if vehicle not in VEHICLES:
+        _fail(f"unknown vehicle {vehicle!r}; choose {' or '.join(VEHICLES)}")
+    if dtype not in DTYPES:
+        _fail(f"unknown dtype {dtype!r}; choose {' or '.join(DTYPES)}")
     try:
         check_names(planner, controller)
     except KeyError as e:

@@ -9,11 +9,15 @@ from __future__ import annotations
 import numpy as np
 
 from nutruck.scenario.schema import (
-    Area, EgoTrack, Lane, MapData, Metadata, ObjectType, Route, Scenario, TrafficLights, TrafficLightState, Tracks,
+    DT, HISTORY_STEPS, SIM_STEPS, Area, EgoTrack, Lane, MapData, Metadata, ObjectType, Route, Scenario, TrafficLights,
+    TrafficLightState, Tracks,
 )
+from nutruck.vehicle.params import BicycleParams
 
 LANE_WIDTH = 3.5
-PACIFICA = dict(length=5.176, width=2.297, height=1.777, rear_axle_to_center=1.461)
+_CAR = BicycleParams()
+PACIFICA = dict(length=_CAR.length, width=_CAR.width, height=_CAR.height, rear_axle_to_center=_CAR.rear_axle_to_center)
+"""nuPlan's ego, the recorded car of the hand-made scenarios."""
 
 
 def straight_map(x0: float = -100.0, pieces: int = 6, piece: float = 100.0, speed_limit: float = 15.0) -> MapData:
@@ -50,12 +54,12 @@ def make_tracks(T: int, objects: list[dict]) -> Tracks:
     return Tracks(ids=[f"t{i}" for i in range(len(objects))], types=types, source_types=["car"] * len(objects), valid=valid, **arr)
 
 
-def straight_scenario(sid: str = "straight", speed: float = 8.0, num_steps: int = 171, sim_start: int = 20,
+def straight_scenario(sid: str = "straight", speed: float = 8.0, num_steps: int = 171, sim_start: int = HISTORY_STEPS,
                       sim_steps: int | None = None, objects: list[dict] | None = None, lights: dict | None = None,
                       ego_x0: float = 0.0, accel: float = 0.0) -> Scenario:
     """The ego at ``ego_x0`` (box centre) at ``sim_start``, driving +x at ``speed`` (+ ``accel`` t)."""
     T = num_steps
-    t = (np.arange(T) - sim_start) * 0.1
+    t = (np.arange(T) - sim_start) * DT
     v = np.maximum(speed + accel * t, 0.0)
     x = ego_x0 + speed * t + 0.5 * accel * t**2
     if accel < 0:  # stops and stays
@@ -67,7 +71,7 @@ def straight_scenario(sid: str = "straight", speed: float = 8.0, num_steps: int 
     if lights:
         ids = list(lights)
         tl = TrafficLights(ids, np.stack([np.asarray(lights[i], np.int8) for i in ids], 1))
-    steps = sim_steps if sim_steps is not None else min(150, T - 1 - sim_start)
+    steps = sim_steps if sim_steps is not None else min(SIM_STEPS, T - 1 - sim_start)
     return Scenario(
         id=sid, map=m, tracks=make_tracks(T, objects or []), ego=ego, traffic_lights=tl,
         route=Route([f"a{i}" for i in range(6)], [f"rb{i}" for i in range(6)], derived=False), goal=np.array([x[-1], 0.0, 0.0]),

@@ -5,12 +5,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from nutruck.scenario.schema import (
-    Area, EgoTrack, Lane, MapData, Metadata, ObjectType, Route, Scenario, Tracks, TrafficLights,
-)
 from nutruck.datatypes.history import SimHistory
+from nutruck.scenario.schema import (
+    DT, SIM_STEPS, Area, EgoTrack, Lane, MapData, Metadata, ObjectType, Route, Scenario, Tracks, TrafficLights,
+)
 
-DT = 0.1
 LANE_W = 3.6
 
 
@@ -36,7 +35,7 @@ def road_map(speed: float = 15.0, default: bool = False) -> MapData:
 
 
 def make_scenario(sid: str, expert_xy: np.ndarray, expert_heading=None, tracks: list[dict] | None = None,
-                  map_data: MapData | None = None, steps: int = 150) -> Scenario:
+                  map_data: MapData | None = None, steps: int = SIM_STEPS) -> Scenario:
     T = steps + 1
     assert expert_xy.shape == (T, 2)
     h = np.zeros(T) if expert_heading is None else np.asarray(expert_heading, float)
@@ -93,7 +92,7 @@ def make_history(batch, xy, heading=None, vel=None, accel=None, yaw_rate=None, s
     )
 
 
-def straight_path(speed: float, steps: int = 150, x0: float = 0.0, y: float = 0.0) -> np.ndarray:
+def straight_path(speed: float, steps: int = SIM_STEPS, x0: float = 0.0, y: float = 0.0) -> np.ndarray:
     t = np.arange(steps + 1) * DT
     return np.stack([x0 + speed * t, np.full(steps + 1, y)], -1)
 

@@ -7,12 +7,12 @@ import torch
 from nutruck.scenario.batch import collate
 from nutruck.scenario.common import default_window, lane_polygon
 from nutruck.scenario.schema import (
-    EgoTrack, Lane, MapData, Metadata, ObjectType, Route, Scenario, ScenarioError, TrafficLights, Tracks, validate,
+    DT, EgoTrack, Lane, MapData, Metadata, ObjectType, Route, Scenario, ScenarioError, TrafficLights, Tracks, validate,
 )
 
 
 def straight_scenario(n_steps: int, n_tracks: int, x0: float = 1000.0) -> Scenario:
-    t = np.arange(n_steps) * 0.1
+    t = np.arange(n_steps) * DT
     ego = EgoTrack(x=x0 + 10 * t, y=np.full(n_steps, 5000.0), heading=np.zeros(n_steps), vx=np.full(n_steps, 10.0),
                    vy=np.zeros(n_steps), valid=np.ones(n_steps, bool), length=5.0, width=2.0, height=1.7, rear_axle_to_center=1.5)
     A = n_tracks

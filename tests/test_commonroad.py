@@ -12,7 +12,7 @@ import shapely
 from nutruck.scenario import mapgeom
 from nutruck.scenario.commonroad import LICENCE, expand_cycle, read_commonroad
 from nutruck.scenario.io import detect, load_scenarios
-from nutruck.scenario.schema import DEFAULT_SPEED_LIMITS, LaneType, ObjectType, ScenarioError, TrafficLightState
+from nutruck.scenario.schema import DEFAULT_SPEED_LIMITS, DT, LaneType, ObjectType, ScenarioError, TrafficLightState
 from nutruck.scenario.synthetic_expert import IDM, PULL_AWAY_SPEED
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "commonroad"
@@ -215,8 +215,8 @@ def test_ego_from_planning_problem(scenes):
         speed = np.hypot(e.vx, e.vy)
         assert speed[0] == pytest.approx(v0)
         # the speed is the distance driven per step, with IDM's bounded acceleration
-        np.testing.assert_allclose(speed[1:], np.hypot(np.diff(e.x), np.diff(e.y)) / 0.1, rtol=0.05, atol=0.05)
-        acc = np.diff(speed) / 0.1
+        np.testing.assert_allclose(speed[1:], np.hypot(np.diff(e.x), np.diff(e.y)) / DT, rtol=0.05, atol=0.05)
+        acc = np.diff(speed) / DT
         assert acc.max() <= IDM["a_max"] + 1e-6 and acc.min() >= -IDM["b_max"] - 1e-6
         assert speed.max() <= max(v0, PULL_AWAY_SPEED) + 1e-6
         assert e.valid.all() and s.metadata.extra["expert"] == "synthetic-lane-following"

@@ -9,17 +9,19 @@ import numpy as np
 import pytest
 import torch
 
-from engine_scenarios import light_states, straight_scenario
+from engine_scenarios import PACIFICA, light_states, straight_scenario
 from nutruck.control import CONTROLLERS, LogPlaybackController, PurePursuitController
 from nutruck.planning import PLANNERS, ConstantVelocityPlanner, ExpertPlanner
 from nutruck.scenario.batch import collate
-from nutruck.scenario.schema import ObjectType, TrafficLightState
-from nutruck.datatypes.interfaces import ActionPlanner, TrajectoryPlanner
+from nutruck.datatypes import CHALLENGES
+from nutruck.datatypes.interfaces import MIN_HORIZON, ActionPlanner, TrajectoryPlanner
+from nutruck.scenario.schema import DT, HISTORY_STEPS, ObjectType, TrafficLightState
 from nutruck.sim.engine import Simulation, expert_history, simulate
 from nutruck.vehicle.det import DETModel
 from nutruck.vehicle.params import load_params
 
-K0 = 20  # sim_start of the hand-made scenarios
+K0 = HISTORY_STEPS  # sim_start of the hand-made scenarios
+R = PACIFICA["rear_axle_to_center"]  # the recorded car's box centre ahead of its rear axle
 
 
 def run(batch, planner=None, **kw):
@@ -33,19 +35,19 @@ def run(batch, planner=None, **kw):
 def recorded_rear_axle(batch, b, n):
     """The recorded ego's rear axle over the window (where the truck's box centre is placed)."""
     h = batch.ego_heading[b, K0 : K0 + n]
-    return batch.ego_xy[b, K0 : K0 + n] - 1.461 * torch.stack([torch.cos(h), torch.sin(h)], -1)
+    return batch.ego_xy[b, K0 : K0 + n] - R * torch.stack([torch.cos(h), torch.sin(h)], -1)
 
 
 def circle_scenario(radius: float, speed: float, sid: str = "circle", sim_steps: int | None = None):
     """The recorded rear axle on a left-hand circle from the origin."""
     s = straight_scenario(sid, speed=speed, sim_steps=sim_steps)
-    t = (np.arange(s.num_steps) - K0) * 0.1
+    t = (np.arange(s.num_steps) - K0) * DT
     th = speed * t / radius
     rx, ry = radius * np.sin(th), radius * (1 - np.cos(th))
-    s.ego.x, s.ego.y, s.ego.heading = rx + 1.461 * np.cos(th), ry + 1.461 * np.sin(th), th
+    s.ego.x, s.ego.y, s.ego.heading = rx + R * np.cos(th), ry + R * np.sin(th), th
     w = speed / radius
-    s.ego.vx = speed * np.cos(th) - w * 1.461 * np.sin(th)
-    s.ego.vy = speed * np.sin(th) + w * 1.461 * np.cos(th)
+    s.ego.vx = speed * np.cos(th) - w * R * np.sin(th)
+    s.ego.vy = speed * np.sin(th) + w * R * np.cos(th)
     return s
 
 
@@ -106,7 +108,7 @@ def test_history_shapes_and_masks_with_different_lengths():
     B, N, S = 2, 150, 1500
     assert h.ids == ["long", "short"] and h.substeps == 10 and h.vehicle == "det"
     assert h.ego_xy.shape == (B, N + 1, 2) and h.ego_heading.shape == (B, N + 1) and h.ego_accel.shape == (B, N + 1, 2)
-    assert h.vehicle_state.shape == (B, N + 1, 6) and h.control.shape == (B, N, 12) and h.plan.shape == (B, N, 80, 3)
+    assert h.vehicle_state.shape == (B, N + 1, 6) and h.control.shape == (B, N, 12) and h.plan.shape == (B, N, MIN_HORIZON, 3)
     assert h.ltr.shape == (B, S) and h.wheel_load.shape == (B, S, 6) and h.substep_valid.shape == (B, S)
     assert h.agent_xy.shape[:3] == (B, 0, N + 1) or h.agent_xy.shape[2] == N + 1
     assert h.sample_valid.sum(1).tolist() == [151, 61]
@@ -322,7 +324,7 @@ def test_registries_and_interfaces():
     assert obs.ego_history_valid.all()  # the 2 s before the window come from the log
     assert obs.time_s.tolist() == [0.0, 0.0] and obs.log_index.tolist() == [K0, K0]
     plan = sim.planner.plan(obs)
-    assert plan.shape == (2, 80, 3)
+    assert plan.shape == (2, MIN_HORIZON, 3)
     # the plan's first pose is the expert 0.1 s ahead
     assert plan[0, 0, 0].item() == pytest.approx(obs.ego_xy[0, 0].item() + 0.8, abs=1e-4)
     assert math.isclose(obs.vehicle_params.length, 8.0)
@@ -341,7 +343,7 @@ def real_batch():
     return collate([s.replace(sim_num_steps=min(60, s.sim_num_steps)) for s in scenes])
 
 
-@pytest.mark.parametrize("challenge", ["static", "nonreactive", "reactive"])
+@pytest.mark.parametrize("challenge", CHALLENGES)
 def test_real_scenes_run_in_every_challenge(real_batch, challenge):
     h = run(real_batch, challenge=challenge)
     assert not h.failed.any(), h.failure

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from metrics_fixtures import DT, LANE_W, local, make_history, make_scenario, road_map, straight_lane, straight_path
+from metrics_fixtures import LANE_W, local, make_history, make_scenario, road_map, straight_lane, straight_path
 from nutruck.metrics import MetricConfig, compute_metrics, summarize
 from nutruck.metrics.comfort import savgol
 from nutruck.metrics.feasibility import feasibility
@@ -16,9 +16,9 @@ from nutruck.metrics.frame import build_frame
 from nutruck.metrics.lanes import corners_route, in_common_or_connected_route
 from nutruck.metrics.score import non_rollover_score
 from nutruck.scenario.batch import collate
-from nutruck.scenario.schema import MapData, ObjectType
+from nutruck.scenario.schema import DT, SIM_STEPS, MapData, ObjectType
 
-STEPS = 150
+STEPS = SIM_STEPS
 
 
 def run(scenarios, ego_paths, config=None, dtype=torch.float64, **hist):
@@ -273,13 +273,13 @@ def test_savgol_matches_scipy():
     y = torch.as_tensor(rng.normal(size=(3, 40)))
     n = torch.tensor([40, 12, 4])
     for window, poly, deriv in ((8, 2, 0), (15, 2, 1), (5, 2, 1), (5, 3, 2)):
-        out = savgol(y, n, window, poly, deriv, 0.1)
+        out = savgol(y, n, window, poly, deriv, DT)
         for b in range(3):
             k = int(n[b])
             w = min(window, k)
             if poly >= w:
                 continue
-            ref = savgol_filter(y[b, :k].numpy(), w, poly, deriv=deriv, delta=0.1)
+            ref = savgol_filter(y[b, :k].numpy(), w, poly, deriv=deriv, delta=DT)
             np.testing.assert_allclose(out[b, :k].numpy(), ref, rtol=1e-9, atol=1e-9)
 
 

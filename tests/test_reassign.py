@@ -14,7 +14,7 @@ from nutruck.scenario.reassign import (
     route_coverage,
 )
 from nutruck.scenario.schema import (
-    EgoTrack, Lane, MapData, Metadata, ObjectType, Route, Scenario, ScenarioError, TrafficLights, Tracks,
+    DT, EgoTrack, Lane, MapData, Metadata, ObjectType, Route, Scenario, ScenarioError, TrafficLights, Tracks,
 )
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "av2"
@@ -130,7 +130,7 @@ def _synthetic(num_steps: int = 31) -> Scenario:
         c = np.stack([xs, np.full_like(xs, y)], 1)
         left, right = c + [0, 1.75], c - [0, 1.75]
         lanes[f"l{k}"] = Lane(f"l{k}", c, left, right, lane_polygon(left, right), 15.0, False, roadblock_id="rb")
-    t = np.arange(T) * 0.1
+    t = np.arange(T) * DT
     z = np.zeros((3, T))
     x = np.stack([5 * t, np.full(T, 20.0), np.full(T, 10.0)])
     y = np.stack([np.full(T, 3.5), np.zeros(T), np.full(T, 6.0)])

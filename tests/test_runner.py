@@ -16,12 +16,12 @@ from typer.testing import CliRunner
 
 from nutruck.planning import PLANNERS
 from nutruck.scenario.schema import (
-    Area, EgoTrack, Lane, MapData, Metadata, Route, Scenario, TrafficLights, Tracks, validate,
+    DT, Area, EgoTrack, Lane, MapData, Metadata, Route, Scenario, TrafficLights, Tracks, validate,
 )
 from nutruck.benchmark.kept_list import feasibility_entries, read_kept_list, write_kept_list
 from nutruck.benchmark.runner import RunConfigError, load_rollout, run_benchmark, safe_id
 from nutruck.datatypes import CHALLENGES
-from nutruck.datatypes.interfaces import TrajectoryPlanner
+from nutruck.datatypes.interfaces import MIN_HORIZON, TrajectoryPlanner
 from nutruck.report.tables import summary_table, write_summary
 
 CONTROLLER = "pure-pursuit"
@@ -30,8 +30,8 @@ CONTROLLER = "pure-pursuit"
 def make_scene(sid: str, pinch: bool = False, steps: int = 30, speed: float = 10.0) -> Scenario:
     T = steps + 6
     start = 3
-    t = np.arange(T) * 0.1
-    x = speed * (t - start * 0.1)
+    t = np.arange(T) * DT
+    x = speed * (t - start * DT)
     y = np.zeros(T)
     cl = np.stack([np.linspace(-100.0, 400.0, 101), np.zeros(101)], 1)
     left, right = cl + [0.0, 2.0], cl - [0.0, 2.0]
@@ -60,7 +60,7 @@ class _Delegating(TrajectoryPlanner):
 
     def __init__(self, hook=None, nan_for=None, raise_for=None):
         self.inner = PLANNERS["expert"]() if callable(PLANNERS["expert"]) else PLANNERS["expert"]
-        self.horizon = getattr(self.inner, "horizon", 80)
+        self.horizon = getattr(self.inner, "horizon", MIN_HORIZON)
         self.hook, self.nan_for, self.raise_for = hook, nan_for, raise_for
 
     def reset(self, batch):

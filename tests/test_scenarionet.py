@@ -15,7 +15,7 @@ from nutruck.scenario.io import detect, load_scenarios
 from nutruck.scenario.scenarionet import (
     DRIVABLE_MARGIN_M, LICENCE, NUSCENES_REAR_AXLE_TO_CENTER, read_scenarionet, safe_load,
 )
-from nutruck.scenario.schema import DEFAULT_SPEED_LIMITS, LaneType, ObjectType, ScenarioError, TrafficLightState
+from nutruck.scenario.schema import DEFAULT_SPEED_LIMITS, DT, LaneType, ObjectType, ScenarioError, TrafficLightState
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "scenarionet_nuscenes"
 FILES = sorted(DATA.glob("*.pkl"))
@@ -356,7 +356,7 @@ def _waymo_like_scene(T: int = 91) -> dict:
         "speed_limit_mph": 25.0, "exit_lanes": exits, "entry_lanes": entries,
         "left_neighbor": [{"feature_id": l} for l in left], "right_neighbor": [{"feature_id": r} for r in right],
     }
-    t = np.arange(T) * 0.1
+    t = np.arange(T) * DT
     def track(y0, speed, kind):
         return {"type": kind, "state": {
             "position": np.stack([5 + speed * t, np.full(T, y0), np.zeros(T)], 1), "heading": np.zeros(T),

@@ -40,7 +40,7 @@ import pandas as pd
 import torch
 
 from ..control import CONTROLLERS
-from ..datatypes import CHALLENGES
+from ..datatypes import CHALLENGES, VEHICLES
 from ..metrics import ZERO_WHEN_FAILED, compute_metrics, summarize
 from ..planning import PLANNERS
 from ..scenario.batch import collate
@@ -49,6 +49,8 @@ from ..sim.engine import simulate
 
 ID_COLUMNS = ("scenario_id", "source", "challenge", "planner", "controller", "vehicle")
 STATUS_COLUMNS = ("failed", "failure", "batch_wall_s", "batch_size")
+DTYPES = ("float32", "float64")
+"""The float types a run may simulate in (``--dtype``)."""
 
 
 @dataclass
@@ -453,10 +455,10 @@ def run_benchmark(
         raise ValueError(f"duplicate scenario ids: {dup[:5]}")
     if batch_size < 1:
         raise ValueError("batch_size must be at least 1")
-    if vehicle not in ("det", "car"):
-        raise ValueError(f"unknown vehicle {vehicle!r}; choose det or car")
-    if dtype not in ("float32", "float64"):
-        raise ValueError(f"unknown dtype {dtype!r}; choose float32 or float64")
+    if vehicle not in VEHICLES:
+        raise ValueError(f"unknown vehicle {vehicle!r}; choose {' or '.join(VEHICLES)}")
+    if dtype not in DTYPES:
+        raise ValueError(f"unknown dtype {dtype!r}; choose {' or '.join(DTYPES)}")
     check_names(planner, controller)
     config = {"planner": planner, "controller": controller, "vehicle": vehicle, "dtype": dtype, "challenges": challenges,
               **(run_info or {})}

@@ -21,10 +21,11 @@ from dataclasses import dataclass
 
 import torch
 
-from ..scenario.batch import ScenarioBatch
 from ..datatypes.interfaces import Controller, Observation
+from ..scenario.batch import ScenarioBatch
+from ..scenario.schema import DT
 from ..vehicle.actions import expand_action
-from .tracking import DT, lookahead_point_xy, plan_heading_unit, planned_speed_xy, reference_xy
+from .tracking import lookahead_point_xy, plan_heading_unit, planned_speed_xy, reference_xy
 
 
 @dataclass

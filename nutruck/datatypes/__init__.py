@@ -5,3 +5,7 @@ that places the simulated ego on the recorded one (:mod:`.placement`)."""
 
 CHALLENGES = ("static", "nonreactive", "reactive")
 """The paper's three challenges, in the order of its main table: no agents, the log replayed, IDM agents."""
+
+VEHICLES = ("det", "car")
+"""The simulated egos: the distributed electric-drive truck and nuPlan's reference car (the Pacifica on a
+kinematic bicycle)."""

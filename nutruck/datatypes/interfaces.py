@@ -12,8 +12,8 @@ to ``batch.origin``, see :class:`nutruck.scenario.batch.ScenarioBatch`), on the 
 Poses are those of the **box centre** of the simulated ego (the truck, or the reference car), headings in
 radians, velocities in the map frame unless said otherwise.
 
-Shapes: B scenarios, A agents (the batch's track slots), K = ``HISTORY + 1`` history samples (oldest
-first, the last one is the current sample), T log samples, D the vehicle state size, C the control size.
+Shapes: B scenarios, A agents (the batch's track slots), K = ``HISTORY_STEPS + 1`` history samples
+(:data:`nutruck.scenario.schema.HISTORY_STEPS`, 2 s; oldest first, the last one is the current sample), T log samples, D the vehicle state size, C the control size.
 """
 
 from __future__ import annotations
@@ -24,9 +24,6 @@ from dataclasses import dataclass
 import torch
 
 from ..scenario.batch import ScenarioBatch
-
-HISTORY = 20
-"""Past samples (2 s at 10 Hz) in the observation, besides the current one."""
 
 MIN_HORIZON = 80
 """A trajectory planner returns at least this many poses (8 s at 10 Hz), as nuPlan requires."""

@@ -25,6 +25,7 @@ import torch
 from ..geometry import unit
 from ..scenario.batch import ScenarioBatch
 from ..scenario.schema import DT
+from . import VEHICLES
 
 
 def log_yaw_rate(heading: torch.Tensor, valid: torch.Tensor, dt: float = DT, span: int = 1) -> torch.Tensor:
@@ -58,7 +59,7 @@ def log_offset(batch: ScenarioBatch, vehicle: str, car_rear_axle_to_center: floa
         return -rac
     if vehicle == "car":
         return car_rear_axle_to_center - rac
-    raise ValueError(f"unknown vehicle {vehicle!r}; expected 'det' or 'car'")
+    raise ValueError(f"unknown vehicle {vehicle!r}; choose {' or '.join(VEHICLES)}")
 
 
 def place_on_log(batch: ScenarioBatch, offset: torch.Tensor) -> dict[str, torch.Tensor]:

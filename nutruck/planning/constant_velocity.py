@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from ..datatypes.interfaces import MIN_HORIZON, Observation, TrajectoryPlanner
+from ..scenario.schema import DT
 
 
 class ConstantVelocityPlanner(TrajectoryPlanner):
@@ -12,11 +13,11 @@ class ConstantVelocityPlanner(TrajectoryPlanner):
 
     def __init__(self, horizon: int = MIN_HORIZON):
         if horizon < MIN_HORIZON:
-            raise ValueError(f"horizon must be at least {MIN_HORIZON} poses (8 s), got {horizon}")
+            raise ValueError(f"horizon must be at least {MIN_HORIZON} poses ({MIN_HORIZON * DT:g} s), got {horizon}")
         self.horizon = horizon
 
     def plan(self, obs: Observation) -> torch.Tensor:
-        tau = torch.arange(1, self.horizon + 1, dtype=obs.ego_xy.dtype, device=obs.ego_xy.device) * 0.1  # (H,)
+        tau = torch.arange(1, self.horizon + 1, dtype=obs.ego_xy.dtype, device=obs.ego_xy.device) * DT  # (H,)
         xy = obs.ego_xy[:, None, :] + tau[None, :, None] * obs.ego_vel[:, None, :]
         h = obs.ego_heading[:, None].expand(-1, self.horizon)
         return torch.cat([xy, h[..., None]], dim=-1)

@@ -13,16 +13,17 @@ from __future__ import annotations
 
 import torch
 
-from ..scenario.batch import ScenarioBatch
 from ..datatypes.interfaces import MIN_HORIZON, Observation, TrajectoryPlanner
+from ..scenario.batch import ScenarioBatch
+from ..scenario.schema import DT
 
 
 class ExpertPlanner(TrajectoryPlanner):
-    """Replays the expert; ``horizon`` poses at 0.1 s (default 80 = 8 s)."""
+    """Replays the expert; ``horizon`` poses at 0.1 s (default :data:`~nutruck.datatypes.interfaces.MIN_HORIZON`, 8 s)."""
 
     def __init__(self, horizon: int = MIN_HORIZON):
         if horizon < MIN_HORIZON:
-            raise ValueError(f"horizon must be at least {MIN_HORIZON} poses (8 s), got {horizon}")
+            raise ValueError(f"horizon must be at least {MIN_HORIZON} poses ({MIN_HORIZON * DT:g} s), got {horizon}")
         self.horizon = horizon
         self._last_valid = None
         self._table = None  # (B, L, 3) poses at log indices 0 .. L - 1
@@ -46,7 +47,7 @@ class ExpertPlanner(TrajectoryPlanner):
         src_xy = obs.expert_xy.gather(1, src[..., None].expand(B, M, 2))
         src_h = obs.expert_heading.gather(1, src)
         src_v = obs.expert_vel.gather(1, src[..., None].expand(B, M, 2))
-        dt = ((t - src).to(src_xy.dtype) * 0.1)[..., None]
+        dt = ((t - src).to(src_xy.dtype) * DT)[..., None]
         xy = src_xy + dt * src_v
         return torch.cat([xy, src_h[..., None]], dim=-1)
 

@@ -20,11 +20,11 @@ from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter  # no
 from matplotlib.collections import PolyCollection  # noqa: E402
 from matplotlib.patches import Polygon, Rectangle  # noqa: E402
 
+from ..metrics.config import MetricConfig  # noqa: E402
 from ..scenario.schema import ObjectType, Scenario  # noqa: E402
 from .scene import EGO_COLOR, STATIC_COLOR, TYPE_COLORS, _box, draw_map  # noqa: E402
 
-S_SAFE = 0.5
-S_MAX = 0.9
+S_SAFE, S_MAX = MetricConfig.s_safe, MetricConfig.s_max
 """The NRS thresholds drawn on the gauge (the metrics' defaults)."""
 
 VIEW_HALF_WIDTH = 40.0

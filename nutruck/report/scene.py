@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
 
-from ..scenario.schema import MapData, ObjectType, Scenario  # noqa: E402
+from ..scenario.schema import DT, MapData, ObjectType, Scenario  # noqa: E402
 
 TYPE_COLORS = {
     ObjectType.VEHICLE: "#1f77b4",
@@ -92,7 +92,7 @@ def render_scenario(s: Scenario, out: Path, dpi: int = 150) -> None:
 
     sl = slice(t0, t1 + 1)
     ok = e.valid[sl]
-    sc = ax.scatter(e.x[sl][ok], e.y[sl][ok], c=np.arange(t0, t1 + 1)[ok] * 0.1, cmap="plasma", s=6, zorder=6)
+    sc = ax.scatter(e.x[sl][ok], e.y[sl][ok], c=np.arange(t0, t1 + 1)[ok] * DT, cmap="plasma", s=6, zorder=6)
     ax.fill(*_box(e.x[t0], e.y[t0], e.heading[t0], e.length, e.width).T, color=EGO_COLOR, zorder=7, label="ego (recorded) at window start")
     if s.goal is not None:
         ax.plot(s.goal[0], s.goal[1], marker="*", markersize=16, color="gold", markeredgecolor="k", zorder=8, label="goal")
@@ -107,7 +107,7 @@ def render_scenario(s: Scenario, out: Path, dpi: int = 150) -> None:
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.legend(loc="upper right", fontsize=8)
-    ax.set_title(f"{s.id}\n{s.metadata.source}, {s.duration_s:.1f} s log, window {t0 * 0.1:.1f}-{t1 * 0.1:.1f} s, {tr.num_tracks} tracks")
+    ax.set_title(f"{s.id}\n{s.metadata.source}, {s.duration_s:.1f} s log, window {t0 * DT:.1f}-{t1 * DT:.1f} s, {tr.num_tracks} tracks")
     fig.tight_layout()
     fig.savefig(out, dpi=dpi)
     plt.close(fig)

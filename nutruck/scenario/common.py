@@ -6,7 +6,7 @@ import numpy as np
 import shapely
 from shapely import STRtree
 
-from .schema import DT, EgoTrack, MapData, Route
+from .schema import DT, HISTORY_STEPS, SIM_STEPS, EgoTrack, MapData, Route
 
 
 def lane_polygon(left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -190,15 +190,12 @@ def repair_route(lane_ids: list[str], map_data: MapData, max_hops: int = 3, deri
     return Route(out, roadblocks, derived=derived)
 
 
-HISTORY_STEPS = 20
-"""nuPlan's 2 s of history before the simulated window, in steps."""
-
-
 def default_window(num_steps: int) -> tuple[int, int]:
     """``(sim_start_index, sim_num_steps)`` for a log of ``num_steps`` samples.
 
-    The window is nuPlan's 15 s (150 steps) with up to 2 s of history before it: the history shrinks first
-    when the log is short (a 15.5 s Argoverse 2 log gets 0.5 s), then the window itself.
+    The window is nuPlan's 15 s (:data:`~.schema.SIM_STEPS`) with up to 2 s of history
+    (:data:`~.schema.HISTORY_STEPS`) before it: the history shrinks first when the log is short (a 15.5 s
+    Argoverse 2 log gets 0.5 s), then the window itself.
     """
-    start = min(HISTORY_STEPS, max(0, num_steps - 1 - 150))
-    return start, max(1, min(150, num_steps - 1 - start))
+    start = min(HISTORY_STEPS, max(0, num_steps - 1 - SIM_STEPS))
+    return start, max(1, min(SIM_STEPS, num_steps - 1 - start))

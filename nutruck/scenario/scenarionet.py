@@ -30,7 +30,7 @@ import numpy as np
 from . import mapgeom
 from .common import default_window, derive_route, unwrap_heading, velocity_from_positions
 from .schema import (
-    DEFAULT_SPEED_LIMITS, Area, EgoTrack, Lane, LaneType, MapData, Metadata, ObjectType, Scenario, ScenarioError,
+    DEFAULT_SPEED_LIMITS, DT, Area, EgoTrack, Lane, LaneType, MapData, Metadata, ObjectType, Scenario, ScenarioError,
     StopLine, TrafficLights, TrafficLightState, Tracks, validate,
 )
 
@@ -149,9 +149,9 @@ def read_scenarionet(path: Path) -> list[Scenario]:
     sdc_id = str(_require(meta, "sdc_id", path, "metadata."))
     if sdc_id not in tracks_raw:
         raise ScenarioError(f"{path}: the ego track {sdc_id!r} (metadata.sdc_id) is not among the tracks")
-    rate = float(meta.get("sample_rate", 0.1))
-    if abs(rate - 0.1) > 1e-6:
-        raise ScenarioError(f"{path}: sample_rate {rate} s; only 0.1 s ScenarioNet files are supported")
+    rate = float(meta.get("sample_rate", DT))
+    if abs(rate - DT) > 1e-6:
+        raise ScenarioError(f"{path}: sample_rate {rate} s; only {DT:g} s ScenarioNet files are supported")
     dataset = str(meta.get("dataset", ""))
     scene = str(meta.get("scenario_id") or meta.get("id") or data.get("id") or path.stem)
 

@@ -32,6 +32,10 @@ DT = 0.1
 SIM_STEPS = 150
 """Planner steps in nuPlan's 15 s closed-loop window (151 samples including the start)."""
 
+HISTORY_STEPS = 20
+"""nuPlan's 2 s of history in steps: the log samples before the simulated window (when the log has them),
+and the past samples a planner observes besides the current one."""
+
 
 class ObjectType(IntEnum):
     """Object classes, nuPlan's tracked-object types (`tracked_objects_types.py`)."""

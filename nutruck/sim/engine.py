@@ -27,11 +27,11 @@ from ..agents.replay import lazy_zeros, replay_agents, window_index
 from ..control.log_playback import LogPlaybackController
 from ..datatypes import CHALLENGES
 from ..datatypes.history import SimHistory
-from ..datatypes.interfaces import HISTORY, MIN_HORIZON, ActionPlanner, Controller, Observation, TrajectoryPlanner
+from ..datatypes.interfaces import MIN_HORIZON, ActionPlanner, Controller, Observation, TrajectoryPlanner
 from ..datatypes.placement import log_offset, log_yaw_rate, place_on_log
 from ..planning.expert import ExpertPlanner
 from ..scenario.batch import ScenarioBatch
-from ..scenario.schema import DT
+from ..scenario.schema import DT, HISTORY_STEPS
 from ..vehicle.actions import expand_action
 from .vehicles import DETVehicle, make_vehicle
 
@@ -71,7 +71,7 @@ class Simulation:
         ref = batch.ego_xy
         self.dtype, self.device = ref.dtype, ref.device
         B = batch.batch_size
-        self.B, self.K = B, HISTORY
+        self.B, self.K = B, HISTORY_STEPS
         self.N = N = int(batch.sim_steps.max().item()) if B else 0
         self.S = S = self.veh.substeps
         self.steps = batch.sim_steps.to(self.device)

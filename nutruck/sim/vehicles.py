@@ -13,6 +13,8 @@ from typing import NamedTuple
 
 import torch
 
+from ..datatypes import VEHICLES
+from ..scenario.schema import DT
 from ..vehicle import poses
 from ..vehicle.bicycle import KinematicBicycle
 from ..vehicle.det import DETModel
@@ -64,6 +66,9 @@ class DETVehicle:
 
     def __init__(self, params: DETParams | None = None, fast: bool = True):
         self.params = params if params is not None else _shipped_params()
+        if abs(self.params.interval - DT) > 1e-9:
+            raise ValueError(f"the DET parameters' control interval dt x substeps = {self.params.dt:g} x {self.params.substeps} s "
+                             f"is not the engine's planner step {DT:g} s")
         self.model = DETModel(self.params, fast=fast)
         self.substeps = int(self.params.substeps)
         self.length, self.width, self.height = self.params.length, self.params.width, self.params.height
@@ -101,10 +106,9 @@ class CarVehicle:
     control_dim = 2
     substeps = 1
 
-    def __init__(self, params: BicycleParams | None = None, dt: float = 0.1):
+    def __init__(self, params: BicycleParams | None = None):
         self.params = params if params is not None else BicycleParams()
         self.model = KinematicBicycle(self.params, wrap_heading=False)  # continuous heading, as the schema keeps it
-        self.dt = dt
         self.length, self.width, self.height = self.params.length, self.params.width, self.params.height
         self.rear_axle_to_center = float(self.params.rear_axle_to_center)
 
@@ -122,7 +126,7 @@ class CarVehicle:
         return torch.cat([s[:, :4], steer[:, None], s[:, 5:]], dim=-1)
 
     def advance(self, state: torch.Tensor, u_prev: torch.Tensor, u: torch.Tensor, start_accel: bool = True) -> Step:
-        nxt = self.model.step(state, u, self.dt)
+        nxt = self.model.step(state, u, DT)
         z = state.new_zeros(state.shape[0], 1)
         v, a = nxt[:, 3], nxt[:, 5]
         wz = v * torch.tan(nxt[:, 4]) / self.params.wheelbase
@@ -134,9 +138,9 @@ class CarVehicle:
 
 
 def make_vehicle(vehicle: str, det_params: DETParams | None = None, car_params: BicycleParams | None = None, fast: bool = True):
-    """The adapter for ``vehicle`` = ``det`` or ``car``."""
+    """The adapter for ``vehicle``, one of :data:`nutruck.datatypes.VEHICLES`."""
     if vehicle == "det":
         return DETVehicle(det_params, fast=fast)
     if vehicle == "car":
         return CarVehicle(car_params)
-    raise ValueError(f"unknown vehicle {vehicle!r}; expected 'det' or 'car'")
+    raise ValueError(f"unknown vehicle {vehicle!r}; choose {' or '.join(VEHICLES)}")
