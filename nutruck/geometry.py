@@ -146,18 +146,6 @@ def polygon_bounds(polygons: torch.Tensor, point_valid: torch.Tensor) -> torch.T
     return torch.cat([lo, hi], dim=-1)
 
 
-def polygon_edges(polygons: torch.Tensor, point_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Edges of padded rings ``(..., G, Q, 2)``: ``(start, end)`` ``(..., G, Q, 2)`` each, the ring closed at
-    its last valid vertex; edges from padding vertices are degenerate (start == end) and never cross."""
-    Q = polygons.shape[-2]
-    n = point_valid.sum(-1, keepdim=True).clamp_min(1)
-    idx = torch.arange(Q, device=polygons.device)
-    nxt = torch.where(idx + 1 < n, idx + 1, torch.zeros_like(idx)).clamp_max(Q - 1)
-    end = torch.gather(polygons, -2, nxt.unsqueeze(-1).expand(*nxt.shape, 2))
-    end = torch.where(point_valid.unsqueeze(-1), end, polygons)
-    return polygons, end
-
-
 def points_in_polygons_sparse(points: torch.Tensor, polygons: torch.Tensor, point_valid: torch.Tensor, bounds: torch.Tensor | None = None,
                               point_mask: torch.Tensor | None = None, chunk: int = 1024) -> torch.Tensor:
     """:func:`points_in_polygons` for ``points`` ``(B, M, 2)`` and ``polygons`` ``(B, G, Q, 2)``, testing only

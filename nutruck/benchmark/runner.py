@@ -69,10 +69,6 @@ class BenchmarkResult:
     resumed: int = 0
     """Pairs found finished in ``out_dir`` and not recomputed."""
 
-    @property
-    def num_failed(self) -> int:
-        return int(self.rows["failed"].sum()) if len(self.rows) else 0
-
 
 class RunConfigError(ValueError):
     """``out_dir`` holds a run with another planner, controller, vehicle or dtype, or a broken ``run.json``."""

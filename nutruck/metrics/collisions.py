@@ -18,7 +18,7 @@ from enum import IntEnum
 import torch
 
 from ..geometry import box_corners, boxes_overlap, segment_box_overlap
-from ..scenario.schema import ObjectType
+from ..scenario.schema import AGENT_TYPES, ObjectType
 from . import _box_kernels
 from .config import MetricConfig
 from .frame import MetricFrame
@@ -37,7 +37,6 @@ class CollisionType(IntEnum):
 VRU_TYPES = (ObjectType.PEDESTRIAN, ObjectType.BICYCLE)
 VEHICLE_TYPES = (ObjectType.VEHICLE,)
 OBJECT_TYPES = (ObjectType.TRAFFIC_CONE, ObjectType.BARRIER, ObjectType.CZONE_SIGN, ObjectType.GENERIC_OBJECT)
-MOVING_AGENT_TYPES = (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.BICYCLE)
 
 
 def _isin(types: torch.Tensor, values) -> torch.Tensor:
@@ -72,18 +71,6 @@ class Rows:
             self._off[strides] = off
         span = 1 + sum((s - 1) * st for s, st in zip(t.shape[:lead], strides))
         return t.as_strided((span, *t.shape[lead:]), (1, *t.stride()[lead:])).index_select(0, off)
-
-
-def agent_corners(frame: MetricFrame) -> torch.Tensor:
-    """``(B, A, K, 4, 2)`` track boxes."""
-    s = frame.agent_size
-    return box_corners(frame.agent_xy, frame.agent_heading, s[..., 0], s[..., 1])
-
-
-def track_speed(frame: MetricFrame) -> torch.Tensor:
-    """``(B, A, K)``: ``|v|`` for agents, 0 for static objects (nuPlan reads no velocity from them)."""
-    moving = _isin(frame.agent_type, MOVING_AGENT_TYPES)[..., None]
-    return torch.linalg.norm(frame.agent_vel, dim=-1) * moving
 
 
 def _kernel_ready(frame: MetricFrame) -> bool:
@@ -152,7 +139,7 @@ def classify_collisions(frame: MetricFrame, in_common: torch.Tensor, config: Met
     bi, ai = has.nonzero(as_tuple=True)
     ki = first[bi, ai]
     ego_speed = frame.speed[bi, ki]
-    static = ~_isin(frame.agent_type[bi, ai], MOVING_AGENT_TYPES)
+    static = ~_isin(frame.agent_type[bi, ai], AGENT_TYPES)
     tr_speed = torch.linalg.norm(frame.agent_vel[bi, ai, ki], dim=-1)
     stopped_ego = ego_speed <= config.stopped_speed_threshold
     stopped_track = static | (tr_speed <= config.stopped_speed_threshold)

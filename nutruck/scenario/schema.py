@@ -52,8 +52,6 @@ class ObjectType(IntEnum):
 AGENT_TYPES = (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.BICYCLE)
 """Types that nuPlan treats as moving agents; the others are static objects."""
 
-STATIC_OBJECT_TYPES = (ObjectType.TRAFFIC_CONE, ObjectType.BARRIER, ObjectType.CZONE_SIGN, ObjectType.GENERIC_OBJECT)
-
 
 class LaneType(IntEnum):
     """Lane use.  ``VEHICLE`` is a general traffic lane."""

@@ -43,7 +43,6 @@ from .params import DETParams, load_params
 
 STATE_DIM = 6
 CONTROL_DIM = 12
-VX, VY, WZ, PX, PY, PSI = range(6)
 
 
 class _Consts(NamedTuple):

@@ -20,7 +20,6 @@ import yaml
 
 DEFAULT_PARAMS_PATH = Path(__file__).with_name("det_params.yaml")
 
-N_WHEELS = 6
 WHEEL_AXLE = (0, 0, 1, 1, 2, 2)
 """Axle index (0 front, 1 middle, 2 rear) of each wheel."""
 WHEEL_SIDE = (1.0, -1.0, 1.0, -1.0, 1.0, -1.0)
