@@ -61,8 +61,7 @@ def make_scenario(sid: str, expert_xy: np.ndarray, expert_heading=None, tracks: 
 
 
 def make_history(batch, xy, heading=None, vel=None, accel=None, yaw_rate=None, size=(8.0, 2.5, 3.5),
-                 rear_to_center=2.0, ltr=None, vehicle: str = "det", agents_from_batch: bool = True,
-                 dtype=torch.float64) -> SimHistory:
+                 rear_to_center=2.0, ltr=None, vehicle: str = "det", dtype=torch.float64) -> SimHistory:
     """A history from hand-made ego tensors ``(B, K, ...)``; agents replayed from the batch's window."""
     xy = torch.as_tensor(xy, dtype=dtype)
     B, K, _ = xy.shape

@@ -103,14 +103,17 @@ def test_constant_velocity_planner_keeps_speed_and_heading():
 
 
 def test_history_shapes_and_masks_with_different_lengths():
-    batch = collate([straight_scenario("long", speed=8.0), straight_scenario("short", speed=5.0, sim_steps=60)])
+    pedestrian = dict(x=30.0, y=3.5, type=ObjectType.PEDESTRIAN)  # standing beside the road, in "long" only
+    batch = collate([straight_scenario("long", speed=8.0, objects=[pedestrian]), straight_scenario("short", speed=5.0, sim_steps=60)])
     h = run(batch)
     B, N, S = 2, 150, 1500
     assert h.ids == ["long", "short"] and h.substeps == 10 and h.vehicle == "det"
     assert h.ego_xy.shape == (B, N + 1, 2) and h.ego_heading.shape == (B, N + 1) and h.ego_accel.shape == (B, N + 1, 2)
     assert h.vehicle_state.shape == (B, N + 1, 6) and h.control.shape == (B, N, 12) and h.plan.shape == (B, N, MIN_HORIZON, 3)
     assert h.ltr.shape == (B, S) and h.wheel_load.shape == (B, S, 6) and h.substep_valid.shape == (B, S)
-    assert h.agent_xy.shape[:3] == (B, 0, N + 1) or h.agent_xy.shape[2] == N + 1
+    assert h.agent_xy.shape == (B, 1, N + 1, 2) and h.agent_valid.shape == (B, 1, N + 1) and h.agent_size.shape == (B, 1, N + 1, 3)
+    assert h.agent_valid[0].all() and not h.agent_valid[1].any()  # "short" has no track: its slot is padding
+    assert h.agent_xy[0, 0].tolist() == [[30.0, 3.5]] * (N + 1)
     assert h.sample_valid.sum(1).tolist() == [151, 61]
     assert h.substep_valid.sum(1).tolist() == [1500, 600]
     assert h.ego_size[0].tolist() == pytest.approx([8.0, 2.5, 3.4])
@@ -311,6 +314,14 @@ def test_float64_runs_and_agrees_with_float32():
         assert getattr(h64, f).dtype == torch.float64
     assert torch.allclose(h64.ego_xy.float(), h32.ego_xy, atol=2e-3)
     assert torch.allclose(h64.ltr.float(), h32.ltr, atol=1e-3)
+
+
+def test_det_parameters_must_step_at_the_planner_interval():
+    """Parameters whose dt x substeps is not 0.1 s would advance the truck by another interval than the
+    engine's clock: refused, not simulated."""
+    with pytest.raises(ValueError, match="planner step"):
+        Simulation(collate([straight_scenario()]), ExpertPlanner(), PurePursuitController(),
+                   det_params=load_params().replace(substeps=5))
 
 
 def test_registries_and_interfaces():

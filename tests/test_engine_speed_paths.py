@@ -18,6 +18,7 @@ from nutruck.control import PurePursuitController
 from nutruck.control.tracking import lookahead_point, planned_speed, reference_points
 from nutruck.planning import ExpertPlanner
 from nutruck.scenario.batch import collate
+from nutruck.scenario.schema import DT
 from nutruck.sim import vehicles
 from nutruck.geometry import unit
 from nutruck.sim.engine import Simulation, _all_finite
@@ -161,7 +162,7 @@ def test_tracking_helpers_equal_their_definitions(dtype):
     offset = 1.37
     ref = reference_points(plan, offset)
     assert torch.equal(ref, plan[..., :2] + offset * unit(plan[..., 2]))
-    assert torch.equal(planned_speed(ref)[:, :-1], torch.linalg.norm(ref[:, 1:] - ref[:, :-1], dim=-1) / 0.1)
+    assert torch.equal(planned_speed(ref)[:, :-1], torch.linalg.norm(ref[:, 1:] - ref[:, :-1], dim=-1) / DT)
     point = (torch.randn(B, 2, generator=g, dtype=torch.float64) * 10).to(dtype)
     point[4:8] = 0.0
     heading = (torch.randn(B, generator=g, dtype=torch.float64) * 3).to(dtype)
@@ -184,7 +185,7 @@ def test_pure_pursuit_speed_preview_is_cut_exactly():
     a_ff = pp._track(obs, plan, 0.3)[4]
     speeds = planned_speed(reference_points(plan, 0.3))
     n = pp.gains.speed_preview
-    assert torch.equal(a_ff, (speeds[:, n : 2 * n].mean(1) - speeds[:, :n].mean(1)) / (n * 0.1))
+    assert torch.equal(a_ff, (speeds[:, n : 2 * n].mean(1) - speeds[:, :n].mean(1)) / (n * DT))
 
 
 # ----- finite check, parameters ---------------------------------------------------------------------------

@@ -10,6 +10,7 @@ import torch
 
 from metrics_fixtures import LANE_W, local, make_history, make_scenario, road_map, straight_lane, straight_path
 from nutruck.metrics import MetricConfig, compute_metrics, summarize
+from nutruck.metrics.collisions import first_overlap
 from nutruck.metrics.comfort import savgol
 from nutruck.metrics.feasibility import feasibility
 from nutruck.metrics.frame import build_frame
@@ -27,6 +28,12 @@ def run(scenarios, ego_paths, config=None, dtype=torch.float64, **hist):
     xy = torch.stack([local(batch, b, p) for b, p in enumerate(ego_paths)]).to(dtype)
     h = make_history(batch, xy, dtype=dtype, **hist)
     return compute_metrics(h, batch, config), batch, h
+
+
+def first_contact(batch, h) -> list[list[int]]:
+    """Per scenario and track, the first sample at which the track's box overlaps the ego's (-1: never): that a
+    collision happened at all, at fault or not."""
+    return first_overlap(build_frame(h, batch, MetricConfig())).tolist()
 
 
 def braking_path(v0: float, decel: float, t_brake: float, steps: int = STEPS) -> tuple[np.ndarray, np.ndarray]:
@@ -72,7 +79,9 @@ def test_drivable_tolerance_of_03m():
 def test_rear_end_collision_with_a_stopped_car_is_at_fault():
     p = straight_path(10.0)
     s = make_scenario("rear_end", p, tracks=[dict(xy=(60.0, 0.0), type=ObjectType.VEHICLE)])
-    m, _, _ = run([s], [p])
+    m, batch, h = run([s], [p])
+    # the truck's front (4 m ahead of its centre) reaches the car's rear (57.75 m) at 53.75 m: sample 54
+    assert first_contact(batch, h) == [[54]]
     assert m["no_ego_at_fault_collisions"].item() == 0.0
     assert m["at_fault_collisions"].item() == 1.0
     assert m["time_to_collision_within_bound"].item() == 0.0
@@ -84,7 +93,9 @@ def test_hit_from_behind_is_not_at_fault():
     t = np.arange(STEPS + 1) * DT
     chaser = np.stack([-20.0 + 10.0 * t, np.zeros_like(t)], -1)  # catches up at 10 m/s and drives through
     s = make_scenario("hit_from_behind", p, tracks=[dict(xy=chaser, vel=(10.0, 0.0))])
-    m, _, _ = run([s], [p])
+    m, batch, h = run([s], [p])
+    assert first_contact(batch, h)[0][0] > 0  # the chaser does hit the truck ...
+    assert m["at_fault_collisions"].item() == 0.0  # ... from behind: not the truck's fault
     assert m["no_ego_at_fault_collisions"].item() == 1.0
     assert m["time_to_collision_within_bound"].item() == 1.0  # a track behind is not considered in one lane
     assert m["score"].item() == pytest.approx(1.0)
@@ -93,7 +104,8 @@ def test_hit_from_behind_is_not_at_fault():
 def test_one_cone_costs_half():
     p = straight_path(10.0)
     s = make_scenario("cone", p, tracks=[dict(xy=(60.0, 0.5), type=ObjectType.TRAFFIC_CONE, size=(0.5, 0.5, 0.8))])
-    m, _, _ = run([s], [p])
+    m, batch, h = run([s], [p])
+    assert first_contact(batch, h)[0][0] > 0 and m["at_fault_collisions"].item() == 1.0
     assert m["no_ego_at_fault_collisions"].item() == 0.5
     # the collision sample has TTC 0: weighted part (5 EPAR + 0 TTC + 4 speed + 2 comfort) / 16
     assert m["time_to_collision_within_bound"].item() == 0.0
@@ -104,7 +116,10 @@ def test_two_cones_and_a_pedestrian_give_zero():
     p = straight_path(10.0)
     cones = [dict(xy=(x, 0.5), type=ObjectType.TRAFFIC_CONE, size=(0.5, 0.5, 0.8)) for x in (40.0, 80.0)]
     ped = [dict(xy=(60.0, 0.0), type=ObjectType.PEDESTRIAN, size=(0.6, 0.6, 1.7))]
-    m, _, _ = run([make_scenario("cones", p, tracks=cones), make_scenario("ped", p, tracks=ped)], [p, p])
+    m, batch, h = run([make_scenario("cones", p, tracks=cones), make_scenario("ped", p, tracks=ped)], [p, p])
+    contact = first_contact(batch, h)
+    assert min(contact[0]) > 0 and contact[1][0] > 0
+    assert m["at_fault_collisions"].tolist() == [2.0, 1.0]
     assert m["no_ego_at_fault_collisions"].tolist() == [0.0, 0.0]
 
 
@@ -306,8 +321,10 @@ def test_lateral_collision_fault_depends_on_lane_keeping():
     straddle_path = p.copy()
     straddle_path[:, 1] = 0.8  # left corners in the other lane
     straddle = make_scenario("straddle", p, tracks=[car])
-    m, _, _ = run([in_lane, straddle], [p, straddle_path])
+    m, batch, h = run([in_lane, straddle], [p, straddle_path])
+    assert all(c[0] > 0 for c in first_contact(batch, h))  # the car hits the truck's side in both
     assert m["at_fault_collisions"].tolist() == [0.0, 1.0]
+    assert m["no_ego_at_fault_collisions"].tolist() == [1.0, 0.0]
 
 
 def test_float32_matches_float64():
@@ -315,6 +332,7 @@ def test_float32_matches_float64():
     sc = [make_scenario("speeding", p, map_data=road_map(speed=9.0), tracks=[dict(xy=(60.0, 0.5), type=ObjectType.TRAFFIC_CONE, size=(0.5, 0.5, 0.8))])]
     m64, _, _ = run(sc, [p])
     m32, _, _ = run(sc, [p], dtype=torch.float32)
+    assert m64["at_fault_collisions"].item() == m32["at_fault_collisions"].item() == 1.0  # the cone is hit in both
     for k in ("score", "speed_limit_compliance", "no_ego_at_fault_collisions", "ego_progress_along_expert_route"):
         assert m32[k].item() == pytest.approx(m64[k].item(), abs=1e-5), k
 
@@ -445,7 +463,7 @@ def test_real_scenes_map_cropping_changes_nothing(monkeypatch):
     monkeypatch.setattr(frame_module, "RELEVANCE_MARGIN", 1e6)
     whole = compute_metrics(h, batch)
     for k, v in cropped.items():
-        assert torch.equal(v, whole[k]) or torch.allclose(v, whole[k], equal_nan=True), k
+        assert torch.equal(v.isnan(), whole[k].isnan()) and torch.equal(v.nan_to_num(0.0), whole[k].nan_to_num(0.0)), k  # bitwise
     assert torch.allclose(cropped["ego_progress_along_expert_route"], torch.ones(len(scenes), dtype=torch.float64))
 
 

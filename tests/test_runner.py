@@ -225,7 +225,7 @@ def test_filter_keeps_and_drops_with_reasons(tmp_path):
     entries = feasibility_entries(scenes)
     by = {e["id"]: e for e in entries}
     assert by["clear"]["kept"] and by["clear"]["reason"] == ""
-    assert not by["pinch"]["kept"] and by["pinch"]["reason"]
+    assert not by["pinch"]["kept"] and "collides with track 1 (VEHICLE)" in by["pinch"]["reason"]  # the parked car
     for suffix in ("json", "csv"):
         write_kept_list(entries, tmp_path / f"kept.{suffix}")
         assert read_kept_list(tmp_path / f"kept.{suffix}") == by

@@ -103,7 +103,10 @@ def test_heading_agrees_with_motion(scenes):
         e = s.ego
         fast = e.valid & (np.hypot(e.vx, e.vy) > 3.0)
         err = np.abs((np.arctan2(e.vy, e.vx) - e.heading + np.pi) % (2 * np.pi) - np.pi)[fast]
-        assert len(err) == 0 or (err < np.deg2rad(10)).mean() >= 0.95, s.id  # scene-0553: the ego stands still
+        if s.metadata.scene_id == "scene-0553":  # the ego stands still: never above 3 m/s
+            assert len(err) == 0
+        else:
+            assert (err < np.deg2rad(10)).mean() >= 0.95, s.id
 
 
 def test_invalid_steps_zero(scenes):
@@ -214,7 +217,8 @@ def test_drivable_area_is_hole_free_and_covers_lanes(scenes):
         # cropped to the lanes' extent plus the margin
         lx0, ly0, lx1, ly1 = _union([l.polygon for l in s.map.lanes.values()]).bounds
         dx0, dy0, dx1, dy1 = drivable.bounds
-        assert dx0 >= lx0 - DRIVABLE_MARGIN_M - 1e-6 and dy1 <= ly1 + DRIVABLE_MARGIN_M + 1e-6
+        assert dx0 >= lx0 - DRIVABLE_MARGIN_M - 1e-6 and dy0 >= ly0 - DRIVABLE_MARGIN_M - 1e-6
+        assert dx1 <= lx1 + DRIVABLE_MARGIN_M + 1e-6 and dy1 <= ly1 + DRIVABLE_MARGIN_M + 1e-6
 
 
 def test_load_through_io():

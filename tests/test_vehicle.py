@@ -297,7 +297,7 @@ def test_low_speed_floor_is_what_keeps_euler_stable():
     bad = DETModel(p.replace(slip_speed_floor=0.01), fast=False).rollout(s0, u).states[0]
     flips = lambda x: int(((x[1:] * x[:-1]) < 0).sum())  # noqa: E731
     assert flips(good[:, 2]) <= 2 and torch.isfinite(good).all()
-    assert not torch.isfinite(bad).all() or flips(bad[:, 2]) > 20
+    assert torch.isfinite(bad).all() and flips(bad[:, 2]) > 20  # the yaw rate flips sign at nearly every step
     assert p.slip_floor == pytest.approx(p.slip_floor_bound) and 0.5 < p.slip_floor < 3.0
 
 
@@ -392,10 +392,23 @@ def test_jacobians_match_finite_differences():
     # the interval map
     u1 = u0.clone()
     As, B0, B1 = m.interval_jacobians(s, u0, u1)
-    e = torch.zeros(12, dtype=F64)
-    e[7] = 1e-6
-    fd = (m.advance(s, u0, u1 + e, limits=False).state - m.advance(s, u0, u1 - e, limits=False).state) / 2e-6
-    torch.testing.assert_close(B1[:, :, 7], fd, rtol=1e-5, atol=1e-8)
+    assert As.shape == (3, 6, 6) and B0.shape == B1.shape == (3, 6, 12)
+
+    def advance(s_, a, b):
+        return m.advance(s_, a, b, limits=False).state
+
+    for j in range(6):
+        e = torch.zeros(6, dtype=F64)
+        e[j] = eps
+        fd = (advance(s + e, u0, u1) - advance(s - e, u0, u1)) / (2 * eps)
+        torch.testing.assert_close(As[:, :, j], fd, rtol=1e-5, atol=1e-7)
+    for j in (0, 7):  # a torque and a steering angle, of the previous and of the next command
+        e = torch.zeros(12, dtype=F64)
+        e[j] = eps * (1e3 if j < 6 else 1.0)
+        fd = (advance(s, u0 + e, u1) - advance(s, u0 - e, u1)) / (2 * e[j])
+        torch.testing.assert_close(B0[:, :, j], fd, rtol=1e-5, atol=1e-8)
+        fd = (advance(s, u0, u1 + e) - advance(s, u0, u1 - e)) / (2 * e[j])
+        torch.testing.assert_close(B1[:, :, j], fd, rtol=1e-5, atol=1e-8)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
