@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +17,7 @@ from scipy.spatial.transform import Rotation
 from nutruck.scenario.av2 import (
     AV2_EGO_LENGTH, AV2_EGO_REAR_AXLE_TO_CENTER, LICENCE, read_av2_forecasting, read_av2_map, read_av2_sensor,
 )
+from nutruck.scenario.common import read_table_file
 from nutruck.scenario.io import load_scenarios
 from nutruck.scenario.reassign import route_coverage
 from nutruck.scenario.schema import DEFAULT_SPEED_LIMITS, ObjectType, ScenarioError
@@ -281,3 +284,38 @@ def test_truncated_parquet_is_refused(tmp_path):
     f.write_bytes(f.read_bytes()[:5000])
     with pytest.raises(ScenarioError, match=f"{f.name}.*corrupt or truncated"):
         read_av2_forecasting(dst)
+
+
+def test_table_files_are_read_through_arrows_own_file(monkeypatch):
+    """The root cause of the exit-134 abort below: Arrow must never be handed a Python file object (its IO
+    threads would need the GIL to release the buffers they read).  With Python's ``open`` gone, the shipped
+    feather and parquet files still read, as the same frames."""
+    import builtins
+
+    files = [SENSOR_LOGS[0] / "city_SE3_egovehicle.feather", next(FORECAST_DIR.glob("scenario_*.parquet"))]
+    want = [pd.read_feather(files[0]), pd.read_parquet(files[1])]
+
+    def no_open(*args, **kwargs):
+        raise AssertionError(f"a Python file object was opened: {args}")
+
+    monkeypatch.setattr(builtins, "open", no_open)
+    for f, w in zip(files, want):
+        pd.testing.assert_frame_equal(read_table_file(f), w, check_exact=True)
+
+
+def test_cli_on_a_truncated_feather_exits_1_every_time(tmp_path):
+    """`nutruck scenarios list` on a truncated feather prints the reader's error and exits 1 in every run.
+    Arrow's read-ahead thread, finishing a read of a Python file object during interpreter shutdown, used to
+    abort the process after the message (exit 134, about one run in twelve on a loaded machine): twelve runs,
+    two at a time."""
+    log = _copy_log(tmp_path)
+    f = log / "annotations.feather"
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    cmd = [sys.executable, "-m", "nutruck.cli", "scenarios", "list", str(log)]
+    for _ in range(6):
+        runs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+        for p in runs:
+            out, err = p.communicate(timeout=300)
+            assert p.returncode == 1, (p.returncode, out, err)
+            assert f"{f}: cannot read" in out.replace("\n", "") and "corrupt or truncated" in out
+            assert "terminate called" not in err and "Traceback" not in out + err

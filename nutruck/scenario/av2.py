@@ -38,8 +38,8 @@ import shapely
 
 from . import mapgeom
 from .common import (
-    centerline_from_boundaries, default_window, derive_route, interp_track, lane_polygon, unwrap_heading,
-    velocity_from_positions,
+    centerline_from_boundaries, default_window, derive_route, interp_track, lane_polygon, read_table_file,
+    unwrap_heading, velocity_from_positions,
 )
 from .schema import (
     DEFAULT_SPEED_LIMITS, DT, Area, EgoTrack, Lane, LaneType, MapData, Metadata, ObjectType, Scenario,
@@ -123,7 +123,7 @@ _FORECAST_COLUMNS = ("track_id", "object_type", "timestep", "position_x", "posit
 def _read_table(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
     """A feather or parquet file as a DataFrame holding ``columns``; ScenarioError naming the file otherwise."""
     try:
-        df = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_feather(path)
+        df = read_table_file(path)
     except (OSError, pa.ArrowException, ValueError) as e:
         raise ScenarioError(f"{path}: cannot read ({type(e).__name__}: {e}); the file is corrupt or truncated") from e
     missing = [c for c in columns if c not in df.columns]

@@ -1,12 +1,31 @@
-"""Helpers every reader shares: lane geometry, resampling to 10 Hz, headings, routes from recorded paths."""
+"""Helpers every reader shares: table files, lane geometry, resampling to 10 Hz, headings, routes from
+recorded paths."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import shapely
 from shapely import STRtree
 
 from .schema import DT, HISTORY_STEPS, SIM_STEPS, EgoTrack, MapData, Route
+
+
+def read_table_file(path: Path):
+    """A Feather (Arrow IPC) or Parquet file (by its suffix) as a pandas DataFrame.
+
+    The file is opened as Arrow's own file (``pyarrow.OSFile``), never as a Python file object: Arrow reads
+    ahead on its IO threads, and when such a read of a Python file finishes after an error has sent the main
+    thread into interpreter shutdown, the IO thread must take the GIL to release its Python buffer, is ended
+    by the interpreter in the middle of C++ frames and aborts the process (``terminate called without an
+    active exception``, exit 134, after the error was reported).  Errors are Arrow's (``OSError`` for a
+    missing file, ``pyarrow.ArrowException`` / ``ValueError`` for a corrupt or truncated one)."""
+    import pandas as pd
+    import pyarrow as pa
+
+    with pa.OSFile(str(path), "rb") as f:
+        return pd.read_parquet(f) if Path(path).suffix == ".parquet" else pd.read_feather(f)
 
 
 def lane_polygon(left: np.ndarray, right: np.ndarray) -> np.ndarray:
