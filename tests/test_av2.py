@@ -80,6 +80,24 @@ def test_categories_map_to_types(sensor):
     assert by_source["BICYCLE"] == ObjectType.BICYCLE
 
 
+def test_wheeled_devices_are_bicycles_like_their_riders(tmp_path):
+    """A skateboard or scooter (WHEELED_DEVICE) and its rider (WHEELED_RIDER) are one class, BICYCLE (docs/data.md);
+    a stroller stays a pedestrian."""
+    log = _copy_log(tmp_path)
+    f = log / "annotations.feather"
+    ann = pd.read_feather(f)
+    peds = ann.loc[ann["category"] == "PEDESTRIAN", "track_uuid"].unique()[:2]
+    ann.loc[ann["track_uuid"] == peds[0], "category"] = "WHEELED_DEVICE"
+    ann.loc[ann["track_uuid"] == peds[1], "category"] = "WHEELED_RIDER"
+    ann.to_feather(f)
+    tr = read_av2_sensor(log)[0].tracks
+    by_source = {}
+    for source, kind in zip(tr.source_types, tr.types):
+        by_source.setdefault(source, set()).add(ObjectType(int(kind)))
+    assert by_source["WHEELED_DEVICE"] == by_source["WHEELED_RIDER"] == {ObjectType.BICYCLE}
+    assert by_source["STROLLER"] == by_source["PEDESTRIAN"] == {ObjectType.PEDESTRIAN}
+
+
 def test_time_grid_uniform(all_scenarios):
     for s in all_scenarios:
         assert np.all(np.diff(s.timestamps_us) == 100_000)

@@ -63,11 +63,12 @@ SENSOR_CATEGORIES: dict[str, ObjectType] = {
     **{c: ObjectType.VEHICLE for c in (
         "REGULAR_VEHICLE", "LARGE_VEHICLE", "BUS", "SCHOOL_BUS", "ARTICULATED_BUS", "BOX_TRUCK", "TRUCK",
         "TRUCK_CAB", "VEHICULAR_TRAILER", "RAILED_VEHICLE")},
-    # two-wheelers, ridden or not
-    **{c: ObjectType.BICYCLE for c in ("BICYCLE", "BICYCLIST", "MOTORCYCLE", "MOTORCYCLIST", "WHEELED_RIDER")},
-    # people and what moves with them
-    **{c: ObjectType.PEDESTRIAN for c in (
-        "PEDESTRIAN", "OFFICIAL_SIGNALER", "STROLLER", "WHEELCHAIR", "WHEELED_DEVICE", "DOG", "ANIMAL")},
+    # two-wheelers and personal-mobility devices (skateboards, scooters, segways), ridden or not: AV2 boxes a
+    # device and its rider apart (WHEELED_DEVICE, WHEELED_RIDER), and both move at cycling speeds on the road
+    **{c: ObjectType.BICYCLE for c in (
+        "BICYCLE", "BICYCLIST", "MOTORCYCLE", "MOTORCYCLIST", "WHEELED_DEVICE", "WHEELED_RIDER")},
+    # people, what they push or sit in at walking pace, and animals
+    **{c: ObjectType.PEDESTRIAN for c in ("PEDESTRIAN", "OFFICIAL_SIGNALER", "STROLLER", "WHEELCHAIR", "DOG", "ANIMAL")},
     # static objects
     "CONSTRUCTION_CONE": ObjectType.TRAFFIC_CONE,
     "CONSTRUCTION_BARREL": ObjectType.TRAFFIC_CONE,
