@@ -30,14 +30,13 @@ def _check_device(device: str) -> None:
         _fail(f"--device {device!r} is not usable here: {str(e).splitlines()[0]}")
 
 
-def _report_filter_errors(entries) -> None:
-    """Print the scenarios whose feasibility filtering raised (no verdict; they are not cached)."""
+def _report_filter_errors(entries, consequence: str) -> None:
+    """Print the scenarios whose feasibility filtering raised (no verdict; never cached), and ``consequence``."""
     from .benchmark.kept_list import filter_errors
 
     errors = filter_errors(entries)
     if errors:
-        console.print(f"[yellow]the feasibility filter raised on {len(errors)} scenario(s); they are left out of this "
-                      f"run and filtered again next time:[/yellow]")
+        console.print(f"[yellow]the feasibility filter raised on {len(errors)} scenario(s); {consequence}:[/yellow]")
         for e in errors[:10]:
             console.print(f"  {e['id']}: {e['error']}", markup=False, highlight=False)
         if len(errors) > 10:
@@ -203,7 +202,7 @@ def benchmark(
             else:
                 console.print(f"feasibility filter over {total} scenarios (cached in {out / 'kept.json'})")
                 entries, where = cached_entries(scenarios, out / "kept.json", batch_size, device), str(out / "kept.json")
-                _report_filter_errors(entries)
+                _report_filter_errors(entries, "they are left out of this run and filtered again next time")
             scenarios = apply_kept_list(scenarios, entries, where)
             console.print(f"{len(scenarios)} of {total} scenarios kept by the feasibility filter")
         if not scenarios:
@@ -250,10 +249,10 @@ def filter_cmd(
     dropped = [e for e in verdicts if not e["kept"]]
     for e in dropped:
         console.print(f"dropped {e['id']}: {e['reason']}", markup=False, highlight=False)
-    console.print(f"kept {len(verdicts) - len(dropped)} of {len(entries)} scenarios; wrote {out}")
+    console.print(f"kept {len(verdicts) - len(dropped)} of {len(verdicts)} filtered scenarios; wrote {out}")
     if filter_errors(entries):
-        _report_filter_errors(entries)
-        _fail(f"the filter raised on {len(filter_errors(entries))} scenario(s), which {out} does not list")
+        _report_filter_errors(entries, f"{out} does not list them")
+        _fail(f"the filter raised on {len(filter_errors(entries))} of {len(entries)} scenario(s)")
 
 
 @app.command("render-rollout")

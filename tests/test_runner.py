@@ -8,21 +8,25 @@ footprint hits: the feasibility filter must drop it.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from nutruck.planning import PLANNERS
 from nutruck.scenario.schema import (
     DT, Area, EgoTrack, Lane, MapData, Metadata, Route, Scenario, TrafficLights, Tracks, validate,
 )
+from nutruck.benchmark import kept_list
 from nutruck.benchmark.kept_list import feasibility_entries, read_kept_list, write_kept_list
 from nutruck.benchmark.runner import RunConfigError, load_rollout, run_benchmark, safe_id
 from nutruck.datatypes import CHALLENGES
 from nutruck.datatypes.interfaces import MIN_HORIZON, TrajectoryPlanner
 from nutruck.report.tables import summary_table, write_summary
+from nutruck.scenario.io import DEFAULT_DATA
 
 CONTROLLER = "pure-pursuit"
 
@@ -58,10 +62,10 @@ def make_scene(sid: str, pinch: bool = False, steps: int = 30, speed: float = 10
 class _Delegating(TrajectoryPlanner):
     """The expert planner, with a hook that sees every batch it is reset for."""
 
-    def __init__(self, hook=None, nan_for=None, raise_for=None):
+    def __init__(self, hook=None, nan_for=None, raise_for=None, at_step: int = 5):
         self.inner = PLANNERS["expert"]() if callable(PLANNERS["expert"]) else PLANNERS["expert"]
         self.horizon = getattr(self.inner, "horizon", MIN_HORIZON)
-        self.hook, self.nan_for, self.raise_for = hook, nan_for, raise_for
+        self.hook, self.nan_for, self.raise_for, self.at_step = hook, nan_for, raise_for, at_step
 
     def reset(self, batch):
         self.ids = list(batch.ids)
@@ -71,9 +75,9 @@ class _Delegating(TrajectoryPlanner):
 
     def plan(self, obs):
         p = self.inner.plan(obs)
-        if self.raise_for in self.ids and obs.step == 5:
+        if self.raise_for in self.ids and obs.step == self.at_step:
             raise RuntimeError(f"planner exploded on {self.raise_for}")
-        if self.nan_for in self.ids and obs.step == 5:
+        if self.nan_for in self.ids and obs.step == self.at_step:
             p = p.clone()
             p[self.ids.index(self.nan_for)] = float("nan")
         return p
@@ -274,3 +278,170 @@ def test_cli_filter_benchmark_render(tmp_path):
     r = cli.invoke(app, ["benchmark", "--planner", "constant-velocity", "--controller", CONTROLLER, "--challenge", "static",
                          *data, "--no-filter", "--out", str(out)])
     assert r.exit_code == 1 and "planner" in r.output
+
+
+# ----- bad input: options, names, devices, filter errors, failed steps, run directories ------------------------
+
+LANKER, PEACH = (str(DEFAULT_DATA / "commonroad" / f"{n}.xml") for n in ("USA_Lanker-1_1_T-1", "USA_Peach-4_8_T-1"))
+BENCHMARK = ["benchmark", "--planner", "expert", "--controller", CONTROLLER, "--challenge", "static"]
+
+
+def _cli(*args):
+    from nutruck.cli import app
+
+    r = CliRunner().invoke(app, [str(a) for a in args])
+    # a clear message, never a traceback: nothing but typer's own exit escapes the command
+    assert r.exception is None or isinstance(r.exception, SystemExit), r.exception
+    assert "Traceback" not in r.output
+    return r
+
+
+@pytest.fixture
+def filter_calls(monkeypatch):
+    """The ids of every batch the feasibility filter sees (it still runs)."""
+    calls: list[list[str]] = []
+    real = kept_list.feasibility
+
+    def spy(history, batch):
+        calls.append(list(batch.ids))
+        return real(history, batch)
+
+    monkeypatch.setattr(kept_list, "feasibility", spy)
+    return calls
+
+
+@pytest.mark.parametrize("args", [
+    [*BENCHMARK, "--batch-size", "0"], [*BENCHMARK, "--batch-size", "-1"], [*BENCHMARK, "--reassign-ego", "-1"],
+    [*BENCHMARK, "--workers", "0"], [*BENCHMARK, "--workers", "-1"],
+    ["filter", "--batch-size", "0"], ["filter", "--batch-size", "-1"], ["filter", "--reassign-ego", "-1"],
+])
+def test_bad_numeric_options_fail_before_any_work(tmp_path, filter_calls, args):
+    out = tmp_path / ("run" if args[0] == "benchmark" else "kept.json")
+    r = _cli(*args, "--data", LANKER, "--out", out)
+    assert r.exit_code == 2 and "Invalid value" in r.output and args[-2] in r.output, r.output
+    assert not out.exists() and filter_calls == []
+
+
+def test_bad_numbers_in_the_library_are_refused(tmp_path, scenes):
+    from nutruck.scenario.reassign import reassigned_scenarios
+
+    for kw, match in (({"batch_size": 0}, "batch_size"), ({"workers": 0}, "workers"), ({"workers": -1}, "workers"),
+                      ({"ray_address": "auto"}, "ray_address needs workers")):
+        with pytest.raises(ValueError, match=match):
+            run_benchmark("expert", CONTROLLER, ["static"], scenes[:1], tmp_path / "r", progress=False, **kw)
+    assert not (tmp_path / "r").exists()
+    with pytest.raises(ValueError, match="batch_size"):
+        feasibility_entries(scenes[:1], batch_size=-1)
+    with pytest.raises(ValueError, match="max_per_scene"):
+        reassigned_scenarios(scenes[0], max_per_scene=-1)
+
+
+@pytest.mark.parametrize("names, what", [(("nope", CONTROLLER), "planner 'nope'"), (("expert", "nope"), "controller 'nope'")])
+def test_an_unknown_planner_or_controller_fails_before_the_filter(tmp_path, filter_calls, names, what):
+    r = _cli("benchmark", "--planner", names[0], "--controller", names[1], "--data", LANKER, "--out", tmp_path / "run")
+    assert r.exit_code == 1 and f"unknown {what}" in r.output and "known:" in r.output
+    assert filter_calls == [] and not (tmp_path / "run" / "kept.json").exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+@pytest.mark.parametrize("command", ["benchmark", "filter"])
+def test_cuda_without_cuda_fails_at_once(tmp_path, filter_calls, command):
+    out = tmp_path / ("run" if command == "benchmark" else "kept.json")
+    args = BENCHMARK if command == "benchmark" else ["filter"]
+    r = _cli(*args, "--device", "cuda", "--data", LANKER, "--out", out)
+    assert r.exit_code == 1 and "--device 'cuda'" in r.output and "CUDA" in r.output.split("--device 'cuda'")[1]
+    assert filter_calls == [] and not out.exists() and not (out / "kept.json").exists()
+
+
+def test_a_filter_that_raises_is_reported_and_never_cached(tmp_path, monkeypatch):
+    real = kept_list.feasibility
+
+    def raising_on_peach(history, batch):
+        if any("Peach" in i for i in batch.ids):
+            raise RuntimeError("filter exploded")
+        return real(history, batch)
+
+    monkeypatch.setattr(kept_list, "feasibility", raising_on_peach)
+    out = tmp_path / "run"
+    r = _cli(*BENCHMARK, "--data", LANKER, "--data", PEACH, "--out", out)
+    assert r.exit_code == 0, r.output
+    assert "raised on 1 scenario" in r.output and "commonroad:USA_Peach-4_8_T-1: RuntimeError: filter exploded" in r.output
+    cached = read_kept_list(out / "kept.json")
+    assert list(cached) == ["commonroad:USA_Lanker-1_1_T-1"] and cached["commonroad:USA_Lanker-1_1_T-1"]["kept"]
+    assert pd.read_parquet(out / "results.parquet")["scenario_id"].tolist() == ["commonroad:USA_Lanker-1_1_T-1"]
+    # `nutruck filter`: the error is printed, the list holds the verdicts only, and the command fails
+    r = _cli("filter", "--data", LANKER, "--data", PEACH, "--out", tmp_path / "kept.json")
+    assert r.exit_code == 1 and "filter exploded" in r.output and "raised on 1 of 2 scenario(s)" in r.output
+    assert list(read_kept_list(tmp_path / "kept.json")) == ["commonroad:USA_Lanker-1_1_T-1"]
+
+
+def test_filter_errors_cached_by_older_versions_are_filtered_again(tmp_path, scenes, filter_calls):
+    cache = tmp_path / "kept.json"
+    old = [{"id": scenes[0].id, "source": "handmade", "kept": False, "reason": "filter error: RuntimeError: boom"},
+           {"id": scenes[1].id, "source": "handmade", "kept": True, "reason": ""}]
+    cache.write_text(json.dumps({"vehicle": "det", "scenarios": old}))
+    entries = kept_list.cached_entries(scenes[:2], cache)
+    assert filter_calls == [[scenes[0].id]]  # only the scenario whose old entry was an error
+    assert entries[scenes[0].id]["kept"] and entries[scenes[0].id]["reason"] == ""
+    assert {i: e["kept"] for i, e in read_kept_list(cache).items()} == {scenes[0].id: True, scenes[1].id: True}
+
+
+@pytest.mark.parametrize("vehicle", ["det", "car"])
+@pytest.mark.parametrize("step", [0, 1, 2])
+def test_a_planner_nan_at_the_first_steps_fails_only_its_scenario(tmp_path, monkeypatch, scenes, vehicle, step):
+    bad = "road/1"
+    _register(monkeypatch, "t-nan", nan_for=bad, at_step=step)
+    res = run_benchmark("t-nan", CONTROLLER, ["reactive"], scenes[:3], tmp_path, batch_size=3, progress=False, vehicle=vehicle)
+    rows = res.rows.set_index("scenario_id")
+    assert rows["failed"].to_dict() == {"road/0": False, bad: True, "road/2": False}
+    assert rows.loc[bad, "failure"] == f"planner returned non-finite trajectory at step {step}"
+    assert rows["batch_size"].tolist() == [3, 3, 3]  # the batch was not rerun scenario by scenario
+    assert (rows.loc[["road/0", "road/2"], "score"] > 0).all()
+
+
+def test_a_scenario_too_short_for_the_comfort_filters_is_a_failed_row(tmp_path, scenes):
+    res = run_benchmark("expert", CONTROLLER, ["static"], [scenes[0], make_scene("short", steps=2)], tmp_path, progress=False)
+    rows = res.rows.set_index("scenario_id")
+    assert rows["failed"].to_dict() == {scenes[0].id: False, "short": True}
+    assert rows.loc["short", "failure"].startswith("NaN in metrics: ") and "ego_is_comfortable" in rows.loc["short", "failure"]
+    assert rows.loc["short", "score"] == 0 and rows["batch_size"].tolist() == [2, 2]
+
+
+def test_a_truncated_run_json_is_an_error_naming_it(tmp_path, scenes):
+    run_benchmark("expert", CONTROLLER, ["static"], scenes[:1], tmp_path, progress=False)
+    path = tmp_path / "run.json"
+    path.write_text(path.read_text()[:40])
+    with pytest.raises(RunConfigError, match=f"{path}: cannot read the run's configuration"):
+        run_benchmark("expert", CONTROLLER, ["static"], scenes[:1], tmp_path, progress=False)
+    r = _cli("render-rollout", tmp_path, scenes[0].id, "--out", tmp_path / "r.gif")
+    assert r.exit_code == 1 and "run.json: cannot read" in r.output.replace("\n", "")
+
+
+def test_a_truncated_results_part_is_an_error_naming_it(tmp_path, scenes):
+    run_benchmark("expert", CONTROLLER, ["static"], scenes[:2], tmp_path, batch_size=1, progress=False, save_rollouts=False)
+    part = sorted((tmp_path / "results").glob("*.parquet"))[0]
+    part.write_bytes(part.read_bytes()[:100])
+    with pytest.raises(RunConfigError, match=f"{part}: cannot read this batch's results.*delete the file"):
+        run_benchmark("expert", CONTROLLER, ["static"], scenes[:2], tmp_path, progress=False, save_rollouts=False)
+
+
+def test_another_dtype_in_a_run_directory_is_refused(tmp_path, scenes):
+    run_benchmark("expert", CONTROLLER, ["static"], scenes[:1], tmp_path, progress=False, save_rollouts=False)
+    with pytest.raises(RunConfigError, match="dtype = 'float32', not 'float64'"):
+        run_benchmark("expert", CONTROLLER, ["static"], scenes[:1], tmp_path, progress=False, dtype="float64")
+    assert json.loads((tmp_path / "run.json").read_text())["dtype"] == "float32"
+
+
+def test_run_json_records_what_produced_the_run(tmp_path, scenes):
+    import subprocess
+
+    run_benchmark("expert", CONTROLLER, ["static"], scenes[:1], tmp_path, progress=False, save_rollouts=False, dtype="float64")
+    run_benchmark("expert", CONTROLLER, ["nonreactive"], scenes[:1], tmp_path, progress=False, save_rollouts=False, dtype="float64")
+    config = json.loads((tmp_path / "run.json").read_text())
+    assert config["dtype"] == "float64" and len(config["calls"]) == 2  # one record per call
+    call = config["calls"][-1]
+    head = subprocess.run(["git", "-C", str(Path(__file__).parent), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    assert call["nutruck_commit"].split("+")[0] == head and call["nutruck_commit"] in (head, f"{head}+dirty")
+    assert call["torch"] == torch.__version__ and call["threads"] == torch.get_num_threads()
+    assert isinstance(call["cpu"], str) and call["cpu"]
+    assert set(call["kernels"]) == {"det", "point_in_polygon", "boxes", "lanes", "idm"}

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 import torch
 
 from ..control import CONTROLLERS
@@ -44,6 +45,7 @@ from ..datatypes import CHALLENGES, VEHICLES
 from ..metrics import ZERO_WHEN_FAILED, compute_metrics, summarize
 from ..planning import PLANNERS
 from ..scenario.batch import collate
+from ..scenario.common import read_table_file
 from ..scenario.schema import Scenario
 from ..sim.engine import simulate
 
@@ -376,9 +378,16 @@ def load_rollout(run_dir: Path, scenario_id: str, challenge: str | None = None) 
 
 
 def read_results(out_dir: Path) -> pd.DataFrame:
-    """Every row found in ``out_dir/results/*.parquet`` (the last one wins for a repeated pair)."""
+    """Every row found in ``out_dir/results/*.parquet`` (the last one wins for a repeated pair); a part that
+    cannot be read is a ``RunConfigError`` naming it."""
     parts = sorted((Path(out_dir) / "results").glob("*.parquet"), key=lambda p: p.stat().st_mtime)
-    frames = [pd.read_parquet(p) for p in parts]
+    frames = []
+    for p in parts:
+        try:
+            frames.append(read_table_file(p))
+        except (OSError, pa.ArrowException, ValueError) as e:
+            raise RunConfigError(f"{p}: cannot read this batch's results ({type(e).__name__}: {e}); delete the file "
+                                 "to compute its batch again") from e
     frames = [f for f in frames if len(f)]
     if not frames:
         return pd.DataFrame(columns=list(ID_COLUMNS) + list(STATUS_COLUMNS))
@@ -450,7 +459,11 @@ def run_benchmark(
     if dup:
         raise ValueError(f"duplicate scenario ids: {dup[:5]}")
     if batch_size < 1:
-        raise ValueError("batch_size must be at least 1")
+        raise ValueError(f"batch_size must be at least 1, got {batch_size}")
+    if workers is not None and workers < 1:
+        raise ValueError(f"workers must be at least 1 (or None: no Ray), got {workers}")
+    if ray_address and not workers:
+        raise ValueError("ray_address needs workers")
     if vehicle not in VEHICLES:
         raise ValueError(f"unknown vehicle {vehicle!r}; choose {' or '.join(VEHICLES)}")
     if dtype not in DTYPES:

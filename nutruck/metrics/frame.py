@@ -242,9 +242,14 @@ def build_frame(history: SimHistory, batch: ScenarioBatch, config: MetricConfig)
         # the devkit's history ends one sample before the expert trajectory: drop each scenario's last sample
         last = valid.long().cumsum(-1) == valid.sum(-1, keepdim=True)
         valid &= ~last
-    if valid.any(-1).logical_not().any():
-        bad = [history.ids[i] for i in torch.nonzero(~valid.any(-1)).flatten().tolist()]
+    empty = ~valid.any(-1)
+    failed = history.failed if history.failed is not None else torch.zeros_like(empty)
+    if (empty & ~failed).any():
+        bad = [history.ids[i] for i in torch.nonzero(empty & ~failed).flatten().tolist()]
         raise ValueError(f"scenarios without any evaluated sample: {bad}")
+    # a scenario that failed at its first step has one sample, which the parity rule just dropped: it keeps it,
+    # so that its row stays computable (compute_metrics reports it as failed, not evaluated)
+    valid[:, 0] |= empty & failed
     n_valid = valid.sum(-1)
 
     center, heading = history.ego_xy, history.ego_heading

@@ -181,6 +181,8 @@ def reassign_ego(s: Scenario, track_id: str) -> Scenario:
 def reassigned_scenarios(s: Scenario, max_per_scene: int | None = None) -> list[Scenario]:
     """The re-assigned scenarios of ``s``: one per candidate (:func:`candidate_ego_tracks`, in its order)
     that follows its derived route (``route_coverage >= MIN_ROUTE_COVERAGE``), at most ``max_per_scene``."""
+    if max_per_scene is not None and max_per_scene < 0:
+        raise ValueError(f"max_per_scene must be at least 0, got {max_per_scene}")
     out: list[Scenario] = []
     for tid in candidate_ego_tracks(s):
         if max_per_scene is not None and len(out) >= max_per_scene:
