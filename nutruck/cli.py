@@ -30,14 +30,13 @@ def _check_device(device: str) -> None:
         _fail(f"--device {device!r} is not usable here: {str(e).splitlines()[0]}")
 
 
-def _report_filter_errors(entries) -> None:
-    """Print the scenarios whose feasibility filtering raised (no verdict; they are not cached)."""
+def _report_filter_errors(entries, consequence: str) -> None:
+    """Print the scenarios whose feasibility filtering raised (no verdict; never cached), and ``consequence``."""
     from .benchmark.kept_list import filter_errors
 
     errors = filter_errors(entries)
     if errors:
-        console.print(f"[yellow]the feasibility filter raised on {len(errors)} scenario(s); they are left out of this "
-                      f"run and filtered again next time:[/yellow]")
+        console.print(f"[yellow]the feasibility filter raised on {len(errors)} scenario(s); {consequence}:[/yellow]")
         for e in errors[:10]:
             console.print(f"  {e['id']}: {e['error']}", markup=False, highlight=False)
         if len(errors) > 10:
@@ -170,15 +169,15 @@ def benchmark(
     workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Run batches on N Ray workers (default: this process, no Ray)."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="An existing Ray cluster (with --workers)."),
     device: str = typer.Option("cpu", "--device", help="Torch device."),
-    dtype: str = typer.Option("float32", "--dtype", help="float32 or float64."),
+    dtype: str = typer.Option("float32", "--dtype", help="float32 or float64 (nutruck.benchmark.runner.DTYPES)."),
     no_rollouts: bool = typer.Option(False, "--no-rollouts", help="Do not save the per-scenario rollouts."),
 ) -> None:
     """Simulate and score a planner (and controller) on the challenges; resumes an interrupted run."""
     from .benchmark.kept_list import apply_kept_list, cached_entries, read_kept_list
-    from .benchmark.runner import RunConfigError, check_names, run_benchmark
+    from .benchmark.runner import DTYPES, RunConfigError, check_names, run_benchmark
     from .control import ControllerConfigError
     from .control.config import parse_overrides
-    from .datatypes import CHALLENGES
+    from .datatypes import CHALLENGES, VEHICLES
     from .report.tables import write_summary
     from .scenario.schema import ScenarioError
 
@@ -188,10 +187,10 @@ def benchmark(
         _fail(f"unknown challenge {bad[0]!r}; choose from {', '.join(CHALLENGES)} or all")
     if ray_address and not workers:
         _fail("--ray-address needs --workers N")
-    if vehicle not in ("det", "car"):
-        _fail(f"unknown vehicle {vehicle!r}; choose det or car")
-    if dtype not in ("float32", "float64"):
-        _fail(f"unknown dtype {dtype!r}; choose float32 or float64")
+    if vehicle not in VEHICLES:
+        _fail(f"unknown vehicle {vehicle!r}; choose {' or '.join(VEHICLES)}")
+    if dtype not in DTYPES:
+        _fail(f"unknown dtype {dtype!r}; choose {' or '.join(DTYPES)}")
     try:
         overrides = parse_overrides(controller_param)
         check_names(planner, controller, vehicle, overrides)
@@ -209,7 +208,7 @@ def benchmark(
             else:
                 console.print(f"feasibility filter over {total} scenarios (cached in {out / 'kept.json'})")
                 entries, where = cached_entries(scenarios, out / "kept.json", batch_size, device), str(out / "kept.json")
-                _report_filter_errors(entries)
+                _report_filter_errors(entries, "they are left out of this run and filtered again next time")
             scenarios = apply_kept_list(scenarios, entries, where)
             console.print(f"{len(scenarios)} of {total} scenarios kept by the feasibility filter")
         if not scenarios:
@@ -291,10 +290,10 @@ def filter_cmd(
     dropped = [e for e in verdicts if not e["kept"]]
     for e in dropped:
         console.print(f"dropped {e['id']}: {e['reason']}", markup=False, highlight=False)
-    console.print(f"kept {len(verdicts) - len(dropped)} of {len(entries)} scenarios; wrote {out}")
+    console.print(f"kept {len(verdicts) - len(dropped)} of {len(verdicts)} filtered scenarios; wrote {out}")
     if filter_errors(entries):
-        _report_filter_errors(entries)
-        _fail(f"the filter raised on {len(filter_errors(entries))} scenario(s), which {out} does not list")
+        _report_filter_errors(entries, f"{out} does not list them")
+        _fail(f"the filter raised on {len(filter_errors(entries))} of {len(entries)} scenario(s)")
 
 
 @app.command("render-rollout")
@@ -350,15 +349,17 @@ def fidelity_cmd(
     ablation: bool = typer.Option(True, "--ablation/--no-ablation", help="Also one hi-fi reference per single effect."),
 ) -> None:
     """Prediction accuracy of the DET model (Euler, 100 Hz) against RK4 at 1 kHz and a higher-fidelity variant."""
-    from .vehicle.fidelity import markdown_table, run_fidelity
+    from .report.fidelity import markdown_table, write_fidelity
+    from .vehicle.fidelity import run_fidelity
 
     try:
-        result = run_fidelity(out, num_clips=clips, duration_s=duration, seed=seed, ablation=ablation)
+        result = run_fidelity(num_clips=clips, duration_s=duration, seed=seed, ablation=ablation)
     except ValueError as e:
         _fail(str(e))
+    files = write_fidelity(result, out)
     for ref in ("rk4-1kHz", "hifi"):
         console.print(f"against {ref}:\n{markdown_table(result.table[ref])}")
-    for p in result.files.values():
+    for p in files.values():
         console.print(f"wrote {p}")
 
 

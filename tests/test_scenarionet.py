@@ -15,7 +15,7 @@ from nutruck.scenario.io import detect, load_scenarios
 from nutruck.scenario.scenarionet import (
     DRIVABLE_MARGIN_M, LICENCE, NUSCENES_REAR_AXLE_TO_CENTER, read_scenarionet, safe_load,
 )
-from nutruck.scenario.schema import DEFAULT_SPEED_LIMITS, LaneType, ObjectType, ScenarioError, TrafficLightState
+from nutruck.scenario.schema import DEFAULT_SPEED_LIMITS, DT, LaneType, ObjectType, ScenarioError, TrafficLightState
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "scenarionet_nuscenes"
 FILES = sorted(DATA.glob("*.pkl"))
@@ -103,7 +103,10 @@ def test_heading_agrees_with_motion(scenes):
         e = s.ego
         fast = e.valid & (np.hypot(e.vx, e.vy) > 3.0)
         err = np.abs((np.arctan2(e.vy, e.vx) - e.heading + np.pi) % (2 * np.pi) - np.pi)[fast]
-        assert len(err) == 0 or (err < np.deg2rad(10)).mean() >= 0.95, s.id  # scene-0553: the ego stands still
+        if s.metadata.scene_id == "scene-0553":  # the ego stands still: never above 3 m/s
+            assert len(err) == 0
+        else:
+            assert (err < np.deg2rad(10)).mean() >= 0.95, s.id
 
 
 def test_invalid_steps_zero(scenes):
@@ -214,7 +217,8 @@ def test_drivable_area_is_hole_free_and_covers_lanes(scenes):
         # cropped to the lanes' extent plus the margin
         lx0, ly0, lx1, ly1 = _union([l.polygon for l in s.map.lanes.values()]).bounds
         dx0, dy0, dx1, dy1 = drivable.bounds
-        assert dx0 >= lx0 - DRIVABLE_MARGIN_M - 1e-6 and dy1 <= ly1 + DRIVABLE_MARGIN_M + 1e-6
+        assert dx0 >= lx0 - DRIVABLE_MARGIN_M - 1e-6 and dy0 >= ly0 - DRIVABLE_MARGIN_M - 1e-6
+        assert dx1 <= lx1 + DRIVABLE_MARGIN_M + 1e-6 and dy1 <= ly1 + DRIVABLE_MARGIN_M + 1e-6
 
 
 def test_load_through_io():
@@ -356,7 +360,7 @@ def _waymo_like_scene(T: int = 91) -> dict:
         "speed_limit_mph": 25.0, "exit_lanes": exits, "entry_lanes": entries,
         "left_neighbor": [{"feature_id": l} for l in left], "right_neighbor": [{"feature_id": r} for r in right],
     }
-    t = np.arange(T) * 0.1
+    t = np.arange(T) * DT
     def track(y0, speed, kind):
         return {"type": kind, "state": {
             "position": np.stack([5 + speed * t, np.full(T, y0), np.zeros(T)], 1), "heading": np.zeros(T),

@@ -38,18 +38,22 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 import torch
 
 from ..control import build_controller
-from ..datatypes import CHALLENGES
+from ..datatypes import CHALLENGES, VEHICLES
 from ..metrics import ZERO_WHEN_FAILED, compute_metrics, summarize
 from ..planning import PLANNERS
 from ..scenario.batch import collate
+from ..scenario.common import read_table_file
 from ..scenario.schema import Scenario
 from ..sim.engine import simulate
 
 ID_COLUMNS = ("scenario_id", "source", "challenge", "planner", "controller", "vehicle")
 STATUS_COLUMNS = ("failed", "failure", "batch_wall_s", "batch_size")
+DTYPES = ("float32", "float64")
+"""The float types a run may simulate in (``--dtype``)."""
 
 
 @dataclass
@@ -67,10 +71,6 @@ class BenchmarkResult:
     """(challenge, scenario) pairs simulated by this call."""
     resumed: int = 0
     """Pairs found finished in ``out_dir`` and not recomputed."""
-
-    @property
-    def num_failed(self) -> int:
-        return int(self.rows["failed"].sum()) if len(self.rows) else 0
 
 
 class RunConfigError(ValueError):
@@ -393,9 +393,16 @@ def load_rollout(run_dir: Path, scenario_id: str, challenge: str | None = None) 
 
 
 def read_results(out_dir: Path) -> pd.DataFrame:
-    """Every row found in ``out_dir/results/*.parquet`` (the last one wins for a repeated pair)."""
+    """Every row found in ``out_dir/results/*.parquet`` (the last one wins for a repeated pair); a part that
+    cannot be read is a ``RunConfigError`` naming it."""
     parts = sorted((Path(out_dir) / "results").glob("*.parquet"), key=lambda p: p.stat().st_mtime)
-    frames = [pd.read_parquet(p) for p in parts]
+    frames = []
+    for p in parts:
+        try:
+            frames.append(read_table_file(p))
+        except (OSError, pa.ArrowException, ValueError) as e:
+            raise RunConfigError(f"{p}: cannot read this batch's results ({type(e).__name__}: {e}); delete the file "
+                                 "to compute its batch again") from e
     frames = [f for f in frames if len(f)]
     if not frames:
         return pd.DataFrame(columns=list(ID_COLUMNS) + list(STATUS_COLUMNS))
@@ -469,11 +476,15 @@ def run_benchmark(
     if dup:
         raise ValueError(f"duplicate scenario ids: {dup[:5]}")
     if batch_size < 1:
-        raise ValueError("batch_size must be at least 1")
-    if vehicle not in ("det", "car"):
-        raise ValueError(f"unknown vehicle {vehicle!r}; choose det or car")
-    if dtype not in ("float32", "float64"):
-        raise ValueError(f"unknown dtype {dtype!r}; choose float32 or float64")
+        raise ValueError(f"batch_size must be at least 1, got {batch_size}")
+    if workers is not None and workers < 1:
+        raise ValueError(f"workers must be at least 1 (or None: no Ray), got {workers}")
+    if ray_address and not workers:
+        raise ValueError("ray_address needs workers")
+    if vehicle not in VEHICLES:
+        raise ValueError(f"unknown vehicle {vehicle!r}; choose {' or '.join(VEHICLES)}")
+    if dtype not in DTYPES:
+        raise ValueError(f"unknown dtype {dtype!r}; choose {' or '.join(DTYPES)}")
     used = check_names(planner, controller, vehicle, controller_params)
     config = {"planner": planner, "controller": controller, "controller_params": _jsonable(used), "vehicle": vehicle,
               "dtype": dtype, "challenges": challenges, **(run_info or {})}

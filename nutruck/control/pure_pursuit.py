@@ -21,11 +21,12 @@ from dataclasses import dataclass
 
 import torch
 
-from ..scenario.batch import ScenarioBatch
 from ..datatypes.interfaces import Controller, Observation
+from ..scenario.batch import ScenarioBatch
+from ..scenario.schema import DT
 from ..vehicle.actions import expand_action
 from .config import controller_params
-from .tracking import DT, lookahead_point_xy, plan_heading_unit, planned_speed_xy, reference_xy
+from .tracking import lookahead_point_xy, plan_heading_unit, planned_speed_xy, reference_xy
 
 
 @dataclass(frozen=True)

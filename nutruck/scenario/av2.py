@@ -38,8 +38,8 @@ import shapely
 
 from . import mapgeom
 from .common import (
-    centerline_from_boundaries, default_window, derive_route, interp_track, lane_polygon, unwrap_heading,
-    velocity_from_positions,
+    centerline_from_boundaries, default_window, derive_route, interp_track, lane_polygon, read_table_file,
+    unwrap_heading, velocity_from_positions,
 )
 from .schema import (
     DEFAULT_SPEED_LIMITS, DT, Area, EgoTrack, Lane, LaneType, MapData, Metadata, ObjectType, Scenario,
@@ -63,11 +63,12 @@ SENSOR_CATEGORIES: dict[str, ObjectType] = {
     **{c: ObjectType.VEHICLE for c in (
         "REGULAR_VEHICLE", "LARGE_VEHICLE", "BUS", "SCHOOL_BUS", "ARTICULATED_BUS", "BOX_TRUCK", "TRUCK",
         "TRUCK_CAB", "VEHICULAR_TRAILER", "RAILED_VEHICLE")},
-    # two-wheelers, ridden or not
-    **{c: ObjectType.BICYCLE for c in ("BICYCLE", "BICYCLIST", "MOTORCYCLE", "MOTORCYCLIST", "WHEELED_RIDER")},
-    # people and what moves with them
-    **{c: ObjectType.PEDESTRIAN for c in (
-        "PEDESTRIAN", "OFFICIAL_SIGNALER", "STROLLER", "WHEELCHAIR", "WHEELED_DEVICE", "DOG", "ANIMAL")},
+    # two-wheelers and personal-mobility devices (skateboards, scooters, segways), ridden or not: AV2 boxes a
+    # device and its rider apart (WHEELED_DEVICE, WHEELED_RIDER), and both move at cycling speeds on the road
+    **{c: ObjectType.BICYCLE for c in (
+        "BICYCLE", "BICYCLIST", "MOTORCYCLE", "MOTORCYCLIST", "WHEELED_DEVICE", "WHEELED_RIDER")},
+    # people, what they push or sit in at walking pace, and animals
+    **{c: ObjectType.PEDESTRIAN for c in ("PEDESTRIAN", "OFFICIAL_SIGNALER", "STROLLER", "WHEELCHAIR", "DOG", "ANIMAL")},
     # static objects
     "CONSTRUCTION_CONE": ObjectType.TRAFFIC_CONE,
     "CONSTRUCTION_BARREL": ObjectType.TRAFFIC_CONE,
@@ -123,7 +124,7 @@ _FORECAST_COLUMNS = ("track_id", "object_type", "timestep", "position_x", "posit
 def _read_table(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
     """A feather or parquet file as a DataFrame holding ``columns``; ScenarioError naming the file otherwise."""
     try:
-        df = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_feather(path)
+        df = read_table_file(path)
     except (OSError, pa.ArrowException, ValueError) as e:
         raise ScenarioError(f"{path}: cannot read ({type(e).__name__}: {e}); the file is corrupt or truncated") from e
     missing = [c for c in columns if c not in df.columns]

@@ -1,12 +1,31 @@
-"""Helpers every reader shares: lane geometry, resampling to 10 Hz, headings, routes from recorded paths."""
+"""Helpers every reader shares: table files, lane geometry, resampling to 10 Hz, headings, routes from
+recorded paths."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import shapely
 from shapely import STRtree
 
-from .schema import DT, EgoTrack, MapData, Route
+from .schema import DT, HISTORY_STEPS, SIM_STEPS, EgoTrack, MapData, Route
+
+
+def read_table_file(path: Path):
+    """A Feather (Arrow IPC) or Parquet file (by its suffix) as a pandas DataFrame.
+
+    The file is opened as Arrow's own file (``pyarrow.OSFile``), never as a Python file object: Arrow reads
+    ahead on its IO threads, and when such a read of a Python file finishes after an error has sent the main
+    thread into interpreter shutdown, the IO thread must take the GIL to release its Python buffer, is ended
+    by the interpreter in the middle of C++ frames and aborts the process (``terminate called without an
+    active exception``, exit 134, after the error was reported).  Errors are Arrow's (``OSError`` for a
+    missing file, ``pyarrow.ArrowException`` / ``ValueError`` for a corrupt or truncated one)."""
+    import pandas as pd
+    import pyarrow as pa
+
+    with pa.OSFile(str(path), "rb") as f:
+        return pd.read_parquet(f) if Path(path).suffix == ".parquet" else pd.read_feather(f)
 
 
 def lane_polygon(left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -190,15 +209,12 @@ def repair_route(lane_ids: list[str], map_data: MapData, max_hops: int = 3, deri
     return Route(out, roadblocks, derived=derived)
 
 
-HISTORY_STEPS = 20
-"""nuPlan's 2 s of history before the simulated window, in steps."""
-
-
 def default_window(num_steps: int) -> tuple[int, int]:
     """``(sim_start_index, sim_num_steps)`` for a log of ``num_steps`` samples.
 
-    The window is nuPlan's 15 s (150 steps) with up to 2 s of history before it: the history shrinks first
-    when the log is short (a 15.5 s Argoverse 2 log gets 0.5 s), then the window itself.
+    The window is nuPlan's 15 s (:data:`~.schema.SIM_STEPS`) with up to 2 s of history
+    (:data:`~.schema.HISTORY_STEPS`) before it: the history shrinks first when the log is short (a 15.5 s
+    Argoverse 2 log gets 0.5 s), then the window itself.
     """
-    start = min(HISTORY_STEPS, max(0, num_steps - 1 - 150))
-    return start, max(1, min(150, num_steps - 1 - start))
+    start = min(HISTORY_STEPS, max(0, num_steps - 1 - SIM_STEPS))
+    return start, max(1, min(SIM_STEPS, num_steps - 1 - start))
