@@ -17,7 +17,7 @@ import time
 import torch
 
 from nutruck.vehicle import DETModel
-from nutruck.vehicle import _fastpath
+from nutruck import _kernels
 
 
 def inputs(b: int, dtype: torch.dtype):
@@ -53,8 +53,9 @@ def main() -> None:
     a = ap.parse_args()
     dtype = getattr(torch, a.dtype)
     fast, ref = DETModel(fast=True), DETModel(fast=False)
-    if not _fastpath.available():
-        print("fast path unavailable (no C compiler): both columns are eager torch")
+    if _kernels.library() is None:
+        print("fast path unavailable (C kernels not built): both columns are eager torch")
+    print(_kernels.status())
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} cores, dtype {a.dtype}, "
           f"load average {os.getloadavg()[0]:.1f}")
     threads = torch.get_num_threads()

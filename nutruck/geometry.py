@@ -9,7 +9,7 @@ import math
 
 import torch
 
-from . import _pip_kernel
+from . import _kernels, _pip_kernel
 
 
 def wrap_angle(a: torch.Tensor) -> torch.Tensor:
@@ -164,9 +164,9 @@ def points_in_polygons_sparse(points: torch.Tensor, polygons: torch.Tensor, poin
     bounding box meets the run's, then each point is tested against those only.  On the CPU a C kernel runs
     the same filters and test (:mod:`nutruck._pip_kernel`).
     """
-    fast = _pip_kernel.points_in_polygons_sparse(points, polygons, point_valid, bounds, point_mask, PIECE, EDGE_GROUP)
-    if fast is not None:
-        return fast
+    if _kernels.takes("pip", points, polygons, point_valid, point_mask, when=polygons.shape[0] == points.shape[0] and polygons.shape[2] > 0
+                      and (bounds is None or bounds.device.type == "cpu")):  # bounds of any float dtype: the kernel converts
+        return _pip_kernel.points_in_polygons_sparse(points, polygons, point_valid, bounds, point_mask, PIECE, EDGE_GROUP)
     B, M, _ = points.shape
     G = polygons.shape[1]
     out = torch.zeros(B, M, G, dtype=torch.bool, device=points.device)
@@ -293,9 +293,8 @@ def points_polygon_boundary_distance(points: torch.Tensor, polygons: torch.Tenso
     rings).  For a point outside a polygon this is shapely's ``polygon.distance(point)``.  On the CPU a C kernel
     computes the same floats (:mod:`nutruck._pip_kernel`).
     """
-    fast = _pip_kernel.points_polygon_boundary_distance(points, polygons, point_valid)
-    if fast is not None:
-        return fast
+    if _kernels.takes("pip_dist", points, polygons, point_valid, norm2="any", when=polygons.shape[-2] > 0):
+        return _pip_kernel.points_polygon_boundary_distance(points, polygons, point_valid)
     Q = polygons.shape[-2]
     n = point_valid.sum(-1, keepdim=True).clamp_min(1)
     idx = torch.arange(Q, device=polygons.device)

@@ -1,6 +1,7 @@
 """The C kernels of the collision and time-to-collision metrics (``nutruck.metrics._box_kernels``) against the
 torch code they transcribe: random scenes with many touching and nearly touching boxes, tracks driving at
-the ego, both dtypes, strided agent tensors, empty agent sets; and the fallback to torch."""
+the ego, both dtypes, strided agent tensors, empty agent sets (each comparison checks that the kernels took the
+calls); and the fallback to torch."""
 
 from __future__ import annotations
 
@@ -10,13 +11,14 @@ from types import SimpleNamespace
 import pytest
 import torch
 
+from kernel_checks import fast, kernel_calls, torch_only, without_library
 from nutruck.geometry import box_corners
 from nutruck.metrics import _box_kernels
 from nutruck.metrics.collisions import classify_collisions, first_overlap, overlaps
 from nutruck.metrics.config import MetricConfig
 from nutruck.metrics.ttc import time_to_collision
 
-pytestmark = pytest.mark.skipif(_box_kernels.library() is None, reason="no C compiler (the torch code runs)")
+pytestmark = pytest.mark.usefixtures("kernels")
 
 DT = 0.1
 CONFIG = MetricConfig()
@@ -104,9 +106,12 @@ def metrics(frame, in_common):
 
 
 def torch_path(monkeypatch, fn, *args):
-    with monkeypatch.context() as m:
-        m.setattr(_box_kernels, "library", lambda: None)
-        return fn(*args)
+    return torch_only(fn, *args)
+
+
+def fast_metrics(frame, in_common):
+    """:func:`metrics` on the C path: both kernels must have run."""
+    return fast(metrics, frame, in_common, kernels=("box", "ttc"))
 
 
 def assert_same(fast, slow):
@@ -124,9 +129,10 @@ def assert_same(fast, slow):
 def test_kernels_match_torch(monkeypatch, dtype, seed):
     frame = scene(12, 40, 31, dtype, seed)
     in_common = torch.rand(frame.valid.shape, generator=torch.Generator().manual_seed(seed)) < 0.5
-    fast = metrics(frame, in_common)
+    got = fast_metrics(frame, in_common)
     slow = torch_path(monkeypatch, metrics, frame, in_common)
-    assert_same(fast, slow)
+    assert_same(got, slow)
+    fast = got
     # the scenes exercise every rule: collisions of several types, touching boxes, finite TTC below the bound
     col, ttc = fast[0], fast[1]
     assert (col.first_sample >= 0).sum() > 10
@@ -147,7 +153,7 @@ def test_touching_boxes_overlap(monkeypatch):
     frame.agent_xy = xy.contiguous()
     frame.agent_heading = torch.zeros(B, A, K, dtype=torch.float64)
     frame.agent_size = torch.tensor([2.0, 2.0, 1.5], dtype=torch.float64).expand(B, A, K, 3).contiguous()
-    hit = overlaps(frame)
+    hit = fast(overlaps, frame, kernels=("box",))
     assert torch.equal(hit, torch_path(monkeypatch, overlaps, frame))
     assert hit[:, 0::2][frame.agent_valid[:, 0::2]].all() and not hit[:, 1::2].any()
 
@@ -161,10 +167,10 @@ def test_threads_and_long_batches(monkeypatch, dtype):
     n = torch.get_num_threads()
     try:
         torch.set_num_threads(3)
-        fast = metrics(frame, in_common)
+        got = fast_metrics(frame, in_common)
     finally:
         torch.set_num_threads(n)
-    assert_same(fast, slow)
+    assert_same(got, slow)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -177,9 +183,9 @@ def test_empty_agent_sets(monkeypatch, dtype):
             setattr(f, name, getattr(frame, name)[:, :a])
         if a:
             f.agent_valid = torch.zeros_like(f.agent_valid)  # tracks, none valid
-        fast = metrics(f, in_common)
-        assert_same(fast, torch_path(monkeypatch, metrics, f, in_common))
-        assert torch.isinf(fast[1]).all() and (fast[0].first_sample == -1).all()
+        got = fast_metrics(f, in_common) if a else metrics(f, in_common)  # no tracks at all: the torch code
+        assert_same(got, torch_path(monkeypatch, metrics, f, in_common))
+        assert torch.isinf(got[1]).all() and (got[0].first_sample == -1).all()
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -201,28 +207,22 @@ def test_dot_threshold_is_the_arccos_rule(dtype):
 
 
 def test_fallback_without_library(monkeypatch):
-    """NUTRUCK_NO_FASTPATH=1 (or no compiler) runs the torch code; the C path is taken otherwise."""
+    """NUTRUCK_NO_FASTPATH=1, no kernels, or no bound on the cosine run the torch code; the C path otherwise."""
     frame = scene(4, 10, 15, torch.float32, 11)
     in_common = torch.zeros(frame.valid.shape, dtype=torch.bool)
-    calls = []
-    for name in ("overlaps", "time_to_collision"):
-        orig = getattr(_box_kernels, name)
-        monkeypatch.setattr(_box_kernels, name, lambda *a, orig=orig, name=name, **k: calls.append(name) or orig(*a, **k))
-    fast = metrics(frame, in_common)
-    assert set(calls) == {"overlaps", "time_to_collision"}
-    calls.clear()
-    monkeypatch.setenv("NUTRUCK_NO_FASTPATH", "1")
-    assert _box_kernels.library() is None
-    slow = metrics(frame, in_common)
-    assert calls == []
-    assert_same(fast, slow)
-    # no bound on the cosine (arccos not monotone): the torch code too
-    monkeypatch.delenv("NUTRUCK_NO_FASTPATH")
-    monkeypatch.setattr(_box_kernels, "dot_threshold", lambda *a: None)
-    col = classify_collisions(frame, in_common, CONFIG)
-    calls.clear()
-    ttc, _ = time_to_collision(frame, in_common, col, CONFIG)
-    assert calls == [] and torch.equal(ttc, fast[1])
+    got = fast_metrics(frame, in_common)
+    assert_same(got, torch_only(metrics, frame, in_common))
+    # no bound on the cosine (arccos not monotone): the TTC in torch, the collisions still in C
+    with monkeypatch.context() as m:
+        m.setattr(_box_kernels, "dot_threshold", lambda *a: None)
+        col = classify_collisions(frame, in_common, CONFIG)
+        with kernel_calls() as calls:
+            ttc, _ = time_to_collision(frame, in_common, col, CONFIG)
+        assert not calls and torch.equal(ttc, got[1])
+    without_library(monkeypatch)
+    with kernel_calls() as calls:
+        assert_same(metrics(frame, in_common), got)
+    assert not calls
 
 
 def test_first_overlap_masks_invalid_samples(monkeypatch):
@@ -230,4 +230,4 @@ def test_first_overlap_masks_invalid_samples(monkeypatch):
     frame = scene(6, 20, 13, torch.float64, 4)
     frame.agent_valid = frame.agent_valid | (torch.rand(frame.agent_valid.shape, generator=torch.Generator().manual_seed(0)) < 0.5)
     frame.valid = frame.valid & (torch.arange(frame.valid.shape[1]) % 3 != 1)
-    assert torch.equal(first_overlap(frame), torch_path(monkeypatch, first_overlap, frame))
+    assert torch.equal(fast(first_overlap, frame, kernels=("box",)), torch_path(monkeypatch, first_overlap, frame))

@@ -11,6 +11,8 @@ import math
 import pytest
 import torch
 
+from kernel_checks import fast, kernel_calls, torch_only, without_library
+from nutruck import _kernels
 from nutruck.agents import _idm_kernels
 from nutruck.planning.expert import ExpertPlanner
 from nutruck.scenario.batch import collate
@@ -20,16 +22,12 @@ from nutruck.sim.engine import Simulation, simulate
 
 from engine_scenarios import straight_scenario
 
-pytestmark = pytest.mark.skipif(_idm_kernels.library() is None, reason="no C compiler (the torch code runs)")
+pytestmark = pytest.mark.usefixtures("kernels")
 
 
 def leaders_both(idm, j, v0, monkeypatch):
-    """``_leaders`` by the kernels and by the torch code."""
-    fast = idm._leaders(j, v0)
-    with monkeypatch.context() as m:
-        m.setattr(_idm_kernels, "supports", lambda *t: False)
-        ref = idm._leaders(j, v0)
-    return fast, ref
+    """``_leaders`` by the kernels (checked to have run) and by the torch code."""
+    return fast(idm._leaders, j, v0, kernels=("idm_leaders",)), torch_only(idm._leaders, j, v0)
 
 
 def assert_same(fast, ref):
@@ -116,24 +114,21 @@ def test_leaders_match_torch_on_scrambled_states(which, dtype, monkeypatch):
 
 def test_falls_back_to_torch_without_the_library(monkeypatch):
     batch = scenes("few", torch.float32)
-    fast = simulate(batch, ExpertPlanner(), challenge="reactive")
-    monkeypatch.setattr(_idm_kernels, "library", lambda: None)
-
-    def fail(**kw):
-        raise AssertionError("the kernels ran without the library")
-
-    monkeypatch.setattr(_idm_kernels, "candidates", fail)
-    ref = simulate(batch, ExpertPlanner(), challenge="reactive")
+    got = fast(simulate, batch, ExpertPlanner(), challenge="reactive", kernels=("idm_leaders", "idm_lane_boxes"))
+    without_library(monkeypatch)
+    with kernel_calls() as calls:
+        ref = simulate(batch, ExpertPlanner(), challenge="reactive")
+    assert not calls
     for name in ("agent_xy", "agent_heading", "agent_vel", "agent_valid"):
-        assert torch.equal(getattr(fast, name), getattr(ref, name))
+        assert torch.equal(getattr(got, name), getattr(ref, name))
 
 
-def test_supports_only_cpu_float_without_grad():
+def test_takes_only_cpu_float_without_grad():
     x = torch.zeros(3)
-    assert _idm_kernels.supports(x, torch.zeros(3, dtype=torch.long))
-    assert not _idm_kernels.supports(x.half())
-    assert not _idm_kernels.supports(x, torch.zeros(3, dtype=torch.float64))
-    assert not _idm_kernels.supports(torch.zeros(3, requires_grad=True))
+    assert _kernels.takes("idm_leaders", x, torch.zeros(3, dtype=torch.long))
+    assert not _kernels.takes("idm_leaders", x.half())
+    assert not _kernels.takes("idm_leaders", x, torch.zeros(3, dtype=torch.float64))
+    assert not _kernels.takes("idm_leaders", torch.zeros(3, requires_grad=True))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

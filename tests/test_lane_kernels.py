@@ -1,5 +1,6 @@
 """The C kernels of nutruck.metrics._lane_kernels against the torch code they replace, on hand-made and
-random lane graphs (each test runs the same call with the fast path on and with NUTRUCK_NO_FASTPATH=1)."""
+random lane graphs (each test runs the same call with the fast path on, checking that a kernel took it, and with
+NUTRUCK_NO_FASTPATH=1)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from nutruck import _cbuild
+from kernel_checks import fast, kernel_calls, torch_only, without_library
+from nutruck import _kernels
 
 import nutruck.geometry as geometry
 from metrics_fixtures import make_history, make_scenario, straight_path, local
@@ -18,20 +20,12 @@ from nutruck.metrics import direction, lanes, progress, speed
 from nutruck.metrics.frame import adjacency_lists
 from nutruck.scenario.batch import collate
 
-pytestmark = pytest.mark.skipif(lk.library() is None, reason="no C compiler: only the torch path exists")
+pytestmark = pytest.mark.usefixtures("kernels")
 
 
-def both(monkeypatch, fn, *args):
-    """``fn(*args)`` on the C path and on the torch path."""
-    with monkeypatch.context() as m:
-        m.delenv("NUTRUCK_NO_FASTPATH", raising=False)
-        assert lk.usable(torch.zeros(1))
-        fast = fn(*args)
-    with monkeypatch.context() as m:
-        m.setenv("NUTRUCK_NO_FASTPATH", "1")
-        assert not lk.usable(torch.zeros(1))
-        ref = fn(*args)
-    return fast, ref
+def both(monkeypatch, fn, *args, kernels: tuple[str, ...] = ()):
+    """``fn(*args)`` on the C path (``kernels``, or at least one kernel, took a call) and on the torch path."""
+    return fast(fn, *args, kernels=kernels), torch_only(fn, *args)
 
 
 def same(a, b):
@@ -98,8 +92,9 @@ def test_get_route_matches_torch(monkeypatch, seed):
     real = geometry.points_polygon_boundary_distance
     monkeypatch.setattr(geometry, "points_polygon_boundary_distance", lambda *a: calls.append(1) or real(*a))
     for prox in (0.0, 2.0, 1e9):
-        fast, ref = both(monkeypatch, lanes.get_route, inside, valid, points, isec, conn, succ, poly, poly_ok, prox)
-        same(fast, ref)
+        got, ref = both(monkeypatch, lanes.get_route, inside, valid, points, isec, conn, succ, poly, poly_ok, prox,
+                        kernels=("get_route", "pip_dist"))
+        same(got, ref)
     assert calls, "the connector-proximity rule never fired"
 
 
@@ -130,7 +125,7 @@ def test_remove_extra_lane_connectors_matches_torch(monkeypatch, seed):
     conn = torch.rand(B, L, generator=g) < 0.5
     route = random_walk_sets(g, B, K, L, p_member=0.3, p_change=0.3)
     valid = trailing_valid(g, B, K)
-    fast, ref = both(monkeypatch, lanes.remove_extra_lane_connectors, route, valid, conn, succ)
+    fast, ref = both(monkeypatch, lanes.remove_extra_lane_connectors, route, valid, conn, succ, kernels=("remove_extra",))
     same(fast, ref)
 
 
@@ -142,13 +137,13 @@ def test_corners_route_and_common_route_match_torch(monkeypatch, seed):
     conn = torch.rand(B, L, generator=g) < 0.4
     inside = random_walk_sets(g, B, K, L, extra=(4,), p_member=0.2)
     valid = trailing_valid(g, B, K)
-    fast, ref = both(monkeypatch, lanes.corners_route, inside, valid, conn, succ)
+    fast, ref = both(monkeypatch, lanes.corners_route, inside, valid, conn, succ, kernels=("corners_route",))
     same(fast, ref)
-    fast_c, ref_c = both(monkeypatch, lanes.in_common_or_connected_route, fast, succ)
+    fast_c, ref_c = both(monkeypatch, lanes.in_common_or_connected_route, fast, succ, kernels=("in_common",))
     same(fast_c, ref_c)
     # random sets straight into the common-route rule (more connected pairs than corners_route leaves)
     sets = random_walk_sets(g, B, K, L, extra=(4,), p_member=0.35)
-    same(*both(monkeypatch, lanes.in_common_or_connected_route, sets, succ))
+    same(*both(monkeypatch, lanes.in_common_or_connected_route, sets, succ, kernels=("in_common",)))
 
 
 def test_single_sample_and_empty_sets(monkeypatch):
@@ -159,7 +154,7 @@ def test_single_sample_and_empty_sets(monkeypatch):
     for K in (1, 2):
         inside = torch.zeros(B, K, 4, L, dtype=torch.bool)
         valid = torch.ones(B, K, dtype=torch.bool)
-        same(*both(monkeypatch, lanes.corners_route, inside, valid, conn, succ))
+        same(*both(monkeypatch, lanes.corners_route, inside, valid, conn, succ, kernels=("corners_route",)))
         poly, poly_ok = square_polygons(g, B, L)
         pts = torch.zeros(B, K, 2, dtype=torch.float64)
         same(*both(monkeypatch, lanes.get_route, inside[:, :, 0], valid, pts, valid, conn, succ, poly, poly_ok, 1.0))
@@ -193,7 +188,7 @@ def test_speed_limits_match_torch(monkeypatch, dtype):
     route = random_walk_sets(g, B, K, L, p_member=0.2)
     for default in (False, True):
         cfg = MetricConfig(use_default_speed_limits=default)
-        same(*both(monkeypatch, speed.speed_limits, frame, route, cfg))
+        same(*both(monkeypatch, speed.speed_limits, frame, route, cfg, kernels=("speed_limits",)))
 
 
 def arc_torch(points, lines, pv):
@@ -218,7 +213,7 @@ def test_polyline_arc_matches_torch(dtype, P):
     pts[6] = float("nan")
     lines[7, 1] = float("inf")
     out = lk.polyline_arc(pts, lines, pv)
-    same(out, arc_torch(pts, lines, pv))
+    same(out, torch_only(arc_torch, pts, lines, pv))
     rows = torch.randint(0, n, (500,), generator=g)
     same(lk.polyline_arc(pts[:500], lines, pv, rows), arc_torch(pts[:500], lines[rows], pv[rows]))
 
@@ -231,7 +226,7 @@ def test_baseline_arc_matches_torch(monkeypatch):
     view = SimpleNamespace(lane_centerline=lines, lane_point_valid=pv)
     pts = torch.randn(B, K, 2, generator=g) * 20
     lane = torch.randint(0, L, (B, K), generator=g)
-    same(*both(monkeypatch, direction.baseline_arc, pts, lane, view))
+    same(*both(monkeypatch, direction.baseline_arc, pts, lane, view, kernels=("polyline_arc",)))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -250,7 +245,7 @@ def test_near_boxes_matches_torch(monkeypatch, dtype):
     bounds[2, 0] = boxes[2, 0] + torch.tensor([30.0, 0.0, 30.0, 0.0], dtype=dtype)  # exactly at the margin
     boxes_ok[2, 0] = True
     for margin in (0.0, 20.0, 0.1):
-        same(*both(monkeypatch, frame._near, bounds, boxes, boxes_ok, margin))
+        same(*both(monkeypatch, frame._near, bounds, boxes, boxes_ok, margin, kernels=("near_boxes",)))
 
 
 def test_lane_subset_plumbing_matches_torch(monkeypatch):
@@ -274,15 +269,15 @@ def test_lane_subset_plumbing_matches_torch(monkeypatch):
 
 
 def test_norm_mode_found():
-    assert _cbuild.norm2_mode(torch.float32) is not None and _cbuild.norm2_mode(torch.float64) is not None
+    assert _kernels.norm2_mode(torch.float32) is not None and _kernels.norm2_mode(torch.float64) is not None
 
 
 def test_fallback_when_library_unavailable(monkeypatch):
-    monkeypatch.setattr(lk, "library", lambda: None)
-    assert not lk.usable(torch.zeros(1))
-    monkeypatch.setattr(lk, "library", lambda: (_ for _ in ()).throw(AssertionError("C path taken")))
-    t = torch.zeros(1, requires_grad=True)
-    assert not lk.usable(t)  # autograd: torch path without asking for the library
+    sets = torch.rand(3, 5, 9, generator=torch.Generator().manual_seed(1)) < 0.3
+    without_library(monkeypatch)
+    with kernel_calls() as calls:
+        assert torch.equal(lanes.nonempty(sets), sets.any(-1))
+    assert not calls
 
 
 def test_compute_metrics_identical_on_both_paths(monkeypatch):
@@ -299,7 +294,9 @@ def test_compute_metrics_identical_on_both_paths(monkeypatch):
         xy = torch.stack([local(batch, b, q) for b, q in enumerate([p, drift, swerve])])
         return compute_metrics(make_history(batch, xy, dtype=torch.float64), batch)
 
-    fast, ref = both(monkeypatch, run)
-    assert fast.keys() == ref.keys()
-    for k in fast:
-        same(fast[k], ref[k])
+    got, ref = both(monkeypatch, run, kernels=("pip", "pip_dist", "get_route", "corners_route", "in_common",
+                                                "expert_route", "route_walk", "polyline_arc", "speed_limits", "near_boxes",
+                                                "take_lanes", "put_lanes", "lanes_touched", "nonempty"))
+    assert got.keys() == ref.keys()
+    for k in got:
+        same(got[k], ref[k])

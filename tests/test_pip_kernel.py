@@ -1,22 +1,17 @@
 """The C point/polygon kernels (:mod:`nutruck._pip_kernel`) against the torch code of :mod:`nutruck.geometry`:
-bit-identical results on random and edge-case inputs, and the torch fallback where the kernels are unavailable."""
+bit-identical results on random and edge-case inputs (each comparison checks that the kernel took the call), and
+the torch fallback where the kernels are unavailable or decline the inputs."""
 
 import math
 
 import pytest
 import torch
 
-from nutruck import _cbuild, _pip_kernel
+from kernel_checks import fast, kernel_calls, torch_only, without_library
+from nutruck import _kernels, _pip_kernel
 from nutruck.geometry import points_in_polygons, points_in_polygons_sparse, points_polygon_boundary_distance, polygon_bounds
 
-needs_c = pytest.mark.skipif(_pip_kernel.library() is None, reason="no C compiler for the point/polygon kernels")
-
-
-def torch_path(fn, *args, **kwargs):
-    """``fn`` run with the kernels unavailable: the torch code."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(_pip_kernel, "library", lambda: None)
-        return fn(*args, **kwargs)
+needs_c = pytest.mark.usefixtures("kernels")
 
 
 def same(a: torch.Tensor, b: torch.Tensor) -> bool:
@@ -29,20 +24,17 @@ def same(a: torch.Tensor, b: torch.Tensor) -> bool:
 
 
 def check_pip(pts, poly, valid, **kw):
-    fast = _pip_kernel.points_in_polygons_sparse(pts, poly, valid, kw.get("bounds"), kw.get("point_mask"), 64, 8)
-    assert fast is not None, "the C kernel should take these inputs"
-    ref = torch_path(points_in_polygons_sparse, pts, poly, valid, **kw)
-    assert same(points_in_polygons_sparse(pts, poly, valid, **kw), ref)
-    assert same(fast, ref)
+    got = fast(points_in_polygons_sparse, pts, poly, valid, kernels=("pip",), **kw)
+    ref = torch_only(points_in_polygons_sparse, pts, poly, valid, **kw)
+    assert same(got, ref)
+    assert same(_pip_kernel.points_in_polygons_sparse(pts, poly, valid, kw.get("bounds"), kw.get("point_mask"), 64, 8), ref)
     return ref
 
 
 def check_dist(pts, poly, valid):
-    fast = _pip_kernel.points_polygon_boundary_distance(pts, poly, valid)
-    assert fast is not None, "the C kernel should take these inputs"
-    ref = torch_path(points_polygon_boundary_distance, pts, poly, valid)
-    assert same(fast, ref)
-    assert same(points_polygon_boundary_distance(pts, poly, valid), ref)
+    got = fast(points_polygon_boundary_distance, pts, poly, valid, kernels=("pip_dist",))
+    ref = torch_only(points_polygon_boundary_distance, pts, poly, valid)
+    assert same(got, ref)
     return ref
 
 
@@ -187,8 +179,9 @@ def test_distance_under_autograd_uses_torch():
     poly = star_rings(g, 2, 3, 9, torch.float64).requires_grad_()
     valid = torch.ones(2, 3, 9, dtype=torch.bool)
     pts = torch.rand(2, 4, 2, generator=g, dtype=torch.float64)
-    assert _pip_kernel.points_polygon_boundary_distance(pts, poly, valid) is None
-    d = points_polygon_boundary_distance(pts, poly, valid)
+    with kernel_calls() as calls:
+        d = points_polygon_boundary_distance(pts, poly, valid)
+    assert not calls
     assert d.requires_grad
     d.sum().backward()
     assert poly.grad is not None
@@ -197,33 +190,32 @@ def test_distance_under_autograd_uses_torch():
 
 
 def test_fallback_without_library(monkeypatch):
-    """Without a compiler (``load`` gives None) or with ``NUTRUCK_NO_FASTPATH=1`` the torch code runs."""
+    """Without the kernels (no compiler at install) or with ``NUTRUCK_NO_FASTPATH=1`` the torch code runs."""
     g = torch.Generator().manual_seed(17)
     poly = star_rings(g, 2, 4, 12, torch.float32)
     valid = torch.arange(12)[None, None] < torch.randint(3, 13, (2, 4, 1), generator=g)
     pts = 26 * torch.rand(2, 100, 2, generator=g) - 3
     want_in = points_in_polygons(pts, poly, valid)
-    monkeypatch.setattr(_cbuild, "load", lambda *a, **k: None)
-    assert _pip_kernel.library() is None
-    assert _pip_kernel.points_in_polygons_sparse(pts, poly, valid, None, None, 64, 8) is None
-    assert _pip_kernel.points_polygon_boundary_distance(pts, poly, valid) is None
-    assert torch.equal(points_in_polygons_sparse(pts, poly, valid), want_in)
-    assert points_polygon_boundary_distance(pts, poly, valid).shape == (2, 100, 4)
-    monkeypatch.undo()
-    monkeypatch.setenv("NUTRUCK_NO_FASTPATH", "1")
-    assert _pip_kernel.library() is None
-    assert torch.equal(points_in_polygons_sparse(pts, poly, valid), want_in)
+    assert torch.equal(torch_only(points_in_polygons_sparse, pts, poly, valid), want_in)
+    without_library(monkeypatch)
+    assert _kernels.library() is None
+    with kernel_calls() as calls:
+        assert torch.equal(points_in_polygons_sparse(pts, poly, valid), want_in)
+        assert points_polygon_boundary_distance(pts, poly, valid).shape == (2, 100, 4)
+    assert not calls
 
 
 def test_unsupported_inputs_use_torch():
-    """Mixed dtypes and integer coordinates are left to the torch code."""
+    """Mixed dtypes, integer coordinates and empty rings are left to the torch code."""
     g = torch.Generator().manual_seed(19)
     poly = star_rings(g, 1, 2, 8, torch.float64)
     valid = torch.ones(1, 2, 8, dtype=torch.bool)
     pts = torch.rand(1, 5, 2, generator=g)
-    assert _pip_kernel.points_in_polygons_sparse(pts, poly, valid, None, None, 64, 8) is None
-    assert _pip_kernel.points_polygon_boundary_distance(pts.long(), poly.long(), valid) is None
-    assert torch.equal(points_in_polygons_sparse(pts, poly, valid), points_in_polygons(pts, poly, valid))
+    with kernel_calls() as calls:
+        assert torch.equal(points_in_polygons_sparse(pts, poly, valid), points_in_polygons(pts, poly, valid))
+        points_polygon_boundary_distance(pts.long(), poly.long(), valid)
+        points_in_polygons_sparse(pts.double(), poly[:, :, :0], valid[:, :, :0])
+    assert not calls
 
 
 @needs_c

@@ -8,9 +8,9 @@ import pytest
 import torch
 from scipy.integrate import solve_ivp
 
+import kernel_checks
 from nutruck.vehicle import (ACTION_DIMS, BicycleParams, DETModel, DETParams, KinematicBicycle, ParamsError,
                              expand_action, load_params, reduce_control)
-from nutruck.vehicle import _fastpath
 from nutruck.vehicle.params import DEFAULT_PARAMS_PATH
 
 F64 = torch.float64
@@ -318,14 +318,15 @@ def _random_batch(b, dtype, seed=1):
     return s, u0, u1
 
 
-@pytest.mark.skipif(not _fastpath.available(), reason="no C compiler for the fast path")
+@pytest.mark.usefixtures("kernels")
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
 @pytest.mark.parametrize("b", [1, 7, 1500])
 @pytest.mark.parametrize("interp", ["linear", "zoh"])
 def test_fast_path_matches_reference(dtype, b, interp):
     p = load_params().replace(control_interp=interp)
     s, u0, u1 = _random_batch(b, dtype)
-    fast, ref = DETModel(p, fast=True).advance(s, u0, u1), DETModel(p, fast=False).advance(s, u0, u1)
+    fast = kernel_checks.fast(DETModel(p, fast=True).advance, s, u0, u1, kernels=("det",))
+    ref = DETModel(p, fast=False).advance(s, u0, u1)
     tol = dict(rtol=2e-5, atol=2e-4) if dtype == torch.float32 else dict(rtol=1e-10, atol=1e-8)
     for name in ("state", "states", "ltr", "accel", "control"):
         torch.testing.assert_close(getattr(fast, name), getattr(ref, name), **tol, msg=name)

@@ -1,5 +1,6 @@
-"""C kernels for the leader search of the IDM agents (:meth:`nutruck.agents.idm.IDMAgents._leaders`) on CPU,
-and the lanes' bounding boxes of their placement (:func:`lane_boxes`, exact: only comparisons).
+"""The C kernels of the leader search of the IDM agents (:meth:`nutruck.agents.idm.IDMAgents._leaders`) on CPU,
+and the lanes' bounding boxes of their placement (:func:`lane_boxes`, exact: only comparisons), in
+``nutruck/agents/idm_kernels.c``.
 
 A faithful transcription of the torch code, bit for bit, agent by agent instead of over padded pair
 tables: the route end, the red-light stop lines on the path, the coarse search of every (agent, object)
@@ -15,330 +16,22 @@ and the red lights), torch the lengths of its pieces, :func:`candidates` runs th
 projection of the nearest candidates into ``(n, k)`` tables, torch the heading differences and their cosines
 and sines, and :func:`choose` picks the leader.  The coarse search skips objects farther from the bounding box
 of an agent's coarse window than the distance test allows (with a margin far above rounding), which only
-drops what the exact test rejects.  Everything is built by :mod:`nutruck._cbuild`; :func:`library` is
-``None`` where it cannot be, and the caller then runs the torch code.
+drops what the exact test rejects.  The caller uses these wrappers where :func:`nutruck._kernels.takes` lets
+the kernels take the call, and runs the torch code otherwise.
 """
 
 from __future__ import annotations
 
-import ctypes
-
 import torch
 
-from .. import _cbuild
-
-_TEMPLATE = r"""
-static inline REAL clamp01_REAL(REAL t) {  /* torch's clamp(0, 1): NaN stays NaN */
-  t = t < (REAL)0 ? (REAL)0 : t;
-  return t > (REAL)1 ? (REAL)1 : t;
-}
-
-/* pieces of the polyline pts[0 .. np-1] (x, y interleaved), as _segments / _project build them; their lengths
-   len come from torch (its vectorised float64 hypot need not match libm's) */
-static inline void pieces_REAL(const REAL* pts, long np, long stride, const REAL* len, REAL* ax, REAL* ay,
-                               REAL* dx, REAL* dy, REAL* dd, REAL* cum, unsigned char* ok) {
-  double acc = 0.0;  /* torch's CPU cumsum accumulates in double */
-  for (long m = 0; m + 1 < np; m++) {
-    const REAL* a = pts + 2 * m * stride;
-    const REAL* b = pts + 2 * (m + 1) * stride;
-    ax[m] = a[0];
-    ay[m] = a[1];
-    dx[m] = b[0] - a[0];
-    dy[m] = b[1] - a[1];
-    REAL q = dx[m] * dx[m] + dy[m] * dy[m];
-    dd[m] = q < (REAL)1e-12 ? (REAL)1e-12 : q;
-    cum[m] = (REAL)acc;
-    acc += (double)len[m];
-    ok[m] = len[m] > (REAL)1e-6;
-  }
-}
-
-/* agents [i0, i1): gap and leader speed from the route end and red lights, what is left to go (ahead), and
-   the path window: W points every wspacing from back_len behind (clamped to the route end), win (n, W, 2),
-   back its start relative to the agent */
-void NAME_window(long i0, long i1, long M, long G, long W, const REAL* s, const REAL* length, const REAL* v0,
-                 const REAL* size, const long* seq, const REAL* seg_end, const REAL* seg_start, const long* b,
-                 const signed char* tl, long L, long red_state, const REAL* path, REAL min_len, REAL headway,
-                 REAL back_len, REAL spacing, REAL wspacing, REAL* gap, REAL* vlead, REAL* ahead_out,
-                 REAL* back_out, REAL* win) {
-  const REAL inf = (REAL)INFINITY;
-  for (long i = i0; i < i1; i++) {
-    const REAL si = s[i], half_len = (REAL)0.5 * size[3 * i];
-    /* route end: the end of the first lane finishing at least min_len + headway v0 ahead */
-    const REAL reach = (si + min_len) + headway * v0[i];
-    REAL route_end = inf;
-    for (long g = 0; g < G; g++) {
-      const REAL e = seq[i * G + g] >= 0 ? seg_end[i * G + g] : inf;
-      const REAL c = e >= reach ? e : inf;
-      if (c < route_end || isnan(c)) route_end = c;
-    }
-    if (length[i] < route_end || isnan(length[i])) route_end = length[i];
-    const REAL ahead = route_end - si;
-    REAL g_best = ahead - half_len;
-    /* red lights: the start of a RED lane on the path between the centre and the route end */
-    REAL red_gap = inf;
-    for (long g = 0; g < G; g++) {
-      const long lane = seq[i * G + g];
-      const REAL rel = seg_start[i * G + g] - si;
-      if (lane >= 0 && tl[b[i] * L + lane] == red_state && rel >= 0 && rel <= ahead) {
-        const REAL c = rel - half_len;
-        if (c < red_gap || isnan(c)) red_gap = c;
-      }
-    }
-    red_gap = red_gap < (REAL)0 ? (REAL)0 : red_gap;
-    if (red_gap < g_best) g_best = red_gap;
-    gap[i] = g_best;
-    vlead[i] = 0;
-    ahead_out[i] = ahead;
-    REAL start = si - back_len;
-    start = start < (REAL)0 ? (REAL)0 : start;
-    start = floor@(start / spacing) * spacing;
-    const REAL* pi = path + i * M * 2;
-    REAL* wi = win + i * W * 2;
-    for (long w = 0; w < W; w++) {
-      const REAL raw = start + (REAL)w * wspacing;
-      const REAL warc = raw < route_end || isnan(raw) ? raw : route_end;
-      long idx = (long)nearbyint@(warc / spacing);
-      idx = idx < 0 ? 0 : (idx > M - 1 ? M - 1 : idx);
-      wi[2 * w] = pi[2 * idx];
-      wi[2 * w + 1] = pi[2 * idx + 1];
-    }
-    back_out[i] = start - si;
-  }
-}
-
-/* agents [i0, i1): the coarse search over each agent's objects and the fine candidates (k per agent, in
-   object order: obj, key, arc, lat, direction dx dy, object heading); clen (n, Wc - 1) and len (n, W - 1) the
-   lengths of the coarse and fine pieces */
-void NAME_candidates(long i0, long i1, long W, long stride, long J, long k, const REAL* size,
-                     const unsigned char* alive, const REAL* ahead_in, const REAL* back_in, const REAL* win_all,
-                     const REAL* clen_all, const REAL* len_all, const long* count, const long* objs,
-                     const REAL* o_xy, const REAL* o_rad, const unsigned char* o_valid, const REAL* o_h, REAL margin,
-                     long* cnt, long* fobj, REAL* fkey, REAL* farc, REAL* flat, REAL* fdx, REAL* fdy, REAL* foh) {
-  const REAL inf = (REAL)INFINITY;
-  const long Wc = (W - 1) / stride + 1;
-  REAL ax[W], ay[W], dx[W], dy[W], dd[W], cum[W];
-  unsigned char ok[W];
-  REAL cax[Wc], cay[Wc], cdx[Wc], cdy[Wc], cdd[Wc], ccum[Wc];
-  unsigned char cok[Wc];
-  const long Jn = J > 0 ? J : 1;
-  REAL qx[Jn], qy[Jn], qr[Jn], bd[Jn], bt[Jn], bc[Jn], bl[Jn];
-  long qc[Jn];
-  REAL bex[Jn], bey[Jn], bdx[Jn], bdy[Jn];
-  REAL selk[k > 0 ? k : 1];
-  long selc[k > 0 ? k : 1];
-  for (long i = i0; i < i1; i++) {
-    const REAL half_w = (REAL)0.5 * size[3 * i + 1], ahead = ahead_in[i], back = back_in[i];
-    const REAL* win = win_all + i * W * 2;
-    const REAL* clen = clen_all + i * (Wc - 1);
-    const REAL* len = len_all + i * (W - 1);
-    long taken = 0;
-    if (J > 0 && alive[i]) {  /* a removed agent's candidates all fail the "to go" test */
-      pieces_REAL(win, Wc, stride, clen, cax, cay, cdx, cdy, cdd, ccum, cok);
-      const REAL lat_lim = half_w + margin, go_lim = ahead + margin;
-      /* bounding box of the coarse window: a point farther from it than lat_lim + radius (plus a bound far
-         above the rounding of the projection) cannot pass the distance test */
-      REAL bx0 = win[0], bx1 = win[0], by0 = win[1], by1 = win[1];
-      for (long w = 0; w < Wc; w++) {
-        const REAL x = win[2 * w * stride], y = win[2 * w * stride + 1];
-        bx0 = x < bx0 ? x : bx0; bx1 = x > bx1 ? x : bx1;
-        by0 = y < by0 ? y : by0; by1 = y > by1 ? y : by1;
-      }
-      const REAL scale = fabs@(bx0) + fabs@(bx1) + fabs@(by0) + fabs@(by1);
-      /* coarse: the surviving objects of the pre-check, then every piece over all of them at once (a loop the
-         compiler vectorises: the first minimum of torch's argmin, NaN first), then the tests */
-      const long nj = count[i];
-      long nq = 0;
-      for (long c = 0; c < nj; c++) {
-        const long o = objs[i * J + c];
-        const REAL x = o_xy[2 * o], y = o_xy[2 * o + 1];
-        const REAL gx = x < bx0 ? bx0 - x : x - bx1, gy = y < by0 ? by0 - y : y - by1;
-        const REAL lim = lat_lim + o_rad[o];
-        const int far = (gx > gy ? gx : gy) > lim + (REAL)(64 * EPS) * (scale + fabs@(x) + fabs@(y) + fabs@(lim)) + (REAL)1e-6;
-        qx[nq] = x; qy[nq] = y; qr[nq] = o_rad[o]; qc[nq] = c;
-        nq += o_valid[o] && !far;
-      }
-      for (long m = 0; m < Wc - 1; m++) {
-        const REAL pax = cax[m], pay = cay[m], pdx = cdx[m], pdy = cdy[m], pdd = cdd[m], pcum = ccum[m], plen = clen[m];
-        const REAL skip = cok[m] ? (REAL)0 : (REAL)INFINITY;
-        for (long c = 0; c < nq; c++) {
-          const REAL rx = qx[c] - pax, ry = qy[c] - pay;
-          const REAL t = clamp01_REAL((rx * pdx + ry * pdy) / pdd);
-          const REAL ex = rx - t * pdx, ey = ry - t * pdy;
-          const REAL d2 = (ex * ex + ey * ey) + skip;
-          const int take = m == 0 || (!(d2 >= bd[c]) && bd[c] == bd[c]);
-          bd[c] = take ? d2 : bd[c];
-          bt[c] = take ? t : bt[c];
-          bc[c] = take ? pcum : bc[c];
-          bl[c] = take ? plen : bl[c];
-        }
-      }
-      for (long e = 0; e < nq; e++) {
-        const long c = qc[e];
-        const REAL arc = (bc[e] + bt[e] * bl[e]) + back, rad = qr[e];
-        if (!(sqrt@(bd[e]) <= lat_lim + rad && arc + rad >= -margin && arc - rad <= go_lim)) continue;
-        if (taken == k && !(arc < selk[k - 1])) continue;
-        long p = taken < k ? taken++ : k - 1;
-        while (p > 0 && selk[p - 1] > arc) {
-          selk[p] = selk[p - 1];
-          selc[p] = selc[p - 1];
-          p--;
-        }
-        selk[p] = arc;
-        selc[p] = c;
-      }
-      /* back to object order */
-      for (long a = 1; a < taken; a++) {
-        const long cc = selc[a];
-        const REAL kk = selk[a];
-        long p = a;
-        while (p > 0 && selc[p - 1] > cc) {
-          selc[p] = selc[p - 1];
-          selk[p] = selk[p - 1];
-          p--;
-        }
-        selc[p] = cc;
-        selk[p] = kk;
-      }
-      /* fine: the candidates against every piece of the full window, all candidates at once */
-      if (taken) pieces_REAL(win, W, 1, len, ax, ay, dx, dy, dd, cum, ok);
-      for (long a = 0; a < taken; a++) {
-        const long o = objs[i * J + selc[a]];
-        qx[a] = o_xy[2 * o];
-        qy[a] = o_xy[2 * o + 1];
-      }
-      for (long m = 0; taken && m < W - 1; m++) {
-        const REAL pax = ax[m], pay = ay[m], pdx = dx[m], pdy = dy[m], pdd = dd[m], pcum = cum[m], plen = len[m];
-        const int pok = ok[m];
-        for (long a = 0; a < taken; a++) {
-          const REAL rx = qx[a] - pax, ry = qy[a] - pay;
-          const REAL t = clamp01_REAL((rx * pdx + ry * pdy) / pdd);
-          const REAL ex = rx - t * pdx, ey = ry - t * pdy;
-          const REAL d2 = pok ? ex * ex + ey * ey : (REAL)INFINITY;
-          const int take = m == 0 || (!(d2 >= bd[a]) && bd[a] == bd[a]);
-          bd[a] = take ? d2 : bd[a];
-          bt[a] = take ? t : bt[a];
-          bc[a] = take ? pcum : bc[a];
-          bl[a] = take ? plen : bl[a];
-          bex[a] = take ? ex : bex[a];
-          bey[a] = take ? ey : bey[a];
-          bdx[a] = take ? pdx : bdx[a];
-          bdy[a] = take ? pdy : bdy[a];
-        }
-      }
-      for (long a = 0; a < taken; a++) {
-        const long o = objs[i * J + selc[a]];
-        const REAL dist = sqrt@(bd[a]);
-        const REAL cross = bdx[a] * bey[a] - bdy[a] * bex[a];
-        const long q = i * k + a;
-        fobj[q] = o;
-        fkey[q] = selk[a];
-        farc[q] = (bc[a] + bt[a] * bl[a]) + back;
-        flat[q] = isfinite(dist) ? (cross < 0 ? -dist : dist) : inf;
-        fdx[q] = bdx[a];
-        fdy[q] = bdy[a];
-        foh[q] = o_h[o];
-      }
-    }
-    cnt[i] = taken;
-    for (long a = taken; a < k; a++) {  /* unused places: harmless values for torch's atan2 / cos / sin */
-      const long q = i * k + a;
-      fobj[q] = 0; fkey[q] = inf; farc[q] = 0; flat[q] = inf; fdx[q] = 1; fdy[q] = 0; foh[q] = 0;
-    }
-  }
-}
-
-/* lanes [i0, i1) of (n, P, 2) boundaries and centrelines: the bounding box of their valid points grown by snap
-   (torch's amin / amax: NaN wins; no valid point: the dtype's largest value) */
-void NAME_lane_boxes(long i0, long i1, long P, const REAL* left, const REAL* right, const REAL* center,
-                     const unsigned char* valid, REAL big, REAL snap, REAL* lo, REAL* hi) {
-  for (long i = i0; i < i1; i++) {
-    REAL l0 = big, l1 = big, h0 = -big, h1 = -big;
-    const REAL* lines[3] = {left + i * P * 2, right + i * P * 2, center + i * P * 2};
-    for (int c = 0; c < 3; c++) {
-      for (long j = 0; j < P; j++) {
-        if (!valid[i * P + j]) continue;
-        const REAL x = lines[c][2 * j], y = lines[c][2 * j + 1];
-        l0 = x < l0 || isnan(x) ? (isnan(l0) ? l0 : x) : l0;
-        l1 = y < l1 || isnan(y) ? (isnan(l1) ? l1 : y) : l1;
-        h0 = x > h0 || isnan(x) ? (isnan(h0) ? h0 : x) : h0;
-        h1 = y > h1 || isnan(y) ? (isnan(h1) ? h1 : y) : h1;
-      }
-    }
-    lo[2 * i] = l0 - snap; lo[2 * i + 1] = l1 - snap;
-    hi[2 * i] = h0 + snap; hi[2 * i + 1] = h1 + snap;
-  }
-}
-
-/* agents [i0, i1): the nearest hit among the fine candidates (equal gaps: the nearest along the path, then
-   object order) replaces the gap when nearer */
-void NAME_choose(long i0, long i1, long k, const REAL* size, const REAL* ahead, const long* cnt,
-                 const long* fobj, const REAL* fkey, const REAL* farc, const REAL* flat, const REAL* cs,
-                 const REAL* sn, const REAL* o_len, const REAL* o_wid, const REAL* o_speed, REAL* gap, REAL* vlead) {
-  for (long i = i0; i < i1; i++) {
-    const REAL half_len = (REAL)0.5 * size[3 * i], half_w = (REAL)0.5 * size[3 * i + 1];
-    REAL bg = (REAL)INFINITY, bk = (REAL)INFINITY, bv = 0;
-    int any = 0;
-    for (long a = 0; a < cnt[i]; a++) {
-      const long q = i * k + a, o = fobj[q];
-      const REAL cd = fabs@(cs[q]), sd = fabs@(sn[q]);
-      const REAL hl = ((REAL)0.5 * o_len[o]) * cd + ((REAL)0.5 * o_wid[o]) * sd;
-      const REAL hw = ((REAL)0.5 * o_len[o]) * sd + ((REAL)0.5 * o_wid[o]) * cd;
-      const REAL arc = farc[q];
-      if (!(fabs@(flat[q]) <= half_w + hw && arc + hl >= 0 && arc - hl <= ahead[i])) continue;
-      REAL og = (arc - hl) - half_len;
-      og = og < (REAL)0 ? (REAL)0 : og;
-      if (!any || og < bg || (og == bg && fkey[q] < bk)) {
-        any = 1; bg = og; bk = fkey[q]; bv = o_speed[o] * cs[q];
-      }
-    }
-    if (any && bg < gap[i]) {
-      gap[i] = bg;
-      vlead[i] = bv;
-    }
-  }
-}
-"""
-
-_SOURCE = "#include <float.h>\n#include <math.h>\n" + "".join(
-    _TEMPLATE.replace("NAME", name).replace("REAL", real).replace("@", suffix).replace("EPS", eps)
-    for name, real, suffix, eps in (("idm_f32", "float", "f", "FLT_EPSILON"), ("idm_f64", "double", "", "DBL_EPSILON"))
-)
+from .._kernels import ctype, parallel, ptr, struct, variant
 
 _MIN_ROWS_PER_THREAD = 64
 
 
-def _declare(lib: ctypes.CDLL) -> None:
-    p, L = ctypes.c_void_p, ctypes.c_long
-    for name, real in (("idm_f32", ctypes.c_float), ("idm_f64", ctypes.c_double)):
-        fn = getattr(lib, name + "_window")
-        fn.argtypes, fn.restype = [L] * 5 + [p] * 9 + [L, L, p] + [real] * 5 + [p] * 5, None
-        fn = getattr(lib, name + "_candidates")
-        fn.argtypes, fn.restype = [L] * 6 + [p] * 13 + [real] + [p] * 8, None
-        fn = getattr(lib, name + "_lane_boxes")
-        fn.argtypes, fn.restype = [L, L, L] + [p] * 4 + [real, real, p, p], None
-        fn = getattr(lib, name + "_choose")
-        fn.argtypes, fn.restype = [L, L, L] + [p] * 14, None
-
-
-def library() -> ctypes.CDLL | None:
-    """The compiled kernels (built on first call), or ``None`` where they cannot be built or
-    ``NUTRUCK_NO_FASTPATH=1``."""
-    return _cbuild.load("idm_kernels", _SOURCE, _cbuild.EXACT_FLAGS, declare=_declare)
-
-
-def supports(*tensors: torch.Tensor) -> bool:
-    """The kernels run on CPU tensors without autograd whose floating ones share one dtype, float32 or float64."""
-    return library() is not None and _cbuild.takes(*tensors)
-
-
-def _fn(dtype: torch.dtype, name: str):
-    return getattr(library(), ("idm_f32_" if dtype == torch.float32 else "idm_f64_") + name)
-
-
-def _ptr(t: torch.Tensor) -> int:
+def _ptr(t: torch.Tensor):
     assert t.is_contiguous()
-    return t.data_ptr()
+    return ptr(t)
 
 
 def window(*, s, length, v0, size, seq, seg_end, seg_start, b, tl, red_state, path, min_len, headway, back_len,
@@ -350,11 +43,13 @@ def window(*, s, length, v0, size, seq, seg_end, seg_start, b, tl, red_state, pa
     n, dt_ = s.shape[0], s.dtype
     gap, vlead, ahead, back = (torch.empty(n, dtype=dt_) for _ in range(4))
     win = torch.empty(n, points, 2, dtype=dt_)
-    fn = _fn(dt_, "window")
-    args = ([path.shape[1], seq.shape[1], points] + [_ptr(x) for x in (s, length, v0, size, seq, seg_end, seg_start, b, tl)]
-            + [tl.shape[1], red_state, _ptr(path), min_len, headway, back_len, spacing, wspacing]
-            + [_ptr(x) for x in (gap, vlead, ahead, back, win)])
-    _cbuild.parallel(lambda lo, hi: fn(lo, hi, *args), n, _MIN_ROWS_PER_THREAD)
+    args = struct(ctype("idm_window_args", dt_), M=path.shape[1], G=seq.shape[1], W=points, L=tl.shape[1], red_state=red_state,
+                  s=_ptr(s), length=_ptr(length), v0=_ptr(v0), size=_ptr(size), seq=_ptr(seq), seg_end=_ptr(seg_end),
+                  seg_start=_ptr(seg_start), b=_ptr(b), tl=_ptr(tl), path=_ptr(path), min_len=min_len, headway=headway,
+                  back_len=back_len, spacing=spacing, wspacing=wspacing, gap=_ptr(gap), vlead=_ptr(vlead), ahead=_ptr(ahead),
+                  back=_ptr(back), win=_ptr(win))
+    fn = variant("idm_window", dt_)
+    parallel(lambda lo, hi: fn(args, lo, hi), n, _MIN_ROWS_PER_THREAD)
     return gap, vlead, ahead, back, win
 
 
@@ -369,11 +64,13 @@ def candidates(*, size, alive, ahead, back, win, coarse_len, fine_len, stride, c
     n, dt_ = size.shape[0], size.dtype
     cnt, fobj = torch.empty(n, dtype=torch.long), torch.empty(n, k, dtype=torch.long)
     fkey, farc, flat, fdx, fdy, foh = (torch.empty(n, k, dtype=dt_) for _ in range(6))
-    fn = _fn(dt_, "candidates")
-    args = ([win.shape[1], stride, objs.shape[1], k]
-            + [_ptr(x) for x in (size, alive, ahead, back, win, coarse_len, fine_len, count, objs, o_xy, o_rad, o_valid, o_h)]
-            + [margin] + [_ptr(x) for x in (cnt, fobj, fkey, farc, flat, fdx, fdy, foh)])
-    _cbuild.parallel(lambda lo, hi: fn(lo, hi, *args), n, _MIN_ROWS_PER_THREAD)
+    args = struct(ctype("idm_candidates_args", dt_), W=win.shape[1], stride=stride, J=objs.shape[1], k=k, size=_ptr(size),
+                  alive=_ptr(alive), ahead=_ptr(ahead), back=_ptr(back), win=_ptr(win), coarse_len=_ptr(coarse_len),
+                  fine_len=_ptr(fine_len), count=_ptr(count), objs=_ptr(objs), o_xy=_ptr(o_xy), o_rad=_ptr(o_rad),
+                  o_valid=_ptr(o_valid), o_h=_ptr(o_h), margin=margin, cnt=_ptr(cnt), fobj=_ptr(fobj), fkey=_ptr(fkey),
+                  farc=_ptr(farc), flat=_ptr(flat), fdx=_ptr(fdx), fdy=_ptr(fdy), foh=_ptr(foh))
+    fn = variant("idm_candidates", dt_)
+    parallel(lambda lo, hi: fn(args, lo, hi), n, _MIN_ROWS_PER_THREAD)
     return cnt, (fobj, fkey, farc, flat, fdx, fdy, foh)
 
 
@@ -384,18 +81,20 @@ def lane_boxes(left: torch.Tensor, right: torch.Tensor, center: torch.Tensor, va
     B, L, P, _ = center.shape
     dt_ = center.dtype
     lo, hi = torch.empty(B, L, 2, dtype=dt_), torch.empty(B, L, 2, dtype=dt_)
-    fn = _fn(dt_, "lane_boxes")
+    fn = variant("idm_lane_boxes", dt_)
     keep = (left.contiguous(), right.contiguous(), center.contiguous(), valid.contiguous())
     args = [P] + [_ptr(x) for x in keep] + [torch.finfo(dt_).max, snap, _ptr(lo), _ptr(hi)]
-    _cbuild.parallel(lambda i0, i1: fn(i0, i1, *args), B * L, 1024)
+    parallel(lambda i0, i1: fn(i0, i1, *args), B * L, 1024)
     return lo, hi
 
 
 def choose(*, size, ahead, cnt, fine, cos, sin, o_len, o_wid, o_speed, gap, vlead) -> None:
-    """The second pass: the nearest hit among the fine candidates (``fine`` from :func:`candidates`, ``cos``
+    """The last pass: the nearest hit among the fine candidates (``fine`` from :func:`candidates`, ``cos``
     and ``sin`` ``(n, k)`` of the heading differences) replaces ``gap`` and ``vlead`` in place where nearer."""
     n, k = cos.shape
     fobj, fkey, farc, flat = fine[:4]
-    fn = _fn(gap.dtype, "choose")
-    args = [_ptr(x) for x in (size, ahead, cnt, fobj, fkey, farc, flat, cos, sin, o_len, o_wid, o_speed, gap, vlead)]
-    _cbuild.parallel(lambda lo, hi: fn(lo, hi, k, *args), n, _MIN_ROWS_PER_THREAD)
+    args = struct(ctype("idm_choose_args", gap.dtype), k=k, size=_ptr(size), ahead=_ptr(ahead), cnt=_ptr(cnt), fobj=_ptr(fobj),
+                  fkey=_ptr(fkey), farc=_ptr(farc), flat=_ptr(flat), cs=_ptr(cos), sn=_ptr(sin), o_len=_ptr(o_len),
+                  o_wid=_ptr(o_wid), o_speed=_ptr(o_speed), gap=_ptr(gap), vlead=_ptr(vlead))
+    fn = variant("idm_choose", gap.dtype)
+    parallel(lambda lo, hi: fn(args, lo, hi), n, _MIN_ROWS_PER_THREAD)

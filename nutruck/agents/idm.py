@@ -42,6 +42,7 @@ import torch
 
 from ..geometry import box_corners, boxes_overlap, lane_polygons, points_in_polygons, project_on_polylines, wrap_angle
 from ..scenario.schema import DT, ObjectType, TrafficLightState
+from .. import _kernels
 from . import _idm_kernels
 
 
@@ -165,7 +166,7 @@ class IDMAgents:
             return lane, arc
         # lanes whose bounding box (grown by the snap distance) holds a candidate; the rest cannot match
         pts, pv_all = batch.lane_centerline, batch.lane_point_valid
-        if _idm_kernels.supports(pts, batch.lane_left, batch.lane_right):
+        if _kernels.takes("idm_lane_boxes", pts, batch.lane_left, batch.lane_right):
             lo, hi = _idm_kernels.lane_boxes(batch.lane_left, batch.lane_right, pts, pv_all, p.connector_snap)
         else:
             big = torch.finfo(pts.dtype).max
@@ -458,7 +459,7 @@ class IDMAgents:
     def _leaders(self, j, v0):
         """Gap to the leader (front bumper to its nearest point, m) and its speed along the path, ``(n,)``;
         ``v0`` ``(n,)`` the speed limit where each agent is."""
-        if _idm_kernels.supports(self.s, self.path, self.sim.ego_xy):
+        if _kernels.takes("idm_leaders", self.s, self.path, self.sim.ego_xy):
             return self._leaders_c(j, v0)
         p, sim, batch = self.p, self.sim, self.batch
         n, dev, dt_ = self.n, self.s.device, self.s.dtype

@@ -19,6 +19,7 @@ import torch
 
 from ..geometry import box_corners, boxes_overlap, segment_box_overlap
 from ..scenario.schema import ObjectType
+from .. import _kernels
 from . import _box_kernels
 from .config import MetricConfig
 from .frame import MetricFrame
@@ -86,11 +87,12 @@ def track_speed(frame: MetricFrame) -> torch.Tensor:
     return torch.linalg.norm(frame.agent_vel, dim=-1) * moving
 
 
-def _kernel_ready(frame: MetricFrame) -> bool:
-    """The C kernels of :mod:`._box_kernels` can take this frame."""
-    return frame.agent_valid.shape[1] > 0 and _box_kernels.supports(
-        frame.agent_xy, frame.agent_heading, frame.agent_vel, frame.agent_size, frame.center, frame.heading, frame.corners,
-        frame.speed, frame.rear_axle, frame.length, frame.width, frame.agent_valid, frame.valid)
+def _kernel_ready(frame: MetricFrame, kernel: str = "box", when: bool = True) -> bool:
+    """The C kernels of :mod:`._box_kernels` take this frame (:func:`nutruck._kernels.takes`)."""
+    return _kernels.takes(
+        kernel, frame.agent_xy, frame.agent_heading, frame.agent_vel, frame.agent_size, frame.center, frame.heading, frame.corners,
+        frame.speed, frame.rear_axle, frame.length, frame.width, frame.agent_valid, frame.valid, norm2="fused",
+        when=frame.agent_valid.shape[1] > 0 and when)
 
 
 def overlaps(frame: MetricFrame) -> torch.Tensor:

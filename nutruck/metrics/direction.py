@@ -14,6 +14,7 @@ from __future__ import annotations
 import torch
 
 from ..geometry import project_on_polylines
+from .. import _kernels
 from . import _lane_kernels
 from .config import MetricConfig
 from .frame import MapView, MetricFrame
@@ -33,10 +34,8 @@ def baseline_arc(points: torch.Tensor, lane: torch.Tensor, view: MapView) -> tor
     pts = points.reshape(-1, 2)
     lines_all = view.lane_centerline.to(points.dtype).reshape(B * L, P, 2)
     pv_all = view.lane_point_valid.reshape(B * L, P)
-    if _lane_kernels.usable(pts, lines_all):
-        arc = _lane_kernels.polyline_arc(pts, lines_all, pv_all, flat)
-        if arc is not None:
-            return arc.reshape(lane.shape)
+    if _kernels.takes("polyline_arc", pts, lines_all, norm2="any"):
+        return _lane_kernels.polyline_arc(pts, lines_all, pv_all, flat).reshape(lane.shape)
     n = pv_all.sum(-1).index_select(0, flat)  # valid prefix length of each point's line
     arc = torch.zeros(flat.shape[0], dtype=points.dtype, device=points.device)
     lo = -1

@@ -16,6 +16,7 @@ from ..geometry import box_corners, points_in_polygons_sparse, polygon_bounds
 from ..scenario.batch import ScenarioBatch
 from ..sim.history import SimHistory
 from ..sim.placement import log_offset, place_on_log
+from .. import _kernels
 from . import _lane_kernels
 from .config import MetricConfig
 from .lanes import nonempty
@@ -65,10 +66,8 @@ def path_boxes(points: torch.Tensor, valid: torch.Tensor, piece: int = 10) -> tu
 
 def _near(bounds: torch.Tensor, boxes: torch.Tensor, boxes_ok: torch.Tensor, margin: float) -> torch.Tensor:
     """``(B, G)``: the bounding box ``(B, G, 4)`` comes within ``margin`` of a valid box ``(B, M, 4)``."""
-    if _lane_kernels.usable(bounds, boxes):
-        out = _lane_kernels.near_boxes(bounds, boxes, boxes_ok, margin)
-        if out is not None:
-            return out
+    if _kernels.takes("near_boxes", bounds, boxes):
+        return _lane_kernels.near_boxes(bounds, boxes, boxes_ok, margin)
     dx = torch.clamp(torch.maximum(bounds[:, None, :, 0] - boxes[:, :, None, 2], boxes[:, :, None, 0] - bounds[:, None, :, 2]), min=0)
     dy = torch.clamp(torch.maximum(bounds[:, None, :, 1] - boxes[:, :, None, 3], boxes[:, :, None, 1] - bounds[:, None, :, 3]), min=0)
     return ((dx * dx + dy * dy <= margin * margin) & boxes_ok[..., None]).any(1)

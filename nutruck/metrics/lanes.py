@@ -20,6 +20,7 @@ from __future__ import annotations
 import torch
 
 from ..geometry import points_polygon_boundary_distance
+from .. import _kernels
 from . import _lane_kernels
 
 
@@ -91,7 +92,7 @@ def get_route(inside: torch.Tensor, valid: torch.Tensor, points: torch.Tensor, i
     ``inside`` ``(B, K, L)`` point-in-lane, ``valid`` ``(B, K)``, ``points`` ``(B, K, 2)``,
     ``in_intersection`` ``(B, K)``.  Invalid samples (only after a scenario's end) get empty sets.
     """
-    if _lane_kernels.usable(inside, points, lane_polygon):
+    if _kernels.takes("get_route", inside, points, lane_polygon):
         return _lane_kernels.get_route(inside, valid, points, in_intersection, is_connector, successor, lane_polygon,
                                        lane_polygon_valid, proximity)
     B, K, L = inside.shape
@@ -132,7 +133,7 @@ def get_route(inside: torch.Tensor, valid: torch.Tensor, points: torch.Tensor, i
 def remove_extra_lane_connectors(route: torch.Tensor, valid: torch.Tensor, is_connector: torch.Tensor, successor) -> torch.Tensor:
     """nuPlan ``remove_extra_lane_connectors``: a backward pass that narrows multi-object sets to the one the
     path ends up in (including the devkit's behaviour of emptying a set whose successor sample is empty)."""
-    if _lane_kernels.usable(route):
+    if _kernels.takes("remove_extra", route, floats=False):
         return _lane_kernels.remove_extra_lane_connectors(route, valid, is_connector, successor)
     out = route.clone()
     n = route.sum(-1)
@@ -157,7 +158,7 @@ def remove_extra_lane_connectors(route: torch.Tensor, valid: torch.Tensor, is_co
 def corners_route(inside: torch.Tensor, valid: torch.Tensor, is_connector: torch.Tensor, successor) -> torch.Tensor:
     """nuPlan ``extract_corners_route``: ``inside`` ``(B, K, 4, L)`` -> route-object sets ``(B, K, 4, L)``,
     with the candidate set carried from one sample to the next (and its sample-1 update quirk)."""
-    if _lane_kernels.usable(inside):
+    if _kernels.takes("corners_route", inside, floats=False):
         return _lane_kernels.corners_route(inside, valid, is_connector, successor)
     B, K, C, L = inside.shape
     out = torch.zeros_like(inside)
@@ -192,7 +193,7 @@ def in_common_or_connected_route(corner_sets: torch.Tensor, successor) -> torch.
     """``(B, K)`` bool: nuPlan's ``timestamps_in_common_or_connected_route_objs`` membership.
 
     ``corner_sets`` ``(B, K, 4, L)`` in FL, RL, RR, FR order."""
-    if _lane_kernels.usable(corner_sets):
+    if _kernels.takes("in_common", corner_sets, floats=False):
         return _lane_kernels.in_common_or_connected_route(corner_sets, successor)
     fl, rl, rr, fr = corner_sets.unbind(2)
     all_in = corner_sets.any(-1).all(-1)
@@ -208,14 +209,14 @@ def in_common_or_connected_route(corner_sets: torch.Tensor, successor) -> torch.
 
 def nonempty(sets: torch.Tensor) -> torch.Tensor:
     """``(B, ...)``: whether each set ``(B, ..., L)`` holds a lane (``sets.any(-1)``)."""
-    if sets.dtype == torch.bool and sets.dim() >= 2 and _lane_kernels.usable(sets):
+    if _kernels.takes("nonempty", sets, floats=False, when=sets.dtype == torch.bool and sets.dim() >= 2):
         return _lane_kernels.nonempty(sets)
     return sets.any(-1)
 
 
 def lanes_touched(*sets: torch.Tensor) -> torch.Tensor:
     """``(B, L)``: the lanes that belong to at least one of the sets ``(B, ..., L)`` (any sample, any point)."""
-    if _lane_kernels.usable(*sets) and all(s.dtype == torch.bool for s in sets):
+    if _kernels.takes("lanes_touched", *sets, floats=False, when=all(s.dtype == torch.bool for s in sets)):
         return _lane_kernels.lanes_touched(*sets)
     out = torch.zeros(sets[0].shape[0], sets[0].shape[-1], dtype=torch.bool, device=sets[0].device)
     for s in sets:
@@ -238,7 +239,7 @@ def lane_subset(touched: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 def take_lanes(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """``x`` ``(B, ..., L)`` restricted to the subset ``idx`` ``(B, L')`` -> ``(B, ..., L')``."""
-    if x.dtype == torch.bool and _lane_kernels.usable(x, idx):
+    if _kernels.takes("take_lanes", x, idx, floats=False, when=x.dtype == torch.bool):
         return _lane_kernels.take_lanes(x, idx)
     i = idx.reshape(idx.shape[0], *([1] * (x.dim() - 2)), idx.shape[1]).expand(*x.shape[:-1], idx.shape[1])
     return torch.gather(x, -1, i)
@@ -246,7 +247,7 @@ def take_lanes(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
 def put_lanes(x: torch.Tensor, idx: torch.Tensor, kept: torch.Tensor, L: int) -> torch.Tensor:
     """Inverse of :func:`take_lanes` for sets: ``x`` ``(B, ..., L')`` bool -> ``(B, ..., L)`` (False off the subset)."""
-    if x.dtype == torch.bool and _lane_kernels.usable(x, idx):
+    if _kernels.takes("put_lanes", x, idx, floats=False, when=x.dtype == torch.bool):
         return _lane_kernels.put_lanes(x, idx, kept, L)
     shape = (idx.shape[0], *([1] * (x.dim() - 2)), idx.shape[1])
     i = torch.where(kept, idx, L).reshape(shape).expand(x.shape)

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import torch
 
 from ..geometry import project_on_polylines
+from .. import _kernels
 from . import _lane_kernels
 from .config import MetricConfig
 from .frame import MapView, MetricFrame
@@ -53,7 +54,7 @@ def expert_route(frame: MetricFrame, config: MetricConfig, route: torch.Tensor |
 def _route_entries(route: torch.Tensor, rb_of: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The linked list of :func:`expert_route` before trimming: roadblock and lane per entry ``(B, K)``, and
     the entry count ``(B,)``."""
-    if _lane_kernels.usable(route, rb_of):
+    if _kernels.takes("expert_route", route, rb_of, floats=False):
         return _lane_kernels.expert_route_entries(route, rb_of)
     B, K, L = route.shape
     dev = route.device
@@ -83,10 +84,8 @@ def _route_entries(route: torch.Tensor, rb_of: torch.Tensor) -> tuple[torch.Tens
 
 def _project(points: torch.Tensor, lines: torch.Tensor, pv: torch.Tensor) -> torch.Tensor:
     """Arc of ``points`` ``(B, 2)`` on polylines ``(B, P, 2)``."""
-    if _lane_kernels.usable(points, lines):
-        arc = _lane_kernels.polyline_arc(points, lines, pv)
-        if arc is not None:
-            return arc
+    if _kernels.takes("polyline_arc", points, lines, norm2="any"):
+        return _lane_kernels.polyline_arc(points, lines, pv)
     return project_on_polylines(points[:, None], lines[:, None], pv[:, None])["arc"][:, 0, 0]
 
 
@@ -143,7 +142,7 @@ def _walk(inside: torch.Tensor, member: torch.Tensor, valid: torch.Tensor, has_r
     """The sequential roadblock walk of :func:`route_progress` over ``inside`` ``(B, K, L)`` with the route
     entries' lanes ``member`` ``(B, R, L)``: per sample the entry left and the one entered and whether the
     walk moved ``(B, K)``, the last sample that updated the state and the final entry ``(B,)``."""
-    if _lane_kernels.usable(inside, member):
+    if _kernels.takes("route_walk", inside, member, floats=False):
         return _lane_kernels.route_walk(inside, member, valid, has_route)
     B, K, _ = inside.shape
     R = member.shape[1]

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import torch
 
+from .. import _kernels
 from . import _lane_kernels
 from .config import MetricConfig
 from .frame import MetricFrame
@@ -26,10 +27,8 @@ def speed_limits(frame: MetricFrame, center_route: torch.Tensor, config: MetricC
     usable = frame.map.lane_valid & (limit != 0)
     if not config.use_default_speed_limits:
         usable = usable & ~frame.map.lane_speed_limit_is_default
-    if _lane_kernels.usable(center_route, limit):
-        out = _lane_kernels.speed_limits(center_route, frame.valid, frame.map.lane_is_connector, usable, limit, frame.successor)
-        if out is not None:
-            return out
+    if _kernels.takes("speed_limits", center_route, limit):
+        return _lane_kernels.speed_limits(center_route, frame.valid, frame.map.lane_is_connector, usable, limit, frame.successor)
     first = first_index(center_route)
     first_conn = frame.map.lane_is_connector.gather(1, first)
     lane_limit = limit.gather(1, first)

@@ -57,8 +57,8 @@ def time_to_collision(frame: MetricFrame, in_common: torch.Tensor, collisions: C
     lateral_ok = ~in_common | frame.rear_in_intersection
     # the C kernels take the angle rules as bounds on the cosine (None where they cannot be found)
     bounds = (_box_kernels.dot_threshold(dtype, ahead_angle, "lt"), _box_kernels.dot_threshold(dtype, behind_angle, "gt")) \
-        if _kernel_ready(frame) else (None, None)
-    if None not in bounds:  # the same rules in C, straight on the (B, A, K) tensors
+        if dtype in (torch.float32, torch.float64) else (None, None)
+    if _kernel_ready(frame, "ttc", when=None not in bounds):  # the same rules in C, straight on the (B, A, K) tensors
         ttc = _box_kernels.time_to_collision(frame, collisions.first_sample, sample_ok, lateral_ok, _isin(frame.agent_type, MOVING_AGENT_TYPES),
                                              *bounds, config.ttc_time_step, half_steps, full_steps, step_time)
     elif A:

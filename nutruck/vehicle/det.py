@@ -38,6 +38,7 @@ from typing import NamedTuple
 
 import torch
 
+from .. import _kernels
 from . import _fastpath
 from .params import DETParams, load_params
 
@@ -103,7 +104,7 @@ class RolloutResult(NamedTuple):
 
 
 # ---------------------------------------------------------------------------------------------------
-# the equations (pure functions on tensors; shared by the eager path and the jacobians; _fastpath.py is their C transcription)
+# the equations (pure functions on tensors; shared by the eager path and the jacobians; vehicle/det_kernel.c is their C transcription)
 
 
 def _forces(vx, vy, wz, torque, cos_d, sin_d, k: _Consts, details: bool = False):
@@ -296,7 +297,7 @@ class DETModel:
         p = self.params
         if self.fast and state.device.type == "cpu":
             state, u_prev, u_next = state.contiguous(), u_prev.contiguous(), u_next.contiguous()
-        fast = self.fast and _fastpath.supports(state, u_prev, u_next)
+        fast = self.fast and _kernels.takes("det", state, u_prev, u_next, finite=True)
         if limits:
             if fast:
                 u_next = _fastpath.clip_controls(u_prev, u_next, -p.torque_brake_max, p.torque_drive_max,
