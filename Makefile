@@ -1,26 +1,31 @@
 # nuTruck: `make benchmark` runs the default job on the shipped scenes, `make test` runs the tests.
-# Both build .venv first (torch 2.13.0 CPU from the local wheel, then the package and its extras).
+# Both build .venv first (torch 2.13.0 CPU from the local wheel, then the package and its extras, which builds the
+# C kernels where a C compiler exists: setup.py; it prints whether they were built).
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 OUT ?= runs/default
+# the tests fail where the C kernels are not usable (0: allow the torch-only paths, e.g. without a compiler)
+NUTRUCK_REQUIRE_FASTPATH ?= 1
+KERNEL_SOURCES := setup.py $(shell find nutruck -name '*.c' -o -name '*.h')
 
 .PHONY: venv test benchmark clean
 
-$(BIN)/nutruck: pyproject.toml
+$(BIN)/nutruck: pyproject.toml $(KERNEL_SOURCES)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip >/dev/null || true
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e '.[test,ray]'
+	$(BIN)/python -m nutruck._kernels
 	touch $(BIN)/nutruck
 
 venv: $(BIN)/nutruck
 
 test: venv
-	$(BIN)/python -m pytest -q
+	NUTRUCK_REQUIRE_FASTPATH=$(NUTRUCK_REQUIRE_FASTPATH) $(BIN)/python -m pytest -q
 
 benchmark: venv
 	$(BIN)/nutruck benchmark --planner expert --controller pure-pursuit --challenge all --out $(OUT)
 
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) runs nutruck/_clib*.so nutruck/_clib_build_error.txt
