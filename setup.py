@@ -20,7 +20,8 @@ module, which ``nutruck._kernels`` reports (and which makes the tests fail where
 
 Flags, per file (numbers in BENCHMARKS.md, "C kernels: build flags"): the exact kernels are built with IEEE
 arithmetic (no fast-math, no fused multiply-add contraction, no straight-line vectoriser, which fuses rotation pairs
-into ``vfmaddsub`` even with ``-ffp-contract=off``) so that they equal their torch code bit for bit; the DET kernel
+into ``vfmaddsub`` even with ``-ffp-contract=off``) so that they equal their torch code bit for bit (with or without
+``-march=native``: instruction selection only); the DET kernel
 alone with ``-ffast-math`` for glibc's vector ``atan`` / ``sin``, at compile time only: linking with it would add
 GCC's ``crtfastmath.o``, which turns on flush-to-zero for the whole process.  ``-march=native`` is used where it was
 measured to matter (``NATIVE`` below); such a build only runs on CPUs with the build CPU's features, which
@@ -56,7 +57,10 @@ SOURCES = {  # each kernel family: its compile flags
     f"{PACKAGE}/agents/idm_kernels.c": EXACT,
     f"{PACKAGE}/vehicle/det_kernel.c": FAST_MATH,
 }
-NATIVE = {f"{PACKAGE}/vehicle/det_kernel.c"}  # built with -march=native unless NUTRUCK_PORTABLE=1
+# built with -march=native unless NUTRUCK_PORTABLE=1: where it was measured to help (BENCHMARKS.md, "C kernels: build
+# flags"; the metrics kernels stay exact with it: -ffp-contract=off); not the IDM kernels (no measurable gain)
+NATIVE = {f"{PACKAGE}/pip_kernel.c", f"{PACKAGE}/metrics/box_kernels.c", f"{PACKAGE}/metrics/lane_kernels.c",
+          f"{PACKAGE}/vehicle/det_kernel.c"}
 
 
 class BuildKernels(build_ext):
