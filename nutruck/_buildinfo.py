@@ -6,7 +6,14 @@ No imports beyond the standard library: ``setup.py`` loads this file before the 
 from __future__ import annotations
 
 import hashlib
+import re
 from pathlib import Path
+
+# the CPU flags that name instruction sets a compiler may use (x86 and ARM), not the kernel's or hypervisor's
+# bookkeeping ("constant_tsc", "hypervisor", ...), which differs between machines with the same instructions
+_ISA = re.compile(r"^(mmx|sse|ssse|avx|fma|f16c|bmi|popcnt|abm|lzcnt|movbe|aes|vaes|pclmul|vpclmul|sha|adx|rdrand|rdseed|"
+                  r"xsave|clflushopt|clwb|gfni|amx|3dnow|prefetchw|cx16|lm$|asimd|sve|fphp|atomics|crc32|dcpop|fcma|"
+                  r"jscvt|lrcpc|i8mm|bf16|dotprod)")
 
 
 def kernel_files(package: Path) -> list[Path]:
@@ -34,3 +41,10 @@ def cpu_flags() -> set[str]:
     except OSError:
         return set()
     return set(line.partition(":")[2].split())
+
+
+def missing_isa(built_on: set[str], here: set[str]) -> set[str]:
+    """The instruction-set flags of the build CPU that this CPU lacks (none where either list is unknown)."""
+    if not built_on or not here:
+        return set()
+    return {f for f in built_on - here if _ISA.match(f)}

@@ -64,10 +64,11 @@ def _load() -> tuple[object | None, object | None, str]:
     ffi, lib = _clib.ffi, _clib.lib
     built_from, here = ffi.string(lib.kernels_source_hash()).decode(), _buildinfo.source_hash(_PACKAGE)
     if here is not None and built_from != here:
+        failed = f"; its last build failed: {BUILD_ERROR.read_text().strip()}" if BUILD_ERROR.exists() else ""
         return None, None, ("nutruck._clib was built from other kernel sources than those in "
-                            f"{_PACKAGE} (stale build: rerun `make venv` or `pip install -e .`)")
-    native = set(ffi.string(lib.kernels_native_cpu()).decode().split()) - {"unknown"}
-    missing = native - _buildinfo.cpu_flags() if native and _buildinfo.cpu_flags() else set()
+                            f"{_PACKAGE} (stale build: rerun `make venv` or `pip install -e .`){failed}")
+    missing = _buildinfo.missing_isa(set(ffi.string(lib.kernels_native_cpu()).decode().split()) - {"unknown"},
+                                     _buildinfo.cpu_flags())
     if missing:
         return None, None, (f"nutruck._clib was built with -march=native on a CPU with features this one lacks "
                             f"({', '.join(sorted(missing)[:8])}); reinstall here, or with NUTRUCK_PORTABLE=1")
@@ -168,14 +169,14 @@ def ptr(t: torch.Tensor | None):
     """A pointer to ``t``'s data typed by its dtype (``float *`` for float32, ``uint8_t *`` for bool, ...), so that
     the binding rejects a tensor of another dtype than the C declares; ``NULL`` for ``None``.  The caller keeps
     ``t`` alive during the call."""
-    ffi = _STATE["ffi"]
+    ffi = _state()["ffi"]
     return ffi.NULL if t is None else ffi.cast(_CTYPE[t.dtype], t.data_ptr())
 
 
 def struct(ctype: str, **fields):
     """A new C struct ``ctype`` (e.g. ``"bk_ttc_args_f32"``) with ``fields`` set (each checked against the header's
     field types; the rest zero), passed to a kernel as a pointer."""
-    return _STATE["ffi"].new(ctype + " *", fields)
+    return _state()["ffi"].new(ctype + " *", fields)
 
 
 def ctype(name: str, dtype: torch.dtype) -> str:
