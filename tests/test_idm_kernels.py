@@ -11,8 +11,10 @@ import math
 import pytest
 import torch
 
+from kernel_checks import fast, kernel_calls, torch_only, without_library
+from nutruck import _kernels
 from nutruck.agents import _idm_kernels
-from nutruck.control import PurePursuitController
+from nutruck.control import LogPlaybackController, PurePursuitController
 from nutruck.planning.expert import ExpertPlanner
 from nutruck.scenario.batch import collate
 from nutruck.scenario.io import load_scenarios
@@ -21,17 +23,14 @@ from nutruck.sim.engine import Simulation, simulate
 
 from engine_scenarios import straight_scenario
 
-pytestmark = pytest.mark.skipif(_idm_kernels.library() is None, reason="no C compiler (the torch code runs)")
+pytestmark = pytest.mark.usefixtures("kernels")
 
 
 def leaders_both(idm, sim, j, v0, monkeypatch):
-    """``_leaders`` by the kernels and by the torch code, with the ego of ``sim`` at buffer sample ``j``."""
+    """``_leaders`` by the kernels (checked to have run) and by the torch code, with the ego of ``sim`` at buffer
+    sample ``j``."""
     ego = (sim.ego_xy[:, j], sim.ego_heading[:, j], sim.ego_vel[:, j])
-    fast = idm._leaders(j, v0, ego)
-    with monkeypatch.context() as m:
-        m.setattr(_idm_kernels, "supports", lambda *t: False)
-        ref = idm._leaders(j, v0, ego)
-    return fast, ref
+    return fast(idm._leaders, j, v0, ego, kernels=("idm_leaders",)), torch_only(idm._leaders, j, v0, ego)
 
 
 def assert_same(fast, ref):
@@ -118,24 +117,22 @@ def test_leaders_match_torch_on_scrambled_states(which, dtype, monkeypatch):
 
 def test_falls_back_to_torch_without_the_library(monkeypatch):
     batch = scenes("few", torch.float32)
-    fast = simulate(batch, ExpertPlanner(), PurePursuitController(), challenge="reactive")
-    monkeypatch.setattr(_idm_kernels, "library", lambda: None)
-
-    def fail(**kw):
-        raise AssertionError("the kernels ran without the library")
-
-    monkeypatch.setattr(_idm_kernels, "candidates", fail)
-    ref = simulate(batch, ExpertPlanner(), PurePursuitController(), challenge="reactive")
+    # the ego played back from the log, so that both runs see the same ego (the truck's own fast path is not exact)
+    got = fast(simulate, batch, ExpertPlanner(), LogPlaybackController(), challenge="reactive", kernels=("idm_leaders", "idm_lane_boxes"))
+    without_library(monkeypatch)
+    with kernel_calls() as calls:
+        ref = simulate(batch, ExpertPlanner(), LogPlaybackController(), challenge="reactive")
+    assert not calls
     for name in ("agent_xy", "agent_heading", "agent_vel", "agent_valid"):
-        assert torch.equal(getattr(fast, name), getattr(ref, name))
+        assert torch.equal(getattr(got, name), getattr(ref, name))
 
 
-def test_supports_only_cpu_float_without_grad():
+def test_takes_only_cpu_float_without_grad():
     x = torch.zeros(3)
-    assert _idm_kernels.supports(x, torch.zeros(3, dtype=torch.long))
-    assert not _idm_kernels.supports(x.half())
-    assert not _idm_kernels.supports(x, torch.zeros(3, dtype=torch.float64))
-    assert not _idm_kernels.supports(torch.zeros(3, requires_grad=True))
+    assert _kernels.takes("idm_leaders", x, torch.zeros(3, dtype=torch.long))
+    assert not _kernels.takes("idm_leaders", x.half())
+    assert not _kernels.takes("idm_leaders", x, torch.zeros(3, dtype=torch.float64))
+    assert not _kernels.takes("idm_leaders", torch.zeros(3, requires_grad=True))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

@@ -12,7 +12,7 @@ from scipy.optimize import minimize
 
 from engine_scenarios import straight_scenario, turn_scenario
 from nutruck.control import ILQRController, ILQRSController, PurePursuitController, build_controller
-from nutruck.control import _ilqr_kernel
+from kernel_checks import fast, torch_only
 from nutruck.control.config import controller_params
 from nutruck.control.ilqr import ILQRParams, ILQRSolver, reference_states
 from nutruck.datatypes.interfaces import TrajectoryPlanner
@@ -138,20 +138,15 @@ def test_the_solver_reaches_the_optimum_of_a_general_purpose_optimiser():
     assert np.median(rel) < 1e-6
 
 
-@pytest.mark.skipif(_ilqr_kernel.library() is None, reason="no C compiler (the torch solver runs)")
 @pytest.mark.parametrize("ltr", [False, True])
-def test_c_solver_equals_the_torch_reference(ltr, monkeypatch):
+def test_c_solver_equals_the_torch_reference(ltr, kernels):
     params = controller_params("ilqr-s" if ltr else "ilqr", ILQRParams).replace(max_iterations=8, tolerance=1e-10)
     if ltr:
         params = params.replace(q_ltr=5.0, ltr_threshold=0.3)  # the penalties active on these problems
     s0, a_cur, ref, init, first = random_problems(12, seed=2)
     first[::3] = True
-    ref_sol = ILQRSolver(DET, params, backend="torch").solve(s0, a_cur, ref, init, first)
-    ran = []
-    real = _ilqr_kernel.solve
-    monkeypatch.setattr(_ilqr_kernel, "solve", lambda *a: ran.append(1) or real(*a))
-    c_sol = ILQRSolver(DET, params, backend="c").solve(s0, a_cur, ref, init, first)
-    assert ran
+    ref_sol = torch_only(ILQRSolver(DET, params, backend="torch").solve, s0, a_cur, ref, init, first)
+    c_sol = fast(ILQRSolver(DET, params, backend="c").solve, s0, a_cur, ref, init, first, kernels=("ilqr",))
     torch.testing.assert_close(c_sol.cost, ref_sol.cost, rtol=1e-9, atol=0)
     torch.testing.assert_close(c_sol.actions, ref_sol.actions, rtol=1e-6, atol=1e-6)
     assert torch.equal(c_sol.iterations, ref_sol.iterations)

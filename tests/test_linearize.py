@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from nutruck.vehicle import linearize as lin
+from kernel_checks import fast, torch_only
 from nutruck.vehicle.det import DETModel
 from nutruck.vehicle.linearize import linearize_interval, linearize_interval_torch, pattern_basis
 
@@ -96,15 +96,11 @@ def test_a_truck_braked_to_a_stop_has_no_speed_sensitivity():
     assert torch.count_nonzero(r.d_state[0, 0]) == 0 and torch.count_nonzero(r.d_next[0, 0]) == 0
 
 
-@pytest.mark.skipif(lin._library() is None, reason="no C compiler (the torch code runs)")
-def test_c_kernel_equals_the_torch_reference(monkeypatch):
+def test_c_kernel_equals_the_torch_reference(kernels):
     m = DETModel(fast=False)
     s, a0, a1, E = problem(B=40, seed=7)
     k, S, dt = args(m, s)
-    ref = linearize_interval_torch(s, a0, a1, E, k, S, dt)
-    calls = []
-    monkeypatch.setattr(lin, "linearize_interval_torch", lambda *a, **kw: calls.append(1))  # must not be reached
-    got = linearize_interval(s, a0, a1, E, k, S, dt, flat_consts=m._flat_consts())
-    assert not calls
+    ref = torch_only(linearize_interval, s, a0, a1, E, k, S, dt, flat_consts=m._flat_consts())
+    got = fast(linearize_interval, s, a0, a1, E, k, S, dt, flat_consts=m._flat_consts(), kernels=("det_linearize",))
     for name in ref._fields:
         torch.testing.assert_close(getattr(got, name), getattr(ref, name), rtol=1e-12, atol=1e-11)

@@ -41,6 +41,7 @@ import pandas as pd
 import pyarrow as pa
 import torch
 
+from .. import _kernels
 from ..control import build_controller
 from ..datatypes import CHALLENGES, VEHICLES
 from ..metrics import ZERO_WHEN_FAILED, compute_metrics, summarize
@@ -119,8 +120,9 @@ def _jsonable(values: dict) -> dict:
 
 def provenance() -> dict:
     """What produces a run: the nuTruck commit (with ``+dirty`` for uncommitted changes; ``None`` outside a git
-    checkout), the torch and Python versions, the CPU, torch's thread count, and the fast C kernels that
-    are built and enabled (``nutruck`` falls back to its torch code without them)."""
+    checkout), the torch and Python versions, the CPU, torch's thread count, and whether the C kernels are
+    built and enabled (``nutruck`` falls back to its torch code without them; :func:`run_benchmark` adds the
+    calls each kernel took)."""
     root = Path(__file__).resolve().parents[2]
 
     def git(*args):
@@ -134,7 +136,7 @@ def provenance() -> dict:
     if commit and git("status", "--porcelain", "--untracked-files=no"):
         commit += "+dirty"
     return {"nutruck_commit": commit, "torch": torch.__version__, "python": platform.python_version(), "cpu": _cpu_name(),
-            "threads": torch.get_num_threads(), "kernels": _kernel_status()}
+            "threads": torch.get_num_threads(), "kernels": _kernels.status()}
 
 
 def _cpu_name() -> str:
@@ -146,16 +148,6 @@ def _cpu_name() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
-
-
-def _kernel_status() -> dict[str, bool]:
-    from .. import _pip_kernel
-    from ..agents import _idm_kernels
-    from ..metrics import _box_kernels, _lane_kernels
-    from ..vehicle import _fastpath
-
-    return {name: mod.library() is not None for name, mod in (("det", _fastpath), ("point_in_polygon", _pip_kernel),
-                                                            ("boxes", _box_kernels), ("lanes", _lane_kernels), ("idm", _idm_kernels))}
 
 
 def _check_run_config(out_dir: Path, config: dict) -> dict:
@@ -501,6 +493,7 @@ def run_benchmark(
     total = len(scenarios) * len(challenges)
     resumed = total - sum(len(b) for _, b in tasks)
 
+    before = _kernels.taken()
     with _progress(progress, total, resumed, console) as advance:
         if workers:
             _run_ray(tasks, out_dir, workers, ray_address, advance)
@@ -509,6 +502,9 @@ def run_benchmark(
                 rows, rollouts = run_batch(b, spec)
                 _write_batch(out_dir, spec["challenge"], b, rows, rollouts)
                 advance(len(b), rows)
+    # which C kernels this call's scenarios ran through (in this process; Ray workers count their own)
+    stored["calls"][-1]["kernels_taken"] = "in Ray workers" if workers else dict(_kernels.taken() - before)
+    _atomic_write_bytes(out_dir / "run.json", lambda p: p.write_text(json.dumps(stored, indent=2) + "\n"))
 
     everything = _ordered_columns(read_results(out_dir))
     _atomic_write_bytes(out_dir / "results.parquet", lambda p: everything.to_parquet(p, engine="pyarrow", index=False))

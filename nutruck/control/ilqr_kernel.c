@@ -5,12 +5,11 @@
  * early stop).  float64.  The torch solver is the reference (and runs where this cannot: CUDA, no compiler);
  * tests/test_ilqr.py compares the two.
  */
-#include "ilqr_kernel.h"
-
 #include <math.h>
 #include <string.h>
 
-#include "../vehicle/det_interval.h"
+#include "kernels.h"
+#include "vehicle/det_interval.h"
 
 #define NX 10
 #define NA 4
@@ -382,11 +381,11 @@ static double start_from(const problem* pb, const double* g, double* a, double* 
   return cost(pb, a, X, R);
 }
 
-void ilqr_solve_f64(long nb, const ilqr_config* cfg, const double* s0, const double* a_cur, const double* ref,
-                    const double* init, const double* init2, const unsigned char* first, double* o_actions, double* o_cost,
-                    long* o_iters, double* o_states, double* o_ratio) {
+void ilqr_solve_f64(int64_t nb, const ilqr_config *cfg, const double *s0, const double *a_cur, const double *ref,
+                    const double *init, const double *init2, const uint8_t *first, double *o_actions, double *o_cost,
+                    int64_t *o_iters, double *o_states, double *o_ratio) {
   const int N = cfg->horizon, S = cfg->substeps;
-  for (long b = 0; b < nb; b++) {
+  for (int64_t b = 0; b < nb; b++) {
     problem pb = {cfg, {cfg->consts, cfg->basis, NA, S, cfg->ramp, cfg->allow_rev, cfg->dt}, s0 + b * 6, a_cur + b * NA,
                   ref + b * N * 6, first[b], N, S};
     double a[NMAX * NA], na[NMAX * NA], X[(NMAX + 1) * 6], nX[(NMAX + 1) * 6], R[NMAX * SMAX], nR[NMAX * SMAX];
@@ -403,7 +402,7 @@ void ilqr_solve_f64(long nb, const ilqr_config* cfg, const double* s0, const dou
       }
     }
     int done = !isfinite(J);
-    long count = 0;
+    int64_t count = 0;
     for (int it = 0; it < cfg->max_iterations && !done; it++) {
       double dv1, dv2;
       int accepted = 0;

@@ -18,6 +18,7 @@ from enum import IntEnum
 import torch
 
 from ..geometry import box_corners, boxes_overlap, segment_box_overlap
+from .. import _kernels
 from ..scenario.schema import AGENT_TYPES, ObjectType
 from . import _box_kernels
 from .config import MetricConfig
@@ -73,11 +74,12 @@ class Rows:
         return t.as_strided((span, *t.shape[lead:]), (1, *t.stride()[lead:])).index_select(0, off)
 
 
-def _kernel_ready(frame: MetricFrame) -> bool:
-    """The C kernels of :mod:`._box_kernels` can take this frame."""
-    return frame.agent_valid.shape[1] > 0 and _box_kernels.supports(
-        frame.agent_xy, frame.agent_heading, frame.agent_vel, frame.agent_size, frame.center, frame.heading, frame.corners,
-        frame.speed, frame.rear_axle, frame.length, frame.width, frame.agent_valid, frame.valid)
+def _kernel_ready(frame: MetricFrame, kernel: str = "box", when: bool = True) -> bool:
+    """The C kernels of :mod:`._box_kernels` take this frame (:func:`nutruck._kernels.takes`)."""
+    return _kernels.takes(
+        kernel, frame.agent_xy, frame.agent_heading, frame.agent_vel, frame.agent_size, frame.center, frame.heading, frame.corners,
+        frame.speed, frame.rear_axle, frame.length, frame.width, frame.agent_valid, frame.valid, norm2="fused",
+        when=frame.agent_valid.shape[1] > 0 and when)
 
 
 def overlaps(frame: MetricFrame) -> torch.Tensor:

@@ -23,14 +23,11 @@ differences in ``tests/test_linearize.py``.  Batched over a leading dimension, o
 
 from __future__ import annotations
 
-import ctypes
-import math
-from pathlib import Path
 from typing import NamedTuple
 
 import torch
 
-from .. import _cbuild
+from .. import _kernels
 from .actions import ACTION_DIMS, expand_action
 from .det import _Consts
 
@@ -163,7 +160,8 @@ def linearize_interval(state: torch.Tensor, a_prev: torch.Tensor, a_next: torch.
     ``state`` ``(B, 6)``, with its exact Jacobians (see the module doc).  ``ramp=False`` holds ``a_next``
     (the ``zoh`` interpolation).  With ``flat_consts`` (:meth:`DETModel._flat_consts`) finite float64 CPU
     inputs go through the C kernel (the same numbers to rounding); otherwise, and under autograd, torch."""
-    if flat_consts is not None and _kernel_takes(state, a_prev, a_next, basis):
+    if flat_consts is not None and _kernels.takes("det_linearize", state, a_prev, a_next, basis, finite=True,
+                                                  when=state.dtype == torch.float64):
         return _linearize_c(state, a_prev, a_next, basis, flat_consts, substeps, dt, ramp, allow_reverse)
     return linearize_interval_torch(state, a_prev, a_next, basis, k, substeps, dt, ramp, allow_reverse)
 
@@ -231,35 +229,6 @@ def linearize_interval_torch(state: torch.Tensor, a_prev: torch.Tensor, a_next: 
 
 # ----- the C kernel (linearize_kernel.c) ------------------------------------------------------------------
 
-_HERE = Path(__file__).parent
-
-
-_LIB: list = []
-
-
-def _library():
-    if _LIB:
-        return _LIB[0]
-    src = _HERE.joinpath("linearize_kernel.c").read_text()
-    for h in ("linearize_kernel.h", "det_interval.h"):
-        src = src.replace(f'#include "{h}"', _HERE.joinpath(h).read_text())
-
-    def declare(lib):
-        p, i, d = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
-        fn = lib.det_linearize_f64
-        fn.argtypes = [ctypes.c_long, i, i, p, p, p, p, p, d, i, i, p, p, p, p]
-        fn.restype = None
-
-    lib = _cbuild.load("det_linearize", src, ["-O3", "-march=native", "-fno-math-errno", "-shared", "-fPIC"], declare=declare)
-    if lib is not None:
-        _LIB.append(lib)
-    return lib
-
-
-def _kernel_takes(*tensors: torch.Tensor) -> bool:
-    return (all(t.dtype == torch.float64 for t in tensors) and _cbuild.takes(*tensors) and _library() is not None
-            and all(math.isfinite(t.sum().item()) for t in tensors))
-
 
 def _linearize_c(state, a_prev, a_next, basis, flat_consts, substeps, dt, ramp, allow_reverse) -> IntervalLinearization:
     B, nk = a_prev.shape
@@ -271,14 +240,12 @@ def _linearize_c(state, a_prev, a_next, basis, flat_consts, substeps, dt, ramp, 
     o_phi = st.new_empty(B, 6, nd)
     o_ratio = st.new_empty(B, substeps)
     o_dratio = st.new_empty(B, substeps, nd)
-    lib = _library()
-    ptrs = [t.data_ptr() for t in (st, ap, an, o_state, o_phi, o_ratio, o_dratio)]
-    rows = (6, nk, nk, 6, 6 * nd, substeps, substeps * nd)
+    fn = _kernels.library().det_linearize_f64
+    P = _kernels.ptr
 
     def run(lo: int, hi: int) -> None:
-        p = [ptr + lo * w * 8 for ptr, w in zip(ptrs, rows)]
-        lib.det_linearize_f64(hi - lo, substeps, nk, p[0], p[1], p[2], E.data_ptr(), flat_consts.data_ptr(), dt, int(ramp),
-                              int(allow_reverse), p[3], p[4], p[5], p[6])
+        fn(hi - lo, substeps, nk, P(st[lo:hi]), P(ap[lo:hi]), P(an[lo:hi]), P(E), P(flat_consts), dt, int(ramp), int(allow_reverse),
+           P(o_state[lo:hi]), P(o_phi[lo:hi]), P(o_ratio[lo:hi]), P(o_dratio[lo:hi]))
 
-    _cbuild.parallel(run, B, 64)
+    _kernels.parallel(run, B, 64)
     return IntervalLinearization(o_state, o_phi[:, :, :6], o_phi[:, :, 6 : 6 + nk], o_phi[:, :, 6 + nk :], o_ratio, o_dratio)
