@@ -444,4 +444,5 @@ def test_run_json_records_what_produced_the_run(tmp_path, scenes):
     assert call["nutruck_commit"].split("+")[0] == head and call["nutruck_commit"] in (head, f"{head}+dirty")
     assert call["torch"] == torch.__version__ and call["threads"] == torch.get_num_threads()
     assert isinstance(call["cpu"], str) and call["cpu"]
-    assert set(call["kernels"]) == {"det", "point_in_polygon", "boxes", "lanes", "idm"}
+    assert call["kernels"].startswith("nuTruck C kernels: built")  # this machine has a compiler (CI requires the kernels)
+    assert call["kernels_taken"].get("det", 0) > 0 and call["kernels_taken"].get("pip", 0) > 0  # the truck and the metrics ran in C

@@ -22,7 +22,7 @@ def takes(*tensors: torch.Tensor) -> bool:
 
 def solve(solver, s0, a_cur, ref, init, first, iterations: int, alternative=None):
     """:meth:`ILQRSolver.solve` by the C kernel (the solver gives the parameters and constants)."""
-    from .ilqr import ARMIJO, LINE_SEARCH, MU_DOWN, MU_MAX, MU_MIN, MU_UP, Solution
+    from .ilqr import ALTERNATIVE_BELOW, ARMIJO, LINE_SEARCH, MU_DOWN, MU_MAX, MU_MIN, MU_UP, Solution
 
     det, p = solver.det, solver.params
     B, N = init.shape[:2]
@@ -39,7 +39,7 @@ def solve(solver, s0, a_cur, ref, init, first, iterations: int, alternative=None
         ltr_max=solver.ltr_threshold, torque_brake_max=det.torque_brake_max, torque_drive_max=det.torque_drive_max,
         steer_step=det.steer_rate_max * det.interval, steer_max=det.steer_max, tolerance=p.tolerance, mu_init=p.mu_init,
         mu_min=MU_MIN, mu_max=MU_MAX, mu_up=MU_UP, mu_down=MU_DOWN, armijo=ARMIJO, alpha=list(LINE_SEARCH),
-        consts=P(consts), basis=P(basis))
+        alt_below=ALTERNATIVE_BELOW, consts=P(consts), basis=P(basis))
     s0, a_cur, ref, init = (t.contiguous() for t in (s0, a_cur, ref, init))
     alt = alternative.contiguous() if alternative is not None else None
     fst = first.to(torch.uint8).contiguous()

@@ -23,7 +23,7 @@ angle within ``steer_rate_max * 0.1`` of the previous one and within ``+-steer_m
 backward pass by a projected-Newton box QP (Tassa et al., 2014) and enforced in the forward pass by
 clamping; a batched backtracking line search (every step length tried at once, each scenario keeping the
 longest that decreases its cost by the Armijo rule); a fixed iteration budget with per-scenario early stop
-(relative decrease below ``tolerance``); warm start from the previous step's solution shifted by one
+(an iteration, or the decrease the backward pass expects of the next, below ``tolerance`` of the cost); warm start from the previous step's solution shifted by one
 interval.  At the window's first step the engine applies the first action without ramp or rate limit, and
 so does the model here.
 
@@ -99,6 +99,9 @@ LINE_SEARCH = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01)
 """Step lengths tried at once in the forward pass."""
 ARMIJO = 1e-4
 MU_MIN, MU_MAX, MU_UP, MU_DOWN = 1e-9, 1e6, 10.0, 0.3
+ALTERNATIVE_BELOW = 1.0
+"""m/s: where the truck is slower, :meth:`ILQRSolver.solve` also tries the ``alternative`` guess (braked to a stop,
+the warm start has no gradient out of it); above it braking and driving both act, and the warm start stays."""
 
 
 class Solution(NamedTuple):
@@ -244,6 +247,7 @@ class ILQRSolver:
         states, ltr = self.rollout(s0, a_cur, a, first)
         J = self.cost(states, ltr, a, a_cur, ref)
         if alternative is not None:
+            alternative = torch.where((s0[:, 0] < ALTERNATIVE_BELOW)[:, None, None], alternative, init)
             a2 = self._project(alternative, a_cur, first)
             states2, ltr2 = self.rollout(s0, a_cur, a2, first)
             J2 = self.cost(states2, ltr2, a2, a_cur, ref)
@@ -259,6 +263,9 @@ class ILQRSolver:
             if bool(done.all()):
                 break
             k, K, dv1, dv2 = self._backward(s0, a_cur, a, ref, first, mu, c)
+            done = done | (-(dv1 + dv2) <= p.tolerance * J.abs())  # the full step would gain less than the tolerance
+            if bool(done.all()):
+                break
             a_new, s_new, l_new, J_new, accepted = self._forward(s0, a_cur, a, states, k, K, dv1, dv2, J, ref, first)
             take = accepted & ~done
             rel = (J - J_new) / J.abs().clamp_min(1e-12)

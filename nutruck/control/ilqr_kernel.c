@@ -189,7 +189,7 @@ static void rollout(const problem* pb, const double* a, double* states, double* 
   memcpy(states, pb->s0, sizeof(double) * 6);
   for (int t = 0; t < pb->N; t++) {
     const double* prev = t == 0 ? (pb->first ? a : pb->a_cur) : a + (t - 1) * NA;
-    det_interval(&pb->det, states + t * 6, prev, a + t * NA, states + (t + 1) * 6, ratio + t * pb->S, NULL, NULL);
+    det_interval_n(&pb->det, NA, states + t * 6, prev, a + t * NA, states + (t + 1) * 6, ratio + t * pb->S, NULL, NULL);
   }
 }
 
@@ -201,7 +201,7 @@ static int backward(const problem* pb, const double* a, double mu, double* kff, 
   memcpy(st[0], pb->s0, sizeof(double) * 6);
   for (int t = 0; t < N; t++) {
     const double* prev = t == 0 ? (pb->first ? a : pb->a_cur) : a + (t - 1) * NA;
-    det_interval(&pb->det, st[t], prev, a + t * NA, st[t + 1], rt[t], phi[t], dr[t]);
+    det_interval_n(&pb->det, NA, st[t], prev, a + t * NA, st[t + 1], rt[t], phi[t], dr[t]);
   }
   double Vx[NX] = {0}, Vxx[NX][NX];
   memset(Vxx, 0, sizeof Vxx);
@@ -392,7 +392,7 @@ void ilqr_solve_f64(int64_t nb, const ilqr_config *cfg, const double *s0, const 
     double kff[NMAX * NA], Kfb[NMAX * NA * NX];
     /* the initial guess made feasible; of two guesses the cheaper (the first on a tie) */
     double J = start_from(&pb, init + b * N * NA, a, X, R), mu = cfg->mu_init;
-    if (init2) {
+    if (init2 && pb.s0[0] < cfg->alt_below) {
       double J2 = start_from(&pb, init2 + b * N * NA, na, nX, nR);
       if (J2 < J || (!isfinite(J) && isfinite(J2))) {
         J = J2;
@@ -407,7 +407,12 @@ void ilqr_solve_f64(int64_t nb, const ilqr_config *cfg, const double *s0, const 
       double dv1, dv2;
       int accepted = 0;
       double Jn = J;
-      if (backward(&pb, a, mu, kff, Kfb, &dv1, &dv2)) {
+      int solved = backward(&pb, a, mu, kff, Kfb, &dv1, &dv2);
+      if (solved && -(dv1 + dv2) <= cfg->tolerance * fabs(J)) {  /* the full step would gain less than the tolerance */
+        done = 1;
+        break;
+      }
+      if (solved) {
         for (int q = 0; q < cfg->n_alpha && !accepted; q++) {
           double alpha = cfg->alpha[q];
           /* the forward pass */
@@ -426,7 +431,7 @@ void ilqr_solve_f64(int64_t nb, const ilqr_config *cfg, const double *s0, const 
             }
             apply_action(cfg, pnew, w, fr, na + t * NA);
             const double* from = fr ? na : pnew;
-            det_interval(&pb.det, nX + t * 6, from, na + t * NA, nX + (t + 1) * 6, nR + t * S, NULL, NULL);
+            det_interval_n(&pb.det, NA, nX + t * 6, from, na + t * NA, nX + (t + 1) * 6, nR + t * S, NULL, NULL);
           }
           double Jc = cost(&pb, na, nX, nR);
           double expected = alpha * dv1 + alpha * alpha * dv2;

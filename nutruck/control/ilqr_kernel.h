@@ -5,6 +5,7 @@ typedef struct {
   double dt, terminal_factor, q[6], r[4], reg[4], q_ltr, q_violation, ltr_max;
   double torque_brake_max, torque_drive_max, steer_step, steer_max;
   double tolerance, mu_init, mu_min, mu_max, mu_up, mu_down, armijo, alpha[8];
+  double alt_below; /* m/s: the second guess (init2) is tried only where the truck is slower */
   const double *consts; /* 49: DETModel._flat_consts */
   const double *basis;  /* (12, 4): the A4 pattern */
 } ilqr_config;

@@ -27,13 +27,16 @@ typedef struct {
  * load-transfer ratio of each substep into ratio (S).  With phi != NULL also d s_out / d (s, ap, an) into
  * phi (6 rows of DET_MAXD, the first 6 + 2 nk used) and with dratio != NULL the ratio's gradient (S rows of
  * 6 + 2 nk, contiguous). */
-static void det_interval(const det_ctx* c, const double* s, const double* ap, const double* an, double* s_out,
-                         double* ratio_out, double (*phi)[DET_MAXD], double* dratio) {
+static inline __attribute__((always_inline)) void det_interval_n(const det_ctx* c, const int nk, const double* s, const double* ap,
+                                                                 const double* an, double* s_out, double* ratio_out,
+                                                                 double (*phi)[DET_MAXD], double* dratio) {
+  /* nk, the action size, is a parameter of its own so that a caller with a constant one (the iLQR's 4) gets the
+     loops over the 3 + nk tangent directions unrolled for it */
   const double* k = c->k;
   const double *X = k, *Y = k + 6, *FS = k + 12, *KX = k + 18, *KY = k + 24, *SD = k + 30;
   const double m = k[36], iz = k[37], Bc = k[38], Cc = k[39], Dc = k[40], Ec = k[41], Sh = k[42], Sv = k[43];
   const double invr = k[44], cr = k[45], drag = k[46], vfl = k[47], vfr = k[48];
-  const int nk = c->nk, S = c->S, P = 3 + nk, ND = 6 + 2 * nk;
+  const int S = c->S, P = 3 + nk, ND = 6 + 2 * nk;
   const double dt = c->dt, *basis = c->basis;
   double vx = s[0], vy = s[1], wz = s[2], px = s[3], py = s[4], psi = s[5];
   double u0[12], u1[12];
@@ -51,6 +54,18 @@ static void det_interval(const det_ctx* c, const double* s, const double* ap, co
       memset(phi[i], 0, sizeof(double) * ND);
       phi[i][i] = 1.0;
     }
+  }
+  /* the tangent directions' seeds per wheel (constant over the interval): d vwx, d vwy, d T, d delta over
+     (vx, vy, wz, a_1..a_nk) */
+  double seed_vwx[6][DET_MAXP], seed_vwy[6][DET_MAXP], seed_T[6][DET_MAXP], seed_d[6][DET_MAXP];
+  if (phi) {
+    for (int i = 0; i < 6; i++)
+      for (int q = 0; q < P; q++) {
+        seed_vwx[i][q] = (q == 0 ? 1.0 : 0.0) - Y[i] * (q == 2 ? 1.0 : 0.0);
+        seed_vwy[i][q] = (q == 1 ? 1.0 : 0.0) + X[i] * (q == 2 ? 1.0 : 0.0);
+        seed_T[i][q] = q >= 3 ? basis[i * nk + q - 3] : 0.0;
+        seed_d[i][q] = q >= 3 ? basis[(6 + i) * nk + q - 3] : 0.0;
+      }
   }
   /* the steering angles' cosines and sines along the ramp: one rotation by the increment per substep (the
      angle-addition rule, exact to rounding) instead of a cos and sin each */
@@ -124,10 +139,7 @@ static void det_interval(const det_ctx* c, const double* s, const double* ap, co
         double ktneg = (T[i] < 0 ? T[i] : 0) * invr;
         double rc = crs[i] * cd[i], rs = crs[i] * sd[i];
         for (int q = 0; q < P; q++) {
-          double dvwx = (q == 0 ? 1.0 : 0.0) - Y[i] * (q == 2 ? 1.0 : 0.0);
-          double dvwy = (q == 1 ? 1.0 : 0.0) + X[i] * (q == 2 ? 1.0 : 0.0);
-          double dT = q >= 3 ? basis[i * nk + q - 3] : 0.0;
-          double dd = q >= 3 ? basis[(6 + i) * nk + q - 3] : 0.0;
+          double dvwx = seed_vwx[i][q], dvwy = seed_vwy[i][q], dT = seed_T[i][q], dd = seed_d[i][q];
           double dvlo = cd[i] * dvwx + sd[i] * dvwy + vla[i] * dd;
           double dvla = cd[i] * dvwy - sd[i] * dvwx - vlo[i] * dd;
           double dden = sg * free_ * dvlo;
@@ -152,26 +164,32 @@ static void det_interval(const det_ctx* c, const double* s, const double* ap, co
           ddw[i][q] = dd;
         }
       }
-      double t_ax[DET_MAXP], t_ay[DET_MAXP], t_wz[DET_MAXP], t_r[DET_MAXP];
+      double t_ax[DET_MAXP], t_ay[DET_MAXP], t_wz[DET_MAXP], t_r[DET_MAXP], dwz[DET_MAXP], dfzs[DET_MAXP], dside[DET_MAXP];
+      d_px[0] -= 2.0 * drag * fabs(vx);
       for (int q = 0; q < P; q++) {
-        double dpx = d_px[q] - (q == 0 ? 2.0 * drag * fabs(vx) : 0.0);
-        double db1 = dpx + d_b1[q], db2 = d_py[q] + d_b2[q];
+        double db1 = d_px[q] + d_b1[q], db2 = d_py[q] + d_b2[q];
         double ddet = d_a11[q] * a22 + a11 * d_a22[q] - d_a12[q] * a21 - a12 * d_a21[q];
         t_ax[q] = (d_a22[q] * b1 + a22 * db1 - d_a12[q] * b2 - a12 * db2 - ax * ddet) * inv_det;
         t_ay[q] = (d_a11[q] * b2 + a11 * db2 - d_a21[q] * b1 - a21 * db1 - ay * ddet) * inv_det;
-        double dwz = 0, dfzs = 0, dside = 0;
-        for (int i = 0; i < 6; i++) {
-          double dfz = KX[i] * t_ax[q] + KY[i] * t_ay[q];
-          double dfl = d_fdw[i][q] - fz[i] * d_crsw[i][q] - crs[i] * dfz;
+        dwz[q] = dfzs[q] = dside[q] = 0.0;
+      }
+      for (int i = 0; i < 6; i++) {
+        const double kxi = KX[i], kyi = KY[i], fzi = fz[i], crsi = crs[i], cdi = cd[i], sdi = sd[i];
+        const double flsd = fl[i] * sdi, flcd = fl[i] * cdi, facd = fa[i] * cdi, fasd = fa[i] * sdi;
+        for (int q = 0; q < P; q++) {
+          double dfz = kxi * t_ax[q] + kyi * t_ay[q];
+          double dfl = d_fdw[i][q] - fzi * d_crsw[i][q] - crsi * dfz;
           double dd = ddw[i][q];
-          double dfx = cd[i] * dfl - fl[i] * sd[i] * dd - sd[i] * d_fw[i][q] - fa[i] * cd[i] * dd;
-          double dfy = sd[i] * dfl + fl[i] * cd[i] * dd + cd[i] * d_fw[i][q] - fa[i] * sd[i] * dd;
-          dwz += X[i] * dfy - Y[i] * dfx;
-          dfzs += dfz;
-          dside += SD[i] * dfz;
+          double dfx = cdi * dfl - flsd * dd - sdi * d_fw[i][q] - facd * dd;
+          double dfy = sdi * dfl + flcd * dd + cdi * d_fw[i][q] - fasd * dd;
+          dwz[q] += X[i] * dfy - Y[i] * dfx;
+          dfzs[q] += dfz;
+          dside[q] += SD[i] * dfz;
         }
-        t_wz[q] = dwz * (1.0 / iz);
-        t_r[q] = (dside - ratio * dfzs) / fzs;
+      }
+      for (int q = 0; q < P; q++) {
+        t_wz[q] = dwz[q] * (1.0 / iz);
+        t_r[q] = (dside[q] - ratio * dfzs[q]) / fzs;
       }
       /* lift the local tangents through phi and the ramp: d (.) / d (state0, ap, an) */
       double f_vx[DET_MAXP], f_vy[DET_MAXP];
@@ -235,6 +253,11 @@ static void det_interval(const det_ctx* c, const double* s, const double* ap, co
   s_out[3] = px;
   s_out[4] = py;
   s_out[5] = psi;
+}
+
+static void det_interval(const det_ctx* c, const double* s, const double* ap, const double* an, double* s_out,
+                         double* ratio_out, double (*phi)[DET_MAXD], double* dratio) {
+  det_interval_n(c, c->nk, s, ap, an, s_out, ratio_out, phi, dratio);
 }
 
 #endif
