@@ -140,9 +140,10 @@ def test_the_solver_reaches_the_optimum_of_a_general_purpose_optimiser():
 
 @pytest.mark.parametrize("ltr", [False, True])
 def test_c_solver_equals_the_torch_reference(ltr, kernels):
-    params = controller_params("ilqr-s" if ltr else "ilqr", ILQRParams).replace(max_iterations=8, tolerance=1e-10)
+    """Whole solves where the objective is smooth (tracking, plus Q_l LTR^2 active on these problems)."""
+    params = controller_params("ilqr", ILQRParams).replace(max_iterations=8, tolerance=1e-10)
     if ltr:
-        params = params.replace(q_ltr=5.0, ltr_threshold=0.3)  # the penalties active on these problems
+        params = params.replace(q_ltr=5.0)
     s0, a_cur, ref, init, first = random_problems(12, seed=2)
     first[::3] = True
     ref_sol = torch_only(ILQRSolver(DET, params, backend="torch").solve, s0, a_cur, ref, init, first)
@@ -150,6 +151,23 @@ def test_c_solver_equals_the_torch_reference(ltr, kernels):
     torch.testing.assert_close(c_sol.cost, ref_sol.cost, rtol=1e-9, atol=0)
     torch.testing.assert_close(c_sol.actions, ref_sol.actions, rtol=1e-6, atol=1e-6)
     assert torch.equal(c_sol.iterations, ref_sol.iterations)
+
+
+def test_c_solver_equals_the_torch_reference_iteration_by_iteration_with_the_ltr_barrier(kernels):
+    """With the one-sided LTR barrier the objective has kinks where an LTR crosses s_v, and a whole solve can take
+    another path at them from a difference in the last bits; each iteration from the same nominal is the same."""
+    params = controller_params("ilqr-s", ILQRParams).replace(q_ltr=5.0, ltr_threshold=0.3, tolerance=1e-10)
+    s0, a_cur, ref, init, first = random_problems(12, seed=2)
+    first[::3] = True
+    nominal = init
+    for _ in range(4):
+        one = params.replace(max_iterations=1)
+        t_sol = torch_only(ILQRSolver(DET, one, backend="torch").solve, s0, a_cur, ref, nominal, first)
+        c_sol = fast(ILQRSolver(DET, one, backend="c").solve, s0, a_cur, ref, nominal, first, kernels=("ilqr",))
+        torch.testing.assert_close(c_sol.cost, t_sol.cost, rtol=1e-9, atol=0)
+        torch.testing.assert_close(c_sol.actions, t_sol.actions, rtol=1e-6, atol=1e-6)
+        nominal = t_sol.actions
+    assert (t_sol.cost < ILQRSolver(DET, params.replace(max_iterations=0)).solve(s0, a_cur, ref, init, first).cost).all()
 
 
 def test_reference_states_of_a_circle():

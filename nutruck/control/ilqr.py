@@ -262,11 +262,12 @@ class ILQRSolver:
         for _ in range(iters):
             if bool(done.all()):
                 break
-            k, K, dv1, dv2 = self._backward(s0, a_cur, a, ref, first, mu, c)
-            done = done | (-(dv1 + dv2) <= p.tolerance * J.abs())  # the full step would gain less than the tolerance
+            k, K, dv1, dv2, solved = self._backward(s0, a_cur, a, ref, first, mu, c)
+            done = done | (solved & (-(dv1 + dv2) <= p.tolerance * J.abs()))  # the full step would gain less than the tolerance
             if bool(done.all()):
                 break
             a_new, s_new, l_new, J_new, accepted = self._forward(s0, a_cur, a, states, k, K, dv1, dv2, J, ref, first)
+            accepted = accepted & solved  # Q_uu not positive definite: no step, more regularisation
             take = accepted & ~done
             rel = (J - J_new) / J.abs().clamp_min(1e-12)
             a = torch.where(take[:, None, None], a_new, a)
@@ -306,7 +307,8 @@ class ILQRSolver:
 
     def _backward(self, s0, a_cur, a, ref, first, mu, c):
         """The DDP backward pass along the nominal actions ``a``: feed-forward ``k`` ``(B, N, 4)``, gains ``K``
-        ``(B, N, 4, 10)`` and the expected decrease terms ``sum k' Q_u``, ``sum 1/2 k' Q_uu k``."""
+        ``(B, N, 4, 10)``, the expected decrease terms ``sum k' Q_u``, ``sum 1/2 k' Q_uu k``, and ``(B,)`` whether every
+        regularised ``Q_uu`` was positive definite (where not, the scenario takes no step)."""
         p, det = self.params, self.det
         B, N = a.shape[:2]
         f = dict(dtype=torch.float64, device=s0.device)
@@ -328,6 +330,7 @@ class ILQRSolver:
         dv1 = torch.zeros(B, **f)
         dv2 = torch.zeros(B, **f)
         D = torch.diag(c["D"])
+        solved = torch.ones(B, dtype=torch.bool, device=s0.device)
         for t in reversed(range(N)):
             lin = lins[t]
             f0 = first if t == 0 else None
@@ -359,6 +362,8 @@ class ILQRSolver:
             Quu = luu + Bt @ VB
             Qux = lux + VB.transpose(1, 2) @ A
             Quu_reg = Quu + mu[:, None, None] * D
+            solved &= torch.linalg.cholesky_ex(Quu_reg).info == 0
+            Quu_reg = torch.where(solved[:, None, None], Quu_reg, torch.eye(NA, **f).expand_as(Quu_reg))  # solvable either way
             w_bar = a[:, t] - self._steering_carry(a[:, t], f0) * (a[:, t - 1] if t > 0 else a_cur)
             lo, hi = self.bounds(w_bar, f0)
             kt, free = _box_qp(Quu_reg, Qu, lo - w_bar, hi - w_bar)
@@ -370,7 +375,7 @@ class ILQRSolver:
             Vx = Qx + (KtT @ (Quu @ kt[..., None]))[..., 0] + (KtT @ Qu[..., None])[..., 0] + (Qux.transpose(1, 2) @ kt[..., None])[..., 0]
             Vxx = Qxx + KtT @ Quu @ Kt + KtT @ Qux + Qux.transpose(1, 2) @ Kt
             Vxx = 0.5 * (Vxx + Vxx.transpose(1, 2))
-        return torch.stack(ks, 1), torch.stack(Ks, 1), dv1, dv2
+        return torch.stack(ks, 1), torch.stack(Ks, 1), dv1, dv2, solved
 
     def _ltr_terms(self, lin) -> tuple[torch.Tensor, torch.Tensor]:
         """Gradient ``(B, 14)`` and Gauss-Newton Hessian ``(B, 14, 14)`` of one interval's LTR penalty over
