@@ -2,6 +2,7 @@
 scenes the feasibility filter keeps and on ego-reassigned scenarios, non-reactive.
 
     .venv/bin/python tools/tune_ilqr.py [--reassign 2] [--out tuning.md]
+    .venv/bin/python tools/tune_ilqr.py --turns [--out turns.md]     # iLQR against iLQR-S on hand-made sharp turns
 
 Prints (and writes) one row per candidate: the tracking errors against the recorded ego (lateral, heading,
 speed; mean over all samples and max over the scenarios, tracking_errors), the share of scenarios where the
@@ -31,9 +32,11 @@ from nutruck.sim.engine import expert_history, simulate
 CANDIDATES = {
     # name: overrides of controllers.yaml's ilqr section
     "chosen": {},
-    "Q/4": {"q": (1.0, 1.0, 1.0, 5.0, 5.0, 50.0)},
-    "Q*4": {"q": (1.0, 1.0, 1.0, 80.0, 80.0, 800.0)},
-    "q_v x10": {"q": (10.0, 1.0, 1.0, 20.0, 20.0, 200.0)},
+    "steering +-pi/2": {"steer_limit": 1.5708},
+    "Q x4": {"q": (1.0, 1.0, 1.0, 20.0, 20.0, 200.0)},
+    "Q /2": {"q": (1.0, 1.0, 1.0, 2.5, 2.5, 25.0)},
+    "q_v x4": {"q": (4.0, 1.0, 1.0, 5.0, 5.0, 50.0)},
+    "q_v /4": {"q": (0.25, 1.0, 1.0, 5.0, 5.0, 50.0)},
     "R_T x10": {"r": (2e-6, 20.0, 20.0, 20.0)},
     "R_T /10": {"r": (2e-8, 20.0, 20.0, 20.0)},
     "R_d x10": {"r": (2e-7, 200.0, 200.0, 200.0)},
@@ -52,12 +55,44 @@ def scenes(reassign: int) -> list:
     return out
 
 
+TURNS = ((12.0, 30.0), (13.0, 30.0), (14.0, 30.0), (12.0, 25.0), (15.0, 40.0))
+"""(speed m/s, radius m) of the hand-made turns: 90 degrees left after 30 m straight (tests/engine_scenarios.py)."""
+
+
+def turns(out: str | None) -> int:
+    """iLQR against iLQR-S (and iLQR-S variants) on hand-made turns taken at speed, static challenge."""
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1] / "tests"))
+    from engine_scenarios import turn_scenario
+
+    batch = collate([turn_scenario(f"v{v:g}-r{r:g}", speed=v, radius=r) for v, r in TURNS])
+    rows = {"ilqr": controller_params("ilqr", ILQRParams), "ilqr-s": controller_params("ilqr-s", ILQRParams)}
+    rows["ilqr-s, s_v = s_max (paper)"] = rows["ilqr-s"].replace(ltr_threshold=None)
+    rows["ilqr-s, Q_l = 30"] = rows["ilqr-s"].replace(q_ltr=30.0)
+    head = "| controller | " + " | ".join(f"{v:g} m/s, R {r:g} m: max LTR / NRS / lateral max (m)" for v, r in TURNS) + " |"
+    lines = ["Hand-made 90-degree left turns taken at speed, static challenge, the expert's plan.", "", head,
+             "|:--|" + "--:|" * len(TURNS)]
+    print("\n".join(lines), flush=True)
+    for name, params in rows.items():
+        h = simulate(batch, ExpertPlanner(), ILQRController(params), challenge="static")
+        m, e = compute_metrics(h, batch), tracking_errors(h, batch)
+        cells = [f"{m['max_ltr'][i]:.3f} / {m['nrs'][i]:.2f} / {e['lateral_max'][i]:.2f}" for i in range(len(TURNS))]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        print(lines[-1], flush=True)
+    if out:
+        with open(out, "w") as f:
+            f.write("\n".join(lines) + "\n")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--reassign", type=int, default=2, help="ego-reassigned scenarios per scene (0: shipped only)")
+    ap.add_argument("--turns", action="store_true", help="iLQR against iLQR-S on hand-made sharp turns instead")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.turns:
+        return turns(args.out)
     sc = scenes(args.reassign)
     batch = collate(sc)
     expert = compute_metrics(expert_history(batch, vehicle="det"), batch)

@@ -37,7 +37,7 @@ def solve(solver, s0, a_cur, ref, init, first, iterations: int, alternative=None
         max_iterations=iterations, n_alpha=len(LINE_SEARCH), dt=float(det.dt), terminal_factor=p.terminal_factor, q=list(p.q),
         r=list(p.r), reg=[1.0 / x**2 for x in p.action_scale], q_ltr=p.q_ltr, q_violation=p.q_violation,
         ltr_max=solver.ltr_threshold, torque_brake_max=det.torque_brake_max, torque_drive_max=det.torque_drive_max,
-        steer_step=det.steer_rate_max * det.interval, steer_max=det.steer_max, tolerance=p.tolerance, mu_init=p.mu_init,
+        steer_step=det.steer_rate_max * det.interval, steer_max=solver.steer_max, tolerance=p.tolerance, mu_init=p.mu_init,
         mu_min=MU_MIN, mu_max=MU_MAX, mu_up=MU_UP, mu_down=MU_DOWN, armijo=ARMIJO, alpha=list(LINE_SEARCH),
         alt_below=ALTERNATIVE_BELOW, consts=P(consts), basis=P(basis))
     s0, a_cur, ref, init = (t.contiguous() for t in (s0, a_cur, ref, init))

@@ -5,7 +5,7 @@
 ilqr:
   horizon:          {value: 5,       unit: "steps of 0.1 s", note: "paper N"}
   terminal_factor:  {value: 5.0,     unit: "-",      note: "paper lambda: weight of the last tracking error"}
-  q:                {value: [1.0, 1.0, 1.0, 20.0, 20.0, 200.0], unit: "s^2/m^2, s^2/m^2, s^2/rad^2, 1/m^2, 1/m^2, 1/rad^2",
+  q:                {value: [1.0, 1.0, 1.0, 5.0, 5.0, 50.0], unit: "s^2/m^2, s^2/m^2, s^2/rad^2, 1/m^2, 1/m^2, 1/rad^2",
                      note: "Q over the CoG state vx, vy, wz, px, py, psi (tuned: docs/control.md)"}
   r:                {value: [2.0e-7, 20.0, 20.0, 20.0], unit: "1/(N m)^2, 1/rad^2 x 3",
                      note: "R over the action change (torque, front, middle, rear steering) against the action in force"}
@@ -16,11 +16,12 @@ ilqr:
   tolerance:        {value: 1.0e-4,  unit: "-",      note: "relative cost decrease below which a scenario stops"}
   mu_init:          {value: 1.0e-6,  unit: "-",      note: "initial Levenberg-Marquardt regularisation, in units of action_scale"}
   action_scale:     {value: [1000.0, 0.1, 0.1, 0.1], unit: "N m, rad x 3", note: "typical action sizes: the regularisation's units"}
+  steer_limit:      {value: 0.6,     unit: rad,      note: "the controller's bound on each steering angle (the actuator allows pi/2: with it the solver brakes by turning the front wheels across)"}
 
 ilqr-s:
   horizon:          {value: 5,       unit: "steps of 0.1 s", note: "paper N"}
   terminal_factor:  {value: 5.0,     unit: "-",      note: "paper lambda"}
-  q:                {value: [1.0, 1.0, 1.0, 20.0, 20.0, 200.0], unit: "as ilqr", note: "as ilqr"}
+  q:                {value: [1.0, 1.0, 1.0, 5.0, 5.0, 50.0], unit: "as ilqr", note: "as ilqr"}
   r:                {value: [2.0e-7, 20.0, 20.0, 20.0], unit: "as ilqr", note: "as ilqr"}
   q_ltr:            {value: 0.0,     unit: "-",      note: "Q_l on LTR^2: 0, it delays the steering into a turn and raises the peak (docs/control.md)"}
   q_violation:      {value: 1.0e+4,  unit: "-",      note: "Q_v: a stiff one-sided barrier"}
@@ -29,6 +30,7 @@ ilqr-s:
   tolerance:        {value: 1.0e-4,  unit: "-",      note: "as ilqr"}
   mu_init:          {value: 1.0e-6,  unit: "-",      note: "as ilqr"}
   action_scale:     {value: [1000.0, 0.1, 0.1, 0.1], unit: "N m, rad x 3", note: "as ilqr"}
+  steer_limit:      {value: 0.6,     unit: rad,      note: "as ilqr"}
 
 lqr:
   q_longitudinal:   {value: 10.0,    unit: "-",      note: "nuPlan lqr_tracker.yaml: velocity"}

@@ -19,7 +19,8 @@ previous one), so the controller predicts exactly what the engine will integrate
 of the state), with the exact interval Jacobians of :mod:`nutruck.vehicle.linearize` and a Gauss-Newton
 Hessian of the LTR terms; Levenberg-Marquardt regularisation of ``Q_uu`` per scenario; the actuator limits
 as **box constraints** on each action (torque in ``[-torque_brake_max, torque_drive_max]``, each steering
-angle within ``steer_rate_max * 0.1`` of the previous one and within ``+-steer_max``), solved in the
+angle within ``steer_rate_max * 0.1`` of the previous one and within ``+-steer_limit``, the controller's own
+bound inside the actuator's ``+-steer_max``), solved in the
 backward pass by a projected-Newton box QP (Tassa et al., 2014) and enforced in the forward pass by
 clamping; a batched backtracking line search (every step length tried at once, each scenario keeping the
 longest that decreases its cost by the Armijo rule); a fixed iteration budget with per-scenario early stop
@@ -80,6 +81,8 @@ class ILQRParams:
     """Initial Levenberg-Marquardt regularisation, in units of ``action_scale``."""
     action_scale: tuple[float, float, float, float]
     """Typical size of each action component (N m, rad): the units of the regularisation."""
+    steer_limit: float
+    """rad: the controller's own bound on every steering angle, inside the actuator's ``steer_max``."""
 
     @property
     def uses_ltr(self) -> bool:
@@ -159,6 +162,7 @@ class ILQRSolver:
         self.backend = backend
         self.model = DETModel(det, fast=False)
         self.ltr_threshold = det.ltr_max if self.params.ltr_threshold is None else float(self.params.ltr_threshold)
+        self.steer_max = min(float(det.steer_max), float(self.params.steer_limit))
         self._basis = {}
 
     # constants on a device, float64
@@ -181,7 +185,8 @@ class ILQRSolver:
         lo = torch.tensor([-p.torque_brake_max, -step, -step, -step], dtype=like.dtype, device=like.device).expand_as(like)
         hi = torch.tensor([p.torque_drive_max, step, step, step], dtype=like.dtype, device=like.device).expand_as(like)
         if free_rate is not None:
-            smax = torch.tensor([p.torque_brake_max, p.steer_max, p.steer_max, p.steer_max], dtype=like.dtype, device=like.device)
+            sm = self.steer_max
+            smax = torch.tensor([p.torque_brake_max, sm, sm, sm], dtype=like.dtype, device=like.device)
             lo = torch.where(free_rate[..., None], -smax, lo)
             hi = torch.where(free_rate[..., None], torch.cat([hi[..., :1], smax[1:].expand_as(hi[..., 1:])], -1), hi)
         return lo, hi
@@ -199,8 +204,7 @@ class ILQRSolver:
         then to ``+-steer_max``)."""
         lo, hi = self.bounds(w, first)
         a = self._steering_carry(w, first) * prev + torch.minimum(torch.maximum(w, lo), hi)
-        smax = self.det.steer_max
-        return torch.cat([a[..., :1], torch.clamp(a[..., 1:], -smax, smax)], -1)
+        return torch.cat([a[..., :1], torch.clamp(a[..., 1:], -self.steer_max, self.steer_max)], -1)
 
     def rollout(self, s0: torch.Tensor, a_cur: torch.Tensor, actions: torch.Tensor, first: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -516,7 +520,7 @@ class ILQRController(Controller):
         s0 = obs.vehicle_state.to(**f64)
         B = s0.shape[0]
         first = torch.full((B,), obs.step == 0, dtype=torch.bool, device=s0.device)
-        guess = self._feedforward(s0, ref, det)
+        guess = self._feedforward(s0, ref, det, solver.steer_max)
         a_cur = reduce_control("A4", obs.control_prev.to(**f64))
         if obs.step == 0:
             a_cur = guess[:, 0]  # nothing is in force yet: the R penalty pulls towards the feed-forward guess
@@ -535,7 +539,7 @@ class ILQRController(Controller):
         return u.to(obs.ego_xy.dtype)
 
     @staticmethod
-    def _feedforward(s0: torch.Tensor, ref: torch.Tensor, det: DETParams) -> torch.Tensor:
+    def _feedforward(s0: torch.Tensor, ref: torch.Tensor, det: DETParams, steer_max: float) -> torch.Tensor:
         """``(B, N, 4)`` a first guess: the torque for the reference's acceleration plus the resistances, and
         front-rear-opposite steering for its curvature."""
         v = torch.cat([s0[:, None, 0], ref[..., 0]], 1)
@@ -545,7 +549,7 @@ class ILQRController(Controller):
         torque = (det.mass * acc + torch.where(vr > 0.05, resist, torch.zeros_like(resist))) * det.wheel_radius / 6.0
         torque = torch.clamp(torque, -det.torque_brake_max, det.torque_drive_max)
         kappa = torch.where(vr > 0.5, ref[..., 2] / vr.clamp_min(0.5), torch.zeros_like(vr))
-        delta = torch.atan(0.5 * (det.axle_x[0] - det.axle_x[2]) * kappa).clamp(-det.steer_max, det.steer_max)
+        delta = torch.atan(0.5 * (det.axle_x[0] - det.axle_x[2]) * kappa).clamp(-steer_max, steer_max)
         return torch.stack([torque, delta, torch.zeros_like(delta), -delta], -1)
 
 
