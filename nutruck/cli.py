@@ -249,7 +249,7 @@ def paper_tables_cmd(
         extra = [r for s in base for r in reassigned_scenarios(s, max_per_scene=reassign_ego)] if reassign_ego else []
         console.print(f"feasibility filter over {len(base) + len(extra)} scenarios (cached in {out / 'kept.json'})")
         entries = cached_entries(base + extra, out / "kept.json")
-        _report_filter_errors(entries)
+        _report_filter_errors(entries, "they are left out of the tables and filtered again next time")
         sets = {"kept": apply_kept_list(base, entries), "reassigned": apply_kept_list(extra, entries)}
         for k, v in sets.items():
             console.print(f"scenario set {k}: {len(v)} scenarios")
