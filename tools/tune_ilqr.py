@@ -19,7 +19,7 @@ import time
 import torch
 
 from nutruck.benchmark.kept_list import feasibility_entries
-from nutruck.control import ILQRController, controller_params
+from nutruck.control import ILQRController, build_controller, controller_params
 from nutruck.control.ilqr import ILQRParams
 from nutruck.metrics import COMFORT_CHECKS, compute_metrics
 from nutruck.metrics.tracking import tracking_errors
@@ -101,8 +101,8 @@ def main() -> int:
             "|:--|--:|--:|--:|--:|--:|--:|")
     lines = [f"{len(sc)} scenarios ({args.reassign} re-assigned per scene), expert plans, non-reactive, DET.", "", head]
     print("\n".join(lines), flush=True)
-    for name, kw in CANDIDATES.items():
-        ctl = ILQRController(base.replace(**kw))
+    for name, kw in [("pure pursuit (for reference)", None)] + list(CANDIDATES.items()):
+        ctl = build_controller("pure-pursuit") if kw is None else ILQRController(base.replace(**kw))
         t = time.perf_counter()
         h = simulate(batch, ExpertPlanner(), ctl, challenge="nonreactive")
         wall = time.perf_counter() - t
@@ -110,7 +110,7 @@ def main() -> int:
         ok = torch.ones(len(sc), dtype=torch.bool)
         for c in COMFORT_CHECKS:
             ok &= ~((expert[c] == 1) & (m[c] != 1))
-        its = torch.stack(ctl.iterations).double().mean().item()
+        its = torch.stack(ctl.iterations).double().mean().item() if kw is not None else float("nan")
         row = (f"| {name} {kw or ''} | {e['lateral_mean'].nanmean():.3f} / {e['lateral_max'].nan_to_num(0).max():.3f} "
                f"| {e['heading_mean'].nanmean():.4f} / {e['heading_max'].nan_to_num(0).max():.3f} "
                f"| {e['speed_mean'].nanmean():.3f} / {e['speed_max'].nan_to_num(0).max():.2f} "
