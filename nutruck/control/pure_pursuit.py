@@ -104,11 +104,9 @@ class PurePursuitController(Controller):
         expected = torch.stack([rx[:, 0], ry[:, 0]], -1) - speeds[:, 0, None] * DT * h0
         station = ((expected - point) * h0).sum(-1)
         cross = ((point - expected) * torch.stack([-h0[:, 1], h0[:, 0]], -1)).sum(-1)  # left of the plan positive
-        # the speed loop compares the ego's speed now with the plan's speed now: the preview mean v_ref lies
-        # (n / 2 + 1) steps ahead (speeds[j] is the speed between poses j and j + 1), and a_ff already acts on
-        # the change from here to there (comparing with v_ref itself counted the planned braking twice)
-        v_now = (v_ref - a_ff * (n / 2 + 1) * DT).clamp_min(0.0)
-        v_cmd = (v_now + g.k_station * station).clamp_min(0.0)
+        # the preview mean v_ref lies about 0.35 s ahead: with a_ff on top it leads the plan, which gets the truck
+        # going again after a stop in time (its jerk limit, from the ego's own acceleration, keeps the braking smooth)
+        v_cmd = (v_ref + g.k_station * station).clamp_min(0.0)
         stopping = (v_ref <= g.stop_speed) & (v_abs <= g.stop_speed + 0.3)
         moving = obs.active & (v_abs > 0.5)
         self._cross = torch.where(moving, (self._cross + cross * DT).clamp(-g.cross_integral_max, g.cross_integral_max), self._cross)
