@@ -1,5 +1,4 @@
-"""Shared pieces of the tracking controllers: planned reference points, lookahead points, planned speeds,
-and reference DET states for model-based trackers.
+"""Shared pieces of the geometric tracking controllers: planned reference points, lookahead points, planned speeds.
 
 ``plan`` is always ``(B, H, 3)`` box-centre poses at ``t + 0.1 (j + 1)`` (see
 :class:`nutruck.datatypes.interfaces.TrajectoryPlanner`).
@@ -10,7 +9,6 @@ from __future__ import annotations
 import torch
 
 from ..scenario.schema import DT
-from ..vehicle.poses import det_state_from_pose
 
 
 def _pair(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -76,15 +74,3 @@ def lookahead_point(ref: torch.Tensor, point: torch.Tensor, heading: torch.Tenso
     ``(B, 2)`` and ahead of it (positive along ``heading``), else the farthest one.  Returns the point in
     the vehicle frame ``(B, 2)`` and its distance ``(B,)``."""
     return lookahead_point_xy(ref[..., 0], ref[..., 1], point, torch.cos(heading), torch.sin(heading), distance)
-
-
-def reference_det_states(plan: torch.Tensor, cog_to_center: float) -> torch.Tensor:
-    """``(B, H, 6)`` DET reference states [vx, vy, wz, px, py, psi] at the CoG along a plan, with
-    velocities and yaw rates from central differences of the poses (for model-based trackers such as
-    iLQR, which track ``N`` of them)."""
-    xy, psi = plan[..., :2], plan[..., 2]
-    vel = torch.gradient(xy, spacing=DT, dim=1)[0] if plan.shape[1] > 1 else torch.zeros_like(xy)
-    psi_u = psi  # planners return continuous headings; differences are wrapped below
-    dpsi = torch.remainder(torch.diff(psi_u, dim=1) + torch.pi, 2 * torch.pi) - torch.pi
-    wz = torch.cat([dpsi[:, :1], 0.5 * (dpsi[:, 1:] + dpsi[:, :-1]), dpsi[:, -1:]], dim=1) / DT if plan.shape[1] > 1 else torch.zeros_like(psi)
-    return det_state_from_pose(xy, psi, vel, wz, cog_to_center)
