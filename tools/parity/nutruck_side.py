@@ -1,0 +1,116 @@
+"""nuTruck's side of the parity runs (run with nuTruck's venv): the same nuPlan logs -> nuTruck's metrics -> JSON.
+
+``nutruck_side.py LOGS OUT_JSON [--offset M | --replay DEVKIT_JSON] [--float32]``
+
+Every log is read with ``read_nuplan``, the scenes are collated together (``collate(..., dtype=float64)``,
+the project's defaults otherwise) and run with ``simulate(batch, ExpertPlanner(), LogPlaybackController(),
+challenge='nonreactive', vehicle='car')``; then ``compute_metrics(history, batch,
+MetricConfig(nuplan_parity=True))``.  Before the metrics the ego of the history is either
+
+* ``--offset M``: shifted sideways by M metres (left positive), heading, velocities and accelerations unchanged
+  (the devkit side's ``--offset``), or
+* ``--replay DEVKIT_JSON``: replaced by the devkit's ego of that run, sample by sample (its centre pose,
+  the centre velocity ``v_rear + w x d`` in the map frame, the rear-axle acceleration and the yaw rate, which
+  is what nuTruck's nuPlan-mode comfort signals read): the devkit's closed-loop trajectories (two-stage
+  controller, IDM planner, the faster ego) scored by nuTruck's metrics on nuTruck's map.
+
+Output: per log name, the eight metrics and ``score``, the six comfort sub-checks, ``min_time_to_collision``,
+``ego_progress``, ``expert_progress`` and ``at_fault_collisions``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nutruck.control.log_playback import LogPlaybackController
+from nutruck.metrics import COMFORT_CHECKS, METRICS, compute_metrics
+from nutruck.metrics.config import MetricConfig
+from nutruck.planning.expert import ExpertPlanner
+from nutruck.scenario.batch import collate
+from nutruck.scenario.nuplan import read_nuplan
+from nutruck.sim.engine import simulate
+
+KEYS = METRICS + ("score",) + COMFORT_CHECKS + ("min_time_to_collision", "ego_progress", "expert_progress",
+                                                "at_fault_collisions")
+
+
+def read_logs(logs: Path) -> tuple[list[str], list]:
+    names, scenes = [], []
+    for db in sorted(Path(logs).glob("*.db")):
+        got = read_nuplan(db)
+        if len(got) != 1:
+            raise SystemExit(f"{db}: {len(got)} scenarios, expected 1")
+        names.append(db.stem)
+        scenes.append(got[0])
+    return names, scenes
+
+
+def shifted(history, offset: float):
+    normal = torch.stack([-history.ego_heading.sin(), history.ego_heading.cos()], -1)
+    return replace(history, ego_xy=history.ego_xy + offset * normal)
+
+
+def replayed(history, batch, names: list[str], devkit: dict):
+    """``history`` with the ego of the devkit run ``devkit`` (its JSON) at every sample."""
+    xy, heading, vel, acc, yaw = (t.clone() for t in (history.ego_xy, history.ego_heading, history.ego_vel,
+                                                      history.ego_accel, history.ego_yaw_rate))
+    for b, name in enumerate(names):
+        ego = devkit["scenarios"][name]["ego"]
+        n = int(history.sample_valid[b].sum())
+        # the devkit's history stops one sample short of the window's end; nuPlan parity drops that sample
+        # from every metric, so it holds the last devkit state here
+        if len(ego["center"]) != n - 1:
+            raise SystemExit(f"{name}: the devkit run has {len(ego['center'])} ego samples, expected {n - 1}")
+        pick = np.minimum(np.arange(n), n - 2)
+        c = np.array(ego["center"], np.float64)[pick]
+        h = np.unwrap(c[:, 2])
+        v = np.array(ego["rear_axle_velocity"], np.float64)[pick]
+        w = np.array(ego["angular_velocity"], np.float64)[pick]
+        d = float(history.rear_axle_to_center[b])
+        vlon, vlat = v[:, 0], v[:, 1] + d * w
+        cos, sin = np.cos(h), np.sin(h)
+        dt = history.ego_xy.dtype
+        xy[b, :n] = torch.as_tensor(c[:, :2] - batch.origin[b], dtype=dt)
+        heading[b, :n] = torch.as_tensor(h, dtype=dt)
+        vel[b, :n] = torch.as_tensor(np.stack([cos * vlon - sin * vlat, sin * vlon + cos * vlat], 1), dtype=dt)
+        acc[b, :n] = torch.as_tensor(np.array(ego["rear_axle_acceleration"], np.float64)[pick], dtype=dt)
+        yaw[b, :n] = torch.as_tensor(w, dtype=dt)
+    return replace(history, ego_xy=xy, ego_heading=heading, ego_vel=vel, ego_accel=acc, ego_yaw_rate=yaw)
+
+
+def evaluate(logs: Path, offset: float = 0.0, replay: dict | None = None, dtype=torch.float64) -> dict:
+    names, scenes = read_logs(logs)
+    batch = collate(scenes, dtype=dtype)
+    history = simulate(batch, ExpertPlanner(), LogPlaybackController(), challenge="nonreactive", vehicle="car")
+    history = replayed(history, batch, names, replay) if replay is not None else shifted(history, offset)
+    m = compute_metrics(history, batch, MetricConfig(nuplan_parity=True))
+    return {name: {k: float(m[k][i]) for k in KEYS} for i, name in enumerate(names)}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("logs")
+    p.add_argument("out")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--offset", type=float, default=0.0)
+    g.add_argument("--replay", default=None, help="a devkit_side.py JSON whose ego to score")
+    p.add_argument("--float32", action="store_true", help="collate in float32 (the project's default dtype)")
+    args = p.parse_args(argv)
+    replay = json.loads(Path(args.replay).read_text()) if args.replay else None
+    res = evaluate(Path(args.logs), args.offset, replay, torch.float32 if args.float32 else torch.float64)
+    meta = {"offset_m": args.offset, "replay": args.replay, "dtype": "float32" if args.float32 else "float64"}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({"meta": meta, "scenarios": res}, indent=1))
+    print(f"wrote {args.out} ({len(res)} scenarios)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
