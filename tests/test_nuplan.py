@@ -342,7 +342,7 @@ def test_map_opens_in_gdal(real, written):
     import shapely
     from pyogrio import raw
 
-    from nutruck.scenario.nuplan import read_nuplan_map
+    from nutruck.scenario.nuplan_map import read_nuplan_map
 
     out, _, _ = written
     s = real[0]
@@ -463,7 +463,7 @@ def test_lonlat_map_is_projected(written, tmp_path):
     """A real nuPlan map stores WGS84 lon/lat: the reader projects it with meta.projectedCoordSystem."""
     import shapely
 
-    from nutruck.scenario.nuplan import read_nuplan_map
+    from nutruck.scenario.nuplan_map import read_nuplan_map
 
     out, _, _ = written
     s = load_scenarios([PEACH])[0]

@@ -16,11 +16,12 @@ nuPlan's own semantics where they are absent (real nuPlan files).
 from __future__ import annotations
 
 import struct
+from pathlib import Path
 
 import numpy as np
 import shapely
 
-from .schema import ObjectType, TrafficLightState
+from .schema import ObjectType, ScenarioError, TrafficLightState
 
 # --------------------------------------------------------------------------------------------- the log .db
 
@@ -113,6 +114,26 @@ def yaw_to_quaternion(yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
 def quaternion_to_yaw(qw, qx, qy, qz) -> np.ndarray:
     """Yaw as pyquaternion's ``yaw_pitch_roll[0]``: ``atan2(2 (qw qz + qx qy), 1 - 2 (qy^2 + qz^2))``."""
     return np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+
+
+# --------------------------------------------------------------------------------------------- SQLite files
+
+
+def check_sqlite_file(path: Path, what: str) -> None:
+    """Raise ScenarioError unless ``path`` is a whole SQLite file (``what`` names it in the message)."""
+    if not path.is_file():
+        raise ScenarioError(f"{path}: no such {what}")
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(100)
+    if len(head) < 100 or head[:16] != b"SQLite format 3\x00":
+        raise ScenarioError(f"{path}: not an SQLite database ({what}); the file is corrupt or truncated")
+    page_size = struct.unpack(">H", head[16:18])[0]
+    page_size = 65536 if page_size == 1 else page_size
+    pages, change, valid_for = struct.unpack(">I", head[28:32])[0], head[24:28], head[92:96]
+    if pages and change == valid_for and size < pages * page_size:
+        raise ScenarioError(f"{path}: truncated {what}: {size} bytes, the header says {pages * page_size}")
+
 
 
 # --------------------------------------------------------------------------------------------- the map .gpkg
