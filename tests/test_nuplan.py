@@ -379,6 +379,112 @@ def test_cli_convert(tmp_path):
     assert bad.exit_code == 1 and "unknown target format" in bad.output
 
 
+# ------------------------------------------------------------------------- what the unmodified devkit needs
+# (tools/parity runs the devkit itself on these files: devkit_check.sh)
+
+CHALLENGE_TYPES = {
+    "starting_left_turn", "starting_right_turn", "starting_straight_traffic_light_intersection_traversal",
+    "stopping_with_lead", "high_lateral_acceleration", "high_magnitude_speed", "low_magnitude_speed",
+    "traversing_pickup_dropoff", "waiting_for_pedestrian_to_cross", "behind_long_vehicle", "stationary_in_traffic",
+    "near_multiple_vehicles", "changing_lane", "following_lane_with_lead"}
+"""nuPlan's 14 challenge scenario types (docs/competition.md of the devkit)."""
+
+
+def test_untagged_scenarios_get_a_nuplan_type(real, written):
+    """The devkit finds and extracts ([15 s, -3 s]) only the types of its scenario mapping; ``unknown`` is not
+    one.  The placeholder is not a challenge type, and the reader does not return it as a tag."""
+    out, _, back = written
+    assert nf.UNTAGGED_SCENARIO_TYPE != "unknown" and nf.UNTAGGED_SCENARIO_TYPE not in CHALLENGE_TYPES
+    for s in real:
+        con = sqlite3.connect(out / f"{log_name_for(s)}.db")
+        assert {r[0] for r in con.execute("SELECT type FROM scenario_tag")} == {nf.UNTAGGED_SCENARIO_TYPE}, s.id
+        con.close()
+        assert back[s.id][0].metadata.tags == ()
+        assert back[s.id][0].metadata.extra["nuplan_scenario_type"] == nf.UNTAGGED_SCENARIO_TYPE
+
+
+def test_map_ids_the_devkit_reads_are_never_null(real, written):
+    """Every id column the devkit turns into an id (``str(value)``) is set, in every row, and names a row of
+    the right layer: a NULL makes GDAL read the whole column as float (ids like ``'27.0'``).  Connectors run
+    lane -> connector -> lane: a connector end that meets no lane (the map's edge, a chained connector) has a
+    stub lane, which nuTruck's reader skips (the round trip stays exact, test above)."""
+    out, _, _ = written
+    stubs = shared = 0
+    for s in real:
+        gp = sqlite3.connect(out / "maps" / log_name_for(s) / MAP_VERSION / "map.gpkg")
+
+        def fids(layer):
+            return {r[0] for r in gp.execute(f"SELECT fid FROM {layer}")}
+
+        lanes, conns, groups, gconns = (fids(x) for x in ("lanes_polygons", "lane_connectors", "lane_groups_polygons",
+                                                           "lane_group_connectors"))
+        bounds = fids("boundaries")
+        checks = [("lane_connectors", "exit_lane_fid", lanes), ("lane_connectors", "entry_lane_fid", lanes),
+                  ("lane_connectors", "lane_group_connector_fid", gconns), ("lanes_polygons", "lane_group_fid", groups),
+                  ("lanes_polygons", "left_boundary_fid", bounds), ("lanes_polygons", "right_boundary_fid", bounds),
+                  ("lane_group_connectors", "from_lane_group_fid", groups),
+                  ("lane_group_connectors", "to_lane_group_fid", groups),
+                  ("gen_lane_connectors_scaled_width_polygons", "lane_connector_fid", conns),
+                  ("gen_lane_connectors_scaled_width_polygons", "left_boundary_fid", bounds),
+                  ("gen_lane_connectors_scaled_width_polygons", "right_boundary_fid", bounds)]
+        for layer, col, target in checks:
+            values = [r[0] for r in gp.execute(f"SELECT {col} FROM {layer}")]
+            assert None not in values, (s.id, layer, col)
+            assert set(values) <= target, (s.id, layer, col)
+        # every lane has its baseline path, every connector its polygon
+        assert {r[0] for r in gp.execute("SELECT lane_fid FROM baseline_paths WHERE lane_fid IS NOT NULL")} == lanes
+        assert {r[0] for r in gp.execute("SELECT lane_connector_fid FROM gen_lane_connectors_scaled_width_polygons")} == conns
+        stub = {r[0] for r in gp.execute("SELECT fid FROM lanes_polygons WHERE nutruck_synthetic = 1")}
+        assert {r[0] for r in gp.execute("SELECT fid FROM lanes_polygons WHERE nutruck_id IS NULL")} == stub
+        stubs += len(stub)
+        used = [r[0] for r in gp.execute("SELECT exit_lane_fid FROM lane_connectors WHERE exit_lane_fid IN "
+                                         "(SELECT entry_lane_fid FROM lane_connectors)")]
+        shared += len(set(used) & stub)
+        gp.close()
+    assert stubs > 50 and shared > 0  # map-edge connectors and chained ones occur in the shipped scenes
+
+
+def test_lidar_pc_links_are_never_null(real, written):
+    """The devkit reads ``prev_token`` / ``next_token`` of every lidar_pc it queries as bytes (NULL fails);
+    its 2.1 s history buffer reaches the first lidar_pc of a log with 2 s of history.  The log's ends link to
+    tokens outside the file."""
+    out, _, _ = written
+    for s in real:
+        con = sqlite3.connect(out / f"{log_name_for(s)}.db")
+        assert con.execute("SELECT COUNT(*) FROM lidar_pc WHERE next_token IS NULL OR prev_token IS NULL").fetchone() == (0,)
+        outside = con.execute("SELECT lp.token, lp.next_token IS NOT NULL AND n.token IS NULL, lp.prev_token IS NOT NULL"
+                              " AND p.token IS NULL FROM lidar_pc lp LEFT JOIN lidar_pc n ON lp.next_token = n.token"
+                              " LEFT JOIN lidar_pc p ON lp.prev_token = p.token ORDER BY lp.timestamp").fetchall()
+        assert [r[1] for r in outside] == [0] * (len(outside) - 1) + [1], s.id
+        assert [r[2] for r in outside] == [1] + [0] * (len(outside) - 1), s.id
+        con.close()
+
+
+def test_route_runs_on_past_the_expert_through_connected_groups(real, written):
+    """nuPlan's route is the drive's mission, beyond the scenario; the devkit's IDM planner refuses a route of
+    one roadblock and searches lane by lane along nuPlan's edges (lane -> connector with that ``exit_lane_fid``
+    -> its ``entry_lane_fid``) through the route's groups in order.  scene-0757's expert stays inside one
+    connector (one group): its written route starts with that group and carries on."""
+    out, _, _ = written
+    assert any(s.id == "scenarionet:scene-0757" and len(s.route.lane_ids) == 1 for s in real)
+    for s in real:
+        con = sqlite3.connect(out / f"{log_name_for(s)}.db")
+        (text,) = {r[0] for r in con.execute("SELECT roadblock_ids FROM scene")}
+        con.close()
+        route = [int(x) for x in text.split()]
+        gp = sqlite3.connect(out / "maps" / log_name_for(s) / MAP_VERSION / "map.gpkg")
+        group = dict(gp.execute("SELECT fid, lane_group_fid FROM lanes_polygons UNION ALL "
+                                "SELECT fid, lane_group_connector_fid FROM lane_connectors"))
+        edges = set()
+        for c, a, b in gp.execute("SELECT fid, exit_lane_fid, entry_lane_fid FROM lane_connectors"):
+            edges |= {(group[a], group[c]), (group[c], group[b])}
+        (start,) = gp.execute("SELECT fid FROM lanes_polygons WHERE nutruck_id = ? UNION "
+                              "SELECT fid FROM lane_connectors WHERE nutruck_id = ?", (s.route.lane_ids[0],) * 2).fetchone()
+        gp.close()
+        assert len(route) >= 2 and route[0] == group[start], s.id
+        assert all((a, b) in edges for a, b in zip(route, route[1:])), s.id
+
+
 # ---------------------------------------------------------------------------------------------- nuPlan semantics
 
 
@@ -414,9 +520,19 @@ def test_reader_on_plain_nuplan_files(written, monkeypatch):
         if not lo.is_connector:  # lane -> lane edges run through one connector now
             succ = {q for c in lr.successors for q in r.map.lanes[c].successors}
             assert {fid_of[q] for q in lo.successors if not s.map.lanes[q].is_connector} <= succ
-    # the route: the roadblock fids, lanes within them
+    # the route: the lane groups of the scenario's route in driving order, a lane -> lane step through its
+    # synthetic group connector, then on along the lane graph past the expert; lanes within them
     rb_of_lane = {fid_of[l.id]: r.map.lanes[fid_of[l.id]].roadblock_id for l in orig_lanes}
-    assert r.route.roadblock_ids == [rb_of_lane[fid_of[k]] for k in s.route.lane_ids]
+    expected = []
+    for a, b in zip([None] + list(s.route.lane_ids), s.route.lane_ids):
+        if a is not None and not s.map.lanes[a].is_connector and not s.map.lanes[b].is_connector:
+            via = [c for c in r.map.lanes[fid_of[a]].successors if fid_of[b] in r.map.lanes[c].successors]
+            if via and rb_of_lane[fid_of[a]] != rb_of_lane[fid_of[b]]:
+                expected.append(r.map.lanes[via[0]].roadblock_id)
+        if not expected or expected[-1] != rb_of_lane[fid_of[b]]:
+            expected.append(rb_of_lane[fid_of[b]])
+    assert len(expected) >= 2 and r.route.roadblock_ids[: len(expected)] == expected
+    assert len(r.route.roadblock_ids) > len(expected)  # carried on past the expert's last lane
     assert r.route.lane_ids and all(r.map.lanes[k].roadblock_id in r.route.roadblock_ids for k in r.route.lane_ids)
     # traffic lights live on connectors
     assert r.traffic_lights.lane_ids and all(r.map.lanes[k].is_connector for k in r.traffic_lights.lane_ids)
@@ -493,7 +609,7 @@ def test_short_logs_are_flagged_or_refused(real, tmp_path):
     av2 = next(s for s in real if s.metadata.source == "av2-sensor")
     assert av2.sim_start_index < 20  # a 15.5 s log has 0.5 s of history before its 15 s window
     with pytest.warns(UserWarning, match="history"):
-        (db, _, _) = write_nuplan([av2], tmp_path / "a")
+        db = write_nuplan([av2], tmp_path / "a")[0]
     con = sqlite3.connect(db)
     flags = json.loads(con.execute("SELECT value FROM nutruck_meta WHERE key = 'nuplan'").fetchone()[0])
     con.close()
@@ -506,7 +622,7 @@ def test_short_logs_are_flagged_or_refused(real, tmp_path):
     # a 4 s CommonRoad window still carries the tag: 3 s after the start, two 1/3 s scenes after it
     lanker = next(s for s in real if s.id.endswith("Lanker-1_1_T-1"))
     with pytest.warns(UserWarning, match="window"):
-        (db, _, _) = write_nuplan([lanker], tmp_path / "d")
+        db = write_nuplan([lanker], tmp_path / "d")[0]
     (r,) = read_nuplan(db)
     assert r.sim_num_steps == lanker.sim_num_steps == 40
 

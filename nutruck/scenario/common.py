@@ -190,6 +190,51 @@ def repair_route(lane_ids: list[str], map_data: MapData, max_hops: int = 3, deri
     return Route(out, roadblocks, derived=derived)
 
 
+EGO_REACH_SPEED = 30.0
+"""m/s (108 km/h): a bound on how fast an ego drives in a scenario, for how far it can get within the window
+(:func:`reach_distance`): the map a scenario keeps (:func:`nutruck.scenario.batch.crop_map`) and the route
+the nuPlan writer carries on past the expert (:func:`extend_route`) reach that far.  Above it on the
+shipped data's urban roads (limits up to 28 m/s on the one motorway scene) the speed metric has long failed."""
+
+
+def reach_distance(steps: int) -> float:
+    """How far an ego at :data:`EGO_REACH_SPEED` gets in ``steps`` steps (m)."""
+    return EGO_REACH_SPEED * steps * DT
+
+
+def _length(line: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum())
+
+
+def _end_heading(line: np.ndarray, at_end: bool) -> float:
+    d = line[-1] - line[-2] if at_end else line[1] - line[0]
+    return float(np.arctan2(d[1], d[0]))
+
+
+def extend_route(lane_ids: list[str], map_data: MapData, length_m: float) -> list[str]:
+    """``lane_ids`` followed by a successor chain from its last lane until the added lanes cover ``length_m``:
+    at each step the successor (in the map) that continues most straight (smallest heading change from the
+    lane's end to the successor's start), never a lane already on the route; it stops early where the map
+    ends."""
+    out = list(lane_ids)
+    if not out:
+        return out
+    seen, added = set(out), 0.0
+    lanes = map_data.lanes
+    while added < length_m:
+        last = lanes[out[-1]]
+        h = _end_heading(last.centerline, True)
+        nxt = [q for q in last.successors if q in lanes and q not in seen and len(lanes[q].centerline) >= 2]
+        if not nxt:
+            break
+        turn = [abs((_end_heading(lanes[q].centerline, False) - h + np.pi) % (2 * np.pi) - np.pi) for q in nxt]
+        best = nxt[int(np.argmin(turn))]
+        out.append(best)
+        seen.add(best)
+        added += _length(lanes[best].centerline)
+    return out
+
+
 HISTORY_STEPS = 20
 """nuPlan's 2 s of history before the simulated window, in steps."""
 

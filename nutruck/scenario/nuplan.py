@@ -4,7 +4,8 @@ What it reads, as the nuPlan devkit does (reference: docs/data.md, "nuPlan forma
 
 * candidates are the ``scenario_tag`` rows whose lidar_pc lies in a **valid scene**: scenes ordered by name,
   the first two and last two excluded (``row_num >= 3 AND row_num < cnt - 1``); several tags on one lidar_pc
-  make one scenario (type ``MAX(type)``, all types as tags, the placeholder ``unknown`` dropped);
+  make one scenario (type ``MAX(type)``, all types as tags, except the writer's placeholder type of a scenario
+  it wrote untagged);
 * the window is ``[t_tag - 3 s, t_tag + 12 s]`` of the ``MergedPointCloud`` lidar_pcs, every second one taken
   (20 Hz -> 10 Hz, nuPlan's ``(row - 1) % 2 = 0``), plus up to 2 s of history before it, every second lidar_pc
   counting back from the window start; the samples are put on the uniform 10 Hz grid from the first one
@@ -274,14 +275,16 @@ def _scenario(con, path, meta, log_name, location, pcs, pc_time, tag, types, ful
         goal = np.array([gx[0], gy[0], gh[0]])
 
     map_data = full_map if ids.nutruck else _crop(full_map, ego, tracks)
-    if "route" in meta:
-        route = Route(list(meta["route"]["lane_ids"]), roadblocks, bool(meta["route"]["derived"]))
+    if "route" in meta:  # a log written by nuTruck: its scenario's own route (the scene's runs on past it)
+        route = Route(list(meta["route"]["lane_ids"]), list(meta["route"].get("roadblock_ids", roadblocks)),
+                      bool(meta["route"]["derived"]))
     else:
         rb = set(roadblocks)
         sub = MapData({k: l for k, l in map_data.lanes.items() if (l.roadblock_id or k) in rb}, name=map_data.name)
         route = Route(derive_route(ego, sub, start=n_hist).lane_ids, roadblocks, derived=False)
 
-    kept_tags = tuple(t for t in types if t != nf.DEFAULT_SCENARIO_TYPE)
+    # a scenario that nuTruck wrote untagged carries the writer's placeholder type, not a tag
+    kept_tags = () if meta.get("tags") == [] else tuple(types)
     extra = {"nuplan_token": tag_hex, "nuplan_scenario_type": max(types), "nuplan_map": location}
     if meta:
         extra.update({"source_scenario_id": meta.get("scenario_id"), "source": meta.get("source"),

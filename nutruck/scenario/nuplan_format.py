@@ -91,9 +91,14 @@ TAG_OFFSET_US = 3_000_000
 WINDOW_US = 15_000_000
 HISTORY_US = 2_000_000
 
-DEFAULT_SCENARIO_TYPE = "unknown"
-"""The scenario type the writer tags an untagged scenario with (nuPlan's default scenario name); the reader
-does not turn it into a tag."""
+UNTAGGED_SCENARIO_TYPE = "medium_magnitude_speed"
+"""The scenario type the writer tags an untagged scenario with.  nuPlan has no "untagged" type: the devkit
+finds a tagged lidar_pc only under a type its scenario filter asks for, and extracts it as the type's entry in
+``nuplan_scenario_mapping.yaml`` says; for a type missing there (such as ``unknown``, the devkit's own name
+for untyped scenarios) it falls back to 20 s from the tag, not the ``[15 s, -3 s]`` that the writer's tag
+placement assumes.  Every listed type has ``[15 s, -3 s]``; this one is not one of the 14 types of nuPlan's
+challenges (so their scenario filters never take a converted scene for a mined one) and claims the least
+about the scene.  The reader does not turn it back into a tag (``nutruck_meta`` keeps the true tags)."""
 
 
 class Pacifica:
@@ -170,7 +175,8 @@ MAP_LAYERS: dict[str, tuple[str, list[tuple[str, str]]]] = {
 NUTRUCK_LAYER_COLUMNS: dict[str, list[tuple[str, str]]] = {
     "lanes_polygons": [("nutruck_id", "TEXT"), ("nutruck_lane_type", "INTEGER"), ("nutruck_is_intersection", "INTEGER"),
                        ("nutruck_predecessors", "TEXT"), ("nutruck_successors", "TEXT"),
-                       ("nutruck_left_neighbors", "TEXT"), ("nutruck_right_neighbors", "TEXT")],
+                       ("nutruck_left_neighbors", "TEXT"), ("nutruck_right_neighbors", "TEXT"),
+                       ("nutruck_synthetic", "INTEGER")],
     "lane_connectors": [("nutruck_id", "TEXT"), ("nutruck_lane_type", "INTEGER"), ("nutruck_is_intersection", "INTEGER"),
                         ("nutruck_predecessors", "TEXT"), ("nutruck_successors", "TEXT"),
                         ("nutruck_left_neighbors", "TEXT"), ("nutruck_right_neighbors", "TEXT"),

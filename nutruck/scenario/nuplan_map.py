@@ -220,7 +220,7 @@ def _read_map(g: _Gpkg) -> tuple[MapData, MapIds]:
               for r in L["lane_group_connectors"]}
     roadblock_ids = {f: v[0] for f, v in {**groups, **gconns}.items()}
 
-    lane_rows = L["lanes_polygons"]
+    lane_rows = [r for r in L["lanes_polygons"] if not r.get("nutruck_synthetic")]  # the writer's stub lanes
     conn_rows = [r for r in L["lane_connectors"] if not r.get("nutruck_synthetic")]
     lane_id = {r["fid"]: rid(r, str(r["fid"])) for r in lane_rows + conn_rows}
     for r in lane_rows:

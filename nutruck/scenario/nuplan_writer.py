@@ -2,24 +2,32 @@
 
 Layout of ``out_dir``: ``<log_name>.db`` per scenario, ``maps/<location>/<MAP_VERSION>/map.gpkg`` per scenario
 map (our maps are scene-local, so every scenario gets its own location, named like its log) and
-``maps/nuplan-maps-v1.0.json`` listing every location written there (merged with what is already there).
+``maps/nuplan-maps-v1.0.json`` listing every location written there (merged with what is already there), plus
+an empty placeholder map for each nuPlan city the catalogue lacks (the devkit opens all four when it starts).
+The files run in the unmodified nuplan-devkit (``tools/parity``).
 
 The log, in nuPlan's time base:
 
 * one ``lidar_pc`` (channel ``MergedPointCloud``) every 50 ms: the 10 Hz scenario is interpolated to 20 Hz
   (linear in the box centre, the unwrapped heading and the velocities; a half step is valid where both
-  neighbours are; traffic-light states are held from the previous 10 Hz sample);
+  neighbours are; traffic-light states are held from the previous 10 Hz sample); the first and last link
+  to tokens outside the file (never NULL, which the devkit cannot read);
 * ``ego_pose`` is the **rear-axle** pose (``EgoTrack.rear_axle_to_center`` behind the box centre), ``z = 0``,
   quaternion from the yaw, the rear axle's velocity and acceleration in the vehicle frame and the yaw rate in
   ``angular_rate_z``;
-* one ``scenario_tag`` row per tag of the scenario (type ``unknown`` if it has none) on the lidar_pc 3 s after
-  the window start, so that nuPlan's ``[t_tag - 3 s, t_tag + 12 s]`` extraction lands on the window;
+* one ``scenario_tag`` row per tag of the scenario (``nuplan_format.UNTAGGED_SCENARIO_TYPE`` if it has none)
+  on the lidar_pc 3 s after the window start, so that nuPlan's ``[t_tag - 3 s, t_tag + 12 s]`` extraction
+  lands on the window;
 * scenes of 1 s (20 lidar_pcs) aligned on the tagged lidar_pc (shorter when the rest of the log is under 3 s),
   named ``scene-0000``... in time order, so that the tagged scene has at least two scenes before and two after
-  it (nuPlan's valid-scene rule); every scene carries the route (``roadblock_ids``) and the goal;
+  it (nuPlan's valid-scene rule); every scene carries the route (``roadblock_ids``: the lane groups of the
+  route carried on past the expert, :func:`route_ahead`) and the goal;
 * a window shorter than 15 s ends the log at the window end; history and window shorter than nuPlan's
   2 s + 15 s are written, flagged in ``nutruck_meta`` and warned about (``strict=True`` refuses them); a
   window under 3.1 s cannot carry nuPlan's -3 s tag offset and is refused.
+
+The map: every lane connector names a lane at both ends (a stub lane where it meets none, :class:`_Stub`), so
+that no id column the devkit reads is NULL.
 """
 
 from __future__ import annotations
@@ -38,6 +46,7 @@ import numpy as np
 import shapely
 
 from . import nuplan_format as nf
+from .common import extend_route, reach_distance
 from .schema import DT, Lane, Scenario, ScenarioError, validate
 
 MAP_VERSION = "nutruck-1"
@@ -79,15 +88,49 @@ def write_nuplan(scenarios: list[Scenario], out_dir: Path, strict: bool = False)
         catalogue[log_name] = {"version": MAP_VERSION, "layers": {}}
         written += [db, gpkg]
     if scenarios:
+        written += _write_city_placeholders(maps_root, catalogue)
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(catalogue, indent=1, sort_keys=True))
         written.append(json_path)
     return written
 
 
+def _write_city_placeholders(maps_root: Path, catalogue: dict) -> list[Path]:
+    """An empty map under each of nuPlan's four city names that the catalogue does not list yet.
+
+    The devkit's map database (``GPKGMapsDB``) opens the map of every one of the four nuPlan cities when it
+    starts, whatever map a log uses; a map root holding only scene-local maps would stop it there.  The
+    placeholders are valid GeoPackages with every layer empty (``meta.nutruck_placeholder``); no log written
+    here refers to them, and a city the catalogue already lists (a real nuPlan map root) is left alone."""
+    out = []
+    for city in sorted(nf.NUPLAN_MAP_VERSIONS):
+        if city in catalogue:
+            continue
+        gpkg = maps_root / city / MAP_VERSION / "map.gpkg"
+        if not gpkg.exists():
+            epsg = nf.utm_epsg_for(city)
+            _write_gpkg(gpkg, {}, [("geographicCoordSystem", "epsg:4326"), ("projectedCoordSystem", f"epsg:{epsg}"),
+                                   ("nutruck_format", nf.FORMAT_TAG),
+                                   ("nutruck_placeholder", "empty: the nuPlan devkit opens every city map when it starts")],
+                        epsg)
+            out.append(gpkg)
+        catalogue[city] = {"version": MAP_VERSION, "layers": {}}
+    return out
+
+
 def log_name_for(s: Scenario) -> str:
     """The log (and map location) name of a scenario: its id with anything but ``[A-Za-z0-9_.-]`` as ``_``."""
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", s.id).strip("_") or "scenario"
+
+
+def route_ahead(s: Scenario) -> list[str]:
+    """The lane route a log carries (``scene.roadblock_ids``, as lane groups): the scenario's route, then on
+    along the lane graph for as far as an ego gets in the window (:func:`.common.extend_route`,
+    :func:`.common.reach_distance`).  nuPlan's route is the drive's mission, which runs on past the scenario;
+    a route that ends where the expert stopped would stop a planner there (the devkit's IDM planner drives to
+    the end of its route and refuses a route of one roadblock).  ``nutruck_meta`` keeps the scenario's own
+    route, which nuTruck's reader returns."""
+    return extend_route(list(s.route.lane_ids), s.map, reach_distance(s.sim_num_steps))
 
 
 # ------------------------------------------------------------------------------------------------ time plan
@@ -186,6 +229,25 @@ class _MapIndex:
     epsg: int
     synthetic_out: dict[str, list[int]]
     """Lane id -> the synthetic connectors leaving it."""
+    group_of: dict[str, int]
+    """Lane id -> the fid of its nuPlan lane group or lane group connector."""
+    pair_group: dict[tuple[int, int], int]
+    """(lane group fid, lane group fid) -> the synthetic lane group connector of their lane -> lane edges."""
+
+    def route_groups(self, lane_ids: list[str], lanes: dict[str, Lane]) -> list[int]:
+        """nuPlan's route of a lane route: the lane groups and lane group connectors it passes, in order, the
+        synthetic group connector of each lane -> lane step included (nuPlan's route search moves from group to
+        group and only along the interior lanes of the route's groups)."""
+        out: list[int] = []
+        for i, lane_id in enumerate(lane_ids):
+            g = self.group_of[lane_id]
+            if i and not lanes[lane_id].is_connector and not lanes[lane_ids[i - 1]].is_connector:
+                between = self.pair_group.get((self.group_of[lane_ids[i - 1]], g))
+                if between is not None and (not out or out[-1] != between):
+                    out.append(between)
+            if not out or out[-1] != g:
+                out.append(g)
+        return out
 
     def light_fids(self, lane: Lane, lanes: dict[str, Lane]) -> list[int]:
         """Where a traffic light of ``lane`` goes in ``traffic_light_status`` (nuPlan keeps lights on lane
@@ -195,6 +257,51 @@ class _MapIndex:
             return [self.lane_fid[lane.id]]
         out = [self.lane_fid[q] for q in lane.successors if q in lanes and lanes[q].is_connector]
         return out + self.synthetic_out.get(lane.id, []) or [self.lane_fid[lane.id]]
+
+
+STUB_LENGTH_M = 0.01
+"""Length of the stub lane the writer puts at a lane connector's end that meets no lane (see :class:`_Stub`)."""
+
+
+class _Ref:
+    """A fid that is given out after the map's other fids (so that adding stubs changes no other fid)."""
+
+    fid: int | None = None
+
+
+@dataclass
+class _Stub:
+    """A stub lane at the end of a lane connector that meets no lane: nuPlan's lane graph runs lane -> connector
+    -> lane, every connector naming the lane it leaves (``exit_lane_fid``) and the lane it enters
+    (``entry_lane_fid``), and the devkit fails on a missing one.  A connector at the edge of a scene-local map,
+    or one chained to another connector, has none at that end; it gets a stub lane there, ``STUB_LENGTH_M``
+    long, straight on from the connector's end (or back from its start), as wide as the connector, in a lane
+    group of its own, flagged ``nutruck_synthetic`` (nuTruck's reader skips it).  Its speed limit is that of the
+    lane at the connector's other end (or none), so that nuPlan's rule for a connector (the largest limit of
+    its entry and exit lanes) gives what nuTruck's gives (the largest limit of the lanes it has).  A
+    connector that starts where a stubbed connector ends shares that stub, so the chain stays connected."""
+
+    connector: Lane
+    at_end: bool
+    limit: float | None
+    lane: _Ref = field(default_factory=_Ref)
+    group: _Ref = field(default_factory=_Ref)
+
+    def geometry(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Centreline, left and right boundary, two points each."""
+        c = self.connector
+        line = c.centerline if self.at_end else c.centerline[::-1]
+        step = line[-1] - line[-2]
+        norm = float(np.hypot(*step))
+        step = step / norm if norm > 0 else np.array([1.0, 0.0])
+        k = -1 if self.at_end else 0
+        ends = [line[-1], c.left_boundary[k], c.right_boundary[k]]
+        out = [np.stack([e, e + STUB_LENGTH_M * step]) for e in ends]
+        return tuple(x if self.at_end else x[::-1] for x in out)
+
+
+def _resolve(rows: list[tuple]) -> list[tuple]:
+    return [tuple(v.fid if isinstance(v, _Ref) else v for v in r) for r in rows]
 
 
 def _write_map(s: Scenario, path: Path) -> _MapIndex:
@@ -245,17 +352,53 @@ def _write_map(s: Scenario, path: Path) -> _MapIndex:
             for lid in st.lane_ids:
                 tl_stops.setdefault(lid, []).append(stop_fids[st.id])
 
+    def limit(lane: Lane):
+        return None if lane.speed_limit_is_default else float(lane.speed_limit)
+
+    # nuPlan's lane graph is lane -> connector -> lane, one exit and one entry lane per connector (a stub where
+    # there is none); of several, the one on the route (the route must be a chain in nuPlan's graph), else
+    # the first
+    plain = {lane.id for lane in lanes if not lane.is_connector}
+    on_route = set(route_ahead(s))
+    connectors = [lane for lane in lanes if lane.is_connector]
+    exit_of: dict[str, str | _Stub] = {}
+    entry_of: dict[str, str | _Stub] = {}
+    stubs: list[_Stub] = []
+
+    def pick(ids) -> str | None:
+        ids = [x for x in ids if x in plain]
+        return next((x for x in ids if x in on_route), ids[0] if ids else None)
+
+    for c in connectors:
+        before, after = pick(c.predecessors), pick(c.successors)
+        if after is None:
+            after = _Stub(c, True, limit(m.lanes[before]) if before is not None else None)
+            stubs.append(after)
+        entry_of[c.id] = after
+    for c in connectors:
+        before = pick(c.predecessors)
+        if before is None:  # after a connector that ends in a stub: share it
+            before = next((entry_of[p] for p in c.predecessors if isinstance(entry_of.get(p), _Stub)), None)
+        if before is None:
+            after = entry_of[c.id]
+            before = _Stub(c, False, limit(m.lanes[after]) if isinstance(after, str) else None)
+            stubs.append(before)
+        exit_of[c.id] = before
+
+    def lane_ref(x: str | _Stub):
+        return x.lane if isinstance(x, _Stub) else fid[x]
+
+    def group_ref(x: str | _Stub):
+        return x.group if isinstance(x, _Stub) else group_fid[(m.lanes[x].roadblock_id or x, False)]
+
     for (gid, is_conn), members in groups.items():
         geom = _union([poly(l.polygon, l) for l in members])
         synthetic = int(members[0].roadblock_id is None)
         if not is_conn:
             layers["lane_groups_polygons"].append((group_fid[(gid, False)], geom, gid, synthetic))
         else:
-            first = members[0]
-            frm = next((group_fid[(m.lanes[p].roadblock_id or p, False)] for p in first.predecessors
-                        if p in m.lanes and not m.lanes[p].is_connector), None)
-            to = next((group_fid[(m.lanes[q].roadblock_id or q, False)] for q in first.successors
-                       if q in m.lanes and not m.lanes[q].is_connector), None)
+            first = next((x for x in members if x.id in on_route), members[0])
+            frm, to = group_ref(exit_of[first.id]), group_ref(entry_of[first.id])
             inter = next((f for f in map(intersection_of, members) if f is not None), None)
             layers["lane_group_connectors"].append((group_fid[(gid, True)], geom, frm, to, inter, gid, synthetic))
 
@@ -263,9 +406,6 @@ def _write_map(s: Scenario, path: Path) -> _MapIndex:
         f = next(counter)
         layers["boundaries"].append((f, shapely.LineString(line), 0))
         return f
-
-    def limit(lane: Lane):
-        return None if lane.speed_limit_is_default else float(lane.speed_limit)
 
     for lane in lanes:
         lf, rf = boundary(lane.left_boundary), boundary(lane.right_boundary)
@@ -276,11 +416,10 @@ def _write_map(s: Scenario, path: Path) -> _MapIndex:
         if not lane.is_connector:
             index = _lane_index(lane, groups[gkey])
             layers["lanes_polygons"].append(
-                (fid[lane.id], poly(lane.polygon, lane), fid[lane.id], group_fid[gkey], index, limit(lane), lf, rf) + extra)
+                (fid[lane.id], poly(lane.polygon, lane), fid[lane.id], group_fid[gkey], index, limit(lane), lf, rf) + extra + (0,))
             layers["baseline_paths"].append((next(counter), cl, fid[lane.id], None))
         else:
-            exit_f = next((fid[p] for p in lane.predecessors if p in fid), None)
-            entry_f = next((fid[q] for q in lane.successors if q in fid), None)
+            exit_f, entry_f = lane_ref(exit_of[lane.id]), lane_ref(entry_of[lane.id])
             stops = ",".join(str(f) for f in tl_stops.get(lane.id, []))
             layers["lane_connectors"].append(
                 (fid[lane.id], cl, exit_f, entry_f, group_fid[gkey], limit(lane), stops) + extra + (0,))
@@ -290,7 +429,6 @@ def _write_map(s: Scenario, path: Path) -> _MapIndex:
 
     # nuPlan joins lanes only through connectors: a lane -> lane edge gets a synthetic connector (flagged, so
     # that the reader restores the direct edge) inside a synthetic roadblock connector per pair of groups
-    plain = {lane.id for lane in lanes if not lane.is_connector}
     edges = list(dict.fromkeys([(a.id, b) for a in lanes for b in a.successors if a.id in plain and b in plain]
                                + [(p, a.id) for a in lanes for p in a.predecessors if a.id in plain and p in plain]))
     pair_conn: dict[tuple[int, int], tuple[int, list]] = {}
@@ -324,13 +462,24 @@ def _write_map(s: Scenario, path: Path) -> _MapIndex:
     layers["crosswalks"] = [(next(counter), poly(a.polygon), a.id) for a in m.crosswalks]
     layers["generic_drivable_areas"] = [(next(counter), poly(a.polygon), a.id) for a in m.drivable_areas]
 
+    for st in stubs:  # their fids come last, so that every other fid is as without them
+        st.lane.fid, st.group.fid = next(counter), next(counter)
+        centre, left, right = st.geometry()
+        area = shapely.Polygon(np.concatenate([left, right[::-1]]))
+        layers["lane_groups_polygons"].append((st.group.fid, area, None, 1))
+        layers["lanes_polygons"].append((st.lane.fid, area, st.lane.fid, st.group.fid, 0, st.limit, boundary(left),
+                                         boundary(right), None, int(st.connector.lane_type), 0, "[]", "[]", "[]", "[]", 1))
+        layers["baseline_paths"].append((next(counter), shapely.LineString(centre), st.lane.fid, None))
+    layers = {name: _resolve(rows) for name, rows in layers.items()}
+
     meta = [("geographicCoordSystem", "epsg:4326"), ("projectedCoordSystem", f"epsg:{epsg}"),
             ("nutruck_format", nf.FORMAT_TAG),
             ("nutruck_frame", "coordinates are the scenario's own metric map frame, labelled with the UTM zone "
                               "of its city; they are not true UTM coordinates"),
             ("nutruck_map_name", m.name)]
     _write_gpkg(path, layers, meta, epsg)
-    return _MapIndex(fid, roadblock_fids, epsg, synthetic_out)
+    group_of = {lane.id: group_fid[(lane.roadblock_id or lane.id, lane.is_connector)] for lane in lanes}
+    return _MapIndex(fid, roadblock_fids, epsg, synthetic_out, group_of, {k: v[0] for k, v in pair_conn.items()})
 
 
 def _union(polys: list):
@@ -508,18 +657,19 @@ def _write_log(s: Scenario, path: Path, plan: _Plan, index: _MapIndex) -> None:
     # scenes, lidar_pcs, tags, traffic lights
     n_scenes = int(plan.scene_of_pc[-1]) + 1
     scene_tok = tok.make("scene", np.arange(n_scenes))
-    roadblocks = []
     for r in s.route.roadblock_ids:
         if r not in index.roadblock_fids:
             raise ScenarioError(f"scenario {s.id}: route roadblock {r!r} is not in the map")
-        roadblocks += index.roadblock_fids[r]
-    rb_text = " ".join(str(f) for f in roadblocks)
+    rb_text = " ".join(str(f) for f in index.route_groups(route_ahead(s), s.map.lanes))
     scene_rows = [(scene_tok[i], log_tok, f"scene-{i:04d}", goal_tok, rb_text) for i in range(n_scenes)]
     lidar_tok = tok.one("lidar", 0)
-    pc_rows = [(pc_tok[k], pc_tok[k + 1] if k + 1 < n20 else None, pc_tok[k - 1] if k else None, pose_tok[k], lidar_tok,
-                scene_tok[plan.scene_of_pc[k]], f"{plan.log_name}/{nf.LIDAR_CHANNEL}/{k:06d}.pcd", int(t_us[k]))
+    # the log's first and last lidar_pc link to tokens outside the file (the log reads as cut from a longer
+    # drive, as every real nuPlan scenario is): the devkit reads links as bytes and fails on NULL
+    links = pc_tok + tok.make("lidar_pc", [n20, n20 + 1])
+    pc_rows = [(pc_tok[k], links[k + 1] if k + 1 < n20 else links[n20 + 1], links[k - 1] if k else links[n20], pose_tok[k],
+                lidar_tok, scene_tok[plan.scene_of_pc[k]], f"{plan.log_name}/{nf.LIDAR_CHANNEL}/{k:06d}.pcd", int(t_us[k]))
                for k in range(n20)]
-    tags = list(s.metadata.tags) or [nf.DEFAULT_SCENARIO_TYPE]
+    tags = list(s.metadata.tags) or [nf.UNTAGGED_SCENARIO_TYPE]
     tag_rows = [(tok.one("scenario_tag", i), pc_tok[plan.tag_pc], t, None) for i, t in enumerate(tags)]
     tl = s.traffic_lights
     tl_rows, targets = [], []
@@ -541,7 +691,8 @@ def _write_log(s: Scenario, path: Path, plan: _Plan, index: _MapIndex) -> None:
         "ego": {"length": float(ego.length), "width": float(ego.width), "height": float(ego.height),
                 "rear_axle_to_center": d, "invalid_steps": np.flatnonzero(~ev).tolist()},
         "tracks": [[track_tok[a].hex(), tracks.ids[a], tracks.source_types[a]] for a in range(A)],
-        "route": {"lane_ids": list(s.route.lane_ids), "derived": bool(s.route.derived)},
+        "route": {"lane_ids": list(s.route.lane_ids), "roadblock_ids": list(s.route.roadblock_ids),
+                  "derived": bool(s.route.derived)},
         "traffic_lights": [[f, tl.lane_ids[j]] for j, f in targets],
         "nuplan": plan.flags,
     }
