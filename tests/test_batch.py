@@ -76,6 +76,25 @@ def test_fit_polyline_keeps_corners_and_drops_collinear_points():
     np.testing.assert_allclose(fit_polyline(wiggle, 32)[[0, -1]], wiggle[[0, -1]])
 
 
+def test_centrelines_keep_their_shape_to_a_micrometre():
+    """The progress metrics measure along the centrelines: a gentle arc (radius 500 m, a vertex every 0.5 m, each
+    0.06 mm off the chord of its neighbours) keeps every vertex; as a ring at the rings' 1 mm it would not."""
+    from nutruck.scenario.batch import fit_polyline
+
+    a = np.linspace(0.0, 0.2, 201)
+    arc = 500.0 * np.stack([np.sin(a), 1.0 - np.cos(a)], 1)
+    assert len(fit_polyline(arc, 256)) == 201
+    assert len(fit_polyline(arc, 256, tolerance=1e-3)) < 100
+    s = straight_scenario(171, 0)
+    lane = s.map.lanes["L0"]
+    s.map.lanes["L0"] = Lane(lane.id, arc, arc + [0, 1.75], arc - [0, 1.75], lane.polygon, speed_limit=lane.speed_limit,
+                             speed_limit_is_default=False, roadblock_id="R0")
+    b = collate([s], dtype=torch.float64, crop_radius=None, max_points=256)
+    n = int(b.lane_point_valid[0, 0].sum())
+    assert n == 201
+    np.testing.assert_allclose(b.lane_centerline[0, 0, :n].numpy() + b.origin[0], arc, atol=1e-9)
+
+
 def test_collate_carries_the_maps_lane_polygon():
     s = straight_scenario(171, 0)
     lane = s.map.lanes["L0"]

@@ -449,6 +449,33 @@ def test_real_scenes_map_cropping_changes_nothing(monkeypatch):
     assert torch.allclose(cropped["ego_progress_along_expert_route"], torch.ones(len(scenes), dtype=torch.float64))
 
 
+def test_the_map_reaches_as_far_as_the_ego_can_drive():
+    """A straight road of 50 m lane pieces; the expert drives 75 m at 5 m/s, the ego three times as far on the
+    same lane.  collate keeps the lanes the ego can reach along the lane graph in the window (and the road
+    around them), so the ego stays on the drivable area; the map around the expert's path alone (no reach)
+    ends 100 m past the expert and scores the same drive off the road."""
+    from nutruck.scenario.batch import crop_map
+    from nutruck.scenario.schema import Area, Route
+
+    n = 12
+    lanes = {f"E{i}": straight_lane(f"E{i}", 0.0, -100.0 + 50 * i, -50.0 + 50 * i, successors=(f"E{i + 1}",) if i + 1 < n else (),
+                                    predecessors=(f"E{i - 1}",) if i else ()) for i in range(n)}
+    road = Area("road", np.array([[-100, -LANE_W / 2], [500, -LANE_W / 2], [500, LANE_W / 2], [-100, LANE_W / 2]], float))
+    expert = straight_path(5.0, x0=10.0)
+    s = make_scenario("ahead", expert, map_data=MapData(lanes=lanes, drivable_areas=[road])).replace(
+        route=Route(["E2", "E3"], ["E2", "E3"], True))
+    ego = straight_path(15.0, x0=10.0)
+    m, batch, _ = run([s], [ego])
+    kept = set(batch.lane_ids[0])
+    assert {"E6", "E9"} <= kept and m["drivable_area_compliance"].item() == 1.0
+    assert m["ego_progress_along_expert_route"].item() == 1.0 and m["score"].item() > 0.5
+    near = s.replace(map=crop_map(s, reach=0.0))
+    assert "E6" not in near.map.lanes
+    b0 = collate([near], dtype=torch.float64, crop_radius=None)
+    m0 = compute_metrics(make_history(b0, local(b0, 0, ego)[None]), b0)
+    assert m0["drivable_area_compliance"].item() == 0.0 and m0["score"].item() == 0.0
+
+
 def test_lane_membership_uses_the_maps_lane_polygon():
     """Point-in-lane tests use ``Lane.polygon`` (the devkit's lane geometry), not the polygon between the
     boundaries: a source polygon wider than the boundaries holds points the boundaries leave out."""

@@ -544,6 +544,9 @@ def test_reader_on_plain_nuplan_files(written, monkeypatch):
     import nutruck.scenario.nuplan as reader
 
     monkeypatch.setattr(reader, "REAL_MAP_CROP_M", 1.0)
+    (near,) = read_nuplan(db)  # 1 m around the scenario, and as far as the ego gets in the window from its start
+    assert len(near.map.lanes) == len(r.map.lanes)
+    monkeypatch.setattr(reader, "reach_distance", lambda steps: 0.0)
     (small,) = read_nuplan(db)
     assert 0 < len(small.map.lanes) < len(r.map.lanes)
     assert all(x in small.map.lanes for l in small.map.lanes.values() for x in l.successors + l.predecessors)

@@ -9,6 +9,7 @@ G polygons, Q points per polygon.  Every padded entry is zero and masked invalid
 from __future__ import annotations
 
 import dataclasses
+import heapq
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -16,6 +17,7 @@ import shapely
 import torch
 from shapely import STRtree
 
+from .common import reach_distance
 from .schema import Area, MapData, Scenario, TrafficLightState
 
 
@@ -93,22 +95,31 @@ class ScenarioBatch:
         return ScenarioBatch(**kw)
 
 
-SIMPLIFY_TOLERANCE = 1e-3
-"""m: :func:`fit_polyline` drops only the vertices that lie this close to the simplified line.  1 mm keeps
-nuPlan parity (docs/parity.md: at 1 cm, progress totals move by 1.6 cm and EPAR by up to 8e-4 on the
-shifted variants; at 1 mm EPAR moves by 1e-5)."""
+LINE_TOLERANCE = 1e-6
+"""m: :func:`fit_polyline` keeps a lane centreline (and so its boundaries) to within this of its own vertices.
+The progress metrics measure along the centrelines: at 1 mm their totals differed from the devkit's by up to
+2.4e-3 m (EPAR 1.7e-5, docs/parity.md); at 1 um by under 1e-6 m, at no measurable cost (the padded size is
+set by the longest line either way)."""
+
+RING_TOLERANCE = 1e-3
+"""m: the same for rings (lane polygons, drivable and intersection areas): what lies within 1 mm of an area's
+edge changes no metric on the parity scenes (at 1 cm one drivable-area flag moved), and the rings' extra
+vertices at 1 um cost about 9 % of the metrics' time."""
 
 
-def fit_polyline(line: np.ndarray, budget: int, tolerance: float = SIMPLIFY_TOLERANCE, ring: bool = False) -> np.ndarray:
+def fit_polyline(line: np.ndarray, budget: int, tolerance: float | None = None, ring: bool = False) -> np.ndarray:
     """``line`` ``(N, 2)`` with at most ``budget`` of its own vertices, keeping its shape.
 
-    Douglas-Peucker simplification drops the vertices that lie within ``tolerance`` of the simplified line
-    (collinear ones, and the dense sampling of gentle curves); the endpoints of a polyline are kept, and a
-    ``ring`` (closed or open input, returned open) is simplified as a closed ring.  While more than
-    ``budget`` vertices remain, the tolerance doubles: the vertices dropped are always those that matter
-    least, so corners survive (an arc-length resampling to a fixed count cuts them).  The result is a
-    subset of the input's vertices, in order.
+    Douglas-Peucker simplification drops the vertices that lie within ``tolerance`` (default
+    :data:`LINE_TOLERANCE`, or :data:`RING_TOLERANCE` for a ring) of the simplified line (collinear ones, and
+    the dense sampling of gentle curves); the endpoints of a polyline are kept, and a ``ring`` (closed or
+    open input, returned open) is simplified as a closed ring.  While more than ``budget`` vertices remain,
+    the tolerance doubles: the vertices dropped are always those that matter least, so corners survive (an
+    arc-length resampling to a fixed count cuts them).  The result is a subset of the input's vertices, in
+    order.
     """
+    if tolerance is None:
+        tolerance = RING_TOLERANCE if ring else LINE_TOLERANCE
     line = np.asarray(line, dtype=np.float64)
     if len(line) <= 2 or (ring and len(line) <= 3):
         return line
@@ -169,14 +180,51 @@ def _like_centerline(line: np.ndarray, centerline: np.ndarray, fitted: np.ndarra
 CROP_RADIUS = 100.0
 """Default map crop (m) around the expert's path in the simulated window: see :func:`crop_map`."""
 
+REACH_MARGIN_M = 10.0
+"""m: around every lane the ego can reach, :func:`crop_map` keeps the map this far (the lanes beside it, the
+oncoming ones, the road's edge)."""
 
-def crop_map(s: Scenario, radius: float = CROP_RADIUS) -> MapData:
-    """The part of ``s.map`` within ``radius`` of the recorded ego path over the simulated window.
 
-    Lanes that come within ``radius`` of the path are kept whole (and every route lane); drivable areas
-    and intersections are clipped to the path's bounding box grown by ``radius``.  Batches pad every
-    scenario to the largest map, so cropping keeps a city-sized map from slowing every other scenario's
-    map queries.  An ego 100 m away from the expert's path has long left the road, so no metric changes.
+def reachable_lanes(s: Scenario, distance: float, tree: STRtree | None = None) -> set[str]:
+    """The lanes an ego starting at the expert's first simulated pose reaches within ``distance`` metres along
+    the lane graph: from the lanes whose centreline passes within ``REACH_MARGIN_M`` of the start (their part
+    behind the start does not count), on through successors (a lane is reached when its start is) and
+    sideways to neighbours at no cost.  ``tree``: an STRtree of the centrelines in map order, if at hand."""
+    i = s.sim_start_index
+    lanes = s.map.lanes
+    if not s.ego.valid[i] or not lanes:
+        return set()
+    ids = list(lanes)
+    tree = tree or STRtree([shapely.LineString(l.centerline) for l in lanes.values()])
+    start = shapely.Point(s.ego.x[i], s.ego.y[i])
+    dist = {ids[j]: -float(tree.geometries[j].project(start))
+            for j in tree.query(start, predicate="dwithin", distance=REACH_MARGIN_M).tolist()}
+    frontier = sorted((d, k) for k, d in dist.items())
+    while frontier:
+        d, k = heapq.heappop(frontier)
+        if d > dist[k]:
+            continue
+        lane = lanes[k]
+        length = float(np.linalg.norm(np.diff(lane.centerline, axis=0), axis=1).sum())
+        steps = [(q, d + length) for q in lane.successors] + [(q, d) for q in lane.left_neighbors + lane.right_neighbors]
+        for q, dq in steps:
+            if q in lanes and dq <= distance and dq < dist.get(q, np.inf):
+                dist[q] = dq
+                heapq.heappush(frontier, (dq, q))
+    return set(dist)
+
+
+def crop_map(s: Scenario, radius: float = CROP_RADIUS, reach: float | None = None) -> MapData:
+    """The part of ``s.map`` that the ego can reach in the simulated window: everything within ``radius`` of
+    the recorded ego path over the window, and everything within :data:`REACH_MARGIN_M` of the lanes an ego
+    reaches from the expert's start along the lane graph within ``reach`` metres (:func:`reachable_lanes`;
+    default :func:`~nutruck.scenario.common.reach_distance` of the window: 450 m in 15 s), so that an ego
+    that drives on past a slow or stopped expert still finds the road under it.
+
+    Lanes that come into that zone are kept whole (and every route lane); drivable areas and intersections
+    are clipped to the zone's bounding box.  Batches pad every scenario to the largest map, so cropping keeps
+    a city-sized map from slowing every other scenario's map queries.  An ego farther than ``radius`` from
+    the expert's path and than 10 m from every lane it could have driven to has long left the road.
     """
     w = slice(s.sim_start_index, s.sim_start_index + s.sim_num_steps + 1)
     ok = s.ego.valid[w]
@@ -185,9 +233,21 @@ def crop_map(s: Scenario, radius: float = CROP_RADIUS) -> MapData:
         return s.map
     path = shapely.LineString(pts) if len(pts) > 1 else shapely.Point(pts[0])
     zone = path.buffer(radius, quad_segs=4)
-    box = shapely.box(*zone.bounds)
+    lo, hi = np.array(zone.bounds[:2]), np.array(zone.bounds[2:])
     lanes = list(s.map.lanes.values())
-    hit = set(STRtree([shapely.LineString(l.centerline) for l in lanes]).query(zone, predicate="intersects").tolist()) if lanes else set()
+    hit: set[int] = set()
+    if lanes:
+        tree = STRtree([shapely.LineString(l.centerline) for l in lanes])
+        hit = set(tree.query(zone, predicate="intersects").tolist())
+        index = {l.id: j for j, l in enumerate(lanes)}
+        reached = [index[k] for k in reachable_lanes(s, reach_distance(s.sim_num_steps) if reach is None else reach, tree)]
+        if reached:
+            ahead = tree.geometries[sorted(reached)]
+            hit |= set(tree.query(ahead, predicate="dwithin", distance=REACH_MARGIN_M)[1].tolist())
+            b = shapely.bounds(ahead)
+            lo = np.minimum(lo, b[:, :2].min(0) - REACH_MARGIN_M)
+            hi = np.maximum(hi, b[:, 2:].max(0) + REACH_MARGIN_M)
+    box = shapely.box(*lo, *hi)
     route = set(s.route.lane_ids)
     kept = {l.id: l for i, l in enumerate(lanes) if i in hit or l.id in route}
 
@@ -215,11 +275,11 @@ def crop_map(s: Scenario, radius: float = CROP_RADIUS) -> MapData:
 
 def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu", max_points: int = 128, crop_radius: float | None = CROP_RADIUS) -> ScenarioBatch:
     """Pad and stack scenarios.  Every lane centreline is reduced by :func:`fit_polyline` to at most
-    ``max_points`` of its own vertices (only the vertices within ``SIMPLIFY_TOLERANCE`` of the simplified
+    ``max_points`` of its own vertices (only the vertices within ``LINE_TOLERANCE`` of the simplified
     line go, unless the budget forces a larger tolerance), its boundaries are sampled at the same
     arc-length fractions; lane polygons and drivable and intersection rings likewise, to at most
-    ``4 * max_points``.  Maps are cropped to ``crop_radius`` around the expert path (:func:`crop_map`;
-    None keeps the whole map)."""
+    ``4 * max_points``.  Maps are cropped to where the ego can get: ``crop_radius`` around the expert path
+    and a margin around the lanes reachable in the window (:func:`crop_map`; None keeps the whole map)."""
     if crop_radius is not None:
         scenarios = [s.replace(map=crop_map(s, crop_radius)) for s in scenarios]
     B = len(scenarios)

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from . import nuplan_format as nf
-from .common import derive_route, unwrap_heading
+from .common import derive_route, reach_distance, unwrap_heading
 from .nuplan_map import MapIds, read_nuplan_map, resolve_map
 from .schema import (
     DT, EgoTrack, MapData, Metadata, ObjectType, Route, Scenario, ScenarioError, TrafficLights, TrafficLightState,
@@ -274,7 +274,7 @@ def _scenario(con, path, meta, log_name, location, pcs, pc_time, tag, types, ful
         gx, gy, gh, _, _ = _ego_centre([g], d)
         goal = np.array([gx[0], gy[0], gh[0]])
 
-    map_data = full_map if ids.nutruck else _crop(full_map, ego, tracks)
+    map_data = full_map if ids.nutruck else _crop(full_map, ego, tracks, n_hist, reach_distance(T - 1 - n_hist))
     if "route" in meta:  # a log written by nuTruck: its scenario's own route (the scene's runs on past it)
         route = Route(list(meta["route"]["lane_ids"]), list(meta["route"].get("roadblock_ids", roadblocks)),
                       bool(meta["route"]["derived"]))
@@ -297,13 +297,18 @@ def _scenario(con, path, meta, log_name, location, pcs, pc_time, tag, types, ful
                              T - 1 - n_hist, md))
 
 
-def _crop(m: MapData, ego: EgoTrack, tracks: Tracks) -> MapData:
+def _crop(m: MapData, ego: EgoTrack, tracks: Tracks, start: int, reach: float) -> MapData:
     """The map elements whose vertices' bounding box lies within :data:`REAL_MAP_CROP_M` of the bounding box of
-    the scenario's ego and tracks; relations to lanes outside are dropped."""
+    the scenario's ego and tracks, or within ``reach`` of the ego at the window's ``start`` (where an ego that
+    drives on past the expert can get; ``batch.crop_map`` narrows it to the lanes it can reach); relations to
+    lanes outside are dropped."""
     xs = np.concatenate([ego.x[ego.valid], tracks.x[tracks.valid]])
     ys = np.concatenate([ego.y[ego.valid], tracks.y[tracks.valid]])
     lo = np.array([xs.min(), ys.min()]) - REAL_MAP_CROP_M
     hi = np.array([xs.max(), ys.max()]) + REAL_MAP_CROP_M
+    if ego.valid[start]:
+        at = np.array([ego.x[start], ego.y[start]])
+        lo, hi = np.minimum(lo, at - reach), np.maximum(hi, at + reach)
 
     def near(ring: np.ndarray) -> bool:
         return len(ring) > 0 and bool(np.all(ring.min(0) <= hi) and np.all(ring.max(0) >= lo))
