@@ -1,11 +1,15 @@
 # nuTruck: `make benchmark` runs the default job on the shipped scenes, `make test` runs the tests.
 # Both build .venv first (torch 2.13.0 CPU from the local wheel, then the package and its extras).
+# `make parity` (not part of `make test`) reruns every comparison with the real nuplan-devkit, built beside the
+# project in $(PARITY_WORK) from the git directory $(DEVKIT_GIT_DIR) (tools/parity/README.md).
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 OUT ?= runs/default
+PARITY_WORK ?= ../parity-work
+DEVKIT_GIT_DIR ?=
 
-.PHONY: venv test benchmark clean
+.PHONY: venv test benchmark parity clean
 
 $(BIN)/nutruck: pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -21,6 +25,9 @@ test: venv
 
 benchmark: venv
 	$(BIN)/nutruck benchmark --planner expert --controller pure-pursuit --challenge all --out $(OUT)
+
+parity: venv
+	bash tools/parity/run_all.sh $(PARITY_WORK) $(DEVKIT_GIT_DIR)
 
 clean:
 	rm -rf $(VENV) runs

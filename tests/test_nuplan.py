@@ -460,6 +460,33 @@ def test_lidar_pc_links_are_never_null(real, written):
         con.close()
 
 
+def test_the_four_city_maps_the_devkit_opens_are_there(real, written, tmp_path):
+    """The devkit's map database opens nuPlan's four city maps whenever it starts (reads ``meta`` and
+    ``lane_connectors`` of each); the writer puts an empty placeholder under each city name the catalogue lacks,
+    and leaves a city the catalogue lists (a real nuPlan map root) alone."""
+    pytest.importorskip("pyogrio")
+    from pyogrio import raw
+
+    out, _, _ = written
+    catalogue = json.loads((out / "maps" / nf.MAPS_JSON).read_text())
+    assert set(nf.NUPLAN_MAP_VERSIONS) <= set(catalogue)
+    for city in nf.NUPLAN_MAP_VERSIONS:
+        path = out / "maps" / city / catalogue[city]["version"] / "map.gpkg"
+        _, _, _, kv = raw.read(path, layer="meta")
+        assert dict(zip(kv[0], kv[1]))["projectedCoordSystem"] == f"epsg:{nf.utm_epsg_for(city)}"
+        info, fids, _, _ = raw.read(path, layer="lane_connectors", return_fids=True)
+        assert len(fids) == 0 and info["crs"] == f"EPSG:{nf.utm_epsg_for(city)}"
+    # a real map root already lists the cities: nothing of theirs is touched
+    real_root = tmp_path / "maps"
+    real_root.mkdir()
+    listed = {city: {"version": version, "layers": {"x": 1}} for city, version in nf.NUPLAN_MAP_VERSIONS.items()}
+    (real_root / nf.MAPS_JSON).write_text(json.dumps(listed))
+    written_paths = write_nuplan([real[-1]], tmp_path)
+    after = json.loads((real_root / nf.MAPS_JSON).read_text())
+    assert {c: after[c] for c in listed} == listed
+    assert not any(city in str(p) for p in written_paths for city in listed)
+
+
 def test_route_runs_on_past_the_expert_through_connected_groups(real, written):
     """nuPlan's route is the drive's mission, beyond the scenario; the devkit's IDM planner refuses a route of
     one roadblock and searches lane by lane along nuPlan's edges (lane -> connector with that ``exit_lane_fid``
