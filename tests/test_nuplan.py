@@ -431,7 +431,8 @@ def test_map_ids_the_devkit_reads_are_never_null(real, written):
             values = [r[0] for r in gp.execute(f"SELECT {col} FROM {layer}")]
             assert None not in values, (s.id, layer, col)
             assert set(values) <= target, (s.id, layer, col)
-        # every lane has its baseline path, every connector its polygon
+        # every lane has its baseline path (of positive length: the devkit asserts it), every connector its polygon
+        assert min(nf.parse_gpkg_geometry(r[0]).length for r in gp.execute("SELECT geom FROM baseline_paths")) > 0, s.id
         assert {r[0] for r in gp.execute("SELECT lane_fid FROM baseline_paths WHERE lane_fid IS NOT NULL")} == lanes
         assert {r[0] for r in gp.execute("SELECT lane_connector_fid FROM gen_lane_connectors_scaled_width_polygons")} == conns
         stub = {r[0] for r in gp.execute("SELECT fid FROM lanes_polygons WHERE nutruck_synthetic = 1")}

@@ -300,6 +300,22 @@ class _Stub:
         return tuple(x if self.at_end else x[::-1] for x in out)
 
 
+def _joint(a: Lane, b: Lane) -> shapely.LineString:
+    """The centreline of the synthetic connector of a lane -> lane edge: from the end of ``a`` to the start of
+    ``b``; where they meet (AV2, CommonRoad), ``STUB_LENGTH_M`` across the joint along both lanes, since the
+    devkit refuses a baseline path of length 0."""
+    p, q = a.centerline[-1], b.centerline[0]
+    if np.hypot(*(q - p)) >= STUB_LENGTH_M:
+        return shapely.LineString([p, q])
+
+    def unit(d):
+        n = float(np.hypot(*d))
+        return d / n if n > 0 else np.array([1.0, 0.0])
+
+    half = 0.5 * STUB_LENGTH_M
+    return shapely.LineString([p - half * unit(a.centerline[-1] - a.centerline[-2]), q + half * unit(b.centerline[1] - b.centerline[0])])
+
+
 def _resolve(rows: list[tuple]) -> list[tuple]:
     return [tuple(v.fid if isinstance(v, _Ref) else v for v in r) for r in rows]
 
@@ -444,14 +460,15 @@ def _write_map(s: Scenario, path: Path) -> _MapIndex:
             quad = shapely.LineString(np.concatenate([left, right[::-1]])).buffer(0.05)
         geoms.append(quad)
         cf = next(counter)
+        joint = _joint(a, b)
         synthetic_out.setdefault(a_id, []).append(cf)
         limit_ab = limit(a) if a.speed_limit_is_default == b.speed_limit_is_default else None
         stops = ",".join(str(f) for f in tl_stops.get(a_id, []))
         layers["lane_connectors"].append(
-            (cf, shapely.LineString([a.centerline[-1], b.centerline[0]]), fid[a_id], fid[b_id], gfid, limit_ab, stops)
+            (cf, joint, fid[a_id], fid[b_id], gfid, limit_ab, stops)
             + (None, int(a.lane_type), 0, "[]", "[]", "[]", "[]", 1))
         layers["gen_lane_connectors_scaled_width_polygons"].append((next(counter), quad, cf, boundary(left), boundary(right)))
-        layers["baseline_paths"].append((next(counter), shapely.LineString([a.centerline[-1], b.centerline[0]]), None, cf))
+        layers["baseline_paths"].append((next(counter), joint, None, cf))
     for (ga, gb), (gfid, geoms) in pair_conn.items():
         layers["lane_group_connectors"].append((gfid, _union(geoms), ga, gb, None, None, 1))
 
