@@ -436,6 +436,9 @@ def test_map_ids_the_devkit_reads_are_never_null(real, written):
         assert {r[0] for r in gp.execute("SELECT lane_fid FROM baseline_paths WHERE lane_fid IS NOT NULL")} == lanes
         assert {r[0] for r in gp.execute("SELECT lane_connector_fid FROM gen_lane_connectors_scaled_width_polygons")} == conns
         stub = {r[0] for r in gp.execute("SELECT fid FROM lanes_polygons WHERE nutruck_synthetic = 1")}
+        # a stub is never found at a pose (the devkit's metrics stop on a pose in two lanes)
+        assert all(nf.parse_gpkg_geometry(g).area < 1e-6 for (g,) in gp.execute(
+            "SELECT geom FROM lanes_polygons WHERE nutruck_synthetic = 1")), s.id
         assert {r[0] for r in gp.execute("SELECT fid FROM lanes_polygons WHERE nutruck_id IS NULL")} == stub
         stubs += len(stub)
         used = [r[0] for r in gp.execute("SELECT exit_lane_fid FROM lane_connectors WHERE exit_lane_fid IN "

@@ -262,6 +262,10 @@ class _MapIndex:
 STUB_LENGTH_M = 0.01
 """Length of the stub lane the writer puts at a lane connector's end that meets no lane (see :class:`_Stub`)."""
 
+STUB_HALF_WIDTH_M = 1e-6
+"""Half the width of a stub lane's polygon: the devkit's metrics take a point in two lanes for an error, and a
+stub sits where a lane of the map may be; a polygon this thin is never found at a pose."""
+
 
 class _Ref:
     """A fid that is given out after the map's other fids (so that adding stubs changes no other fid)."""
@@ -275,8 +279,9 @@ class _Stub:
     -> lane, every connector naming the lane it leaves (``exit_lane_fid``) and the lane it enters
     (``entry_lane_fid``), and the devkit fails on a missing one.  A connector at the edge of a scene-local map,
     or one chained to another connector, has none at that end; it gets a stub lane there, ``STUB_LENGTH_M``
-    long, straight on from the connector's end (or back from its start), as wide as the connector, in a lane
-    group of its own, flagged ``nutruck_synthetic`` (nuTruck's reader skips it).  Its speed limit is that of the
+    long, straight on from the connector's end (or back from its start), with the connector's boundaries but a
+    polygon ``2 * STUB_HALF_WIDTH_M`` wide (no pose lies in it), in a lane group of its own, flagged
+    ``nutruck_synthetic`` (nuTruck's reader skips it).  Its speed limit is that of the
     lane at the connector's other end (or none), so that nuPlan's rule for a connector (the largest limit of
     its entry and exit lanes) gives what nuTruck's gives (the largest limit of the lanes it has).  A
     connector that starts where a stubbed connector ends shares that stub, so the chain stays connected."""
@@ -482,7 +487,7 @@ def _write_map(s: Scenario, path: Path) -> _MapIndex:
     for st in stubs:  # their fids come last, so that every other fid is as without them
         st.lane.fid, st.group.fid = next(counter), next(counter)
         centre, left, right = st.geometry()
-        area = shapely.Polygon(np.concatenate([left, right[::-1]]))
+        area = shapely.LineString(centre).buffer(STUB_HALF_WIDTH_M, cap_style="flat")
         layers["lane_groups_polygons"].append((st.group.fid, area, None, 1))
         layers["lanes_polygons"].append((st.lane.fid, area, st.lane.fid, st.group.fid, 0, st.limit, boundary(left),
                                          boundary(right), None, int(st.connector.lane_type), 0, "[]", "[]", "[]", "[]", 1))
