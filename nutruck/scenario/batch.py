@@ -98,13 +98,13 @@ class ScenarioBatch:
 LINE_TOLERANCE = 1e-6
 """m: :func:`fit_polyline` keeps a lane centreline (and so its boundaries) to within this of its own vertices.
 The progress metrics measure along the centrelines: at 1 mm their totals differed from the devkit's by up to
-2.4e-3 m (EPAR 1.7e-5, docs/parity.md); at 1 um by under 1e-6 m, at no measurable cost (the padded size is
-set by the longest line either way)."""
+2.0e-3 m (EPAR 1.3e-5, docs/parity.md); at 1 um by under 1e-6 m, for about 3 % more metrics time on the
+shipped scenes (a fifth more valid centreline vertices)."""
 
 RING_TOLERANCE = 1e-3
 """m: the same for rings (lane polygons, drivable and intersection areas): what lies within 1 mm of an area's
-edge changes no metric on the parity scenes (at 1 cm one drivable-area flag moved), and the rings' extra
-vertices at 1 um cost about 9 % of the metrics' time."""
+edge changes no metric on the parity scenes (at 1 cm one drivable-area flag moved), and 1 um would add a tenth
+more lane-polygon vertices to every point-in-lane test."""
 
 
 def fit_polyline(line: np.ndarray, budget: int, tolerance: float | None = None, ring: bool = False) -> np.ndarray:
