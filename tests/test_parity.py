@@ -1,4 +1,4 @@
-"""Parity with the nuplan-devkit: the car ego played back from the log scores what the devkit scores.
+"""Parity with the nuplan-devkit: nuTruck's metrics score what the devkit scores.
 
 The shipped nuScenes scenes (all eight hold nuPlan's 2 s of history plus a 15 s window) are written as nuPlan
 logs with nuTruck's writer, read back with nuTruck's reader, run with the expert planner, the log-playback
@@ -6,19 +6,25 @@ controller and the car (non-reactive agents), and evaluated in nuPlan parity mod
 scenario score must equal the devkit's to within 1e-3.
 
 The DEVKIT numbers were produced by the real nuplan-devkit (commit e9241677997dd86bfc0bcd44817ab04fe631405b, run
-beside the project, never a dependency of it) on the same logs: its NuPlanScenarioBuilder, its Simulation loop
-with LogFuturePlanner + LogPlaybackController + TracksObservation, the closed-loop metrics built from its own
-YAML configs and its closed_loop_nonreactive_agents_weighted_average aggregator.  docs/parity.md says exactly
-how, with the commands, the adaptations and the full comparison table.
+beside the project, never a dependency of it, with no runtime patch) on the same logs: its NuPlanScenarioBuilder,
+its Simulation loop with LogFuturePlanner + LogPlaybackController + TracksObservation, the closed-loop metrics
+built from its own YAML configs and its closed_loop_nonreactive_agents_weighted_average aggregator.
+``tools/parity/run_all.py`` reproduces them (docs/parity.md has the commands and the full tables).
 
 The shipped scenes carry no speed limits (every limit is a default, which nuPlan does not check), so
 ``speed_limit_compliance`` is 1 there.  A second set of the same scenes is given real limits (``with_speed_limits``:
 20, 9, 6 and 3 m/s in turn over the lanes and connectors of each map), written and read back the same way, and
 checked against the devkit's numbers on those logs (``DEVKIT_SPEED``).
+
+The devkit's own closed-loop ego trajectories (its two-stage controller tracking the expert or its IDM planner,
+and an ego driving three times as far as the expert on a straight road) are stored in ``tests/data/parity/``;
+nuTruck's metrics of those trajectories must equal the devkit's scores.
 """
 
 from __future__ import annotations
 
+import json
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -35,7 +41,13 @@ from nutruck.scenario.scenarionet import read_scenarionet
 from nutruck.scenario.schema import Scenario
 from nutruck.sim.engine import simulate
 
-DATA = Path(__file__).resolve().parent.parent / "data" / "scenarionet_nuscenes"
+ROOT = Path(__file__).resolve().parent.parent
+DATA = ROOT / "data" / "scenarionet_nuscenes"
+DEVKIT_RUNS = Path(__file__).resolve().parent / "data" / "parity"
+sys.path.insert(0, str(ROOT / "tools" / "parity"))
+
+import nutruck_side  # noqa: E402  (tools/parity: nuTruck's side of the parity runs)
+from scenes import SPEED_LIMITS, straight_road, with_speed_limits  # noqa: E402
 
 COLUMNS = METRICS + ("score",)
 # devkit e9241677, closed_loop_nonreactive_agents_weighted_average, planner log_future_planner with the
@@ -86,9 +98,9 @@ DEVKIT_SHIFTED = {
     },
 }
 # The speed-limited variant (docs/parity.md, "Real speed limits"): the i-th lane or connector of each map, in the
-# map's own order, carries SPEED_LIMITS[i % 4] m/s as a real (non-default) limit; /work/parity/write_logs_speed.py
-# wrote the devkit's logs with the same rule.  Devkit numbers on those logs, plain log playback and shifted -1.5 m.
-SPEED_LIMITS = (20.0, 9.0, 6.0, 3.0)
+# map's own order, carries SPEED_LIMITS[i % 4] m/s as a real (non-default) limit (tools/parity/scenes.py,
+# with_speed_limits; write_logs.py speed wrote the devkit's logs).  Devkit numbers on those logs, plain log
+# playback and shifted -1.5 m.
 DEVKIT_SPEED = {
     0.0: {
         "scene-0061": (1.0, 1.0, 1.0, 1.0, 0.9967236, 0.0, 0.878894, 1.0, 0.6561996),
@@ -113,13 +125,6 @@ DEVKIT_SPEED = {
 }
 COMFORT = ("ego_lon_acceleration", "ego_lat_acceleration", "ego_jerk", "ego_lon_jerk", "ego_yaw_rate", "ego_yaw_acceleration")
 TOL = 1e-3
-
-
-def with_speed_limits(scene: Scenario) -> Scenario:
-    """``scene`` with a real speed limit on every lane and connector: SPEED_LIMITS[i % 4] for the i-th of its map."""
-    lanes = {k: replace(lane, speed_limit=SPEED_LIMITS[i % len(SPEED_LIMITS)], speed_limit_is_default=False)
-             for i, (k, lane) in enumerate(scene.map.lanes.items())}
-    return replace(scene, map=replace(scene.map, lanes=lanes))
 
 
 def evaluate(scenes: list[Scenario], out: Path, offsets: tuple[float, ...]) -> dict:
@@ -224,3 +229,51 @@ def test_the_speed_limit_comparison_is_not_vacuous(parity_speed):
     plain, shifted = parity_speed[0.0], parity_speed[-1.5]
     moved = [s for s in sorted(plain) if abs(plain[s]["speed_limit_compliance"] - shifted[s]["speed_limit_compliance"]) > TOL]
     assert moved == ["scene-0061", "scene-0103", "scene-0757"]
+
+
+# ------------------------------------------------------------------------ the devkit's own ego trajectories
+# tests/data/parity/: devkit runs whose ego nuTruck scores (nutruck_side.py --replay; README there)
+
+
+def replay(scenes: list, out: Path, run: str) -> tuple[dict, dict]:
+    """(devkit, nuTruck) per log name: the devkit's scores and statistics of the run ``run``, and nuTruck's metrics
+    of the devkit's ego of that run on the logs nuTruck writes of ``scenes`` and reads back."""
+    devkit = json.loads((DEVKIT_RUNS / run).read_text())
+    write_nuplan(scenes, out, strict=True)
+    return devkit["scenarios"], nutruck_side.evaluate(out, replay=devkit)
+
+
+def assert_equal_to_the_devkit(devkit: dict, ours: dict) -> None:
+    assert set(devkit) == set(ours)
+    for name, dk in devkit.items():
+        want = {**dk["scores"], **dk["statistics"]}
+        bad = {c: (ours[name][c], want[c]) for c in COLUMNS if abs(ours[name][c] - want[c]) > TOL}
+        assert not bad, f"{name}: (nuTruck, devkit) differ by more than {TOL}: {bad}"
+        assert {c: ours[name][c] for c in COMFORT} == {c: want[c] for c in COMFORT}, name
+        ttc = want["min_time_to_collision"]
+        assert ours[name]["min_time_to_collision"] == pytest.approx(float("inf") if ttc is None else ttc, abs=1e-6), name
+        assert ours[name]["at_fault_collisions"] == want["at_fault_collisions"], name
+        assert ours[name]["ego_progress"] == pytest.approx(want["ego_progress"], abs=1e-3), name
+
+
+@pytest.mark.parametrize("run", ["devkit_log_future_two_stage.json", "devkit_idm_two_stage.json"])
+def test_the_devkits_closed_loop_scores_the_same_in_nutruck(scenes, tmp_path, run):
+    """The devkit's default car closed loop (two-stage controller: LQR tracker + kinematic bicycle) tracking the
+    expert (LogFuturePlanner) or driving its IDM planner: nuTruck's metrics of those ego trajectories equal the
+    devkit's, metric by metric, with every comfort sub-check, min TTC, at-fault collisions and progress."""
+    devkit, ours = replay(scenes, tmp_path, run)
+    assert_equal_to_the_devkit(devkit, ours)
+    scores = [v["scores"] for v in devkit.values()]
+    assert min(v["score"] for v in scores) < 0.9 and min(v["ego_progress_along_expert_route"] for v in scores) < 0.99
+
+
+def test_an_ego_far_ahead_of_the_expert_stays_on_the_road_as_in_the_devkit(tmp_path):
+    """The straight road of tools/parity/scenes.py: the devkit's ego drives the expert's path three times as far
+    (225 m against 75 m, 150 m past the map around the expert's path); the devkit keeps it on the drivable area,
+    and so does nuTruck (the map reaches as far as the ego can drive, batch.crop_map)."""
+    road = straight_road()
+    devkit, ours = replay([road], tmp_path, "devkit_straight_faster3.json")
+    assert_equal_to_the_devkit(devkit, ours)
+    (dk,) = devkit.values()
+    # the expert ends at x = 85 m, the map around its path at 185 m; the ego's rear axle ends past 230 m
+    assert dk["scores"]["drivable_area_compliance"] == 1.0 and dk["ego"]["rear_axle"][-1][0] > 230.0

@@ -70,7 +70,7 @@ def compare(dk: dict, nt: dict, tol: float) -> dict:
         for c in COMFORT + ("at_fault_collisions",):
             if diff(dk[name][c], nt[name][c]) > 0:
                 stat_fails.append((name, c, dk[name][c], nt[name][c]))
-        if diff(dk[name]["min_time_to_collision"], nt[name]["min_time_to_collision"]) > 1e-9:
+        if diff(dk[name]["min_time_to_collision"], nt[name]["min_time_to_collision"]) > 1e-6:  # 0.1 s steps; float32
             stat_fails.append((name, "min_time_to_collision", dk[name]["min_time_to_collision"],
                                nt[name]["min_time_to_collision"]))
         for c in ("ego_progress", "expert_progress"):
@@ -104,6 +104,7 @@ def main(argv=None) -> int:
         for name, c, a, b, d in res["cells"]:
             print(f"  {short(name)} {c}: devkit {a:.7g} nuTruck {b:.7g} |diff| {d:.1e}")
     if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(res, indent=1, default=str))
     ok = not res["over"] and not res["statistics_differ"]
     print("PASS" if ok else "FAIL")

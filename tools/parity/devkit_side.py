@@ -5,8 +5,8 @@ of nuTruck, and it patches nothing in the devkit.  Every object comes from the d
 from its own YAML configs (``nuplan/planning/script/config``), exactly as its Hydra runner would build them:
 
 * scenarios: ``NuPlanScenarioBuilder`` on ``LOGS/*.db`` and ``LOGS/maps`` (``nuplan-maps-v1.0``, the Pacifica
-  of ``nuplan_vehicle_parameters.yaml``, the scenario mapping of ``nuplan_scenario_mapping.yaml``), every
-  scenario type, ``remove_invalid_goals``;
+  of ``nuplan_vehicle_parameters.yaml``, the scenario mapping of ``nuplan_scenario_mapping.yaml``), the
+  scenario types tagged in the logs, ``remove_invalid_goals``;
 * the loop: ``Simulation(SimulationSetup(StepSimulationTimeController, observation, controller))`` with a 2 s
   history buffer, the planner called once per iteration;
 * planner ``log_future`` (``LogFuturePlanner``, ``log_future_planner.yaml``) or ``idm`` (``IDMPlanner``,
@@ -25,14 +25,17 @@ Variants applied to the history after the simulation, before the metrics (stress
   accelerations unchanged (rebuilt with ``EgoState.build_from_rear_axle``);
 * ``--speed-factor K``: the ego drives the expert's rear-axle path K times as far: at each sample it stands
   at arc length K * s(t) of that path (straight on past its end along the last heading), with K times the
-  expert's velocity and acceleration.
+  expert's longitudinal velocity and acceleration and no lateral ones (as the two-stage controller's states
+  have them; a log's lateral acceleration would meet a known difference of nuTruck's nuPlan-mode comfort
+  signals, docs/parity.md).
 
 Output (``OUT_JSON``): per scenario (keyed by log name) the aggregator's per-metric scores and ``score``,
-every statistic of every metric, and the ego at every history sample (150 for a 15 s scenario of 151
-iterations: the devkit never steps to the last iteration, whose log state only the expert has): time, rear-axle pose,
-centre pose, rear-axle velocity and acceleration (vehicle frame), angular velocity and acceleration, tyre
-steering angle.  Poses and states are rounded to 1e-6.  Exits non-zero on any failure (a log without
-exactly one scenario, a scenario of the wrong length, an exception anywhere).
+every statistic of every metric (full precision), and the ego at every history sample (150 for a 15 s
+scenario of 151 iterations: the devkit never steps to the last iteration, whose log state only the expert
+has): time, rear-axle pose, centre pose, rear-axle velocity and acceleration (vehicle frame), angular
+velocity and acceleration, tyre steering angle, rounded to 1e-6; ``--plans`` adds every planned trajectory.
+Exits non-zero on any failure (a log without exactly one scenario, a scenario of the wrong length, an
+exception anywhere).
 """
 
 from __future__ import annotations
@@ -94,10 +97,47 @@ def vehicle_parameters():
 # ------------------------------------------------------------------------------------------- scenarios
 
 
-def build_scenarios(logs: Path, names: list[str] | None) -> list:
+def overlapping_lanes(logs: Path, db: str) -> float:
+    """The largest area (m^2) two lanes of the log's map share (plain sqlite3 and shapely).  The devkit's
+    metrics take a pose in two lanes (``get_one_map_object``) for an error; nuPlan's maps never have such
+    lanes (where lanes split or merge they have connectors), maps converted from other sources may."""
+    import shapely
+
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        (location,) = con.execute("SELECT map_version FROM log").fetchone()
+    finally:
+        con.close()
+    catalogue = json.loads((logs / "maps" / "nuplan-maps-v1.0.json").read_text())
+    gpkg = logs / "maps" / location / catalogue[location]["version"] / "map.gpkg"
+    con = sqlite3.connect(f"file:{gpkg}?mode=ro", uri=True)
+    try:
+        blobs = [r[0] for r in con.execute("SELECT geom FROM lanes_polygons")]
+    finally:
+        con.close()
+    polys = [shapely.from_wkb(bytes(b)[40:]) for b in blobs]  # GeoPackage header (xy envelope) + WKB
+    tree = shapely.STRtree(polys)
+    a, b = tree.query(polys, predicate="overlaps")
+    return max((polys[i].intersection(polys[j]).area for i, j in zip(a, b) if i < j), default=0.0)
+
+
+def build_scenarios(logs: Path, names: list[str] | None, need_history: bool = False,
+                    single_lanes: bool = False) -> list:
     from nuplan.planning.scenario_builder.nuplan_db.nuplan_scenario_builder import NuPlanScenarioBuilder
 
     dbs = sorted(str(p) for p in logs.glob("*.db") if names is None or p.stem in names)
+    if need_history:  # the devkit's history buffer is built from the samples before the window: none fails
+        without = [d for d in dbs if nutruck_flags(d)["history_s"] <= 0]
+        for d in without:
+            log.warning("%s: no history before the window, which the devkit's simulation needs: skipped", Path(d).stem)
+        dbs = [d for d in dbs if d not in without]
+    if single_lanes:
+        shared = {d: overlapping_lanes(logs, d) for d in dbs}
+        for d, area in shared.items():
+            if area > 1e-4:
+                log.warning("%s: two lanes of its map overlap (%.1f m^2), which the devkit's metrics cannot take: skipped",
+                            Path(d).stem, area)
+        dbs = [d for d in dbs if shared[d] <= 1e-4]
     if not dbs:
         raise SystemExit(f"no logs in {logs}" + (f" named {names}" if names else ""))
     mapping = instantiate(OmegaConf.create(yaml("common/scenario_builder/scenario_mapping/nuplan_scenario_mapping.yaml")))
@@ -130,14 +170,20 @@ def tag_types(db: str) -> set[str]:
         con.close()
 
 
-def expected_iterations(db: str) -> int:
-    """The window the writer wrote (``nutruck_meta.nuplan.window_s``, read with plain sqlite3) + 1 sample."""
+def nutruck_flags(db: str) -> dict:
+    """What the writer says of the log's window (``nutruck_meta.nuplan``: history_s, window_s, complete), read
+    with plain sqlite3."""
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
     try:
         row = con.execute("SELECT value FROM nutruck_meta WHERE key = 'nuplan'").fetchone()
     finally:
         con.close()
-    return int(round(json.loads(row[0])["window_s"] * 10)) + 1
+    return json.loads(row[0])
+
+
+def expected_iterations(db: str) -> int:
+    """The window the writer wrote + 1 sample."""
+    return int(round(nutruck_flags(db)["window_s"] * 10)) + 1
 
 
 # ------------------------------------------------------------------------------------------ components
@@ -225,20 +271,27 @@ def faster(states: list[EgoState], expert: list[EgoState], factor: float) -> lis
             h = heading[-1]
             x, y = xy[-1] + (target - s[-1]) * np.array([math.cos(h), math.sin(h)])
         e = expert[min(i, len(expert) - 1)].dynamic_car_state
-        v, a = e.rear_axle_velocity_2d, e.rear_axle_acceleration_2d
-        out.append(rebuild(st, StateSE2(float(x), float(y), float(h)), StateVector2D(factor * v.x, factor * v.y),
-                           StateVector2D(factor * a.x, factor * a.y)))
+        v, a = e.rear_axle_velocity_2d.x, e.rear_axle_acceleration_2d.x
+        out.append(rebuild(st, StateSE2(float(x), float(y), float(h)), StateVector2D(factor * v, 0.0),
+                           StateVector2D(factor * a, 0.0)))
     return out
 
 
 # ---------------------------------------------------------------------------------------------- output
 
 
-def r(x) -> float | None:
+def num(x) -> float | None:
+    """A JSON number (None for None / NaN; infinities stay, written as Infinity)."""
     if x is None:
         return None
     x = float(x)
-    return round(x, DIGITS) if math.isfinite(x) else (None if math.isnan(x) else x)
+    return None if math.isnan(x) else x
+
+
+def r(x) -> float | None:
+    """A state value rounded to 1e-6 (metric scores and statistics keep every digit)."""
+    x = num(x)
+    return round(x, DIGITS) if x is not None and math.isfinite(x) else x
 
 
 def ego_record(states: list[EgoState]) -> dict:
@@ -265,8 +318,8 @@ def statistics_record(metric_files: dict) -> dict:
         for f in files:
             for ms in f.metric_statistics:
                 out[ms.name] = {
-                    "score": r(ms.metric_score),
-                    "statistics": {st.name: (bool(st.value) if isinstance(st.value, (bool, np.bool_)) else r(st.value))
+                    "score": num(ms.metric_score),
+                    "statistics": {st.name: (bool(st.value) if isinstance(st.value, (bool, np.bool_)) else num(st.value))
                                    for st in ms.statistics},
                 }
     return out
@@ -282,7 +335,7 @@ def plan_record(trajectory) -> list:
 
 def run(args) -> dict:
     logs = Path(args.logs)
-    scenarios = build_scenarios(logs, args.logs_named)
+    scenarios = build_scenarios(logs, args.logs_named, args.skip_without_history, args.skip_overlapping_lanes)
     challenge = challenge_of(args.observation)
     work = Path(args.work or tempfile.mkdtemp(prefix="devkit_side_"))
     engines = build_metrics_engines(metrics_config(work, challenge), scenarios)
@@ -340,8 +393,8 @@ def run(args) -> dict:
         name = row.get("log_name")
         if name not in results:
             continue
-        results[name]["score"] = r(row["score"])
-        results[name]["aggregator"] = {c: r(row[c]) for c in table.columns
+        results[name]["score"] = num(row["score"])
+        results[name]["aggregator"] = {c: num(row[c]) for c in table.columns
                                        if c not in ("scenario", "log_name", "scenario_type", "planner_name",
                                                     "num_scenarios", "aggregator_type") and _number(row[c])}
     missing = [k for k, v in results.items() if "score" not in v]
@@ -369,6 +422,10 @@ def main(argv=None) -> int:
     p.add_argument("--speed-factor", type=float, default=None, help="the ego drives the expert path this many times as far")
     p.add_argument("--logs-named", nargs="*", default=None, help="only these log names")
     p.add_argument("--plans", action="store_true", help="also store every planned trajectory (large)")
+    p.add_argument("--skip-without-history", action="store_true",
+                   help="leave out logs without history before the window (the devkit cannot simulate them)")
+    p.add_argument("--skip-overlapping-lanes", action="store_true",
+                   help="leave out logs whose map has overlapping lanes (the devkit's metrics cannot score them)")
     p.add_argument("--work", default=None, help="folder for the devkit's metric files (default: a temporary one)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")

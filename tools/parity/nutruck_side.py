@@ -57,6 +57,15 @@ def shifted(history, offset: float):
     return replace(history, ego_xy=history.ego_xy + offset * normal)
 
 
+def centre(ego: dict, d: float) -> np.ndarray:
+    """``(N, 3)`` centre poses of a devkit ego record: its ``center`` column, or (compact files) the rear axle
+    moved ``d`` ahead along the heading."""
+    if "center" in ego:
+        return np.array(ego["center"], np.float64)
+    r = np.array(ego["rear_axle"], np.float64)
+    return np.stack([r[:, 0] + d * np.cos(r[:, 2]), r[:, 1] + d * np.sin(r[:, 2]), r[:, 2]], 1)
+
+
 def replayed(history, batch, names: list[str], devkit: dict):
     """``history`` with the ego of the devkit run ``devkit`` (its JSON) at every sample."""
     xy, heading, vel, acc, yaw = (t.clone() for t in (history.ego_xy, history.ego_heading, history.ego_vel,
@@ -64,16 +73,16 @@ def replayed(history, batch, names: list[str], devkit: dict):
     for b, name in enumerate(names):
         ego = devkit["scenarios"][name]["ego"]
         n = int(history.sample_valid[b].sum())
+        d = float(history.rear_axle_to_center[b])
         # the devkit's history stops one sample short of the window's end; nuPlan parity drops that sample
         # from every metric, so it holds the last devkit state here
-        if len(ego["center"]) != n - 1:
-            raise SystemExit(f"{name}: the devkit run has {len(ego['center'])} ego samples, expected {n - 1}")
+        if len(ego["rear_axle"]) != n - 1:
+            raise ValueError(f"{name}: the devkit run has {len(ego['rear_axle'])} ego samples, expected {n - 1}")
         pick = np.minimum(np.arange(n), n - 2)
-        c = np.array(ego["center"], np.float64)[pick]
+        c = centre(ego, d)[pick]
         h = np.unwrap(c[:, 2])
         v = np.array(ego["rear_axle_velocity"], np.float64)[pick]
         w = np.array(ego["angular_velocity"], np.float64)[pick]
-        d = float(history.rear_axle_to_center[b])
         vlon, vlat = v[:, 0], v[:, 1] + d * w
         cos, sin = np.cos(h), np.sin(h)
         dt = history.ego_xy.dtype

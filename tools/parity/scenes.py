@@ -41,13 +41,13 @@ STRAIGHT_LANE_WIDTH = 3.5
 STRAIGHT_PIECE_M = 100.0
 STRAIGHT_PIECES = 6
 STRAIGHT_EXPERT_SPEED = 5.0
-"""m/s: the expert covers 75 m in the 15 s window, starting 10 m into lane piece ``a1``."""
+"""m/s: the expert covers 75 m in the 15 s window, starting 10 m into lane piece ``a1`` (90 m by the log's end)."""
 
 
 def straight_road(sid: str = "parity:straight-road") -> Scenario:
     """Two lanes along +x from x = -100 m to 500 m (``a<i>`` at y = 0, ``b<i>`` at y = 3.5 m, pieces of 100 m,
     roadblock ``rb<i>`` per piece, joined lane to lane), one drivable area around both, no traffic, a
-    Pacifica-sized expert at 5 m/s along y = 0 from x = 10 m (2 s of history + 15 s)."""
+    Pacifica-sized expert at 5 m/s along y = 0 from x = 10 m (2 s of history, the 15 s window, 3 s more)."""
     lanes = {}
     x0 = -STRAIGHT_PIECE_M
     for name, y in (("a", 0.0), ("b", STRAIGHT_LANE_WIDTH)):
@@ -66,7 +66,7 @@ def straight_road(sid: str = "parity:straight-road") -> Scenario:
     x1 = x0 + STRAIGHT_PIECES * STRAIGHT_PIECE_M
     half = STRAIGHT_LANE_WIDTH / 2
     road = Area("road", np.array([[x0, -half], [x1, -half], [x1, STRAIGHT_LANE_WIDTH + half], [x0, STRAIGHT_LANE_WIDTH + half]]))
-    T, start = 171, 20
+    T, start = 201, 20  # 2 s of history, the 15 s window, 3 s after it (LogFuturePlanner reads ahead)
     t = (np.arange(T) - start) * 0.1
     x = 10.0 + STRAIGHT_EXPERT_SPEED * t
     ego = EgoTrack(x=x, y=np.zeros(T), heading=np.zeros(T), vx=np.full(T, STRAIGHT_EXPERT_SPEED), vy=np.zeros(T),
