@@ -1,6 +1,8 @@
 # nuTruck: `make benchmark` runs the default job on the shipped scenes, `make test` runs the tests.
 # Both build .venv first (torch 2.13.0 CPU from the local wheel, then the package and its extras, which builds the
 # C kernels where a C compiler exists: setup.py; it prints whether they were built).
+# `make parity` (not part of `make test`) reruns every comparison with the real nuplan-devkit, built beside the
+# project in $(PARITY_WORK) from the git directory $(DEVKIT_GIT_DIR) (tools/parity/README.md).
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -8,8 +10,10 @@ OUT ?= runs/default
 # the tests fail where the C kernels are not usable (0: allow the torch-only paths, e.g. without a compiler)
 NUTRUCK_REQUIRE_FASTPATH ?= 1
 KERNEL_SOURCES := setup.py $(shell find nutruck -name '*.c' -o -name '*.h')
+PARITY_WORK ?= ../parity-work
+DEVKIT_GIT_DIR ?=
 
-.PHONY: venv test benchmark clean
+.PHONY: venv test benchmark parity clean
 
 $(BIN)/nutruck: pyproject.toml $(KERNEL_SOURCES)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -26,6 +30,9 @@ test: venv
 
 benchmark: venv
 	$(BIN)/nutruck benchmark --planner expert --controller pure-pursuit --challenge all --out $(OUT)
+
+parity: venv
+	bash tools/parity/run_all.sh $(PARITY_WORK) $(DEVKIT_GIT_DIR)
 
 clean:
 	rm -rf $(VENV) runs nutruck/_clib*.so nutruck/_clib_build_error.txt

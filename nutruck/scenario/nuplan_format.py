@@ -16,11 +16,12 @@ nuPlan's own semantics where they are absent (real nuPlan files).
 from __future__ import annotations
 
 import struct
+from pathlib import Path
 
 import numpy as np
 import shapely
 
-from .schema import ObjectType, TrafficLightState
+from .schema import ObjectType, ScenarioError, TrafficLightState
 
 # --------------------------------------------------------------------------------------------- the log .db
 
@@ -90,9 +91,14 @@ TAG_OFFSET_US = 3_000_000
 WINDOW_US = 15_000_000
 HISTORY_US = 2_000_000
 
-DEFAULT_SCENARIO_TYPE = "unknown"
-"""The scenario type the writer tags an untagged scenario with (nuPlan's default scenario name); the reader
-does not turn it into a tag."""
+UNTAGGED_SCENARIO_TYPE = "medium_magnitude_speed"
+"""The scenario type the writer tags an untagged scenario with.  nuPlan has no "untagged" type: the devkit
+finds a tagged lidar_pc only under a type its scenario filter asks for, and extracts it as the type's entry in
+``nuplan_scenario_mapping.yaml`` says; for a type missing there (such as ``unknown``, the devkit's own name
+for untyped scenarios) it falls back to 20 s from the tag, not the ``[15 s, -3 s]`` that the writer's tag
+placement assumes.  Every listed type has ``[15 s, -3 s]``; this one is not one of the 14 types of nuPlan's
+challenges (so their scenario filters never take a converted scene for a mined one) and claims the least
+about the scene.  The reader does not turn it back into a tag (``nutruck_meta`` keeps the true tags)."""
 
 
 class Pacifica:
@@ -113,6 +119,26 @@ def yaw_to_quaternion(yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
 def quaternion_to_yaw(qw, qx, qy, qz) -> np.ndarray:
     """Yaw as pyquaternion's ``yaw_pitch_roll[0]``: ``atan2(2 (qw qz + qx qy), 1 - 2 (qy^2 + qz^2))``."""
     return np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+
+
+# --------------------------------------------------------------------------------------------- SQLite files
+
+
+def check_sqlite_file(path: Path, what: str) -> None:
+    """Raise ScenarioError unless ``path`` is a whole SQLite file (``what`` names it in the message)."""
+    if not path.is_file():
+        raise ScenarioError(f"{path}: no such {what}")
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(100)
+    if len(head) < 100 or head[:16] != b"SQLite format 3\x00":
+        raise ScenarioError(f"{path}: not an SQLite database ({what}); the file is corrupt or truncated")
+    page_size = struct.unpack(">H", head[16:18])[0]
+    page_size = 65536 if page_size == 1 else page_size
+    pages, change, valid_for = struct.unpack(">I", head[28:32])[0], head[24:28], head[92:96]
+    if pages and change == valid_for and size < pages * page_size:
+        raise ScenarioError(f"{path}: truncated {what}: {size} bytes, the header says {pages * page_size}")
+
 
 
 # --------------------------------------------------------------------------------------------- the map .gpkg
@@ -149,7 +175,8 @@ MAP_LAYERS: dict[str, tuple[str, list[tuple[str, str]]]] = {
 NUTRUCK_LAYER_COLUMNS: dict[str, list[tuple[str, str]]] = {
     "lanes_polygons": [("nutruck_id", "TEXT"), ("nutruck_lane_type", "INTEGER"), ("nutruck_is_intersection", "INTEGER"),
                        ("nutruck_predecessors", "TEXT"), ("nutruck_successors", "TEXT"),
-                       ("nutruck_left_neighbors", "TEXT"), ("nutruck_right_neighbors", "TEXT")],
+                       ("nutruck_left_neighbors", "TEXT"), ("nutruck_right_neighbors", "TEXT"),
+                       ("nutruck_synthetic", "INTEGER")],
     "lane_connectors": [("nutruck_id", "TEXT"), ("nutruck_lane_type", "INTEGER"), ("nutruck_is_intersection", "INTEGER"),
                         ("nutruck_predecessors", "TEXT"), ("nutruck_successors", "TEXT"),
                         ("nutruck_left_neighbors", "TEXT"), ("nutruck_right_neighbors", "TEXT"),
