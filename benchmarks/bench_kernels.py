@@ -47,6 +47,7 @@ def main() -> None:
     run = (lambda fn, reps, inner=1: (fn(), 0.0)[1]) if a.once else best
     if "det" in a.what:
         from bench_vehicle import inputs
+
         from nutruck.vehicle import DETModel
 
         m = DETModel(fast=True)

@@ -27,6 +27,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 def synthetic(B: int):
     from metrics_fixtures import LANE_W, make_history, make_scenario, road_map, straight_lane, straight_path
+
     from nutruck.scenario.batch import collate
     from nutruck.scenario.schema import MapData
 

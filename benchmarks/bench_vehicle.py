@@ -16,8 +16,8 @@ import time
 
 import torch
 
-from nutruck.vehicle import DETModel
 from nutruck import _kernels
+from nutruck.vehicle import DETModel
 
 
 def inputs(b: int, dtype: torch.dtype):

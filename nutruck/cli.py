@@ -156,7 +156,8 @@ CHALLENGE_HELP = "static | nonreactive | reactive | all (repeatable)."
 def benchmark(
     planner: str = typer.Option(..., "--planner", help="Planner name (nutruck.planning.PLANNERS)."),
     controller: Optional[str] = typer.Option(None, "--controller", help="Controller name (nutruck.control.CONTROLLERS); none for action planners."),
-    controller_param: Optional[List[str]] = typer.Option(None, "--controller-param", help="KEY=VALUE overriding a parameter of nutruck/control/controllers.yaml (repeatable; lists comma-separated)."),
+    controller_param: Optional[List[str]] = typer.Option(
+        None, "--controller-param", help="KEY=VALUE overriding a parameter of nutruck/control/controllers.yaml (repeatable; lists comma-separated)."),
     challenge: List[str] = typer.Option(["all"], "--challenge", help=CHALLENGE_HELP),
     out: Path = typer.Option(..., "--out", help="Run directory (results.parquet, summary.md, rollouts/); rerun to resume."),
     scenario_ids: Optional[List[str]] = typer.Option(None, "--scenarios", help="Only these scenario ids (repeatable)."),

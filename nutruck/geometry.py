@@ -276,7 +276,8 @@ def _bbox_candidates(points: torch.Tensor, bounds: torch.Tensor, point_mask: tor
     br, i = brp // PIECE, brp % PIECE
     g = order.reshape(-1).index_select(0, br * Gc + j)
     # per slot (run, candidate box): the run's box and the box's index, for finer filters of the caller
-    run = (torch.cat([lo, hi], -1)[:, :, None].expand(B, R, Gc, 4).reshape(-1, 4), order.reshape(-1) + G * torch.arange(B, device=points.device).repeat_interleave(R * Gc), has.reshape(-1))
+    box_index = order.reshape(-1) + G * torch.arange(B, device=points.device).repeat_interleave(R * Gc)
+    run = (torch.cat([lo, hi], -1)[:, :, None].expand(B, R, Gc, 4).reshape(-1, 4), box_index, has.reshape(-1))
     return br // R, (br % R) * PIECE + i, g, br * Gc + j, run
 
 

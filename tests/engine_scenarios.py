@@ -9,8 +9,20 @@ from __future__ import annotations
 import numpy as np
 
 from nutruck.scenario.schema import (
-    DT, HISTORY_STEPS, SIM_STEPS, Area, EgoTrack, Lane, MapData, Metadata, ObjectType, Route, Scenario, TrafficLights,
-    TrafficLightState, Tracks,
+    DT,
+    HISTORY_STEPS,
+    SIM_STEPS,
+    Area,
+    EgoTrack,
+    Lane,
+    MapData,
+    Metadata,
+    ObjectType,
+    Route,
+    Scenario,
+    Tracks,
+    TrafficLights,
+    TrafficLightState,
 )
 from nutruck.vehicle.params import BicycleParams
 

@@ -7,7 +7,18 @@ import torch
 
 from nutruck.datatypes.history import SimHistory
 from nutruck.scenario.schema import (
-    DT, SIM_STEPS, Area, EgoTrack, Lane, MapData, Metadata, ObjectType, Route, Scenario, Tracks, TrafficLights,
+    DT,
+    SIM_STEPS,
+    Area,
+    EgoTrack,
+    Lane,
+    MapData,
+    Metadata,
+    ObjectType,
+    Route,
+    Scenario,
+    Tracks,
+    TrafficLights,
 )
 
 LANE_W = 3.6

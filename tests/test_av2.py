@@ -15,7 +15,12 @@ import shapely
 from scipy.spatial.transform import Rotation
 
 from nutruck.scenario.av2 import (
-    AV2_EGO_LENGTH, AV2_EGO_REAR_AXLE_TO_CENTER, LICENCE, read_av2_forecasting, read_av2_map, read_av2_sensor,
+    AV2_EGO_LENGTH,
+    AV2_EGO_REAR_AXLE_TO_CENTER,
+    LICENCE,
+    read_av2_forecasting,
+    read_av2_map,
+    read_av2_sensor,
 )
 from nutruck.scenario.common import read_table_file
 from nutruck.scenario.io import load_scenarios

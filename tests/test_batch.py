@@ -7,7 +7,18 @@ import torch
 from nutruck.scenario.batch import collate
 from nutruck.scenario.common import default_window, lane_polygon
 from nutruck.scenario.schema import (
-    DT, EgoTrack, Lane, MapData, Metadata, ObjectType, Route, Scenario, ScenarioError, TrafficLights, Tracks, validate,
+    DT,
+    EgoTrack,
+    Lane,
+    MapData,
+    Metadata,
+    ObjectType,
+    Route,
+    Scenario,
+    ScenarioError,
+    Tracks,
+    TrafficLights,
+    validate,
 )
 
 

@@ -10,8 +10,8 @@ from types import SimpleNamespace
 
 import pytest
 import torch
-
 from kernel_checks import fast, kernel_calls, torch_only, without_library
+
 from nutruck.geometry import box_corners
 from nutruck.metrics import _box_kernels
 from nutruck.metrics.collisions import classify_collisions, first_overlap, overlaps

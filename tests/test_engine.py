@@ -8,13 +8,13 @@ import math
 import numpy as np
 import pytest
 import torch
-
 from engine_scenarios import PACIFICA, light_states, straight_scenario
+
 from nutruck.control import CONTROLLERS, LogPlaybackController, PurePursuitController
-from nutruck.planning import PLANNERS, ConstantVelocityPlanner, ExpertPlanner
-from nutruck.scenario.batch import collate
 from nutruck.datatypes import CHALLENGES
 from nutruck.datatypes.interfaces import MIN_HORIZON, ActionPlanner, TrajectoryPlanner
+from nutruck.planning import PLANNERS, ConstantVelocityPlanner, ExpertPlanner
+from nutruck.scenario.batch import collate
 from nutruck.scenario.schema import DT, HISTORY_STEPS, ObjectType, TrafficLightState
 from nutruck.sim.engine import Simulation, expert_history, simulate
 from nutruck.vehicle.det import DETModel

@@ -11,18 +11,17 @@ from types import SimpleNamespace
 
 import pytest
 import torch
-
 from engine_scenarios import straight_scenario
+
 from nutruck.agents.replay import replay_agents, track_counts
 from nutruck.control import PurePursuitController
 from nutruck.control.tracking import lookahead_point, planned_speed, reference_points
+from nutruck.geometry import unit
 from nutruck.planning import ExpertPlanner
 from nutruck.scenario.batch import collate
 from nutruck.scenario.schema import DT
 from nutruck.sim import vehicles
-from nutruck.geometry import unit
 from nutruck.sim.engine import Simulation, _all_finite
-
 
 # ----- replay ---------------------------------------------------------------------------------------------
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from nutruck.vehicle.det import DETModel
 from nutruck.report.fidelity import CSV_COLUMNS, write_fidelity
+from nutruck.vehicle.det import DETModel
 from nutruck.vehicle.fidelity import QUANTITIES, Trajectory, errors, run_fidelity, sine_clips
 from nutruck.vehicle.hifi import HiFiDETModel, HiFiParams, rk4_rollout, substep_controls
 

@@ -10,8 +10,9 @@ import math
 
 import pytest
 import torch
-
+from engine_scenarios import straight_scenario
 from kernel_checks import fast, kernel_calls, torch_only, without_library
+
 from nutruck import _kernels
 from nutruck.agents import _idm_kernels
 from nutruck.control import LogPlaybackController, PurePursuitController
@@ -20,8 +21,6 @@ from nutruck.scenario.batch import collate
 from nutruck.scenario.io import load_scenarios
 from nutruck.scenario.schema import TrafficLightState
 from nutruck.sim.engine import Simulation, simulate
-
-from engine_scenarios import straight_scenario
 
 pytestmark = pytest.mark.usefixtures("kernels")
 

@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 import torch
+from engine_scenarios import straight_scenario, turn_scenario
+from kernel_checks import fast, torch_only
 from scipy.optimize import minimize
 
-from engine_scenarios import straight_scenario, turn_scenario
 from nutruck.control import ILQRController, ILQRSController, PurePursuitController, build_controller
-from kernel_checks import fast, torch_only
 from nutruck.control.config import controller_params
 from nutruck.control.ilqr import ILQRParams, ILQRSolver, reference_states
 from nutruck.datatypes.interfaces import TrajectoryPlanner

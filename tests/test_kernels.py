@@ -10,8 +10,8 @@ import textwrap
 
 import pytest
 import torch
-
 from kernel_checks import kernel_calls, without_library
+
 from nutruck import _buildinfo, _kernels
 
 needs_c = pytest.mark.usefixtures("kernels")

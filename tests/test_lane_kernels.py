@@ -8,15 +8,13 @@ from types import SimpleNamespace
 
 import pytest
 import torch
-
 from kernel_checks import fast, kernel_calls, torch_only, without_library
-from nutruck import _kernels
+from metrics_fixtures import local, make_history, make_scenario, straight_path
 
 import nutruck.geometry as geometry
-from metrics_fixtures import make_history, make_scenario, straight_path, local
-from nutruck.metrics import MetricConfig, compute_metrics
+from nutruck import _kernels
+from nutruck.metrics import MetricConfig, compute_metrics, direction, lanes, progress, speed
 from nutruck.metrics import _lane_kernels as lk
-from nutruck.metrics import direction, lanes, progress, speed
 from nutruck.metrics.frame import adjacency_lists
 from nutruck.scenario.batch import collate
 

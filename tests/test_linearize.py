@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from kernel_checks import fast, torch_only
+
 from nutruck.vehicle.det import DETModel
 from nutruck.vehicle.linearize import linearize_interval, linearize_interval_torch, pattern_basis
 

@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 import torch
-
 from engine_scenarios import straight_scenario, turn_scenario
+
 from nutruck.control import LQRController, LQRParams, controller_params
 from nutruck.control.lqr import _velocity_system, fit_profiles
 from nutruck.metrics.tracking import tracking_errors

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 import torch
-
 from metrics_fixtures import LANE_W, local, make_history, make_scenario, road_map, straight_lane, straight_path
+
 from nutruck.metrics import MetricConfig, compute_metrics, summarize
 from nutruck.metrics.collisions import first_overlap
 from nutruck.metrics.comfort import savgol

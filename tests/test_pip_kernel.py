@@ -6,8 +6,8 @@ import math
 
 import pytest
 import torch
-
 from kernel_checks import fast, kernel_calls, torch_only, without_library
+
 from nutruck import _kernels, _pip_kernel
 from nutruck.geometry import points_in_polygons, points_in_polygons_sparse, points_polygon_boundary_distance, polygon_bounds
 

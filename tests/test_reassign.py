@@ -10,11 +10,26 @@ import pytest
 from nutruck.scenario.av2 import read_av2_forecasting, read_av2_sensor
 from nutruck.scenario.common import lane_polygon
 from nutruck.scenario.reassign import (
-    MIN_EGO_DISTANCE, MIN_EGO_STEPS, MIN_ROUTE_COVERAGE, candidate_ego_tracks, reassign_ego, reassigned_scenarios,
+    MIN_EGO_DISTANCE,
+    MIN_EGO_STEPS,
+    MIN_ROUTE_COVERAGE,
+    candidate_ego_tracks,
+    reassign_ego,
+    reassigned_scenarios,
     route_coverage,
 )
 from nutruck.scenario.schema import (
-    DT, EgoTrack, Lane, MapData, Metadata, ObjectType, Route, Scenario, ScenarioError, TrafficLights, Tracks,
+    DT,
+    EgoTrack,
+    Lane,
+    MapData,
+    Metadata,
+    ObjectType,
+    Route,
+    Scenario,
+    ScenarioError,
+    Tracks,
+    TrafficLights,
 )
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "av2"

@@ -16,17 +16,27 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from nutruck.planning import PLANNERS
-from nutruck.scenario.schema import (
-    DT, Area, EgoTrack, Lane, MapData, Metadata, Route, Scenario, TrafficLights, Tracks, validate,
-)
 from nutruck.benchmark import kept_list
 from nutruck.benchmark.kept_list import feasibility_entries, read_kept_list, write_kept_list
 from nutruck.benchmark.runner import RunConfigError, load_rollout, run_benchmark, safe_id
 from nutruck.datatypes import CHALLENGES
 from nutruck.datatypes.interfaces import MIN_HORIZON, TrajectoryPlanner
+from nutruck.planning import PLANNERS
 from nutruck.report.tables import summary_table, write_summary
 from nutruck.scenario.io import DEFAULT_DATA
+from nutruck.scenario.schema import (
+    DT,
+    Area,
+    EgoTrack,
+    Lane,
+    MapData,
+    Metadata,
+    Route,
+    Scenario,
+    Tracks,
+    TrafficLights,
+    validate,
+)
 
 CONTROLLER = "pure-pursuit"
 

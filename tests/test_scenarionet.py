@@ -13,7 +13,11 @@ import shapely
 from nutruck.scenario import mapgeom
 from nutruck.scenario.io import detect, load_scenarios
 from nutruck.scenario.scenarionet import (
-    DRIVABLE_MARGIN_M, LICENCE, NUSCENES_REAR_AXLE_TO_CENTER, read_scenarionet, safe_load,
+    DRIVABLE_MARGIN_M,
+    LICENCE,
+    NUSCENES_REAR_AXLE_TO_CENTER,
+    read_scenarionet,
+    safe_load,
 )
 from nutruck.scenario.schema import DEFAULT_SPEED_LIMITS, DT, LaneType, ObjectType, ScenarioError, TrafficLightState
 

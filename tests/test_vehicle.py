@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import math
 
+import kernel_checks
 import pytest
 import torch
 from scipy.integrate import solve_ivp
 
-import kernel_checks
-from nutruck.vehicle import (ACTION_DIMS, BicycleParams, DETModel, DETParams, KinematicBicycle, ParamsError,
-                             expand_action, load_params, reduce_control)
+from nutruck.vehicle import ACTION_DIMS, BicycleParams, DETModel, DETParams, KinematicBicycle, ParamsError, expand_action, load_params, reduce_control
 from nutruck.vehicle.params import DEFAULT_PARAMS_PATH
 from nutruck.vehicle.poses import car_pose_from_state, car_state_from_pose, det_pose_from_state, det_state_from_pose
 

@@ -40,9 +40,9 @@ from dataclasses import dataclass
 
 import torch
 
+from .. import _kernels
 from ..geometry import box_corners, boxes_overlap, lane_polygons, points_in_polygons, project_on_polylines, wrap_angle
 from ..scenario.schema import DT, ObjectType, TrafficLightState
-from .. import _kernels
 from . import _idm_kernels
 from .replay import AgentTracks
 

@@ -96,7 +96,8 @@ def read_kept_list(path: Path) -> dict[str, dict]:
         for r in csv.DictReader(path.read_text().splitlines()):
             if "id" not in r or "kept" not in r:
                 raise ScenarioError(f"{path}: a kept-list CSV needs the columns id and kept")
-            entries.append({"id": r["id"], "source": r.get("source", ""), "kept": r["kept"].strip().lower() in ("true", "1", "yes"), "reason": r.get("reason", "")})
+            kept = r["kept"].strip().lower() in ("true", "1", "yes")
+            entries.append({"id": r["id"], "source": r.get("source", ""), "kept": kept, "reason": r.get("reason", "")})
     else:
         try:
             data = json.loads(path.read_text())

@@ -381,7 +381,8 @@ def load_rollout(run_dir: Path, scenario_id: str, challenge: str | None = None) 
         if p.exists():
             with np.load(p) as z:
                 return {k: z[k] for k in z.files}
-    raise FileNotFoundError(f"{run_dir}: no rollout of {scenario_id!r}" + (f" in challenge {challenge!r}" if challenge else "") + " (was it run with save_rollouts, or did it fail?)")
+    where = f" in challenge {challenge!r}" if challenge else ""
+    raise FileNotFoundError(f"{run_dir}: no rollout of {scenario_id!r}{where} (was it run with save_rollouts, or did it fail?)")
 
 
 def read_results(out_dir: Path) -> pd.DataFrame:

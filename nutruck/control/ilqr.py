@@ -24,8 +24,8 @@ bound inside the actuator's ``+-steer_max``), solved in the
 backward pass by a projected-Newton box QP (Tassa et al., 2014) and enforced in the forward pass by
 clamping; a batched backtracking line search (every step length tried at once, each scenario keeping the
 longest that decreases its cost by the Armijo rule); a fixed iteration budget with per-scenario early stop
-(an iteration, or the decrease the backward pass expects of the next, below ``tolerance`` of the cost); warm start from the previous step's solution shifted by one
-interval.  At the window's first step the engine applies the first action without ramp or rate limit, and
+(an iteration, or the decrease the backward pass expects of the next, below ``tolerance`` of the cost); warm start from
+the previous step's solution shifted by one interval.  At the window's first step the engine applies the first action without ramp or rate limit, and
 so does the model here.
 
 ``docs/control.md`` gives the reference-state construction, the weights and how they were chosen.
@@ -33,7 +33,6 @@ so does the model here.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 

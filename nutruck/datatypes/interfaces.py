@@ -13,7 +13,8 @@ Poses are those of the **box centre** of the simulated ego (the truck, or the re
 radians, velocities in the map frame unless said otherwise.
 
 Shapes: B scenarios, A agents (the batch's track slots), K = ``HISTORY_STEPS + 1`` history samples
-(:data:`nutruck.scenario.schema.HISTORY_STEPS`, 2 s; oldest first, the last one is the current sample), T log samples, D the vehicle state size, C the control size.
+(:data:`nutruck.scenario.schema.HISTORY_STEPS`, 2 s; oldest first, the last one is the current sample), T log samples,
+D the vehicle state size, C the control size.
 """
 
 from __future__ import annotations

@@ -26,6 +26,7 @@ import torch
 
 from .._kernels import library, norm2_mode, parallel, ptr, variant
 
+
 def _u8(t: torch.Tensor) -> torch.Tensor:
     return t.contiguous().view(torch.uint8) if t.dtype == torch.bool else t.to(torch.uint8).contiguous()
 

@@ -17,8 +17,8 @@ from enum import IntEnum
 
 import torch
 
-from ..geometry import box_corners, boxes_overlap, segment_box_overlap
 from .. import _kernels
+from ..geometry import box_corners, boxes_overlap, segment_box_overlap
 from ..scenario.schema import AGENT_TYPES, ObjectType
 from . import _box_kernels
 from .config import MetricConfig

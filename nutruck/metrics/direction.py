@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import torch
 
-from ..geometry import project_on_polylines
 from .. import _kernels
+from ..geometry import project_on_polylines
 from . import _lane_kernels
 from .config import MetricConfig
 from .frame import MapView, MetricFrame
 from .lanes import first_index
-
 
 BUCKETS = (8, 16, 32, 64)
 """Centre-line lengths (points) by which :func:`baseline_arc` groups its points: each group is projected on

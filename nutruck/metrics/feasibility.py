@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import torch
 
+from ..datatypes.history import SimHistory
 from ..scenario.batch import ScenarioBatch
 from ..scenario.schema import ObjectType
-from ..datatypes.history import SimHistory
 from .collisions import overlaps
 from .config import MetricConfig
 from .frame import build_frame

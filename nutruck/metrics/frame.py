@@ -12,11 +12,11 @@ from dataclasses import dataclass
 
 import torch
 
-from ..geometry import box_corners, points_in_polygons_sparse, polygon_bounds
-from ..scenario.batch import ScenarioBatch
 from .. import _kernels
 from ..datatypes.history import SimHistory
 from ..datatypes.placement import log_offset, place_on_log
+from ..geometry import box_corners, points_in_polygons_sparse, polygon_bounds
+from ..scenario.batch import ScenarioBatch
 from . import _lane_kernels
 from .config import MetricConfig
 from .lanes import nonempty

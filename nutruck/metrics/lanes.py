@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import torch
 
-from ..geometry import points_polygon_boundary_distance
 from .. import _kernels
+from ..geometry import points_polygon_boundary_distance
 from . import _lane_kernels
 
 

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ..geometry import project_on_polylines
 from .. import _kernels
+from ..geometry import project_on_polylines
 from . import _lane_kernels
 from .config import MetricConfig
 from .frame import MapView, MetricFrame

@@ -41,7 +41,8 @@ def draw_map(ax, map_data: MapData, bounds: tuple[float, float, float, float] | 
     areas = [a.polygon - o for a in map_data.drivable_areas if len(a.polygon) >= 3 and keep(a.polygon)]
     ax.add_collection(PolyCollection(areas, facecolors="#e8e8e8", edgecolors="none", zorder=0))
     lanes = [l for l in map_data.lanes.values() if keep(l.polygon)]
-    ax.add_collection(PolyCollection([l.polygon - o for l in lanes if len(l.polygon) >= 3], facecolors="#d4d9e0", edgecolors="#b0b6bf", linewidths=0.3, zorder=1))
+    lane_rings = [l.polygon - o for l in lanes if len(l.polygon) >= 3]
+    ax.add_collection(PolyCollection(lane_rings, facecolors="#d4d9e0", edgecolors="#b0b6bf", linewidths=0.3, zorder=1))
     cross = [a.polygon - o for a in map_data.crosswalks if len(a.polygon) >= 3 and keep(a.polygon)]
     ax.add_collection(PolyCollection(cross, facecolors="none", edgecolors="#444444", hatch="////", linewidths=0.5, zorder=2))
     ax.add_collection(LineCollection([l.centerline - o for l in lanes if not l.is_connector], colors="#8a93a0", linewidths=0.5, zorder=2))

@@ -38,12 +38,30 @@ import shapely
 
 from . import mapgeom
 from .common import (
-    centerline_from_boundaries, default_window, derive_route, interp_track, lane_polygon, read_table_file,
-    unwrap_heading, velocity_from_positions,
+    centerline_from_boundaries,
+    default_window,
+    derive_route,
+    interp_track,
+    lane_polygon,
+    read_table_file,
+    unwrap_heading,
+    velocity_from_positions,
 )
 from .schema import (
-    DEFAULT_SPEED_LIMITS, DT, Area, EgoTrack, Lane, LaneType, MapData, Metadata, ObjectType, Scenario,
-    ScenarioError, TrafficLights, Tracks, validate,
+    DEFAULT_SPEED_LIMITS,
+    DT,
+    Area,
+    EgoTrack,
+    Lane,
+    LaneType,
+    MapData,
+    Metadata,
+    ObjectType,
+    Scenario,
+    ScenarioError,
+    Tracks,
+    TrafficLights,
+    validate,
 )
 
 LICENCE = "CC BY-NC-SA 4.0 (Argoverse 2, Argo AI)"

@@ -283,7 +283,8 @@ def crop_map(s: Scenario, radius: float = CROP_RADIUS, reach: float | None = Non
     return dataclasses.replace(s.map, lanes=kept, drivable_areas=clip(s.map.drivable_areas), intersections=clip(s.map.intersections))
 
 
-def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu", max_points: int = 128, crop_radius: float | None = CROP_RADIUS) -> ScenarioBatch:
+def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu", max_points: int = 128,
+            crop_radius: float | None = CROP_RADIUS) -> ScenarioBatch:
     """Pad and stack scenarios.  Every lane centreline is reduced by :func:`fit_polyline` to at most
     ``max_points`` of its own vertices (only the vertices within ``LINE_TOLERANCE`` of the simplified
     line go, unless the budget forces a larger tolerance), its boundaries are sampled at the same
@@ -335,8 +336,11 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
     fitted = _fit_all(centre, max_points)
     cl, pv = _pad_polylines(fitted)
     # the boundaries get one point per fitted centreline point, so that lane_point_valid holds for all three
-    lb, _ = _pad_polylines([[_like_centerline(l.left_boundary - origin[b], c, q) for l, c, q in zip(x, centre[b], fitted[b])] for b, x in enumerate(lane_lists)])
-    rb, _ = _pad_polylines([[_like_centerline(l.right_boundary - origin[b], c, q) for l, c, q in zip(x, centre[b], fitted[b])] for b, x in enumerate(lane_lists)])
+    def boundary(side: str) -> list[list[np.ndarray]]:
+        return [[_like_centerline(getattr(l, side) - origin[b], c, q) for l, c, q in zip(x, centre[b], fitted[b])]
+                for b, x in enumerate(lane_lists)]
+    lb, _ = _pad_polylines(boundary("left_boundary"))
+    rb, _ = _pad_polylines(boundary("right_boundary"))
     lp, lpv = _pad_polylines(_fit_all([[l.polygon - origin[b] for l in x] for b, x in enumerate(lane_lists)], 4 * max_points, ring=True))
     lane_valid = np.zeros((B, L), bool)
     speed = np.zeros((B, L))

@@ -37,8 +37,21 @@ import numpy as np
 from . import mapgeom
 from .common import centerline_from_boundaries, default_window, interp_track, lane_polygon, uniform_times
 from .schema import (
-    DEFAULT_SPEED_LIMITS, Area, Lane, LaneType, MapData, Metadata, ObjectType, Route, Scenario, ScenarioError,
-    StopLine, TrafficLights, TrafficLightState, Tracks, validate,
+    DEFAULT_SPEED_LIMITS,
+    Area,
+    Lane,
+    LaneType,
+    MapData,
+    Metadata,
+    ObjectType,
+    Route,
+    Scenario,
+    ScenarioError,
+    StopLine,
+    Tracks,
+    TrafficLights,
+    TrafficLightState,
+    validate,
 )
 from .synthetic_expert import goal_pose, synthetic_expert
 

@@ -37,8 +37,18 @@ from . import nuplan_format as nf
 from .common import derive_route, reach_distance, unwrap_heading
 from .nuplan_map import MapIds, read_nuplan_map, resolve_map
 from .schema import (
-    DT, EgoTrack, MapData, Metadata, ObjectType, Route, Scenario, ScenarioError, TrafficLights, TrafficLightState,
-    Tracks, validate,
+    DT,
+    EgoTrack,
+    MapData,
+    Metadata,
+    ObjectType,
+    Route,
+    Scenario,
+    ScenarioError,
+    Tracks,
+    TrafficLights,
+    TrafficLightState,
+    validate,
 )
 
 LICENCE = "nuPlan dataset licence (CC BY-NC-SA 4.0, Motional)"

@@ -30,8 +30,22 @@ import numpy as np
 from . import mapgeom
 from .common import default_window, derive_route, unwrap_heading, velocity_from_positions
 from .schema import (
-    DEFAULT_SPEED_LIMITS, DT, Area, EgoTrack, Lane, LaneType, MapData, Metadata, ObjectType, Scenario, ScenarioError,
-    StopLine, TrafficLights, TrafficLightState, Tracks, validate,
+    DEFAULT_SPEED_LIMITS,
+    DT,
+    Area,
+    EgoTrack,
+    Lane,
+    LaneType,
+    MapData,
+    Metadata,
+    ObjectType,
+    Scenario,
+    ScenarioError,
+    StopLine,
+    Tracks,
+    TrafficLights,
+    TrafficLightState,
+    validate,
 )
 
 LICENCE = "CC BY-NC-SA 4.0 (nuScenes)"

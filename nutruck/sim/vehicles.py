@@ -15,10 +15,10 @@ import torch
 
 from ..datatypes import VEHICLES
 from ..scenario.schema import DT
+from ..vehicle import params as params_file
 from ..vehicle import poses
 from ..vehicle.bicycle import KinematicBicycle
 from ..vehicle.det import DETModel
-from ..vehicle import params as params_file
 from ..vehicle.params import BicycleParams, DETParams
 
 

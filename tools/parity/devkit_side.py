@@ -51,11 +51,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+import nuplan
 import pandas as pd
 from hydra.utils import instantiate
-from omegaconf import OmegaConf
-
-import nuplan
 from nuplan.common.actor_state.ego_state import EgoState
 from nuplan.common.actor_state.state_representation import StateSE2, StateVector2D
 from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter
@@ -69,6 +67,7 @@ from nuplan.planning.simulation.simulation_time_controller.step_simulation_time_
     StepSimulationTimeController,
 )
 from nuplan.planning.utils.multithreading.worker_sequential import Sequential
+from omegaconf import OmegaConf
 
 CONF = Path(nuplan.__file__).resolve().parent / "planning" / "script" / "config"
 PLANNERS = ("log_future", "idm")
