@@ -110,9 +110,11 @@ def _ang(a, b):
 
 
 def assert_round_trip(s, r):
-    """read(write(s)) == s over the steps the reader returns: up to 2 s of history and the window."""
+    """read(write(s)) == s over the steps the reader returns: up to 2 s of history, the window and up to 8 s of the
+    log after it."""
     h = min(s.sim_start_index, 20)
-    a, b = s.sim_start_index - h, s.sim_start_index + s.sim_num_steps + 1
+    a = s.sim_start_index - h
+    b = min(s.num_steps, s.sim_start_index + s.sim_num_steps + 1 + 80)
     assert (r.sim_start_index, r.sim_num_steps, r.num_steps) == (h, s.sim_num_steps, b - a)
     assert r.start_time_us == s.start_time_us + a * int(DT * 1e6)
     # ego

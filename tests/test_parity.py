@@ -47,7 +47,7 @@ DEVKIT_RUNS = Path(__file__).resolve().parent / "data" / "parity"
 sys.path.insert(0, str(ROOT / "tools" / "parity"))
 
 import nutruck_side  # noqa: E402  (tools/parity: nuTruck's side of the parity runs)
-from scenes import SPEED_LIMITS, straight_road, with_speed_limits  # noqa: E402
+from scenes import SPEED_LIMITS, straight_road, with_ego_future, with_speed_limits  # noqa: E402
 
 COLUMNS = METRICS + ("score",)
 # devkit e9241677, closed_loop_nonreactive_agents_weighted_average, planner log_future_planner with the
@@ -277,3 +277,29 @@ def test_an_ego_far_ahead_of_the_expert_stays_on_the_road_as_in_the_devkit(tmp_p
     (dk,) = devkit.values()
     # the expert ends at x = 85 m, the map around its path at 185 m; the ego's rear axle ends past 230 m
     assert dk["scores"]["drivable_area_compliance"] == 1.0 and dk["ego"]["rear_axle"][-1][0] > 230.0
+
+
+def test_nutrucks_lqr_closed_loop_drives_where_the_devkits_does(scenes, tmp_path):
+    """nuTruck's own car closed loop, the ``log-future`` planner + nuPlan's LQR tracker and kinematic bicycle
+    (``nutruck.control.lqr``), on the same logs as the devkit's LogFuturePlanner + TwoStageController: the rear
+    axle within 1 mm at every sample the devkit records, the heading within 1e-5 rad, the scores within 1e-5.
+    The logs carry the ego's record 8.5 s past their end (``scenes.with_ego_future``) so that the devkit's
+    planner never runs out of future (docs/parity.md)."""
+    import numpy as np
+
+    devkit = json.loads((DEVKIT_RUNS / "devkit_lqr_ego_future.json").read_text())
+    assert devkit["meta"]["planner"] == "log_future" and devkit["meta"]["controller"] == "two_stage"
+    write_nuplan([with_ego_future(s) for s in scenes], tmp_path, strict=True)
+    ours = nutruck_side.evaluate(tmp_path, closed_loop="log-future:lqr")
+    assert set(ours) == set(devkit["scenarios"])
+    moved = []
+    for name, dk in devkit["scenarios"].items():
+        a, b = np.array(dk["ego"]["rear_axle"]), np.array(ours[name]["ego"]["rear_axle"])
+        assert len(a) == 150 and len(b) == 151, name
+        d = np.linalg.norm(a[:, :2] - b[:150, :2], axis=1)
+        assert d.max() < 1e-3, f"{name}: {d.max():.2e} m at sample {d.argmax()}"
+        assert np.abs((a[:, 2] - b[:150, 2] + np.pi) % (2 * np.pi) - np.pi).max() < 1e-5, name
+        for c in COLUMNS:
+            assert ours[name][c] == pytest.approx(dk["scores"][c], abs=1e-5), (name, c)
+        moved.append(np.linalg.norm(a[-1, :2] - a[0, :2]))
+    assert sorted(moved)[1] > 15.0  # every car but scene-0553's (its expert stands) drives: not a comparison of standing cars

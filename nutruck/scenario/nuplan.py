@@ -8,9 +8,10 @@ What it reads, as the nuPlan devkit does (reference: docs/data.md, "nuPlan forma
   it wrote untagged);
 * the window is ``[t_tag - 3 s, t_tag + 12 s]`` of the ``MergedPointCloud`` lidar_pcs, every second one taken
   (20 Hz -> 10 Hz, nuPlan's ``(row - 1) % 2 = 0``), plus up to 2 s of history before it, every second lidar_pc
-  counting back from the window start; the samples are put on the uniform 10 Hz grid from the first one
-  (real nuPlan lidar timestamps deviate from it by a few ms, which nuPlan's own 0.1 s database interval
-  ignores as well); nothing after the window is read;
+  counting back from the window start, and up to 8 s of the log after it (``FUTURE_US``, the horizon of nuPlan's
+  ``LogFuturePlanner``, which reads the recorded ego past the window's end), every second lidar_pc; the samples
+  are put on the uniform 10 Hz grid from the first one (real nuPlan lidar timestamps deviate from it by a few
+  ms, which nuPlan's own 0.1 s database interval ignores as well);
 * the ego: ``ego_pose`` is the rear-axle pose with vehicle-frame velocities; the box centre lies
   ``rear_axle_to_center`` ahead, and its velocity adds the yaw rate (``angular_rate_z``) times that lever arm.
   Real nuPlan logs get the Pacifica's dimensions (:class:`.nuplan_format.Pacifica`); logs written by
@@ -148,8 +149,9 @@ def _read_log(con: sqlite3.Connection, path: Path, map_root: Path | None) -> lis
     return out
 
 
-def _select(pc_time: np.ndarray, tag: int) -> tuple[np.ndarray, int]:
-    """lidar_pc indices of history + window for the tag at index ``tag``, and the number of history samples."""
+def _select(pc_time: np.ndarray, tag: int) -> tuple[np.ndarray, int, int]:
+    """lidar_pc indices of history + window + future for the tag at index ``tag``, the number of history samples
+    and the number of window samples."""
     t_tag = pc_time[tag]
     win = np.flatnonzero((pc_time >= t_tag - nf.TAG_OFFSET_US) & (pc_time <= t_tag + nf.WINDOW_US - nf.TAG_OFFSET_US))
     win = win[::2]
@@ -160,7 +162,12 @@ def _select(pc_time: np.ndarray, tag: int) -> tuple[np.ndarray, int]:
     while k >= 0 and len(hist) < nf.HISTORY_US // int(DT * 1e6) and pc_time[k] >= pc_time[start] - nf.HISTORY_US - tol:
         hist.append(k)
         k -= 2
-    return np.concatenate([np.array(hist[::-1], np.int64), win]), len(hist)
+    fut = []
+    k = win[-1] + 2
+    while k < len(pc_time) and len(fut) < nf.FUTURE_US // int(DT * 1e6) and pc_time[k] <= pc_time[win[-1]] + nf.FUTURE_US + tol:
+        fut.append(k)
+        k += 2
+    return np.concatenate([np.array(hist[::-1], np.int64), win, np.array(fut, np.int64)]), len(hist), len(win)
 
 
 def _in(con, sql: str, keys: list) -> list:
@@ -184,11 +191,11 @@ def _ego_centre(rows, d: float) -> tuple[np.ndarray, ...]:
 
 
 def _scenario(con, path, meta, log_name, location, pcs, pc_time, tag, types, full_map: MapData, ids: MapIds) -> Scenario:
-    sel, n_hist = _select(pc_time, tag)
+    sel, n_hist, n_win = _select(pc_time, tag)
     T = len(sel)
     tag_hex = pcs[tag][0].hex()
     sid = f"nuplan:{log_name}:{tag_hex}"
-    if T - n_hist < 2:
+    if n_win < 2:
         raise ScenarioError(f"{path}: scenario {tag_hex}: its window holds a single lidar_pc, nothing to simulate")
     sel_tok = [pcs[i][0] for i in sel]
     pos = {t: i for i, t in enumerate(sel_tok)}
@@ -284,7 +291,7 @@ def _scenario(con, path, meta, log_name, location, pcs, pc_time, tag, types, ful
         gx, gy, gh, _, _ = _ego_centre([g], d)
         goal = np.array([gx[0], gy[0], gh[0]])
 
-    map_data = full_map if ids.nutruck else _crop(full_map, ego, tracks, n_hist, reach_distance(T - 1 - n_hist))
+    map_data = full_map if ids.nutruck else _crop(full_map, ego, tracks, n_hist, reach_distance(n_win - 1))
     if "route" in meta:  # a log written by nuTruck: its scenario's own route (the scene's runs on past it)
         route = Route(list(meta["route"]["lane_ids"]), list(meta["route"].get("roadblock_ids", roadblocks)),
                       bool(meta["route"]["derived"]))
@@ -304,7 +311,7 @@ def _scenario(con, path, meta, log_name, location, pcs, pc_time, tag, types, ful
                   licence=meta.get("licence", LICENCE) or LICENCE, tags=kept_tags,
                   ego_track_id=meta.get("ego_track_id", "ego"), log_name=log_name, extra=extra)
     return validate(Scenario(sid, map_data, tracks, ego, lights, route, goal, int(pc_time[sel[0]]), n_hist,
-                             T - 1 - n_hist, md))
+                             n_win - 1, md))
 
 
 def _crop(m: MapData, ego: EgoTrack, tracks: Tracks, start: int, reach: float) -> MapData:

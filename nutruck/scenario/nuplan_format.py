@@ -90,6 +90,9 @@ TAG_OFFSET_US = 3_000_000
 
 WINDOW_US = 15_000_000
 HISTORY_US = 2_000_000
+FUTURE_US = 8_000_000
+"""The log after the window that the reader keeps: nuPlan's ``LogFuturePlanner`` (and so the devkit's expert
+trajectory for a tracker) reads the recorded ego up to its 8 s horizon past the window's end."""
 
 UNTAGGED_SCENARIO_TYPE = "medium_magnitude_speed"
 """The scenario type the writer tags an untagged scenario with.  nuPlan has no "untagged" type: the devkit

@@ -79,6 +79,27 @@ def compare(dk: dict, nt: dict, tol: float) -> dict:
             "max": max(worst.values())}
 
 
+def pose_diffs(devkit_path: str, nutruck_path: str) -> dict:
+    """Per scene, where the nuTruck run carries its ego (``nutruck_side.py --closed-loop``): the largest distance
+    between the two rear-axle positions over the samples both have (the devkit's history stops one sample
+    short), the sample where it is, and the largest heading difference.  Empty for playback and replay runs."""
+    import numpy as np
+
+    dk = json.loads(Path(devkit_path).read_text())["scenarios"]
+    nt = json.loads(Path(nutruck_path).read_text())["scenarios"]
+    out = {}
+    for name in sorted(nt):
+        if "ego" not in nt[name]:
+            continue
+        a, b = np.array(dk[name]["ego"]["rear_axle"], np.float64), np.array(nt[name]["ego"]["rear_axle"], np.float64)
+        n = min(len(a), len(b))
+        d = np.linalg.norm(a[:n, :2] - b[:n, :2], axis=1)
+        dh = np.abs((a[:n, 2] - b[:n, 2] + np.pi) % (2 * np.pi) - np.pi)
+        out[name] = {"max_m": float(d.max()), "at_sample": int(d.argmax()), "mean_m": float(d.mean()),
+                     "max_heading": float(dh.max()), "samples": n}
+    return out
+
+
 def short(name: str) -> str:
     return name.removeprefix("scenarionet_")
 
@@ -88,6 +109,7 @@ def main(argv=None) -> int:
     p.add_argument("devkit")
     p.add_argument("nutruck")
     p.add_argument("--tol", type=float, default=1e-3)
+    p.add_argument("--pos-tol", type=float, default=0.05, help="m: the ego positions of a nuTruck closed loop")
     p.add_argument("-v", "--verbose", action="store_true")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
@@ -100,13 +122,20 @@ def main(argv=None) -> int:
         print(f"  OVER {args.tol:g}: {short(name)} {c}: devkit {a} nuTruck {b}")
     for name, c, a, b in res["statistics_differ"]:
         print(f"  STATISTIC DIFFERS: {short(name)} {c}: devkit {a} nuTruck {b}")
+    poses = pose_diffs(args.devkit, args.nutruck)
+    res["poses"] = poses
+    far = {k: v for k, v in poses.items() if v["max_m"] > args.pos_tol}
+    if poses:
+        print("ego positions, largest |diff| per scene: " + ", ".join(f"{short(k)} {v['max_m']:.1e} m" for k, v in poses.items()))
+    for k, v in far.items():
+        print(f"  POSITION OVER {args.pos_tol:g} m: {short(k)} {v['max_m']:.3g} m at sample {v['at_sample']}")
     if args.verbose:
         for name, c, a, b, d in res["cells"]:
             print(f"  {short(name)} {c}: devkit {a:.7g} nuTruck {b:.7g} |diff| {d:.1e}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(res, indent=1, default=str))
-    ok = not res["over"] and not res["statistics_differ"]
+    ok = not res["over"] and not res["statistics_differ"] and not far
     print("PASS" if ok else "FAIL")
     return 0 if ok else 1
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from compare import COLUMNS, compare, load, short  # noqa: E402
+from compare import COLUMNS, compare, load, pose_diffs, short  # noqa: E402
 from run_all import VARIANTS, devkit_json  # noqa: E402
 
 SHORT = {"no_ego_at_fault_collisions": "collisions", "drivable_area_compliance": "drivable",
@@ -117,6 +117,20 @@ def speed(run: Run) -> str:
                   "devkit violations", "devkit max overspeed (m/s)"], rows, 2)
 
 
+def trajectory(run: Run, name: str) -> str:
+    """Per scene: the two closed loops' ego positions and headings sample by sample, and their scores."""
+    v, dk, nt, _ = run.need(name)
+    poses = pose_diffs(str(devkit_json(run.dir, v)), str(run.dir / "nutruck" / f"{v.name}.json"))
+    rows = []
+    for scene in dk:
+        p = poses[scene]
+        worst = max(abs(dk[scene][c] - nt[scene][c]) for c in COLUMNS)
+        rows.append([short(scene), str(p["samples"]), e(p["max_m"]), str(p["at_sample"]), e(p["mean_m"]), e(p["max_heading"]),
+                     g(dk[scene]["score"]), g(nt[scene]["score"]), e(worst)])
+    return table(["scene", "samples", "largest position diff (m)", "at sample", "mean (m)", "largest heading diff (rad)",
+                  "score devkit", "score nuTruck", "largest metric diff"], rows, 1)
+
+
 TABLES = {
     "summary": summary,
     "playback": lambda run: per_scene(run, "playback"),
@@ -124,6 +138,7 @@ TABLES = {
     "speed": speed,
     "closed-loop": lambda run: scores(run, ["log_future-two_stage", "idm-two_stage"]),
     "faster": lambda run: scores(run, ["straight-faster3", "faster3"]),
+    "lqr-trajectory": lambda run: trajectory(run, "lqr-ego-future"),
 }
 
 

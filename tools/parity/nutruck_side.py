@@ -1,6 +1,6 @@
 """nuTruck's side of the parity runs (run with nuTruck's venv): the same nuPlan logs -> nuTruck's metrics -> JSON.
 
-``nutruck_side.py LOGS OUT_JSON [--offset M | --replay DEVKIT_JSON] [--float32]``
+``nutruck_side.py LOGS OUT_JSON [--offset M | --replay DEVKIT_JSON | --closed-loop PLANNER:CONTROLLER] [--float32]``
 
 Every log is read with ``read_nuplan``, the scenes are collated together (``collate(..., dtype=float64)``,
 the project's defaults otherwise) and run with ``simulate(batch, ExpertPlanner(), LogPlaybackController(),
@@ -12,7 +12,12 @@ MetricConfig(nuplan_parity=True))``.  Before the metrics the ego of the history 
 * ``--replay DEVKIT_JSON``: replaced by the devkit's ego of that run, sample by sample (its centre pose,
   the centre velocity ``v_rear + w x d`` in the map frame, the rear-axle acceleration and the yaw rate, which
   is what nuTruck's nuPlan-mode comfort signals read): the devkit's closed-loop trajectories (two-stage
-  controller, IDM planner, the faster ego) scored by nuTruck's metrics on nuTruck's map.
+  controller, IDM planner, the faster ego) scored by nuTruck's metrics on nuTruck's map; or
+* ``--closed-loop PLANNER:CONTROLLER`` (e.g. ``log-future:lqr``): nuTruck's own closed loop instead of the
+  playback, the planner from ``nutruck.planning.PLANNERS`` and the controller ``build_controller(CONTROLLER)``
+  (a car controller: nuPlan's LQR tracker drives the kinematic bicycle), non-reactive; each scene's record
+  then also holds ``ego.rear_axle``, the ego's rear-axle pose at every sample in the map frame (the devkit
+  side's format), which ``compare.py`` compares sample by sample.
 
 Output: per log name, the eight metrics and ``score``, the six comfort sub-checks, ``min_time_to_collision``,
 ``ego_progress``, ``expert_progress`` and ``at_fault_collisions``.
@@ -29,9 +34,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from nutruck.control import build_controller
 from nutruck.control.log_playback import LogPlaybackController
 from nutruck.metrics import COMFORT_CHECKS, METRICS, compute_metrics
 from nutruck.metrics.config import MetricConfig
+from nutruck.planning import PLANNERS
 from nutruck.planning.expert import ExpertPlanner
 from nutruck.scenario.batch import collate
 from nutruck.scenario.nuplan import read_nuplan
@@ -94,13 +101,32 @@ def replayed(history, batch, names: list[str], devkit: dict):
     return replace(history, ego_xy=xy, ego_heading=heading, ego_vel=vel, ego_accel=acc, ego_yaw_rate=yaw)
 
 
-def evaluate(logs: Path, offset: float = 0.0, replay: dict | None = None, dtype=torch.float64) -> dict:
+def rear_axle_poses(history, batch, b: int) -> list[list[float]]:
+    """The ego's rear-axle poses ``[x, y, heading]`` (map frame) at the valid samples of scenario ``b``."""
+    n = int(history.sample_valid[b].sum())
+    d = float(history.rear_axle_to_center[b])
+    xy = history.ego_xy[b, :n].double().numpy() + batch.origin[b]
+    h = history.ego_heading[b, :n].double().numpy()
+    rear = np.stack([xy[:, 0] - d * np.cos(h), xy[:, 1] - d * np.sin(h), h], 1)
+    return [[round(float(v), 6) for v in row] for row in rear]
+
+
+def evaluate(logs: Path, offset: float = 0.0, replay: dict | None = None, dtype=torch.float64,
+             closed_loop: str | None = None) -> dict:
     names, scenes = read_logs(logs)
     batch = collate(scenes, dtype=dtype)
-    history = simulate(batch, ExpertPlanner(), LogPlaybackController(), challenge="nonreactive", vehicle="car")
-    history = replayed(history, batch, names, replay) if replay is not None else shifted(history, offset)
+    if closed_loop is not None:
+        planner, controller = closed_loop.split(":")
+        history = simulate(batch, PLANNERS[planner](), build_controller(controller), challenge="nonreactive", vehicle="car")
+    else:
+        history = simulate(batch, ExpertPlanner(), LogPlaybackController(), challenge="nonreactive", vehicle="car")
+        history = replayed(history, batch, names, replay) if replay is not None else shifted(history, offset)
     m = compute_metrics(history, batch, MetricConfig(nuplan_parity=True))
-    return {name: {k: float(m[k][i]) for k in KEYS} for i, name in enumerate(names)}
+    out = {name: {k: float(m[k][i]) for k in KEYS} for i, name in enumerate(names)}
+    if closed_loop is not None:
+        for i, name in enumerate(names):
+            out[name]["ego"] = {"rear_axle": rear_axle_poses(history, batch, i)}
+    return out
 
 
 def main(argv=None) -> int:
@@ -110,11 +136,13 @@ def main(argv=None) -> int:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--offset", type=float, default=0.0)
     g.add_argument("--replay", default=None, help="a devkit_side.py JSON whose ego to score")
+    g.add_argument("--closed-loop", default=None, metavar="PLANNER:CONTROLLER", help="nuTruck's own closed loop (car), e.g. log-future:lqr")
     p.add_argument("--float32", action="store_true", help="collate in float32 (the project's default dtype)")
     args = p.parse_args(argv)
     replay = json.loads(Path(args.replay).read_text()) if args.replay else None
-    res = evaluate(Path(args.logs), args.offset, replay, torch.float32 if args.float32 else torch.float64)
-    meta = {"offset_m": args.offset, "replay": args.replay, "dtype": "float32" if args.float32 else "float64"}
+    res = evaluate(Path(args.logs), args.offset, replay, torch.float32 if args.float32 else torch.float64, args.closed_loop)
+    meta = {"offset_m": args.offset, "replay": args.replay, "closed_loop": args.closed_loop,
+            "dtype": "float32" if args.float32 else "float64"}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"meta": meta, "scenarios": res}, indent=1))
     print(f"wrote {args.out} ({len(res)} scenarios)")

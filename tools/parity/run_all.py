@@ -33,12 +33,14 @@ ROOT = HERE.parents[1]
 class Variant:
     name: str
     logs: str
-    """The log set (write_logs.py): nuscenes, speed or straight."""
+    """The log set (write_logs.py): nuscenes, speed, ego-future or straight."""
     devkit: tuple[str, ...]
     """devkit_side.py options."""
     nutruck: tuple[str, ...] = ()
     """nutruck_side.py options; ``--replay`` is added for variants that replay the devkit's ego."""
     replay: bool = False
+    compare: tuple[str, ...] = ()
+    """compare.py options."""
     title: str = ""
     tags: tuple[str, ...] = field(default=())
 
@@ -57,6 +59,9 @@ VARIANTS = (
             title="straight road, ego 3x the expert's path (replayed)"),
     Variant("log_future-two_stage", "nuscenes", ("--planner", "log_future", "--controller", "two_stage"), replay=True,
             title="LogFuturePlanner + two-stage controller (replayed)"),
+    Variant("lqr-ego-future", "ego-future", ("--planner", "log_future", "--controller", "two_stage"),
+            ("--closed-loop", "log-future:lqr"), compare=("--pos-tol", "1e-3"),
+            title="nuTruck's LQR tracker + bicycle vs the two-stage controller, both behind the log future (own closed loops)"),
     Variant("idm-two_stage", "nuscenes", ("--planner", "idm", "--controller", "two_stage"), replay=True,
             title="IDM planner + two-stage controller (replayed)"),
 )
@@ -64,7 +69,7 @@ VARIANTS = (
 (``nutruck_side.py --replay``); otherwise nuTruck plays the log back itself and applies the same shift."""
 
 COMPACT = {"log_future-two_stage": "devkit_log_future_two_stage.json", "idm-two_stage": "devkit_idm_two_stage.json",
-           "straight-faster3": "devkit_straight_faster3.json"}
+           "straight-faster3": "devkit_straight_faster3.json", "lqr-ego-future": "devkit_lqr_ego_future.json"}
 """Variant -> the file under tests/data/parity/ that compact.py makes of its devkit run."""
 
 
@@ -114,7 +119,7 @@ def main(argv=None) -> int:
             if run([py, HERE / "nutruck_side.py", out / "logs" / v.logs, nt, *v.nutruck, *extra]) != 0:
                 failed.append(f"nutruck:{v.name}")
                 continue
-        if run([py, HERE / "compare.py", dk, nt, "--json", out / "compare" / f"{v.name}.json"]) != 0:
+        if run([py, HERE / "compare.py", dk, nt, *v.compare, "--json", out / "compare" / f"{v.name}.json"]) != 0:
             failed.append(f"compare:{v.name}")
 
     if args.only is None or "check" in args.only:

@@ -4,6 +4,10 @@
   holds nuPlan's 2 s of history plus the 15 s window;
 * ``with_speed_limits``: the same scene with a real speed limit on every lane and connector, the i-th of its
   map (in the map's own order) getting ``SPEED_LIMITS[i % 4]`` m/s;
+* ``with_ego_future``: the same scene with the recorded ego carried on ``seconds`` past the log's end at its
+  last velocity (heading held; no other object is recorded there), so that the devkit's ``LogFuturePlanner``
+  finds 8 s of future at every step of the window (on the short logs it otherwise keeps its last trajectory
+  over the window's last seconds, which nuTruck's expert does not);
 * ``straight_road``: a hand-made straight road (two lanes, 600 m, roadblocks of 100 m) with an expert that
   drives 75 m along the right lane; its route is the lanes the expert drives, so an ego that drives on past
   the expert (``--speed-factor 3`` on the devkit side) leaves the route but stays on the road.
@@ -35,6 +39,33 @@ def with_speed_limits(scene: Scenario) -> Scenario:
     lanes = {k: replace(lane, speed_limit=SPEED_LIMITS[i % len(SPEED_LIMITS)], speed_limit_is_default=False)
              for i, (k, lane) in enumerate(scene.map.lanes.items())}
     return replace(scene, map=replace(scene.map, lanes=lanes))
+
+
+EGO_FUTURE_S = 8.5
+"""s of ego record the ``lf-padded`` set adds past each log's end (8 s of future plus one sample's margin)."""
+
+
+def with_ego_future(scene: Scenario, seconds: float = EGO_FUTURE_S) -> Scenario:
+    """``scene`` with the ego's record extended by ``seconds`` at its last valid sample's velocity (heading,
+    velocity and size held); the other tracks are invalid and the traffic lights keep their last state there;
+    the window does not move."""
+    n = int(round(seconds / 0.1))
+    e, T = scene.ego, scene.num_steps
+    last = int(np.flatnonzero(e.valid)[-1])
+    if last != T - 1:
+        raise ValueError(f"{scene.id}: the ego's record must reach the log's end to be extended")
+    k = np.arange(1, n + 1) * 0.1
+    pad = lambda a, v: np.concatenate([a, np.full(n, v, dtype=a.dtype)])  # noqa: E731
+    ego = replace(e, x=np.concatenate([e.x, e.x[last] + e.vx[last] * k]), y=np.concatenate([e.y, e.y[last] + e.vy[last] * k]),
+                  heading=pad(e.heading, e.heading[last]), vx=pad(e.vx, e.vx[last]), vy=pad(e.vy, e.vy[last]),
+                  valid=pad(e.valid, True))
+    tr = scene.tracks
+    widen = lambda a: np.concatenate([a, np.zeros((a.shape[0], n), a.dtype)], 1)  # noqa: E731
+    tracks = replace(tr, x=widen(tr.x), y=widen(tr.y), heading=widen(tr.heading), vx=widen(tr.vx), vy=widen(tr.vy),
+                     length=widen(tr.length), width=widen(tr.width), height=widen(tr.height), valid=widen(tr.valid))
+    tl = scene.traffic_lights
+    lights = replace(tl, states=np.concatenate([tl.states, np.repeat(tl.states[-1:], n, 0)]) if len(tl.states) else tl.states)
+    return replace(scene, ego=ego, tracks=tracks, traffic_lights=lights)
 
 
 STRAIGHT_LANE_WIDTH = 3.5

@@ -1,7 +1,8 @@
 """nuTruck's nuPlan writer on the parity scenes (run with nuTruck's venv): ``write_logs.py OUT SET``.
 
 SET is ``nuscenes`` (the eight shipped nuScenes scenes), ``speed`` (the same with real speed limits,
-``scenes.with_speed_limits``) or ``straight`` (the hand-made straight road, ``scenes.straight_road``).  The
+``scenes.with_speed_limits``), ``ego-future`` (the same with the ego's record carried 8.5 s past the log's end,
+``scenes.with_ego_future``: the LQR tracker's comparison over the whole window) or ``straight`` (the hand-made straight road, ``scenes.straight_road``).  The
 files are what ``write_nuplan(scenes, OUT, strict=True)`` writes: one ``.db`` per scene, ``maps/``.
 """
 
@@ -14,13 +15,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from scenes import nuscenes_scenes, straight_road, with_speed_limits  # noqa: E402
+from scenes import nuscenes_scenes, straight_road, with_ego_future, with_speed_limits  # noqa: E402
 
 from nutruck.scenario.nuplan_writer import write_nuplan  # noqa: E402
 
 SETS = {
     "nuscenes": nuscenes_scenes,
     "speed": lambda: [with_speed_limits(s) for s in nuscenes_scenes()],
+    "ego-future": lambda: [with_ego_future(s) for s in nuscenes_scenes()],
     "straight": lambda: [straight_road()],
 }
 
