@@ -279,17 +279,20 @@ def test_an_ego_far_ahead_of_the_expert_stays_on_the_road_as_in_the_devkit(tmp_p
     assert dk["scores"]["drivable_area_compliance"] == 1.0 and dk["ego"]["rear_axle"][-1][0] > 230.0
 
 
-def test_nutrucks_lqr_closed_loop_drives_where_the_devkits_does(scenes, tmp_path):
+@pytest.mark.parametrize("run, padded, heading_tol", [("devkit_lqr_ego_future.json", True, 1e-5),
+                                                      ("devkit_log_future_two_stage.json", False, 1e-3)])
+def test_nutrucks_lqr_closed_loop_drives_where_the_devkits_does(scenes, tmp_path, run, padded, heading_tol):
     """nuTruck's own car closed loop, the ``log-future`` planner + nuPlan's LQR tracker and kinematic bicycle
     (``nutruck.control.lqr``), on the same logs as the devkit's LogFuturePlanner + TwoStageController: the rear
-    axle within 1 mm at every sample the devkit records, the heading within 1e-5 rad, the scores within 1e-5.
-    The logs carry the ego's record 8.5 s past their end (``scenes.with_ego_future``) so that the devkit's
-    planner never runs out of future (docs/parity.md)."""
+    axle within 1 mm at every sample the devkit records, the scores within 1e-5.  On logs whose ego record runs
+    on 8.5 s past their end (``scenes.with_ego_future``, the devkit's planner never runs out of future) the
+    heading within 1e-5 rad; on the plain logs within 1e-3 rad (the last second, where the two trajectories' ends
+    differ: docs/parity.md)."""
     import numpy as np
 
-    devkit = json.loads((DEVKIT_RUNS / "devkit_lqr_ego_future.json").read_text())
+    devkit = json.loads((DEVKIT_RUNS / run).read_text())
     assert devkit["meta"]["planner"] == "log_future" and devkit["meta"]["controller"] == "two_stage"
-    write_nuplan([with_ego_future(s) for s in scenes], tmp_path, strict=True)
+    write_nuplan([with_ego_future(s) for s in scenes] if padded else scenes, tmp_path, strict=True)
     ours = nutruck_side.evaluate(tmp_path, closed_loop="log-future:lqr")
     assert set(ours) == set(devkit["scenarios"])
     moved = []
@@ -298,7 +301,7 @@ def test_nutrucks_lqr_closed_loop_drives_where_the_devkits_does(scenes, tmp_path
         assert len(a) == 150 and len(b) == 151, name
         d = np.linalg.norm(a[:, :2] - b[:150, :2], axis=1)
         assert d.max() < 1e-3, f"{name}: {d.max():.2e} m at sample {d.argmax()}"
-        assert np.abs((a[:, 2] - b[:150, 2] + np.pi) % (2 * np.pi) - np.pi).max() < 1e-5, name
+        assert np.abs((a[:, 2] - b[:150, 2] + np.pi) % (2 * np.pi) - np.pi).max() < heading_tol, name
         for c in COLUMNS:
             assert ours[name][c] == pytest.approx(dk["scores"][c], abs=1e-5), (name, c)
         moved.append(np.linalg.norm(a[-1, :2] - a[0, :2]))

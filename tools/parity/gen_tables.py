@@ -139,6 +139,7 @@ TABLES = {
     "closed-loop": lambda run: scores(run, ["log_future-two_stage", "idm-two_stage"]),
     "faster": lambda run: scores(run, ["straight-faster3", "faster3"]),
     "lqr-trajectory": lambda run: trajectory(run, "lqr-ego-future"),
+    "lqr-trajectory-plain": lambda run: trajectory(run, "lqr-plain"),
 }
 
 

@@ -62,6 +62,9 @@ VARIANTS = (
     Variant("lqr-ego-future", "ego-future", ("--planner", "log_future", "--controller", "two_stage"),
             ("--closed-loop", "log-future:lqr"), compare=("--pos-tol", "1e-3"),
             title="nuTruck's LQR tracker + bicycle vs the two-stage controller, both behind the log future (own closed loops)"),
+    Variant("lqr-plain", "nuscenes", ("--planner", "log_future", "--controller", "two_stage"),
+            ("--closed-loop", "log-future:lqr"), compare=("--pos-tol", "1e-3"), tags=("reuses:log_future-two_stage",),
+            title="the same on the plain logs (the log's end within the planner's 8 s)"),
     Variant("idm-two_stage", "nuscenes", ("--planner", "idm", "--controller", "two_stage"), replay=True,
             title="IDM planner + two-stage controller (replayed)"),
 )
