@@ -233,7 +233,7 @@ def benchmark(
 @app.command("paper-tables")
 def paper_tables_cmd(
     out: Path = typer.Option(..., "--out", help="Folder for the tables (Markdown, CSV, PNG) and their runs (runs/; rerun to resume)."),
-    tables: Optional[List[str]] = typer.Option(None, "--table", help="Which tables (repeatable; default all: intro)."),
+    tables: Optional[List[str]] = typer.Option(None, "--table", help="Which tables (repeatable; default all: intro, main)."),
     paths: Optional[List[Path]] = typer.Option(None, "--data", help="Where to look (default: data/)."),
     reassign_ego: int = typer.Option(1000, "--reassign-ego", min=0, help="Re-assigned scenarios per scene in the 'reassigned' set (0: no such set)."),
     batch_size: int = typer.Option(64, "--batch-size", min=1, help="Scenarios simulated together."),

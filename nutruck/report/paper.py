@@ -8,13 +8,16 @@ runner's resume).  The scenario sets: ``kept``, the shipped scenes the DET feasi
 against their score.
 
 Tables (:data:`TABLES`): ``intro``, the paper's introductory table (the nuPlan car with nuPlan's tracker,
-the DET with iLQR and with iLQR-S, all tracking the expert, non-reactive).  Later tables join the mapping.
+the DET with iLQR and with iLQR-S, all tracking the expert, non-reactive); ``main``, the paper's main table
+(Tab. "Closed-loop performance of existing planners"), so far its rule-based rows: IDM and PDM-Closed, each
+with iLQR and iLQR-S, in the three challenges.  A row whose planner is not registered
+(:data:`nutruck.planning.PLANNERS`) is left out of the table with a note, not run.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import matplotlib
@@ -24,6 +27,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from ..benchmark.runner import run_benchmark  # noqa: E402
+from ..planning import PLANNERS  # noqa: E402
 from ..scenario.schema import Scenario  # noqa: E402
 from .tables import CHALLENGE_TITLES, write_summary  # noqa: E402
 
@@ -46,6 +50,12 @@ class Row:
         return "-".join(x for x in (self.planner, self.controller or "none", self.vehicle))
 
 
+def _paper_cells(values: tuple[float, ...]) -> dict[str, float]:
+    """The paper's main-table row (static, non-reactive, reactive; CLS, CLS-Safe, NRS, EPAR each) by column name."""
+    keys = [f"{CHALLENGE_TITLES[c]} {m}" for c in ("static", "nonreactive", "reactive") for m in ("CLS", "CLS-Safe", "NRS", "EPAR")]
+    return dict(zip(keys, values, strict=True))
+
+
 @dataclass(frozen=True)
 class Table:
     name: str
@@ -65,6 +75,16 @@ TABLES = {
              {"CLS": 77.55, "CLS-Safe": 65.75, "NRS": 83.76}),
          Row({"Benchmark": "nuTruck", "Vehicle": "DET", "Controller": "iLQR-S"}, "expert", "ilqr-s", "det",
              {"CLS": 74.36, "CLS-Safe": 70.25, "NRS": 92.10}))),
+    "main": Table(
+        "main", "Closed-loop performance of existing planners on the nuTruck benchmark",
+        ("static", "nonreactive", "reactive"), ("CLS", "CLS-Safe", "NRS", "EPAR"),
+        tuple(Row({"Planner": label, "Controller": ctl_label}, planner, ctl, "det", _paper_cells(values))
+              for label, planner, ctl_label, ctl, values in (
+                  ("IDM", "idm", "iLQR", "ilqr", (75.65, 49.44, 62.03, 85.63, 59.78, 39.64, 63.45, 77.02, 63.28, 41.75, 63.43, 76.65)),
+                  ("IDM", "idm", "iLQR-S", "ilqr-s", (73.67, 59.22, 74.85, 83.28, 57.94, 47.12, 75.06, 74.08, 62.04, 50.35, 75.53, 73.73)),
+                  ("PDM", "pdm-closed", "iLQR", "ilqr", (69.96, 14.90, 20.79, 68.77, 56.72, 18.94, 31.54, 60.11, 59.72, 17.02, 28.54, 59.53)),
+                  ("PDM", "pdm-closed", "iLQR-S", "ilqr-s", (70.60, 23.62, 32.92, 74.69, 59.40, 26.92, 44.14, 65.60, 61.36, 27.28, 42.33, 64.05)),
+              ))),
 }
 
 
@@ -82,16 +102,24 @@ def paper_tables(out: Path, scenario_sets: dict[str, list[Scenario]], names: lis
             if not scenarios:
                 continue
             results = {}
+            rows = [r for r in table.rows if r.planner in PLANNERS]
+            missing = sorted({r.planner for r in table.rows} - {r.planner for r in rows})
+            table = replace(table, rows=tuple(rows))
+            stem = out / f"{name}-{set_name}"
+            if not rows:
+                stem.with_suffix(".md").write_text(f"**{table.title}**: no row can run yet (planners not built: {', '.join(missing)}).\n")
+                written.append(stem.with_suffix(".md"))
+                continue
             for row in table.rows:
                 run_dir = out / "runs" / set_name / row.key
                 res = run_benchmark(row.planner, row.controller, list(table.challenges), scenarios, run_dir, batch_size=batch_size,
                                     workers=workers, progress=progress, vehicle=row.vehicle, run_info=run_info, console=console)
                 write_summary(run_dir, row.planner, row.controller, res.summary, row.vehicle)
                 results[row.key] = res
-            stem = out / f"{name}-{set_name}"
             frame = _frame(table, results)
             frame.to_csv(stem.with_suffix(".csv"), index=False)
-            stem.with_suffix(".md").write_text(_markdown(table, frame, set_name, len(scenarios)))
+            note = f"\nNot in this table yet (planner not built): {', '.join(missing)}.\n" if missing else ""
+            stem.with_suffix(".md").write_text(_markdown(table, frame, set_name, len(scenarios)) + note)
             _plot(table, results, stem.with_suffix(".png"), set_name)
             written += [stem.with_suffix(s) for s in (".md", ".csv", ".png")]
     return written
@@ -148,7 +176,10 @@ def _plot(table: Table, results: dict, path: Path, set_name: str) -> None:
     for ax, row in zip(axes[0], rows):
         df = results[row.key].rows
         ok = ~df["failed"].astype(bool)
-        ax.scatter(df.loc[ok, "max_ltr"], 100 * df.loc[ok, "score"], s=14, alpha=0.7, label="scenario")
+        for c in table.challenges:
+            sel = ok & (df["challenge"] == c) if "challenge" in df else ok
+            label = "scenario" if len(table.challenges) == 1 else CHALLENGE_TITLES[c]
+            ax.scatter(df.loc[sel, "max_ltr"], 100 * df.loc[sel, "score"], s=14, alpha=0.7, label=label)
         ax.axvline(0.9, color="tab:red", lw=1, ls="--", label="s_max (rollover)")
         ax.axvline(0.5, color="tab:orange", lw=1, ls=":", label="s_safe")
         ax.set_xlabel("max LTR")

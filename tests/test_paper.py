@@ -1,0 +1,40 @@
+"""``nutruck paper-tables``: the tables' layout, the paper's numbers beside ours, resume, rows whose planner is not
+built yet (report/paper.py)."""
+from __future__ import annotations
+
+import pandas as pd
+from engine_scenarios import straight_scenario
+
+from nutruck.report import paper
+from nutruck.report.paper import TABLES, Row, Table, paper_tables
+
+
+def test_the_main_table_carries_the_papers_rule_based_rows():
+    main = TABLES["main"]
+    assert main.challenges == ("static", "nonreactive", "reactive") and main.metrics == ("CLS", "CLS-Safe", "NRS", "EPAR")
+    keys = [(r.planner, r.controller) for r in main.rows]
+    assert keys == [("idm", "ilqr"), ("idm", "ilqr-s"), ("pdm-closed", "ilqr"), ("pdm-closed", "ilqr-s")]
+    idm = main.rows[0].paper
+    assert len(idm) == 12 and idm["Static CLS"] == 75.65 and idm["Reactive EPAR"] == 76.65
+
+
+def test_a_table_runs_writes_and_resumes(tmp_path, monkeypatch):
+    table = Table("t", "A test table", ("static", "nonreactive"), ("CLS", "NRS"),
+                  (Row({"Planner": "expert", "Controller": "PP"}, "expert", "pure-pursuit", "det", {"Static CLS": 50.0}),
+                   Row({"Planner": "missing", "Controller": "PP"}, "no-such-planner", "pure-pursuit", "det")))
+    monkeypatch.setitem(paper.TABLES, "t", table)
+    scenes = [straight_scenario("a", speed=6.0), straight_scenario("b", speed=9.0)]
+    files = paper_tables(tmp_path, {"set": scenes}, ["t"], progress=False)
+    assert sorted(f.name for f in files) == ["t-set.csv", "t-set.md", "t-set.png"]
+    frame = pd.read_csv(tmp_path / "t-set.csv")
+    assert list(frame["Planner"]) == ["expert"]  # the row without a planner is not run
+    assert frame.loc[0, "Static CLS (paper)"] == 50.0 and frame.loc[0, "scenarios"] == 4 and frame.loc[0, "failed"] == 0
+    assert 90.0 < frame.loc[0, "Static CLS"] <= 100.0 and frame.loc[0, "Nonreactive NRS"] == 100.0
+    md = (tmp_path / "t-set.md").read_text()
+    assert "/ 50.00" in md and "no-such-planner" in md
+    calls = []
+    real = paper.run_benchmark
+    monkeypatch.setattr(paper, "run_benchmark", lambda *a, **k: calls.append(r := real(*a, **k)) or r)
+    paper_tables(tmp_path, {"set": scenes}, ["t"], progress=False)  # resumes: nothing to rerun
+    assert pd.read_csv(tmp_path / "t-set.csv").equals(frame)
+    assert [(c.computed, c.resumed) for c in calls] == [(0, 4)]
