@@ -5,11 +5,13 @@
 
 from .constant_velocity import ConstantVelocityPlanner
 from .expert import ExpertPlanner, LogFuturePlanner
+from .idm import IDMPlanner
 
 PLANNERS = {
     "expert": ExpertPlanner,
     "log-future": LogFuturePlanner,
     "constant-velocity": ConstantVelocityPlanner,
+    "idm": IDMPlanner,
 }
 
-__all__ = ["PLANNERS", "ConstantVelocityPlanner", "ExpertPlanner", "LogFuturePlanner"]
+__all__ = ["PLANNERS", "ConstantVelocityPlanner", "ExpertPlanner", "IDMPlanner", "LogFuturePlanner"]

@@ -17,7 +17,7 @@ import shapely
 import torch
 from shapely import STRtree
 
-from .common import reach_distance
+from .common import extend_route, reach_distance
 from .schema import Area, MapData, Scenario, TrafficLightState
 
 
@@ -85,6 +85,11 @@ class ScenarioBatch:
     # added for the engine (placing the simulated ego on the recorded pose)
     ego_rear_axle_to_center: torch.Tensor | None = None
     """``(B,)`` distance from the recorded ego's rear axle forward to its box centre (m)."""
+    # added for the route-following planners (nuPlan's IDM planner searches its lanes over these)
+    route_roadblocks: torch.Tensor | None = None
+    """``(B, R)`` long: the route's roadblocks in order (``Route.roadblock_ids``), as ``lane_roadblock`` indices;
+    an id names a lane group first, else a lane-group connector (the devkit's lookup order); ids not on the
+    (cropped) map are left out; -1 for padding."""
 
     @property
     def batch_size(self) -> int:
@@ -376,6 +381,7 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
     lane_box = bounds(np.concatenate([lb, rb, lp], 2), np.concatenate([pv, pv, lpv], 2)) if L else np.zeros((B, 0, 4))
     drivable_box = bounds(dp, dv)
     roadblock = np.full((B, L), -1, np.int64)
+    route_rb: list[list[int]] = []
     for b, lanes in enumerate(lane_lists):
         rb_index: dict[tuple[str, str, bool], int] = {}
         for i, l in enumerate(lanes):
@@ -383,6 +389,7 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
             # roadblock into a lane group and a lane-group connector): key on (roadblock, is_connector)
             key = ("roadblock", l.roadblock_id, l.is_connector) if l.roadblock_id is not None else ("lane", l.id, l.is_connector)
             roadblock[b, i] = rb_index.setdefault(key, len(rb_index))
+        route_rb.append(_mission_roadblocks(scenarios[b], rb_index))
 
     long = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.long, device=device)  # noqa: E731
     boolean = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.bool, device=device)  # noqa: E731
@@ -408,4 +415,36 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
         lane_bounds=f(lane_box), drivable_bounds=f(drivable_box),
         lane_polygon=f(lp), lane_polygon_valid=boolean(lpv),
         ego_rear_axle_to_center=f([s.ego.rear_axle_to_center for s in scenarios]),
+        route_roadblocks=long(_pad_ints(route_rb)),
     )
+
+
+def _mission_roadblocks(s: Scenario, rb_index: dict) -> list[int]:
+    """The roadblock indices (of ``rb_index``) of the route a planner follows: the scenario's mission
+    (``Route.mission``, nuPlan's ``scene.roadblock_ids``), else its own lane route extended along the lane graph
+    for the window's reach (what nuTruck's nuPlan writer stores as the mission); consecutive repeats merged,
+    roadblocks off the (cropped) map left out."""
+    if s.route.mission is not None:
+        keys = [("roadblock", r, conn) for r, conn in s.route.mission]
+    else:
+        lanes = s.map.lanes
+        keys = []
+        for lid in extend_route(list(s.route.lane_ids), s.map, reach_distance(s.sim_num_steps)):
+            lane = lanes.get(lid)
+            if lane is not None:
+                keys.append(("roadblock", lane.roadblock_id, lane.is_connector) if lane.roadblock_id is not None
+                            else ("lane", lane.id, lane.is_connector))
+    out: list[int] = []
+    for k in keys:
+        i = rb_index.get(k)
+        if i is not None and (not out or out[-1] != i):
+            out.append(i)
+    return out
+
+
+def _pad_ints(rows: list[list[int]]) -> np.ndarray:
+    """Ragged rows of ints -> ``(len(rows), longest)`` padded with -1 (at least one column)."""
+    out = np.full((len(rows), max((len(r) for r in rows), default=0) or 1), -1, np.int64)
+    for i, r in enumerate(rows):
+        out[i, : len(r)] = r
+    return out

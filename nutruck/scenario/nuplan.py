@@ -271,10 +271,14 @@ def _scenario(con, path, meta, log_name, location, pcs, pc_time, tag, types, ful
         raise ScenarioError(f"{path}: lidar_pc {tag_hex} refers to a missing scene")
     goal_tok, rb_text = scene
     roadblocks: list[str] = []
+    mission: list[tuple[str, bool]] = []
     for f in (rb_text or "").split():
         rid = ids.roadblock.get(int(f), f) if f.lstrip("-").isdigit() else f
         if not roadblocks or roadblocks[-1] != rid:
             roadblocks.append(rid)
+        entry = (rid, not (f.lstrip("-").isdigit() and int(f) in ids.lane_group))
+        if not mission or mission[-1] != entry:
+            mission.append(entry)
     goal = None
     if goal_tok is not None:
         g = con.execute("SELECT token, x, y, qw, qx, qy, qz, vx, vy, angular_rate_z FROM ego_pose WHERE token = ?",
@@ -287,11 +291,11 @@ def _scenario(con, path, meta, log_name, location, pcs, pc_time, tag, types, ful
     map_data = full_map if ids.nutruck else _crop(full_map, ego, tracks, n_hist, reach_distance(T - 1 - n_hist))
     if "route" in meta:  # a log written by nuTruck: its scenario's own route (the scene's runs on past it)
         route = Route(list(meta["route"]["lane_ids"]), list(meta["route"].get("roadblock_ids", roadblocks)),
-                      bool(meta["route"]["derived"]))
+                      bool(meta["route"]["derived"]), mission=mission)
     else:
         rb = set(roadblocks)
         sub = MapData({k: l for k, l in map_data.lanes.items() if (l.roadblock_id or k) in rb}, name=map_data.name)
-        route = Route(derive_route(ego, sub, start=n_hist).lane_ids, roadblocks, derived=False)
+        route = Route(derive_route(ego, sub, start=n_hist).lane_ids, roadblocks, derived=False, mission=mission)
 
     # a scenario that nuTruck wrote untagged carries the writer's placeholder type, not a tag
     kept_tags = () if meta.get("tags") == [] else tuple(types)

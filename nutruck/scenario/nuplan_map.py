@@ -88,6 +88,9 @@ class MapIds:
     """Lane group / lane group connector fid -> roadblock id."""
     nutruck: bool
     """The map was written by nuTruck (it carries the ``nutruck_*`` columns)."""
+    lane_group: frozenset = frozenset()
+    """The fids of ``roadblock`` that are lane groups (the devkit looks a route id up among them first); the
+    others are lane group connectors."""
 
 
 class _Gpkg:
@@ -308,4 +311,4 @@ def _read_map(g: _Gpkg) -> tuple[MapData, MapIds]:
     drivable = [a for layer in nf.DRIVABLE_AREA_LAYERS if not (nutruck and layer == "intersections") for a in areas(L[layer])]
     m = MapData({l.id: l for _, l in lanes}, drivable, areas(L["crosswalks"]), stops, areas(L["intersections"]),
                 g.meta.get("nutruck_map_name", g.path.parent.parent.name))
-    return m, MapIds(lane_id, roadblock_ids, nutruck)
+    return m, MapIds(lane_id, roadblock_ids, nutruck, frozenset(groups))

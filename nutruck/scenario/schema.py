@@ -231,6 +231,11 @@ class Route:
     """Ordered lane groups (nuPlan ``scene.roadblock_ids``)."""
     derived: bool
     """True when derived from the ego's recorded path (the source had no route)."""
+    mission: list[tuple[str, bool]] | None = None
+    """The route a planner follows, as nuPlan's planners get it (``scene.roadblock_ids``, the drive's mission,
+    which runs on past the scenario): ordered (roadblock id, is a lane-group connector) pairs.  None where the
+    source has none: :func:`nutruck.scenario.batch.collate` then extends the scenario's own route along the
+    lane graph as nuTruck's nuPlan writer does."""
 
 
 @dataclass
