@@ -54,14 +54,16 @@ from ..scenario.schema import AGENT_TYPES, DT, TrafficLightState
 
 CONFIG_PATH = Path(__file__).with_name("planners.yaml")
 
-WINDOW_BACK = 50.0
-"""m of path behind the ego's progress in the path frame of the obstacle test."""
-WINDOW_AHEAD = 70.0
-"""m of path ahead of it (objects farther than the 40 m radius from the ego are gone before the test)."""
+WINDOW_BACK = 10.0
+"""m of path behind the ego's progress in the obstacles' coarse filter and the red lights' path frame."""
+RED_AHEAD = 200.0
+"""m of path ahead of it in the red lights' path frame (beyond the farthest expanded path, 16 x 0.5 s at
+10 m/s plus 8 s at the target velocity, for speeds up to about 12 m/s)."""
 WINDOW_SPACING = 1.0
-"""m between the path points of that frame."""
-EDGE_SPLIT = 4
-"""Pieces per box edge in the path frame."""
+"""m between the path points of those."""
+BOX_AHEAD = 70.0
+"""m of path ahead of the ego's progress tested against the boxes (objects farther than the 40 m radius from the
+ego are gone before the test)."""
 
 
 @dataclass(frozen=True)
@@ -157,6 +159,7 @@ def build_route(batch: ScenarioBatch, ego_xy: torch.Tensor, ego_heading: torch.T
     route_rb = batch.route_roadblocks.cpu().numpy() if batch.route_roadblocks is not None else np.full((B, 1), -1)
     cl = batch.lane_centerline.double().cpu().numpy()
     clv = batch.lane_point_valid.cpu().numpy()
+    src = batch.lane_centerline_source  # every vertex of the map's centrelines, where the batch has them
     limit = batch.lane_speed_limit.double().cpu().numpy()
     limit_default = batch.lane_speed_limit_is_default.cpu().numpy()
     corners = box_corners(ego_xy.double(), ego_heading.double(), ego_size[:, 0].double(), ego_size[:, 1].double()).cpu().numpy()
@@ -193,7 +196,7 @@ def build_route(batch: ScenarioBatch, ego_xy: torch.Tensor, ego_heading: torch.T
             lanes, found = [start], bool(blocks)
         pts, hds = [], []
         for i in lanes:
-            p = cl[b, i][clv[b, i]]
+            p = src[b][i] if src is not None else cl[b, i][clv[b, i]]
             d = np.diff(p, axis=0)
             h = np.arctan2(d[:, 1], d[:, 0])
             pts.append(p)
@@ -336,12 +339,30 @@ def path_extent(points: torch.Tensor, valid: torch.Tensor, window: torch.Tensor,
     return lo, hi
 
 
-def _split_box(corners: torch.Tensor, pieces: int) -> torch.Tensor:
-    """``(..., 4 pieces, 2)`` outline of boxes ``(..., 4, 2)`` with each edge cut into ``pieces``."""
-    nxt = corners[..., [1, 2, 3, 0], :]
-    w = torch.arange(pieces, dtype=corners.dtype, device=corners.device) / pieces
-    pts = corners[..., :, None, :] + w[:, None] * (nxt - corners)[..., :, None, :]
-    return pts.flatten(-3, -2)
+def box_segment_distance(o_xy: torch.Tensor, o_h: torch.Tensor, o_len: torch.Tensor, o_wid: torch.Tensor,
+                         a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Distance between boxes ``(B, C)`` (centre ``(B, C, 2)``, heading, length, width) and segments ``a``-``b``
+    ``(B, J, 2)`` of the same scenario: ``(B, C, J)``, 0 where they meet.  In each box's frame: the segment's
+    end points against the rectangle, the rectangle's corners against the segment, and a separating-axis test."""
+    c, s = torch.cos(o_h)[..., None], torch.sin(o_h)[..., None]
+    def local(p):
+        r = p[:, None] - o_xy[:, :, None]
+        return r[..., 0] * c + r[..., 1] * s, -r[..., 0] * s + r[..., 1] * c  # (B, C, J)
+    px, py = local(a)
+    qx, qy = local(b)
+    hl, hw = (0.5 * o_len)[..., None], (0.5 * o_wid)[..., None]
+    def to_rect(x, y):
+        return torch.hypot((x.abs() - hl).clamp_min(0.0), (y.abs() - hw).clamp_min(0.0))
+    d = torch.minimum(to_rect(px, py), to_rect(qx, qy))
+    dx, dy = qx - px, qy - py
+    dd = (dx * dx + dy * dy).clamp_min(1e-18)
+    for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        cx, cy = sx * hl, sy * hw
+        t = (((cx - px) * dx + (cy - py) * dy) / dd).clamp(0.0, 1.0)
+        d = torch.minimum(d, torch.hypot(px + t * dx - cx, py + t * dy - cy))
+    meet = ((torch.minimum(px, qx) <= hl) & (torch.maximum(px, qx) >= -hl) & (torch.minimum(py, qy) <= hw)
+            & (torch.maximum(py, qy) >= -hw) & ((px * -dy + py * dx).abs() <= hl * dy.abs() + hw * dx.abs()))
+    return torch.where(meet, torch.zeros_like(d), d)
 
 
 def _compact(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -373,6 +394,8 @@ class IDMPlanner(TrajectoryPlanner):
         self.route: Route | None = None
         self._anchor = None
         self._batch = None
+        self.record: list | None = None
+        """Set to a list to record every IDM step's leader (gap, speed, box slot or -1, free road) there."""
 
     def params_for(self, vehicle: str) -> IDMPlannerParams:
         if self._params is not None:
@@ -411,12 +434,10 @@ class IDMPlanner(TrajectoryPlanner):
         horizon_len = v0 * p.planned_trajectory_samples * p.planned_trajectory_sample_interval
         r = 0.5 * width
 
-        # the path frame around the ego
-        W = int(round((WINDOW_BACK + WINDOW_AHEAD) / WINDOW_SPACING)) + 1
-        wstart = (s - WINDOW_BACK).clamp_min(0.0)
-        warc = torch.minimum(wstart[:, None] + torch.arange(W, **f64) * WINDOW_SPACING, route.end[:, None])
-        window, _ = path_pose(route, warc)
-        wstart = warc[:, 0]
+        # path points every metre near the ego: the boxes' coarse filter
+        wstart = torch.minimum((s - WINDOW_BACK).clamp_min(0.0), route.end)
+        W = int(round((WINDOW_BACK + BOX_AHEAD) / WINDOW_SPACING)) + 1
+        window, _ = path_pose(route, wstart[:, None] + torch.arange(W, **f64) * WINDOW_SPACING)
 
         # obstacles: boxes within the radius near the path, RED candidate connectors
         a_xy = obs.agent_xy.to(**f64)
@@ -437,15 +458,27 @@ class IDMPlanner(TrajectoryPlanner):
                               torch.zeros_like(o_h))
         corners = box_corners(o_xy, o_h, o_len, o_wid)  # (B, C, 4, 2)
         bvalid = ok[..., None].expand(B, idx.shape[1], 4)
-        b_lo, b_hi = path_extent(_split_box(corners, EDGE_SPLIT), ok[..., None].expand(B, idx.shape[1], 4 * EDGE_SPLIT), window, wstart, r)
+        # every path piece near the ego against every box, once: pieces j0 .. j0 + J - 1
+        M = route.s.shape[1]
+        j0 = (torch.searchsorted(route.s, torch.minimum(s.clamp_min(0.0), route.end)[:, None].contiguous(), right=True)[:, 0] - 1).clamp(0, M - 2)
+        j1 = (torch.searchsorted(route.s, (s + BOX_AHEAD)[:, None].contiguous(), right=True)[:, 0]).clamp(max=M - 1)
+        J = max(int((j1 - j0).max()) if B else 1, 1)
+        jw = (j0[:, None] + torch.arange(J, device=j0.device)).clamp_max(M - 2)  # (B, J)
+        pa = route.xy.gather(1, jw[..., None].expand(B, J, 2))
+        pb = route.xy.gather(1, (jw + 1)[..., None].expand(B, J, 2))
+        d_piece = box_segment_distance(o_xy, o_h, o_len, o_wid, pa, pb)  # (B, C, J)
+        d_piece = torch.where(ok[..., None], d_piece, torch.full_like(d_piece, float("inf")))
 
         red = route.candidate & obs.batch.lane_is_connector & (obs.traffic_light == int(TrafficLightState.RED))
         has_red = bool(red.any())
-        if has_red:
+        if has_red:  # in the path frame (red connectors hold or border the path: no close calls at half a width)
+            W = int(round((WINDOW_BACK + RED_AHEAD) / WINDOW_SPACING)) + 1
+            warc = torch.minimum(wstart[:, None] + torch.arange(W, **f64) * WINDOW_SPACING, route.end[:, None])
+            rwindow, _ = path_pose(route, warc)
             ridx, rok = _compact(red)
             poly = obs.batch.lane_polygon.to(**f64)[bi[:, None], ridx]  # (B, C2, Q, 2)
             pvalid = obs.batch.lane_polygon_valid[bi[:, None], ridx] & rok[..., None]
-            r_lo, r_hi = path_extent(poly, pvalid, window, wstart, r)
+            r_lo, r_hi = path_extent(poly, pvalid, rwindow, wstart, r)
 
         # 16 IDM steps on frozen obstacles
         sp, n_steps = p.planned_trajectory_sample_interval, p.planned_trajectory_samples
@@ -457,7 +490,23 @@ class IDMPlanner(TrajectoryPlanner):
             lo = torch.minimum(s.clamp_min(0.0), route.end) - r
             hi = torch.minimum((s + horizon_len).clamp_min(0.0), route.end) + r
             d_box = box_polygon_distance(cur_xy, cur_h, length, width, corners, bvalid)
-            hit = ok & (((b_lo <= hi[:, None]) & (b_hi >= lo[:, None])) | (d_box == 0))
+            # the trimmed path: the pieces strictly inside, the cut first and last pieces
+            sa = torch.minimum(s.clamp_min(0.0), route.end)
+            sb = torch.minimum((s + horizon_len).clamp_min(0.0), route.end)
+            ja = (torch.searchsorted(route.s, sa[:, None].contiguous(), right=True)[:, 0] - 1).clamp(0, M - 2)
+            jb = (torch.searchsorted(route.s, sb[:, None].contiguous(), right=True)[:, 0] - 1).clamp(0, M - 2)
+            inside = (jw > ja[:, None]) & (jw < jb[:, None])
+            d_path = torch.where(inside[:, None], d_piece, inf).amin(-1) if J else torch.full_like(d_box, float("inf"))
+            xa, _ = path_pose(route, sa)
+            xb, _ = path_pose(route, sb)
+            va = route.xy.gather(1, (ja + 1)[:, None, None].expand(B, 1, 2))[:, 0]
+            vb = route.xy.gather(1, jb[:, None, None].expand(B, 1, 2))[:, 0]
+            same = (ja == jb)[:, None]
+            cut_a = torch.where(same, xb, va)
+            cut_b = torch.where(same, xa, vb)
+            ends = box_segment_distance(o_xy, o_h, o_len, o_wid, torch.stack([xa, cut_b], 1), torch.stack([cut_a, xb], 1))
+            d_path = torch.minimum(d_path, ends.amin(-1))
+            hit = ok & ((d_path <= r[:, None]) | (d_box == 0))
             d = torch.where(hit, d_box, inf)
             best = d.argmin(-1, keepdim=True)
             gap = d.gather(1, best)[:, 0]
@@ -477,6 +526,9 @@ class IDMPlanner(TrajectoryPlanner):
             s_alpha = torch.clamp_min(gap - l_rear, p.min_gap_to_lead_agent)
             acc = p.accel_max * (1.0 - (v / v0) ** p.exponent - (s_star / s_alpha) ** 2)
             acc = acc.clamp(-p.decel_max, p.accel_max)
+            if self.record is not None:
+                self.record.append({"step": obs.step, "i": i, "gap": gap.clone(), "v_lead": vl.clone(), "free": free.clone(),
+                                    "box": torch.where(hit.any(-1) & ~free, idx.gather(1, best)[:, 0], -1), "v": v.clone(), "s": s.clone()})
             s = s + sp * v
             v = torch.clamp_min(v + sp * acc, 0.0)
             prog.append(s)

@@ -88,8 +88,11 @@ class ScenarioBatch:
     # added for the route-following planners (nuPlan's IDM planner searches its lanes over these)
     route_roadblocks: torch.Tensor | None = None
     """``(B, R)`` long: the route's roadblocks in order (``Route.roadblock_ids``), as ``lane_roadblock`` indices;
-    an id names a lane group first, else a lane-group connector (the devkit's lookup order); ids not on the
-    (cropped) map are left out; -1 for padding."""
+    ids not on the (cropped) map are left out; -1 for padding."""
+    lane_centerline_source: list[list[np.ndarray]] | None = None
+    """``[B][L] (n, 2)`` float64 the lane centrelines as the map holds them (every vertex, before
+    :func:`fit_polyline`), in the batch's frame: nuPlan's IDM planner follows the map's own vertices (its headings
+    are the directions between them)."""
 
     @property
     def batch_size(self) -> int:
@@ -416,6 +419,7 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
         lane_polygon=f(lp), lane_polygon_valid=boolean(lpv),
         ego_rear_axle_to_center=f([s.ego.rear_axle_to_center for s in scenarios]),
         route_roadblocks=long(_pad_ints(route_rb)),
+        lane_centerline_source=centre,
     )
 
 
