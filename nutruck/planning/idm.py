@@ -528,7 +528,7 @@ class IDMPlanner(TrajectoryPlanner):
             acc = acc.clamp(-p.decel_max, p.accel_max)
             if self.record is not None:
                 self.record.append({"step": obs.step, "i": i, "gap": gap.clone(), "v_lead": vl.clone(), "free": free.clone(),
-                                    "box": torch.where(hit.any(-1) & ~free, idx.gather(1, best)[:, 0], -1), "v": v.clone(), "s": s.clone()})
+                                    "box": torch.where(hit.any(-1) & ~free, idx.gather(1, best)[:, 0], -1), "d": d.clone(), "idx": idx, "v": v.clone(), "s": s.clone()})
             s = s + sp * v
             v = torch.clamp_min(v + sp * acc, 0.0)
             prog.append(s)
