@@ -339,6 +339,29 @@ def path_extent(points: torch.Tensor, valid: torch.Tensor, window: torch.Tensor,
     return lo, hi
 
 
+def box_box_distance(a_xy: torch.Tensor, a_h: torch.Tensor, a_len: torch.Tensor, a_wid: torch.Tensor, o_xy: torch.Tensor,
+                     o_h: torch.Tensor, o_len: torch.Tensor, o_wid: torch.Tensor) -> torch.Tensor:
+    """Distance between the box of each scenario (centre ``(B, 2)``, heading, length, width ``(B,)``) and each of
+    its boxes ``(B, C)``: 0 where they overlap (separating axes), else the nearest corner of either to the other
+    (for disjoint convex polygons the distance is reached at a vertex of one of them).  ``(B, C)``."""
+    ac = box_corners(a_xy, a_h, a_len, a_wid)[:, None]  # (B, 1, 4, 2)
+    oc = box_corners(o_xy, o_h, o_len, o_wid)  # (B, C, 4, 2)
+    c, s = torch.cos(o_h)[..., None], torch.sin(o_h)[..., None]
+    r = ac - o_xy[:, :, None]
+    ax, ay = r[..., 0] * c + r[..., 1] * s, -r[..., 0] * s + r[..., 1] * c  # the ego's corners, each box's frame
+    ca, sa = torch.cos(a_h)[:, None, None], torch.sin(a_h)[:, None, None]
+    q = oc - a_xy[:, None, None]
+    bx, by = q[..., 0] * ca + q[..., 1] * sa, -q[..., 0] * sa + q[..., 1] * ca  # the boxes' corners, the ego's frame
+    ohl, ohw = (0.5 * o_len)[..., None], (0.5 * o_wid)[..., None]
+    ahl, ahw = (0.5 * a_len)[:, None, None], (0.5 * a_wid)[:, None, None]
+    separated = ((ax.amin(-1, keepdim=True) > ohl) | (ax.amax(-1, keepdim=True) < -ohl) | (ay.amin(-1, keepdim=True) > ohw)
+                 | (ay.amax(-1, keepdim=True) < -ohw) | (bx.amin(-1, keepdim=True) > ahl) | (bx.amax(-1, keepdim=True) < -ahl)
+                 | (by.amin(-1, keepdim=True) > ahw) | (by.amax(-1, keepdim=True) < -ahw))[..., 0]
+    d1 = torch.hypot((ax.abs() - ohl).clamp_min(0.0), (ay.abs() - ohw).clamp_min(0.0)).amin(-1)
+    d2 = torch.hypot((bx.abs() - ahl).clamp_min(0.0), (by.abs() - ahw).clamp_min(0.0)).amin(-1)
+    return torch.where(separated, torch.minimum(d1, d2), torch.zeros_like(d1))
+
+
 def box_segment_distance(o_xy: torch.Tensor, o_h: torch.Tensor, o_len: torch.Tensor, o_wid: torch.Tensor,
                          a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Distance between boxes ``(B, C)`` (centre ``(B, C, 2)``, heading, length, width) and segments ``a``-``b``
@@ -439,25 +462,30 @@ class IDMPlanner(TrajectoryPlanner):
         W = int(round((WINDOW_BACK + BOX_AHEAD) / WINDOW_SPACING)) + 1
         window, _ = path_pose(route, wstart[:, None] + torch.arange(W, **f64) * WINDOW_SPACING)
 
-        # obstacles: boxes within the radius near the path, RED candidate connectors
+        # obstacles: boxes within the radius, then near the path (staged: each stage keeps fewer)
         a_xy = obs.agent_xy.to(**f64)
-        a_len, a_wid = obs.agent_size[..., 0].to(**f64), obs.agent_size[..., 1].to(**f64)
-        near = obs.agent_valid & (obs.agent_type >= 0) & (torch.linalg.norm(a_xy - ego_xy[:, None], dim=-1) < p.occupancy_map_radius)
-        if a_xy.shape[1]:
-            reach = torch.cdist(a_xy, window).amin(-1)
-            near &= reach <= r[:, None] + 0.5 * torch.hypot(a_len, a_wid) + WINDOW_SPACING
-        idx, ok = _compact(near)
-        g = lambda x: x.gather(1, idx) if x.shape[1] else torch.zeros(B, idx.shape[1], dtype=x.dtype, device=x.device)  # noqa: E731
-        o_xy = torch.stack([g(a_xy[..., 0]), g(a_xy[..., 1])], -1)
-        o_h = g(obs.agent_heading.to(**f64))
-        o_len, o_wid = g(a_len), g(a_wid)
-        dyn = torch.zeros_like(near)
+        dyn = torch.zeros_like(obs.agent_valid)
         for t in AGENT_TYPES:
             dyn |= obs.agent_type == int(t)
-        o_speed = torch.where(g(dyn), torch.linalg.norm(obs.agent_vel.to(**f64), dim=-1).gather(1, idx) if a_xy.shape[1] else torch.zeros_like(o_h),
-                              torch.zeros_like(o_h))
-        corners = box_corners(o_xy, o_h, o_len, o_wid)  # (B, C, 4, 2)
-        bvalid = ok[..., None].expand(B, idx.shape[1], 4)
+        near = obs.agent_valid & (obs.agent_type >= 0) & (torch.linalg.norm(a_xy - ego_xy[:, None], dim=-1) < p.occupancy_map_radius)
+        idx, ok = _compact(near)
+        take = lambda x, i: x.gather(1, i) if x.shape[1] else torch.zeros(B, i.shape[1], dtype=x.dtype, device=x.device)  # noqa: E731
+        o_xy = torch.stack([take(a_xy[..., 0], idx), take(a_xy[..., 1], idx)], -1)
+        o_len = take(obs.agent_size[..., 0].to(**f64), idx)
+        o_wid = take(obs.agent_size[..., 1].to(**f64), idx)
+        o_rad = 0.5 * torch.hypot(o_len, o_wid)
+        # coarse: within half the ego's width (+ the object's radius, + the points' spacing) of the path near the
+        # ego, or able to touch its footprint now
+        reach = torch.cdist(o_xy, window).amin(-1)
+        close = (reach <= r[:, None] + o_rad + WINDOW_SPACING) | (
+            torch.linalg.norm(o_xy - ego_xy[:, None], dim=-1) <= 0.5 * torch.hypot(length, width)[:, None] + o_rad)
+        i2, ok2 = _compact(ok & close)
+        idx, ok = idx.gather(1, i2), ok2
+        o_xy = torch.stack([take(a_xy[..., 0], idx), take(a_xy[..., 1], idx)], -1)
+        o_h = take(obs.agent_heading.to(**f64), idx)
+        o_len = take(obs.agent_size[..., 0].to(**f64), idx)
+        o_wid = take(obs.agent_size[..., 1].to(**f64), idx)
+        o_speed = torch.where(take(dyn, idx), take(torch.linalg.norm(obs.agent_vel.to(**f64), dim=-1), idx), torch.zeros_like(o_h))
         # every path piece near the ego against every box, once: pieces j0 .. j0 + J - 1
         M = route.s.shape[1]
         j0 = (torch.searchsorted(route.s, torch.minimum(s.clamp_min(0.0), route.end)[:, None].contiguous(), right=True)[:, 0] - 1).clamp(0, M - 2)
@@ -468,6 +496,14 @@ class IDMPlanner(TrajectoryPlanner):
         pb = route.xy.gather(1, (jw + 1)[..., None].expand(B, J, 2))
         d_piece = box_segment_distance(o_xy, o_h, o_len, o_wid, pa, pb)  # (B, C, J)
         d_piece = torch.where(ok[..., None], d_piece, torch.full_like(d_piece, float("inf")))
+        # fine: the boxes within half a width of a piece, or near the footprint now (the only ones a step can hit)
+        keep = ok & ((d_piece.amin(-1) <= r[:, None]) | (torch.linalg.norm(o_xy - ego_xy[:, None], dim=-1)
+                                                       <= 0.5 * torch.hypot(length, width)[:, None] + 0.5 * torch.hypot(o_len, o_wid)))
+        i3, ok = _compact(keep)
+        idx = idx.gather(1, i3)
+        o_xy = o_xy.gather(1, i3[..., None].expand(-1, -1, 2))
+        o_h, o_len, o_wid, o_speed = (x.gather(1, i3) for x in (o_h, o_len, o_wid, o_speed))
+        d_piece = d_piece.gather(1, i3[..., None].expand(-1, -1, J))
 
         red = route.candidate & obs.batch.lane_is_connector & (obs.traffic_light == int(TrafficLightState.RED))
         has_red = bool(red.any())
@@ -485,32 +521,28 @@ class IDMPlanner(TrajectoryPlanner):
         sqrt_ab = 2.0 * math.sqrt(p.accel_max * p.decel_max)
         inf = torch.tensor(float("inf"), **f64)
         prog = [s]
-        cur_xy, cur_h = ego_xy, ego_h
+        cur_xy, cur_h = ego_xy, ego_h  # the first step's footprint: the ego's own; later ones on the path
+        pose_xy, _ = path_pose(route, torch.stack([s, s + horizon_len], 1))  # the trimmed path's ends
         for i in range(n_steps):
-            lo = torch.minimum(s.clamp_min(0.0), route.end) - r
-            hi = torch.minimum((s + horizon_len).clamp_min(0.0), route.end) + r
-            d_box = box_polygon_distance(cur_xy, cur_h, length, width, corners, bvalid)
+            sab = torch.minimum(torch.stack([s, s + horizon_len], 1).clamp_min(0.0), route.end[:, None])  # (B, 2)
+            lo, hi = sab[:, 0] - r, sab[:, 1] + r
+            d_box = box_box_distance(cur_xy, cur_h, length, width, o_xy, o_h, o_len, o_wid)
             # the trimmed path: the pieces strictly inside, the cut first and last pieces
-            sa = torch.minimum(s.clamp_min(0.0), route.end)
-            sb = torch.minimum((s + horizon_len).clamp_min(0.0), route.end)
-            ja = (torch.searchsorted(route.s, sa[:, None].contiguous(), right=True)[:, 0] - 1).clamp(0, M - 2)
-            jb = (torch.searchsorted(route.s, sb[:, None].contiguous(), right=True)[:, 0] - 1).clamp(0, M - 2)
+            jab = (torch.searchsorted(route.s, sab.contiguous(), right=True) - 1).clamp(0, M - 2)
+            ja, jb = jab[:, 0], jab[:, 1]
             inside = (jw > ja[:, None]) & (jw < jb[:, None])
-            d_path = torch.where(inside[:, None], d_piece, inf).amin(-1) if J else torch.full_like(d_box, float("inf"))
-            xa, _ = path_pose(route, sa)
-            xb, _ = path_pose(route, sb)
-            va = route.xy.gather(1, (ja + 1)[:, None, None].expand(B, 1, 2))[:, 0]
-            vb = route.xy.gather(1, jb[:, None, None].expand(B, 1, 2))[:, 0]
-            same = (ja == jb)[:, None]
-            cut_a = torch.where(same, xb, va)
-            cut_b = torch.where(same, xa, vb)
-            ends = box_segment_distance(o_xy, o_h, o_len, o_wid, torch.stack([xa, cut_b], 1), torch.stack([cut_a, xb], 1))
+            d_path = torch.where(inside[:, None], d_piece, inf).amin(-1)
+            xa, xb = pose_xy[:, 0], pose_xy[:, 1]
+            vab = route.xy.gather(1, torch.stack([ja + 1, jb], 1)[..., None].expand(B, 2, 2))
+            same = (ja == jb)[:, None, None]
+            cut = torch.where(same, torch.stack([xb, xa], 1), vab)  # (B, 2, 2): the first piece's end, the last's start
+            ends = box_segment_distance(o_xy, o_h, o_len, o_wid, torch.stack([xa, cut[:, 1]], 1), torch.stack([cut[:, 0], xb], 1))
             d_path = torch.minimum(d_path, ends.amin(-1))
             hit = ok & ((d_path <= r[:, None]) | (d_box == 0))
             d = torch.where(hit, d_box, inf)
             best = d.argmin(-1, keepdim=True)
             gap = d.gather(1, best)[:, 0]
-            vl = (o_speed * torch.cos(wrap_angle(o_h - cur_h[:, None]))).gather(1, best)[:, 0]
+            vl = (o_speed * torch.cos(o_h - cur_h[:, None])).gather(1, best)[:, 0]
             if has_red:
                 d_red = box_polygon_distance(cur_xy, cur_h, length, width, poly, pvalid)
                 rhit = rok & (((r_lo <= hi[:, None]) & (r_hi >= lo[:, None])) | (d_red == 0))
@@ -528,11 +560,14 @@ class IDMPlanner(TrajectoryPlanner):
             acc = acc.clamp(-p.decel_max, p.accel_max)
             if self.record is not None:
                 self.record.append({"step": obs.step, "i": i, "gap": gap.clone(), "v_lead": vl.clone(), "free": free.clone(),
-                                    "box": torch.where(hit.any(-1) & ~free, idx.gather(1, best)[:, 0], -1), "d": d.clone(), "idx": idx, "v": v.clone(), "s": s.clone()})
+                                    "box": torch.where(hit.any(-1) & ~free, idx.gather(1, best)[:, 0], -1),
+                                    "d": d.clone(), "idx": idx, "v": v.clone(), "s": s.clone()})
             s = s + sp * v
             v = torch.clamp_min(v + sp * acc, 0.0)
             prog.append(s)
-            cur_xy, cur_h = path_pose(route, s)
+            if i + 1 < n_steps:
+                pose_xy, pose_h = path_pose(route, torch.stack([s, s + horizon_len], 1))
+                cur_xy, cur_h = pose_xy[:, 0], pose_h[:, 0]
         knots_xy, knots_h = path_pose(route, torch.stack(prog, 1))  # (B, 17, 2), (B, 17) unwrapped along the path
         self._anchor = torch.cat([knots_xy[:, 0], wrap_angle(knots_h[:, :1])], -1)
         return self._interpolate(obs, knots_xy, knots_h, sp).to(obs.ego_xy.dtype)

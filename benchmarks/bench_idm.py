@@ -1,0 +1,91 @@
+"""The whole closed loop with nuPlan's IDM planner: scenario-steps per second, beside a baseline in the same run.
+
+    .venv/bin/python benchmarks/bench_idm.py                        # B = 256, reactive, truck + iLQR, one thread
+    .venv/bin/python benchmarks/bench_idm.py --batch 64 --repeats 1 --baseline expert
+
+Each row is one closed loop over B scenarios (the shipped scenes repeated to fill the batch): the planner, the
+controller (iLQR on the DET by default), the DET at 100 Hz, the reactive IDM agents and every metric
+(``compute_metrics``).  A scenario-step is one 0.1 s planner step of one scenario inside its own window.  The
+planner's and the controller's shares are timed by wrapping their ``plan`` and ``control`` calls; the rest is the
+engine (vehicle, agents, observation) and the metrics, timed apart.  Each configuration runs once to warm up,
+then ``--repeats`` times; the best run is reported (wall and this process's CPU time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+
+class _Timed:
+    """Wraps a planner's ``plan`` or a controller's ``control`` and sums its wall time."""
+
+    def __init__(self, obj, method: str):
+        self.obj, self.total = obj, 0.0
+        inner = getattr(obj, method)
+
+        def timed(*a, **k):
+            t = time.perf_counter()
+            out = inner(*a, **k)
+            self.total += time.perf_counter() - t
+            return out
+
+        setattr(obj, method, timed)
+
+
+def run_once(batch, planner_name: str, controller_name: str, challenge: str, vehicle: str):
+    from nutruck.control import build_controller
+    from nutruck.metrics import compute_metrics
+    from nutruck.planning import PLANNERS
+    from nutruck.sim.engine import simulate
+
+    planner = PLANNERS[planner_name]()
+    controller = build_controller(controller_name)
+    tp, tc = _Timed(planner, "plan"), _Timed(controller, "control")
+    t0, c0 = time.perf_counter(), time.process_time()
+    h = simulate(batch, planner, controller, challenge=challenge, vehicle=vehicle)
+    t1 = time.perf_counter()
+    compute_metrics(h, batch)
+    t2, c2 = time.perf_counter(), time.process_time()
+    assert not bool(h.failed.any()), h.failure
+    return {"wall": t2 - t0, "cpu": c2 - c0, "plan": tp.total, "control": tc.total, "engine": (t1 - t0) - tp.total - tc.total,
+            "metrics": t2 - t1}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--challenge", default="reactive", choices=["static", "nonreactive", "reactive"])
+    ap.add_argument("--vehicle", default="det", choices=["det", "car"])
+    ap.add_argument("--controller", default="ilqr")
+    ap.add_argument("--baseline", default="expert", help="the planner of the baseline row")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+
+    from nutruck.scenario.batch import collate
+    from nutruck.scenario.io import load_scenarios
+
+    scenes = load_scenarios()
+    batch = collate([scenes[i % len(scenes)] for i in range(args.batch)])
+    steps = int(batch.sim_steps.sum().item())
+    print(f"B = {args.batch}, {steps} scenario-steps, {args.challenge}, vehicle {args.vehicle}, controller {args.controller}, "
+          f"{args.threads} thread(s)\n")
+    print("| planner | wall s | steps/s (wall) | CPU s | steps/s (CPU) | planner s | controller s | engine s | metrics s |")
+    print("|:--|--:|--:|--:|--:|--:|--:|--:|--:|")
+    rate = {}
+    for name in (args.baseline, "idm"):
+        run_once(batch, name, args.controller, args.challenge, args.vehicle)  # warm-up
+        best = min((run_once(batch, name, args.controller, args.challenge, args.vehicle) for _ in range(args.repeats)),
+                   key=lambda r: r["wall"])
+        rate[name] = steps / best["wall"]
+        print(f"| {name} | {best['wall']:.2f} | {steps / best['wall']:,.0f} | {best['cpu']:.2f} | {steps / best['cpu']:,.0f} | "
+              f"{best['plan']:.2f} | {best['control']:.2f} | {best['engine']:.2f} | {best['metrics']:.2f} |", flush=True)
+    print(f"\nIDM / {args.baseline} (wall): {rate['idm'] / rate[args.baseline]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
