@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from engine_scenarios import LANE_WIDTH, PACIFICA, make_tracks, straight_scenario
+
 from nutruck.control.lqr import LQRController
 from nutruck.planning import PLANNERS
 from nutruck.planning.idm import IDMPlanner, box_box_distance
@@ -28,7 +28,6 @@ from nutruck.scenario.schema import (
     Lane,
     MapData,
     Metadata,
-    ObjectType,
     Route,
     Scenario,
     TrafficLights,
