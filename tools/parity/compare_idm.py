@@ -46,6 +46,7 @@ def compare(names, batch, history, metrics, devkit: dict) -> list[dict]:
     rows = []
     for b, name in enumerate(names):
         dk = devkit["scenarios"][name]
+        scores = dk.get("scores") or {**dk.get("aggregator", {}), "score": dk["score"]}  # compact or full devkit_side file
         c = centre(dk["ego"], float(history.rear_axle_to_center[b]))  # (N, 3) map frame
         n = len(c)
         ours = history.ego_xy[b, :n].double().cpu().numpy() + batch.origin[b]
@@ -54,10 +55,10 @@ def compare(names, batch, history, metrics, devkit: dict) -> list[dict]:
         dh = np.abs((history.ego_heading[b, :n].double().cpu().numpy() - c[:, 2] + np.pi) % (2 * np.pi) - np.pi)
         row = {"scene": name.removeprefix("scenarionet_"), "samples": n, "max_pos_err_m": float(err.max()),
                "argmax": int(err.argmax()), "first_over_5cm": int(over[0]) if len(over) else None,
-               "max_heading_err_rad": float(dh.max()), "score": float(metrics["score"][b]), "devkit_score": dk["scores"]["score"]}
+               "max_heading_err_rad": float(dh.max()), "score": float(metrics["score"][b]), "devkit_score": scores["score"]}
         row["score_diff"] = abs(row["score"] - row["devkit_score"])
         row["metrics"] = {k: float(metrics[k][b]) for k in METRICS}
-        row["devkit_metrics"] = {k: dk["scores"].get(k) for k in METRICS}
+        row["devkit_metrics"] = {k: scores.get(k) for k in METRICS}
         rows.append(row)
     return rows
 
