@@ -197,3 +197,17 @@ def test_truck_uses_its_own_footprint_and_section():
     torch.testing.assert_close(ends, torch.full_like(ends, p.min_gap_to_lead_agent), rtol=0, atol=0.02)
     n, xy, hd, v = last(h, 0)
     assert float(_gap_to_car(h, batch, xy, hd)[0]) > 0.2 and float(v) < 0.5
+
+
+def test_the_c_loop_equals_the_torch_loop(monkeypatch):
+    from nutruck import _kernels
+
+    scenes = [stopped_car_scenario(), junction_scenario("red", red=True), junction_scenario("turn", turn=True)]
+    before = _kernels.taken()["idm_planner"]
+    _, fast, _ = run(scenes)
+    if _kernels.library() is not None:
+        assert _kernels.taken()["idm_planner"] > before  # the kernel really ran
+    monkeypatch.setenv("NUTRUCK_NO_FASTPATH", "1")
+    _, ref, _ = run(scenes)
+    torch.testing.assert_close(fast.plan, ref.plan, rtol=0, atol=1e-9)
+    torch.testing.assert_close(fast.ego_xy, ref.ego_xy, rtol=0, atol=1e-9)

@@ -45,12 +45,14 @@ import numpy as np
 import shapely
 import torch
 
+from .. import _kernels
 from ..agents.idm import _project
 from ..control.config import controller_params
 from ..datatypes.interfaces import MIN_HORIZON, Observation, TrajectoryPlanner
 from ..geometry import box_corners, points_in_polygons, wrap_angle
 from ..scenario.batch import ScenarioBatch
 from ..scenario.schema import AGENT_TYPES, DT, TrafficLightState
+from . import _idm_kernel
 
 CONFIG_PATH = Path(__file__).with_name("planners.yaml")
 
@@ -518,6 +520,19 @@ class IDMPlanner(TrajectoryPlanner):
 
         # 16 IDM steps on frozen obstacles
         sp, n_steps = p.planned_trajectory_sample_interval, p.planned_trajectory_samples
+        if not has_red:
+            R0 = torch.zeros(B, 1, **f64)
+            r_lo, r_hi, rok = R0, R0, torch.zeros(B, 1, dtype=torch.bool, device=R0.device)
+            poly, pvalid = torch.zeros(B, 1, 1, 2, **f64), torch.zeros(B, 1, 1, dtype=torch.bool, device=R0.device)
+        if self.record is None and _kernels.takes("idm_planner", route.s, ego_xy, d_piece, o_xy):
+            prog = _idm_kernel.plan(
+                route_s=route.s, route_xy=route.xy, route_h=route.heading, end=route.end, v0=v0, s_init=s, v_init=v, ego_xy=ego_xy,
+                ego_h=ego_h, length=length, width=width, o_xy=o_xy, o_h=o_h, o_len=o_len, o_wid=o_wid, o_speed=o_speed, ok=ok,
+                d_piece=d_piece, jw=jw, r_lo=r_lo, r_hi=r_hi, poly=poly, rok=rok, pvalid=pvalid, steps=n_steps, interval=sp,
+                s0=p.min_gap_to_lead_agent, headway=p.headway_time, accel=p.accel_max, decel=p.decel_max, exponent=p.exponent)
+            knots_xy, knots_h = path_pose(route, prog)
+            self._anchor = torch.cat([knots_xy[:, 0], wrap_angle(knots_h[:, :1])], -1)
+            return self._interpolate(obs, knots_xy, knots_h, sp).to(obs.ego_xy.dtype)
         sqrt_ab = 2.0 * math.sqrt(p.accel_max * p.decel_max)
         inf = torch.tensor(float("inf"), **f64)
         prog = [s]

@@ -16,11 +16,11 @@ idm:
 # the same planner for the truck (--vehicle det): the truck's footprint comes from the simulation; the IDM values
 # are the ones tools/tune_idm.py chose (docs/planning.md, "## IDM")
 idm-truck:
-  target_velocity:        {value: 10.0, unit: m/s,   note: "tuned (tools/tune_idm.py)"}
-  min_gap_to_lead_agent:  {value: 1.0,  unit: m,     note: "tuned"}
-  headway_time:           {value: 1.5,  unit: s,     note: "tuned"}
-  accel_max:              {value: 1.0,  unit: m/s^2, note: "tuned"}
-  decel_max:              {value: 3.0,  unit: m/s^2, note: "tuned"}
+  target_velocity:        {value: 10.0, unit: m/s,   note: "tuned (tools/tune_idm.py; as nuPlan: 8 scored lower)"}
+  min_gap_to_lead_agent:  {value: 2.0,  unit: m,     note: "tuned (nuPlan 1.0): the truck stops 2 m behind"}
+  headway_time:           {value: 2.0,  unit: s,     note: "tuned (nuPlan 1.5)"}
+  accel_max:              {value: 1.0,  unit: m/s^2, note: "tuned (as nuPlan: 0.7 scored lower)"}
+  decel_max:              {value: 3.0,  unit: m/s^2, note: "tuned (as nuPlan: 2.0 scored lower)"}
   planned_trajectory_samples: {value: 16, unit: "-", note: "as nuPlan"}
   planned_trajectory_sample_interval: {value: 0.5, unit: s, note: "as nuPlan"}
   occupancy_map_radius:   {value: 40.0, unit: m,     note: "as nuPlan"}
