@@ -61,7 +61,7 @@ WINDOW_BACK = 10.0
 RED_AHEAD = 200.0
 """m of path ahead of it in the red lights' path frame (beyond the farthest expanded path, 16 x 0.5 s at
 10 m/s plus 8 s at the target velocity, for speeds up to about 12 m/s)."""
-WINDOW_SPACING = 1.0
+WINDOW_SPACING = 2.0
 """m between the path points of those."""
 BOX_AHEAD = 70.0
 """m of path ahead of the ego's progress tested against the boxes (objects farther than the 40 m radius from the
@@ -459,7 +459,7 @@ class IDMPlanner(TrajectoryPlanner):
         horizon_len = v0 * p.planned_trajectory_samples * p.planned_trajectory_sample_interval
         r = 0.5 * width
 
-        # path points every metre near the ego: the boxes' coarse filter
+        # path points every WINDOW_SPACING near the ego: the boxes' coarse filter
         wstart = torch.minimum((s - WINDOW_BACK).clamp_min(0.0), route.end)
         W = int(round((WINDOW_BACK + BOX_AHEAD) / WINDOW_SPACING)) + 1
         window, _ = path_pose(route, wstart[:, None] + torch.arange(W, **f64) * WINDOW_SPACING)
@@ -496,16 +496,19 @@ class IDMPlanner(TrajectoryPlanner):
         jw = (j0[:, None] + torch.arange(J, device=j0.device)).clamp_max(M - 2)  # (B, J)
         pa = route.xy.gather(1, jw[..., None].expand(B, J, 2))
         pb = route.xy.gather(1, (jw + 1)[..., None].expand(B, J, 2))
-        d_piece = box_segment_distance(o_xy, o_h, o_len, o_wid, pa, pb)  # (B, C, J)
-        d_piece = torch.where(ok[..., None], d_piece, torch.full_like(d_piece, float("inf")))
-        # fine: the boxes within half a width of a piece, or near the footprint now (the only ones a step can hit)
-        keep = ok & ((d_piece.amin(-1) <= r[:, None]) | (torch.linalg.norm(o_xy - ego_xy[:, None], dim=-1)
-                                                       <= 0.5 * torch.hypot(length, width)[:, None] + 0.5 * torch.hypot(o_len, o_wid)))
-        i3, ok = _compact(keep)
-        idx = idx.gather(1, i3)
-        o_xy = o_xy.gather(1, i3[..., None].expand(-1, -1, 2))
-        o_h, o_len, o_wid, o_speed = (x.gather(1, i3) for x in (o_h, o_len, o_wid, o_speed))
-        d_piece = d_piece.gather(1, i3[..., None].expand(-1, -1, J))
+        # the C loop computes the box-to-piece distances itself; the torch loop here, then keeps the boxes within
+        # half a width of a piece or near the footprint now (the only ones a step can hit)
+        fast = self.record is None and _kernels.takes("idm_planner", route.s, ego_xy, o_xy)
+        if not fast:
+            d_piece = box_segment_distance(o_xy, o_h, o_len, o_wid, pa, pb)  # (B, C, J)
+            d_piece = torch.where(ok[..., None], d_piece, torch.full_like(d_piece, float("inf")))
+            keep = ok & ((d_piece.amin(-1) <= r[:, None]) | (torch.linalg.norm(o_xy - ego_xy[:, None], dim=-1)
+                                                           <= 0.5 * torch.hypot(length, width)[:, None] + 0.5 * torch.hypot(o_len, o_wid)))
+            i3, ok = _compact(keep)
+            idx = idx.gather(1, i3)
+            o_xy = o_xy.gather(1, i3[..., None].expand(-1, -1, 2))
+            o_h, o_len, o_wid, o_speed = (x.gather(1, i3) for x in (o_h, o_len, o_wid, o_speed))
+            d_piece = d_piece.gather(1, i3[..., None].expand(-1, -1, J))
 
         red = route.candidate & obs.batch.lane_is_connector & (obs.traffic_light == int(TrafficLightState.RED))
         has_red = bool(red.any())
@@ -524,11 +527,11 @@ class IDMPlanner(TrajectoryPlanner):
             R0 = torch.zeros(B, 1, **f64)
             r_lo, r_hi, rok = R0, R0, torch.zeros(B, 1, dtype=torch.bool, device=R0.device)
             poly, pvalid = torch.zeros(B, 1, 1, 2, **f64), torch.zeros(B, 1, 1, dtype=torch.bool, device=R0.device)
-        if self.record is None and _kernels.takes("idm_planner", route.s, ego_xy, d_piece, o_xy):
+        if fast:
             prog = _idm_kernel.plan(
                 route_s=route.s, route_xy=route.xy, route_h=route.heading, end=route.end, v0=v0, s_init=s, v_init=v, ego_xy=ego_xy,
-                ego_h=ego_h, length=length, width=width, o_xy=o_xy, o_h=o_h, o_len=o_len, o_wid=o_wid, o_speed=o_speed, ok=ok,
-                d_piece=d_piece, jw=jw, r_lo=r_lo, r_hi=r_hi, poly=poly, rok=rok, pvalid=pvalid, steps=n_steps, interval=sp,
+                ego_h=ego_h, length=length, width=width, o_xy=o_xy, o_h=o_h, o_len=o_len, o_wid=o_wid, o_speed=o_speed, ok=ok, jw=jw,
+                r_lo=r_lo, r_hi=r_hi, poly=poly, rok=rok, pvalid=pvalid, steps=n_steps, interval=sp,
                 s0=p.min_gap_to_lead_agent, headway=p.headway_time, accel=p.accel_max, decel=p.decel_max, exponent=p.exponent)
             knots_xy, knots_h = path_pose(route, prog)
             self._anchor = torch.cat([knots_xy[:, 0], wrap_angle(knots_h[:, :1])], -1)

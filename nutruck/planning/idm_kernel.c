@@ -2,7 +2,8 @@
  * wrapper: nutruck/planning/_idm_kernel.py.
  *
  * A transcription of the torch loop of IDMPlanner.plan (its reference and fallback), equal to it up to rounding
- * (libm's cos / hypot against torch's vectorised ones): per step the trimmed path [s, s + v0 * 8 s] (clamped to
+ * (libm's cos / hypot against torch's vectorised ones): each box's distance to each path piece near the ego once
+ * (the torch code's d_piece), then per step the trimmed path [s, s + v0 * 8 s] (clamped to
  * the path), each box's distance to it (the pieces strictly inside from the precomputed table, the cut first and
  * last pieces here), its distance to the footprint (separating axes, then the nearest corner of either), the red
  * connectors (their extent along the path, their polygon's distance to the footprint), the nearest hit (the first
@@ -14,6 +15,7 @@
 
 #include <float.h>
 #include <math.h>
+#include <stdlib.h>
 
 #include "../kernels.h"
 
@@ -166,6 +168,18 @@ void KN(idmp_plan)(const KN(idmp_args) *a, int64_t b0, int64_t b1) {
     REAL cx = a->ego_xy[2 * b], cy = a->ego_xy[2 * b + 1], ch = a->ego_h[b];
     REAL *prog = a->prog + b * (N + 1);
     prog[0] = s;
+    /* every box against every path piece jw, once (box_segment_distance) */
+    const int64_t *jj = a->jw + b * J;
+    REAL *dpb = (REAL *)malloc(sizeof(REAL) * (size_t)(C * J > 0 ? C * J : 1));
+    for (long k = 0; k < C; k++) {
+      long o = b * C + k;
+      REAL oc = MATH(cos)(a->o_h[o]), os = MATH(sin)(a->o_h[o]);
+      for (long w = 0; w < J; w++) {
+        long j = jj[w];
+        dpb[k * J + w] = a->ok[o] ? KN(idmp_box_seg)(a->o_xy[2 * o], a->o_xy[2 * o + 1], oc, os, a->o_len[o] / (REAL)2, a->o_wid[o] / (REAL)2,
+                                                     rxy[2 * j], rxy[2 * j + 1], rxy[2 * j + 2], rxy[2 * j + 3]) : INFINITY;
+      }
+    }
     for (long i = 0; i < N; i++) {
       REAL sa = KN(idmp_min)(KN(idmp_max)(s, (REAL)0), end), sb = KN(idmp_min)(KN(idmp_max)(s + H, (REAL)0), end);
       REAL lo = sa - r, hi = sb + r;
@@ -185,8 +199,7 @@ void KN(idmp_plan)(const KN(idmp_args) *a, int64_t b0, int64_t b1) {
         REAL ohl = a->o_len[o] / (REAL)2, ohw = a->o_wid[o] / (REAL)2;
         REAL dbox = KN(idmp_box_box)(cx, cy, cc, cs, L / (REAL)2, W / (REAL)2, ox, oy, oc, os, ohl, ohw);
         REAL dpath = INFINITY;
-        const REAL *dp = a->d_piece + o * J;
-        const int64_t *jj = a->jw + b * J;
+        const REAL *dp = dpb + k * J;
         for (long w = 0; w < J; w++)
           if (jj[w] > ja && jj[w] < jb) dpath = KN(idmp_min)(dpath, dp[w]);
         dpath = KN(idmp_min)(dpath, KN(idmp_box_seg)(ox, oy, oc, os, ohl, ohw, xa, ya, cax, cay));
@@ -220,6 +233,7 @@ void KN(idmp_plan)(const KN(idmp_args) *a, int64_t b0, int64_t b1) {
       prog[i + 1] = s;
       KN(idmp_pose)(rs, rxy, rh, M, end, s, &cx, &cy, &ch);
     }
+    free(dpb);
   }
 }
 

@@ -7,8 +7,7 @@ typedef struct {
   const REAL *ego_xy, *ego_h, *length, *width;  /* (B, 2), (B,) x 3: the ego now */
   const REAL *o_xy, *o_h, *o_len, *o_wid, *o_speed;  /* (B, C, 2), (B, C) x 4: the boxes */
   const uint8_t *ok;                     /* (B, C) */
-  const REAL *d_piece;                   /* (B, C, J) box to path piece jw distances */
-  const int64_t *jw;                     /* (B, J) the pieces' indices */
+  const int64_t *jw;                     /* (B, J) the path pieces near the ego (indices) */
   const REAL *r_lo, *r_hi, *poly;        /* (B, R) x 2 extents along the path, (B, R, Q, 2) polygons */
   const uint8_t *rok, *pvalid;           /* (B, R), (B, R, Q) */
   REAL interval, s0, headway, accel, decel, exponent;
