@@ -28,10 +28,15 @@ and ``idm-truck`` for the truck):
   (positions and unwrapped headings of the rear axle), returned as box-centre poses at ``t + 0.1 (j + 1)``;
   :meth:`IDMPlanner.anchor` is the state at the current progress.
 
-Geometry: the "meets the expanded path" test works in the path's frame (arc length, signed lateral offset of
-each obstacle's outline, its edges cut at ``|lateral| <= width / 2``), which is shapely's buffer test up to the
-polygon edges' bending in that frame (box edges are split in four); the footprint part and the nearest
-obstacle use exact polygon distances.
+Geometry (docs/parity.md, "IDM planner"): a box meets the expanded path where its exact distance to the trimmed
+path's pieces (the cut first and last ones included) is at most half the ego's width, or where it touches the
+footprint (separating axes); the nearest is by exact box-box distance.  A red connector's polygon is tested in the
+path's frame (its outline's extent along the path within half a width; such polygons hold or border the path, with
+no close calls) and measured by exact box-polygon distance.  The square caps of the buffer are left out (the start
+one lies inside the footprint; the end one is 80 m ahead, past the 40 m radius).  Objects are filtered in stages
+(radius; within half a width plus their radius of the path near the ego) before the 16 steps, which run in the C
+kernel of :mod:`._idm_kernel` on CPU (the torch loop below is its reference and fallback; equal up to rounding).
+Ties among equally near obstacles (two boxes overlapping the footprint, distance 0) go to the first slot.
 """
 
 from __future__ import annotations
@@ -496,19 +501,11 @@ class IDMPlanner(TrajectoryPlanner):
         jw = (j0[:, None] + torch.arange(J, device=j0.device)).clamp_max(M - 2)  # (B, J)
         pa = route.xy.gather(1, jw[..., None].expand(B, J, 2))
         pb = route.xy.gather(1, (jw + 1)[..., None].expand(B, J, 2))
-        # the C loop computes the box-to-piece distances itself; the torch loop here, then keeps the boxes within
-        # half a width of a piece or near the footprint now (the only ones a step can hit)
+        # the C loop computes the box-to-piece distances itself, the torch loop takes them from this table
         fast = self.record is None and _kernels.takes("idm_planner", route.s, ego_xy, o_xy)
         if not fast:
             d_piece = box_segment_distance(o_xy, o_h, o_len, o_wid, pa, pb)  # (B, C, J)
             d_piece = torch.where(ok[..., None], d_piece, torch.full_like(d_piece, float("inf")))
-            keep = ok & ((d_piece.amin(-1) <= r[:, None]) | (torch.linalg.norm(o_xy - ego_xy[:, None], dim=-1)
-                                                           <= 0.5 * torch.hypot(length, width)[:, None] + 0.5 * torch.hypot(o_len, o_wid)))
-            i3, ok = _compact(keep)
-            idx = idx.gather(1, i3)
-            o_xy = o_xy.gather(1, i3[..., None].expand(-1, -1, 2))
-            o_h, o_len, o_wid, o_speed = (x.gather(1, i3) for x in (o_h, o_len, o_wid, o_speed))
-            d_piece = d_piece.gather(1, i3[..., None].expand(-1, -1, J))
 
         red = route.candidate & obs.batch.lane_is_connector & (obs.traffic_light == int(TrafficLightState.RED))
         has_red = bool(red.any())
