@@ -2,11 +2,12 @@
 
 Expected values (parameters of ``planners.yaml``, section ``idm``: s0 = 1 m, T = 1.5 s, a = 1, b = 3 m/s^2):
 
-* behind a stopped car the ego comes to rest where the IDM acceleration is 0 at v = 0: ``1 - (s* / s)^2 = 0`` with
-  ``s* = s0 + v T + ... = s0``, so at a bumper-to-bumper gap (polygon distance) of ``s0 = 1.0 m``, reached from
-  above (the tracker's stopping law creeps within about 0.3 m of it);
-* before a RED connector on the route the same, the connector's polygon being the obstacle: the front bumper rests
-  about 1 m before the connector's start;
+* behind a stopped car the plan comes to rest where the IDM acceleration is 0 at v = 0: ``1 - (s* / s)^2 = 0`` with
+  ``s* = s0 + v T + ... = s0``, so at a bumper-to-bumper gap (polygon distance) of ``s0 = 1.0 m`` (to 1 cm).  The
+  closed loop stops nearer (0.47 m here): the tracker lags the plan, and below s0 the IDM no longer brakes (its gap
+  is clamped to s0) while each plan still advances by the current speed's first Euler step; it never reverses;
+* before a RED connector on the route the same, the connector's polygon being the obstacle: the plan's front bumper
+  rests s0 before the connector's start, the ego's between that and the connector;
 * through a junction the path takes the connector of the route's roadblocks, not the straighter one beside it.
 """
 
