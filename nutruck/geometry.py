@@ -316,3 +316,39 @@ def segment_box_overlap(p0: torch.Tensor, p1: torch.Tensor, corners: torch.Tenso
     s1 = (ax * p1.unsqueeze(-2)).sum(-1)
     separated = (torch.maximum(s0, s1) < pb.amin(-1)) | (pb.amax(-1) < torch.minimum(s0, s1))
     return ~separated.any(-1)
+
+
+def point_segment_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Distance ``(...)`` from points ``p`` to segments ``a``-``b`` (``(..., 2)`` each, broadcast)."""
+    d = b - a
+    t = (((p - a) * d).sum(-1) / (d * d).sum(-1).clamp_min(1e-18)).clamp(0, 1)
+    return torch.linalg.norm(p - (a + t[..., None] * d), dim=-1)
+
+
+def polygons_distance(corners_a: torch.Tensor, corners_b: torch.Tensor, valid_b: torch.Tensor | None = None,
+                      overlap: torch.Tensor | None = None) -> torch.Tensor:
+    """Distance ``(...)`` between polygons ``(..., Na, 2)`` and ``(..., Nb, 2)`` (broadcast; ``valid_b``
+    ``(..., Nb)``, with ``b``'s leading shape, marks its valid vertices, the ring closing at the last valid one), as shapely's
+    ``distance``: the least vertex-to-edge distance both ways, 0 where ``overlap`` ``(...)`` (pass
+    :func:`boxes_overlap` for boxes) says they intersect."""
+    def edges(c, valid):
+        nxt = torch.roll(c, -1, dims=-2)
+        if valid is not None:  # close at the last valid vertex
+            n = valid.sum(-1, keepdim=True).clamp_min(1)
+            idx = torch.arange(c.shape[-2], device=c.device)
+            j = torch.where(idx + 1 < n, idx + 1, torch.zeros_like(idx))
+            nxt = torch.gather(c, -2, j[..., None].expand(*j.shape, 2))
+        return c, nxt
+
+    a0, a1 = edges(corners_a, None)
+    b0, b1 = edges(corners_b, valid_b)
+    d_ab = point_segment_distance(corners_a[..., :, None, :], b0[..., None, :, :], b1[..., None, :, :])  # (..., Na, Nb)
+    d_ba = point_segment_distance(corners_b[..., :, None, :], a0[..., None, :, :], a1[..., None, :, :])  # (..., Nb, Na)
+    if valid_b is not None:
+        inf = torch.full_like(d_ab, math.inf)
+        d_ab = torch.where(valid_b[..., None, :], d_ab, inf)
+        d_ba = torch.where(valid_b[..., :, None], d_ba, inf.transpose(-1, -2))
+    d = torch.minimum(d_ab.flatten(-2).amin(-1), d_ba.flatten(-2).amin(-1))
+    if overlap is not None:
+        d = torch.where(overlap, torch.zeros_like(d), d)
+    return d

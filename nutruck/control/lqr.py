@@ -109,12 +109,19 @@ def fit_profiles(poses: torch.Tensor, p: LQRParams) -> tuple[torch.Tensor, torch
 def lqr_commands(state: torch.Tensor, poses: torch.Tensor, p: LQRParams) -> torch.Tensor:
     """``(B, 2)`` acceleration and steering rate for car states ``(B, 6)`` (rear axle ``x, y, heading, v,
     steering, accel``) tracking rear-axle poses ``(B, M + 1, 3)`` at 0.1 s from now."""
-    N, dt = p.tracking_horizon, p.discretization_time
+    N = p.tracking_horizon
     v_prof, k_prof = fit_profiles(poses, p)
     v_ref = v_prof[:, N]  # the profile's time N dt ahead (the devkit interpolates at exactly that grid time)
-    kappa = k_prof[:, :N]
+    return lqr_feedback(state, poses[:, 0], v_ref, k_prof[:, :N], p)
+
+
+def lqr_feedback(state: torch.Tensor, ref: torch.Tensor, v_ref: torch.Tensor, kappa: torch.Tensor, p: LQRParams) -> torch.Tensor:
+    """``(B, 2)`` acceleration and steering rate for car states ``(B, 6)``, from the reference pose now ``ref``
+    ``(B, 3)`` (rear axle), the reference speed ``v_ref`` ``(B,)`` and the curvature profile ``kappa`` ``(B, N)``
+    over the tracking horizon: steps 4-5 of the tracker (:func:`lqr_commands` after its fit; PDM-Closed's
+    batched tracker calls it with profiles fitted once per proposal, ``nutruck.planning.pdm.simulation``)."""
+    N, dt = p.tracking_horizon, p.discretization_time
     # the error now, in the trajectory's frame at the current time
-    ref = poses[:, 0]
     dx, dy = state[:, 0] - ref[:, 0], state[:, 1] - ref[:, 1]
     e_lat = -dx * torch.sin(ref[:, 2]) + dy * torch.cos(ref[:, 2])
     e_psi = wrap_angle(state[:, 2] - ref[:, 2])
@@ -123,29 +130,27 @@ def lqr_commands(state: torch.Tensor, poses: torch.Tensor, p: LQRParams) -> torc
     # longitudinal one-step LQR: v_N = v_0 + (N dt) a
     Bl = N * dt
     accel = -(Bl * p.q_longitudinal / (Bl * p.q_longitudinal * Bl + p.r_longitudinal)) * (v0 - v_ref)
-    # lateral: compose the N steps with the constant-acceleration speeds
+    # lateral: compose the N steps with the constant-acceleration speeds.  The step matrices are unit upper
+    # triangular (e_lat += a_k e_psi, e_psi += b_k delta + c_k), so the composition has a closed form in
+    # exclusive cumulative sums (the same values as multiplying the N matrices, up to rounding)
     vs = v0[:, None] + accel[:, None] * dt * torch.arange(N, dtype=state.dtype, device=state.device)  # (B, N)
-    B = state.shape[0]
-    f = dict(dtype=state.dtype, device=state.device)
-    A = torch.eye(3, **f).expand(B, 3, 3).clone()
-    Bv = torch.zeros(B, 3, 1, **f)
-    g = torch.zeros(B, 3, 1, **f)
-    inp = torch.tensor([[0.0], [0.0], [dt]], **f)
-    for k in range(N):
-        S = torch.eye(3, **f).expand(B, 3, 3).clone()
-        S[:, 0, 1] = vs[:, k] * dt
-        S[:, 1, 2] = vs[:, k] * dt / p.wheelbase
-        aff = torch.zeros(B, 3, 1, **f)
-        aff[:, 1, 0] = -vs[:, k] * kappa[:, k] * dt
-        A = S @ A
-        Bv = S @ Bv + inp
-        g = S @ g + aff
-    x0 = torch.stack([e_lat, e_psi, delta], -1)[..., None]
-    err = A @ x0 + g
-    err = torch.cat([err[:, :1], wrap_angle(err[:, 1:])], 1)
-    Q = torch.diag(torch.tensor(p.q_lateral, **f))
-    gain = (Bv.transpose(1, 2) @ Q @ Bv)[..., 0, 0] + p.r_lateral  # (B,)
-    rate = -((Bv.transpose(1, 2) @ Q @ err)[..., 0, 0]) / gain
+    a_k = vs * dt
+    b_k = vs * dt / p.wheelbase
+    c_k = -vs * kappa[:, :N] * dt
+    excl = lambda x: torch.cumsum(x, -1) - x  # noqa: E731  (sum over j < k)
+    Bk, Ck = excl(b_k), excl(c_k)
+    # zero input: e_psi_k = e_psi + delta B_k + C_k; e_lat_N = e_lat + sum_k a_k e_psi_k
+    err_lat = e_lat + e_psi * a_k.sum(-1) + delta * (a_k * Bk).sum(-1) + (a_k * Ck).sum(-1)
+    err_psi = e_psi + delta * b_k.sum(-1) + c_k.sum(-1)
+    err_delta = delta
+    # unit input from zero: delta_k = k dt, e_psi_k = sum_{j < k} b_j j dt, e_lat_N = sum_k a_k e_psi_k
+    kdt = dt * torch.arange(N, dtype=state.dtype, device=state.device)
+    psi_k = excl(b_k * kdt)
+    b_lat, b_psi, b_delta = (a_k * psi_k).sum(-1), (b_k * kdt).sum(-1), torch.full_like(e_lat, N * dt)
+    err_psi, err_delta = wrap_angle(err_psi), wrap_angle(err_delta)
+    q0, q1, q2 = p.q_lateral
+    gain = q0 * b_lat * b_lat + q1 * b_psi * b_psi + q2 * b_delta * b_delta + p.r_lateral  # (B,)
+    rate = -(q0 * b_lat * err_lat + q1 * b_psi * err_psi + q2 * b_delta * err_delta) / gain
     accel = torch.where(stop, -p.stopping_proportional_gain * (v0 - v_ref), accel)
     rate = torch.where(stop, torch.zeros_like(rate), rate)
     return torch.stack([accel, rate], -1)

@@ -5,11 +5,13 @@
 
 from .constant_velocity import ConstantVelocityPlanner
 from .expert import ExpertPlanner, LogFuturePlanner
+from .pdm import PDMClosedPlanner
 
 PLANNERS = {
     "expert": ExpertPlanner,
     "log-future": LogFuturePlanner,
     "constant-velocity": ConstantVelocityPlanner,
+    "pdm-closed": PDMClosedPlanner,
 }
 
-__all__ = ["PLANNERS", "ConstantVelocityPlanner", "ExpertPlanner", "LogFuturePlanner"]
+__all__ = ["PLANNERS", "ConstantVelocityPlanner", "ExpertPlanner", "LogFuturePlanner", "PDMClosedPlanner"]

@@ -1,0 +1,196 @@
+"""PDM-Closed's proposals: K paths x the IDM policies, unrolled along their paths (tuplan_garage
+``pdm_generator.py``, ``batch_idm_policy.py``), batched over scenarios and proposals.
+
+Proposal n follows path ``n // num_policies`` with the policy ``n % num_policies`` (target speed: its fraction
+of the start lane's speed limit).  Per path the state starts at the projection of the rear axle (progress)
+with the rear axle's longitudinal speed; for t = 1 .. T:
+
+* the leading agent at t is searched only when ``t % leading_agent_update_rate == 0`` and copied from t - 1
+  otherwise; so at t = 1 it is the all-zero row of t = 0 (progress 0, speed 0, rear length 0): the gap is
+  clamped to ``min_gap_to_lead_agent`` and the first step brakes (the first-step quirk);
+* the search, at occupancy sample ``t // 2``: objects meeting the path's corridor (the path from the start
+  progress to ``max target speed x 8 s`` further, ``ego width / 2`` either side, square ends), whose centre
+  projects ahead of the proposal's progress at t - 1; the nearest by the distance between the proposal's ego
+  box at t - 1 and the object's; the leader's progress is the proposal's plus that distance, its speed
+  ``|v| cos(object heading - ego heading)`` for agents and 0 for static objects and red lights; with none,
+  the path's end with rear length ``ego length / 2`` (free road);
+* one IDM step of 0.1 s (exponent 10, acceleration clipped to ``[-decel_max, accel_max]``, no v >= 0 clamp);
+* the pose: the path interpolated at the new progress (rear axle).
+
+Corridor test (a reading of shapely's buffer on the batch): the object box in the frame of the path segment
+nearest its centre, its half extents there against the corridor's half width and the progress interval;
+red-light polygons meet it where a vertex lies within the half width inside the interval or a path vertex of
+the interval lies inside them.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ...geometry import box_corners, boxes_overlap, points_in_polygons, polygons_distance, unit
+from .forecast import Forecast
+from .route import Paths
+
+
+class Unroll:
+    """The proposals of one step: ``progress``/``speed`` ``(B, N, T + 1)``, rear-axle ``poses`` ``(B, N, T + 1, 3)``."""
+
+    def __init__(self, p, paths: Paths, fc: Forecast, rear: torch.Tensor, v0: torch.Tensor, speed_limit: torch.Tensor,
+                 ego_length: torch.Tensor, ego_width: torch.Tensor, rear_to_center: torch.Tensor):
+        self.p, self.paths, self.fc = p, paths, fc
+        B, K = paths.length.shape
+        self.B, self.K, self.Np = B, K, p.num_policies
+        N = K * self.Np
+        T = p.trajectory_poses
+        f64 = dict(dtype=torch.float64, device=rear.device)
+        frac = torch.tensor(p.speed_limit_fraction, **f64)
+        self.target = (speed_limit[:, None] * frac[None]).repeat(1, K)  # (B, N)
+        self.path_of = torch.arange(N, device=rear.device) // self.Np
+        self.ego_length, self.ego_width, self.r = ego_length, ego_width, rear_to_center
+        x0 = paths.project(rear[:, None, None, :2].expand(B, K, 1, 2))["arc"][..., 0]  # (B, K)
+        self.x0 = x0
+        self.progress = torch.zeros(B, N, T + 1, **f64)
+        self.speed = torch.zeros(B, N, T + 1, **f64)
+        self.lead = torch.zeros(B, N, T + 1, 3, **f64)  # progress, speed, rear length
+        self.poses = torch.zeros(B, N, T + 1, 3, **f64)
+        self.progress[:, :, 0] = x0[:, self.path_of]
+        self.speed[:, :, 0] = v0[:, None]
+        self.poses[:, :, 0] = paths.interpolate(x0[..., None])[..., 0, :][:, self.path_of]
+        # corridor per path: progress interval and half width
+        vmax = self.target.abs().amax(-1)  # (B,)
+        self.s0 = x0
+        self.s1 = x0 + vmax[:, None] * (T * 0.1)
+        self.half = ego_width[:, None] / 2
+        self._red_in = self._red_corridor()
+
+    # --- the corridor -------------------------------------------------------------------------------------
+    def _red_corridor(self) -> torch.Tensor:
+        """``(B, K, R)`` red lights meeting each path's corridor (static: once per step)."""
+        fc = self.fc
+        B, K = self.B, self.K
+        R = fc.red_valid.shape[1]
+        if R == 0:
+            return torch.zeros(B, K, 0, dtype=torch.bool, device=self.x0.device)
+        Q = fc.red_polygon.shape[2]
+        pts = fc.red_polygon.reshape(B, 1, R * Q, 2).expand(B, K, R * Q, 2)
+        pr = self.paths.project(pts)
+        s, d = pr["arc"].view(B, K, R, Q), pr["lateral"].view(B, K, R, Q)
+        s0, s1, half = self.s0[..., None, None], self.s1[..., None, None], self.half[..., None, None]
+        vert = (d.abs() <= half) & (s >= s0 - half) & (s <= s1 + half) & fc.red_point_valid[:, None]
+        # path vertices of the interval inside the polygon
+        cum = self.paths.cum
+        pv = self.paths.valid & (cum >= self.s0[..., None]) & (cum <= self.s1[..., None])  # (B, K, P)
+        P = cum.shape[-1]
+        inside = points_in_polygons(self.paths.xyh[..., :2].reshape(B, K * P, 2), fc.red_polygon, fc.red_point_valid)  # (B, K P, R)
+        inside = (inside.view(B, K, P, R) & pv[..., None]).any(2)
+        return (vert.any(-1) | inside) & fc.red_valid[:, None]
+
+    def _box_corridor(self, sample: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B, K, O)`` objects at ``sample`` meeting each path's corridor, and their centres' progress."""
+        fc = self.fc
+        B, K = self.B, self.K
+        O = fc.valid.shape[1]
+        c = fc.center[:, :, sample]  # (B, O, 2)
+        pr = self.paths.project(c[:, None].expand(B, K, O, 2))
+        s, d, hs = pr["arc"], pr["lateral"], pr["heading"]
+        rel = fc.heading[:, None] - hs
+        cs, sn = torch.cos(rel).abs(), torch.sin(rel).abs()
+        L, W = fc.length[:, None], fc.width[:, None]
+        ext_s = cs * L / 2 + sn * W / 2
+        ext_d = sn * L / 2 + cs * W / 2
+        s0, s1, half = self.s0[..., None], self.s1[..., None], self.half[..., None]
+        inside = (d.abs() <= half + ext_d) & (s + ext_s >= s0 - half) & (s - ext_s <= s1 + half) & fc.valid[:, None]
+        return inside, s
+
+    def _red_progress(self) -> torch.Tensor:
+        fc = self.fc
+        B, K = self.B, self.K
+        R = fc.red_valid.shape[1]
+        w = fc.red_point_valid.to(fc.red_polygon.dtype)[..., None]
+        cen = (fc.red_polygon * w).sum(-2) / w.sum(-2).clamp_min(1)  # (B, R, 2)
+        return self.paths.project(cen[:, None].expand(B, K, R, 2))["arc"]
+
+    # --- the unroll ---------------------------------------------------------------------------------------
+    def leaders(self, t: int, rows: torch.Tensor) -> None:
+        """The leading agents at ``t`` for the proposals ``rows`` ``(B, n)`` (indices into N)."""
+        p, fc = self.p, self.fc
+        bidx = torch.arange(self.B, device=rows.device)[:, None]
+        if t % p.leading_agent_update_rate != 0:
+            self.lead[bidx, rows, t] = self.lead[bidx, rows, t - 1]
+            return
+        sample = fc.sample(t)
+        kk = self.path_of[rows]  # (B, n)
+        prog = self.progress[bidx, rows, t - 1]  # (B, n)
+        pose = self.poses[bidx, rows, t - 1]  # (B, n, 3)
+        center = pose[..., :2] + self.r[:, None, None] * unit(pose[..., 2])
+        ego_c = box_corners(center, pose[..., 2], self.ego_length[:, None].expand_as(prog), self.ego_width[:, None].expand_as(prog))
+        inf = torch.full_like(prog, torch.inf)
+        best, best_v = inf.clone(), torch.zeros_like(prog)
+        O = fc.valid.shape[1]
+        if O:
+            inside, s = self._box_corridor(sample)  # (B, K, O)
+            bi = bidx.expand_as(kk)
+            cand = inside[bi, kk] & (s[bi, kk] > prog[..., None])  # (B, n, O)
+            if cand.any():
+                b, n, o = cand.nonzero(as_tuple=True)
+                oc = fc.corners[b, o, sample]
+                ec = ego_c[b, n]
+                d = polygons_distance(ec, oc, overlap=boxes_overlap(ec, oc))
+                dist = torch.full(cand.shape, torch.inf, dtype=d.dtype, device=d.device)
+                dist[b, n, o] = d
+                dmin, arg = dist.min(-1)
+                vel = fc.speed.gather(1, arg) * torch.cos(fc.heading.gather(1, arg) - pose[..., 2])
+                vel = torch.where(fc.is_agent.gather(1, arg), vel, torch.zeros_like(vel))
+                better = dmin < best
+                best, best_v = torch.where(better, dmin, best), torch.where(better, vel, best_v)
+        R = fc.red_valid.shape[1]
+        if R and self._red_in.any():
+            bi = bidx.expand_as(kk)
+            if not hasattr(self, "_red_s"):
+                self._red_s = self._red_progress()
+            cand = self._red_in[bi, kk] & (self._red_s[bi, kk] > prog[..., None])  # (B, n, R)
+            if cand.any():
+                b, n, r = cand.nonzero(as_tuple=True)
+                poly, pv = fc.red_polygon[b, r], fc.red_point_valid[b, r]
+                ec = ego_c[b, n]
+                touch = points_in_polygons(ec, poly[:, None], pv[:, None])[..., 0].any(-1)
+                d = polygons_distance(ec, poly, pv, overlap=touch)
+                dist = torch.full(cand.shape, torch.inf, dtype=d.dtype, device=d.device)
+                dist[b, n, r] = d
+                dmin = dist.min(-1).values
+                better = dmin < best
+                best, best_v = torch.where(better, dmin, best), torch.where(better, torch.zeros_like(best_v), best_v)
+        has = torch.isfinite(best)
+        free_x = self.paths.length.gather(1, kk)
+        lead = torch.stack([
+            torch.where(has, prog + best, free_x),
+            torch.where(has, best_v, torch.zeros_like(best_v)),
+            torch.where(has, torch.zeros_like(prog), (self.ego_length / 2)[:, None].expand_as(prog)),
+        ], -1)
+        self.lead[bidx, rows, t] = lead
+
+    def idm(self, t: int, rows: torch.Tensor) -> None:
+        p = self.p
+        bidx = torch.arange(self.B, device=rows.device)[:, None]
+        x, v = self.progress[bidx, rows, t - 1], self.speed[bidx, rows, t - 1]
+        xl, vl, lr = self.lead[bidx, rows, t].unbind(-1)
+        v0 = self.target.gather(1, rows)
+        a_max, b_max, g0, T = p.accel_max, p.decel_max, p.min_gap_to_lead_agent, p.headway_time
+        s_star = g0 + v * T + v * (v - vl) / (2 * (a_max * b_max) ** 0.5)
+        s_alpha = torch.clamp_min(xl - x - lr, g0)
+        acc = a_max * (1 - (v / v0) ** p.acceleration_exponent - (s_star / s_alpha) ** 2)
+        acc = acc.clamp(-b_max, a_max)
+        self.progress[bidx, rows, t] = x + 0.1 * v
+        self.speed[bidx, rows, t] = v + 0.1 * acc
+        kk = self.path_of[rows]
+        B = self.B
+        s = torch.full((B, self.K, rows.shape[1]), 0.0, dtype=x.dtype, device=x.device)
+        # interpolate each row on its own path: scatter progress into its path's slot
+        s.scatter_(1, kk[:, None, :], self.progress[bidx, rows, t][:, None, :])
+        pose = self.paths.interpolate(s)  # (B, K, n, 3)
+        self.poses[bidx, rows, t] = pose.gather(1, kk[:, None, :, None].expand(B, 1, rows.shape[1], 3))[:, 0]
+
+    def run(self, t_from: int, t_to: int, rows: torch.Tensor) -> None:
+        for t in range(t_from, t_to + 1):
+            self.leaders(t, rows)
+            self.idm(t, rows)

@@ -1,0 +1,326 @@
+"""PDM-Closed's route and centreline, once per scenario at the first plan (tuplan_garage ``route_utils.py``,
+``graph_search/dijkstra.py``, ``abstract_pdm_planner.py``), and the batched paths that every later step uses.
+
+Per scenario (host, numpy and shapely; the only per-scenario Python of the planner):
+
+1. Route roadblocks: the roadblocks (``batch.lane_roadblock``) of the on-route lanes, ordered along the lane
+   graph (the batch holds the route as a lane set, so the order is the roadblock graph's breadth-first order
+   from the route's first roadblock); the route's lanes are **every** lane of those roadblocks, as nuPlan's
+   ``route_lane_dict``.
+2. Route correction (fix 1 of ``route_roadblock_correction``): the starting roadblock among those with a lane
+   polygon within 1 m of the rear axle whose nearest centreline vertex is within 3 m with a heading error
+   under pi/4 (on-route ones preferred, then the least displacement); when it is off the route, a backward
+   breadth-first search (depth 15) from the route's first roadblock to the candidates, else a forward one
+   (depth 30) from it to the route's first three roadblocks, joins it to the route.
+3. Starting lane: among the route lanes whose polygon holds the rear axle the least heading error at the
+   nearest centreline vertex; else the first route lane holding the centre; else the nearest to the centre.
+4. Dijkstra over the route lanes from the starting lane (edge cost: the successor's length, start cost 1,
+   the goal tested when a lane is popped) to any lane of the last roadblock of the window of ``search_depth``
+   route roadblocks from the start's; if none is reached, the cheapest of the deepest expanded lanes.
+5. The centreline: the lanes' centrelines concatenated (repeated vertices dropped), vertex headings from the
+   segment leaving each vertex, unwrapped.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+import shapely
+import torch
+
+
+def _wrap(a):
+    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
+
+
+class ScenarioMap:
+    """One scenario's lane graph on the host (from the batch row ``b``)."""
+
+    def __init__(self, batch, b: int):
+        valid = batch.lane_valid[b].cpu().numpy()
+        self.n = int(valid.sum()) if valid.all() else int(valid.size)
+        self.valid = valid
+        cl = batch.lane_centerline[b].double().cpu().numpy()
+        pv = batch.lane_point_valid[b].cpu().numpy()
+        self.lines = [cl[i][pv[i]] if valid[i] else np.zeros((0, 2)) for i in range(len(valid))]
+        poly = batch.lane_polygon[b].double().cpu().numpy()
+        ppv = batch.lane_polygon_valid[b].cpu().numpy()
+        self.polys = [shapely.Polygon(poly[i][ppv[i]]) if valid[i] and ppv[i].sum() >= 3 else None for i in range(len(valid))]
+        self.rb = batch.lane_roadblock[b].cpu().numpy()
+        self.on_route = batch.lane_on_route[b].cpu().numpy() & valid
+        succ = batch.lane_successors[b].cpu().numpy()
+        self.succ = [[int(j) for j in succ[i] if j >= 0] if valid[i] else [] for i in range(len(valid))]
+        self.length = np.array([np.linalg.norm(np.diff(x, axis=0), axis=1).sum() if len(x) > 1 else 0.0 for x in self.lines])
+        self.rb_lanes: dict[int, list[int]] = {}
+        for i in range(len(valid)):
+            if valid[i]:
+                self.rb_lanes.setdefault(int(self.rb[i]), []).append(i)
+        self.rb_succ: dict[int, set[int]] = {r: set() for r in self.rb_lanes}
+        self.rb_pred: dict[int, set[int]] = {r: set() for r in self.rb_lanes}
+        for i in range(len(valid)):
+            for j in self.succ[i]:
+                if self.rb[i] != self.rb[j]:
+                    self.rb_succ[int(self.rb[i])].add(int(self.rb[j]))
+                    self.rb_pred[int(self.rb[j])].add(int(self.rb[i]))
+
+    def headings(self, i: int) -> np.ndarray:
+        x = self.lines[i]
+        if len(x) < 2:
+            return np.zeros(len(x))
+        d = np.diff(x, axis=0)
+        h = np.arctan2(d[:, 1], d[:, 0])
+        return np.concatenate([h, h[-1:]])
+
+    def nearest_vertex(self, i: int, point: np.ndarray) -> tuple[float, float]:
+        """Distance to, and heading at, lane ``i``'s centreline vertex nearest ``point``."""
+        d = np.linalg.norm(self.lines[i] - point, axis=1)
+        k = int(np.argmin(d))
+        return float(d[k]), float(self.headings(i)[k])
+
+
+def _bfs(start: int, graph: dict[int, set[int]], targets: set[int], depth: int) -> list[int] | None:
+    """Shortest roadblock path ``[start, ..., target]`` within ``depth`` hops, or None."""
+    if start in targets:
+        return [start]
+    parent = {start: None}
+    q = deque([(start, 0)])
+    while q:
+        r, d = q.popleft()
+        if d >= depth:
+            continue
+        for n in sorted(graph.get(r, ())):
+            if n in parent:
+                continue
+            parent[n] = r
+            if n in targets:
+                path = [n]
+                while parent[path[-1]] is not None:
+                    path.append(parent[path[-1]])
+                return path[::-1]
+            q.append((n, d + 1))
+    return None
+
+
+def route_roadblocks(m: ScenarioMap, rear: np.ndarray, heading: float, depth_backward: int, depth_forward: int) -> list[int]:
+    """The ordered, corrected route roadblocks (steps 1-2)."""
+    on = sorted({int(m.rb[i]) for i in np.flatnonzero(m.on_route)})
+    route_set = set(on)
+    # order: breadth-first along the roadblock graph from the route roadblocks without a route predecessor
+    sources = [r for r in on if not (m.rb_pred[r] & route_set)] or on[:1]
+    order, seen = [], set()
+    q = deque(sources)
+    while q:
+        r = q.popleft()
+        if r in seen:
+            continue
+        seen.add(r)
+        order.append(r)
+        q.extend(sorted(m.rb_succ[r] & route_set - seen))
+    # starting roadblock candidates
+    pt = shapely.Point(*rear)
+    cand, on_c, off_c, disp_all = [], [], [], []
+    for r, lanes in m.rb_lanes.items():
+        if not any(m.polys[i] is not None and m.polys[i].distance(pt) <= 1.0 for i in lanes):
+            continue
+        cand.append(r)
+        best = math.inf
+        for i in lanes:
+            if len(m.lines[i]) == 0:
+                continue
+            dist, h = m.nearest_vertex(i, rear)
+            best = min(best, dist)
+            if abs(_wrap(h - heading)) < math.pi / 4 and dist < 3.0:
+                (on_c if r in route_set else off_c).append((dist, r))
+        disp_all.append((best, r))
+    if on_c:
+        start = min(on_c)[1]
+    elif off_c:
+        start = min(off_c)[1]
+    elif disp_all:
+        start = min(disp_all)[1]
+    else:
+        return order
+    if start not in route_set and order:
+        cands = {r for _, r in on_c + off_c} or set(cand)
+        path = _bfs(order[0], m.rb_pred, cands, depth_backward)
+        if path is not None:
+            order = path[::-1][:-1] + order
+        else:
+            path = _bfs(start, m.rb_succ, set(order[:3]), depth_forward)
+            if path is not None:
+                end = order.index(path[-1])
+                order = path + order[end + 1:]
+    return order
+
+
+def starting_lane(m: ScenarioMap, route_lanes: np.ndarray, rear: np.ndarray, heading: float, center: np.ndarray) -> int:
+    """Step 3 (the host twin of :func:`starting_lanes`)."""
+    pr, pc = shapely.Point(*rear), shapely.Point(*center)
+    best, best_err = -1, math.inf
+    for i in np.flatnonzero(route_lanes):
+        if m.polys[i] is not None and m.polys[i].covers(pr) and len(m.lines[i]):
+            err = abs(_wrap(m.nearest_vertex(i, rear)[1] - heading))
+            if err < best_err:
+                best, best_err = int(i), err
+    if best >= 0:
+        return best
+    near, near_d = -1, math.inf
+    for i in np.flatnonzero(route_lanes):
+        if m.polys[i] is not None and m.polys[i].covers(pc):
+            return int(i)
+        d = m.polys[i].distance(pc) if m.polys[i] is not None else math.inf
+        if d < near_d:
+            near, near_d = int(i), d
+    return near
+
+
+def dijkstra(m: ScenarioMap, start: int, route_lanes: np.ndarray, target_rb: int) -> list[int]:
+    """Step 4: the lanes from ``start`` to the target roadblock (tuplan_garage's search, its quirks kept)."""
+    parent = {start: None}
+    queue, dist, depth = [start], [1.0], [1]
+    expanded, exp_dist, exp_depth = [], [], []
+    end, found = start, False
+    while queue:
+        k = min(range(len(dist)), key=lambda j: (dist[j], j))
+        cur, d, dep = queue.pop(k), dist.pop(k), depth.pop(k)
+        if int(m.rb[cur]) == target_rb:
+            end, found = cur, True
+            break
+        expanded.append(cur)
+        exp_dist.append(d)
+        exp_depth.append(dep)
+        for n in m.succ[cur]:
+            if not route_lanes[n]:
+                continue
+            alt = d + m.length[n]
+            if n not in expanded and n not in queue:
+                parent[n] = cur
+                queue.append(n)
+                dist.append(alt)
+                depth.append(dep + 1)
+            elif n in queue:
+                j = queue.index(n)
+                if alt < dist[j]:
+                    parent[n] = cur
+                    dist[j] = alt
+                    depth[j] = dep + 1
+    if not found and expanded:
+        top = max(exp_depth)
+        end = min((exp_dist[j], j) for j in range(len(expanded)) if exp_depth[j] == top)
+        end = expanded[end[1]]
+    path = [end]
+    while parent[path[-1]] is not None:
+        path.append(parent[path[-1]])
+    return path[::-1]
+
+
+def centreline(m: ScenarioMap, lanes: list[int]) -> np.ndarray:
+    """Step 5: ``(P, 3)`` x, y, unwrapped heading."""
+    pts = np.concatenate([m.lines[i] for i in lanes if len(m.lines[i])], 0)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6])
+    pts = pts[keep]
+    if len(pts) == 1:
+        pts = np.concatenate([pts, pts + [1e-3, 0.0]])
+    d = np.diff(pts, axis=0)
+    h = np.arctan2(d[:, 1], d[:, 0])
+    h = np.unwrap(np.concatenate([h, h[-1:]]))
+    return np.concatenate([pts, h[:, None]], 1)
+
+
+def offset_path(path: np.ndarray, offset: float) -> np.ndarray:
+    """Every vertex moved ``offset`` m along heading + pi/2 (tuplan_garage ``parallel_discrete_path``)."""
+    out = path.copy()
+    out[:, 0] += offset * np.cos(path[:, 2] + math.pi / 2)
+    out[:, 1] += offset * np.sin(path[:, 2] + math.pi / 2)
+    return out
+
+
+class Paths:
+    """Padded batched paths ``(B, K, P)``: vertices ``xyh`` ``(B, K, P, 3)``, arc length ``cum`` ``(B, K, P)``
+    (padding continues past ``length`` so that it stays sorted), ``length`` ``(B, K)``."""
+
+    def __init__(self, paths: list[list[np.ndarray]], device, dtype=torch.float64):
+        B, K = len(paths), len(paths[0])
+        P = max(len(p) for row in paths for p in row)
+        xyh = np.zeros((B, K, P, 3))
+        cum = np.zeros((B, K, P))
+        valid = np.zeros((B, K, P), bool)
+        for b, row in enumerate(paths):
+            for k, p in enumerate(row):
+                n = len(p)
+                c = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1))])
+                xyh[b, k, :n], cum[b, k, :n], valid[b, k, :n] = p, c, True
+                xyh[b, k, n:] = p[-1]
+                cum[b, k, n:] = c[-1] + 1.0 + np.arange(P - n)
+        f = dict(device=device, dtype=dtype)
+        self.xyh = torch.as_tensor(xyh, **f)
+        self.cum = torch.as_tensor(cum, **f)
+        self.valid = torch.as_tensor(valid, device=device)
+        self.length = torch.as_tensor(np.array([[c[v].max() for c, v in zip(cb, vb)] for cb, vb in zip(cum, valid)]), **f)
+
+    def interpolate(self, s: torch.Tensor) -> torch.Tensor:
+        """``(B, K, M, 3)`` poses at arc lengths ``s`` ``(B, K, M)`` (clipped to ``[1e-5, length]``, heading
+        wrapped), linear in x, y and the unwrapped heading (``PDMPath.interpolate``)."""
+        s = torch.minimum(s.clamp_min(1e-5), self.length[..., None])
+        P = self.cum.shape[-1]
+        i = torch.searchsorted(self.cum.contiguous(), s.contiguous(), right=True).clamp(1, P - 1)
+        c0, c1 = self.cum.gather(-1, i - 1), self.cum.gather(-1, i)
+        w = ((s - c0) / (c1 - c0).clamp_min(1e-12)).clamp(0, 1)[..., None]
+        idx = lambda j: j[..., None].expand(*j.shape, 3)  # noqa: E731
+        p0, p1 = self.xyh.gather(-2, idx(i - 1)), self.xyh.gather(-2, idx(i))
+        out = p0 + w * (p1 - p0)
+        h = torch.remainder(out[..., 2] + math.pi, 2 * math.pi) - math.pi
+        return torch.cat([out[..., :2], h[..., None]], -1)
+
+    def project(self, points: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Projection of ``points`` ``(B, K, M, 2)`` on each path (shapely ``project``: the nearest point's arc
+        length): ``arc``, ``lateral`` (signed, left positive), ``heading`` of the nearest segment, ``(B, K, M)``."""
+        a, b = self.xyh[..., :-1, None, :2], self.xyh[..., 1:, None, :2]  # (B, K, P-1, 1, 2)
+        seg_ok = (self.valid[..., :-1] & self.valid[..., 1:])[..., None]  # (B, K, P-1, 1)
+        d = b - a
+        dd = (d * d).sum(-1).clamp_min(1e-18)
+        q = points[..., None, :, :]  # (B, K, 1, M, 2)
+        rel = q - a
+        t = ((rel * d).sum(-1) / dd).clamp(0, 1)  # (B, K, P-1, M)
+        foot = a + t[..., None] * d
+        dist2 = ((q - foot) ** 2).sum(-1)
+        dist2 = torch.where(seg_ok, dist2, torch.full_like(dist2, math.inf))
+        k = dist2.argmin(-2, keepdim=True)  # (B, K, 1, M)
+        seg_len = (self.cum[..., 1:] - self.cum[..., :-1])[..., None].expand_as(dist2)
+        arc = self.cum[..., :-1, None].expand_as(dist2).gather(-2, k) + t.gather(-2, k) * seg_len.gather(-2, k)
+        dx = d[..., 0].expand_as(dist2).gather(-2, k)
+        dy = d[..., 1].expand_as(dist2).gather(-2, k)
+        rx, ry = rel[..., 0].gather(-2, k), rel[..., 1].gather(-2, k)
+        dist = dist2.gather(-2, k).sqrt()
+        lateral = torch.where(dx * ry - dy * rx >= 0, dist, -dist)
+        return {"arc": arc[..., 0, :], "lateral": lateral[..., 0, :], "heading": torch.atan2(dy, dx)[..., 0, :]}
+
+
+def starting_lanes(batch, route_lanes: torch.Tensor, rear: torch.Tensor, heading: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
+    """Step 3 batched (every step, for the speed limit): ``(B,)`` lane index, -1 where no route lane."""
+    from ...geometry import points_in_polygons_sparse, project_on_polylines
+
+    pts = torch.stack([rear, center], 1).to(batch.lane_polygon.dtype)  # (B, 2, 2)
+    inside = points_in_polygons_sparse(pts, batch.lane_polygon, batch.lane_polygon_valid, batch.lane_bounds) & route_lanes[:, None]
+    line, pv = batch.lane_centerline.double(), batch.lane_point_valid
+    # heading at the nearest centreline vertex
+    dv = torch.linalg.norm(line - rear[:, None, None, :].double(), dim=-1)
+    dv = torch.where(pv, dv, torch.full_like(dv, math.inf))
+    k = dv.argmin(-1)  # (B, L)
+    nxt = torch.minimum(k + 1, pv.sum(-1).clamp_min(1) - 1)
+    prv = torch.where(nxt == k, (k - 1).clamp_min(0), k)
+    g = lambda j: line.gather(2, j[..., None, None].expand(*j.shape, 1, 2))[..., 0, :]  # noqa: E731
+    seg = g(nxt) - g(prv)
+    err = (torch.atan2(seg[..., 1], seg[..., 0]) - heading[:, None].double() + math.pi).remainder(2 * math.pi) - math.pi
+    err = torch.where(inside[:, 0], err.abs(), torch.full_like(err, math.inf))
+    by_rear = err.argmin(-1)
+    has_rear = torch.isfinite(err.min(-1).values)
+    L = route_lanes.shape[1]
+    first_c = torch.where(inside[:, 1], torch.arange(L, device=rear.device), L).min(-1).values
+    proj = project_on_polylines(center[:, None].to(line.dtype), line, pv)["distance"][:, 0]  # (B, L)
+    proj = torch.where(route_lanes, proj, torch.full_like(proj, math.inf))
+    near = proj.argmin(-1)
+    out = torch.where(has_rear, by_rear, torch.where(first_c < L, first_c, near))
+    return torch.where(route_lanes.any(-1), out, torch.full_like(out, -1))

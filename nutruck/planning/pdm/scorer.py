@@ -1,0 +1,254 @@
+"""PDM-Closed's scorer (tuplan_garage ``pdm_scorer.py``, ``pdm_scorer_utils.py``, ``pdm_comfort_metrics.py``):
+nuPlan's closed-loop metrics re-read for proposals, batched over scenarios and proposals.  Not nuPlan's metrics
+(:mod:`nutruck.metrics`): its own rules, thresholds and quirks, listed here beside them.
+
+On the simulated rear-axle states ``(B, N, T + 1)`` (T = 40, 0.1 s), with the ego's own footprint (its box
+length and width, rear axle to centre):
+
+* ego areas per step, from the 4 corners and the centre in the lane polygons of the map: MULTIPLE_LANES (more
+  than one polygon holds a corner and none holds all 4), NON_DRIVABLE (a corner in no polygon), ONCOMING (the
+  centre in no route lane);
+* ``no_at_fault_collision`` (multiplier): the ego box at t against the forecast at t (red lights and collided
+  objects skipped); each object counts at its first contact only (a contact that is not at fault removes it,
+  one at fault leaves the same outcome); nuPlan's collision type (stopped threshold 0.05 m/s); at fault:
+  ACTIVE_FRONT, STOPPED_TRACK, or ACTIVE_LATERAL in multiple lanes / off the drivable area; 0 for an agent,
+  0.5 for a static object, the minimum over contacts; the first at-fault time is kept (emergency brake);
+* ``drivable_area`` (multiplier): 0 if any step is NON_DRIVABLE (no tolerance);
+* ``driving_direction`` (multiplier): the centre's step lengths summed over each run of ONCOMING steps; the
+  longest run under 2 m -> 1, under 6 m -> 0.5, else 0;
+* ``progress`` (weight 5): the centre's projection on the centreline at T minus at 0, at least 0; times the
+  multipliers and divided by the best proposal's; if that best is at most 0.1 m every proposal gets 1, except
+  those with a zero multiplier (0);
+* ``ttc`` (weight 5): the ego box at t moved at its speed along its heading to t + 0, 0.3, 0.6, 0.9 s against
+  the forecast there (skipped: red lights, collided objects, ego speed < 5e-3 m/s); each object counts at its
+  first contact in (t, offset) order: 0 when it lies ahead (under 30 deg from the rear axle's heading) or, with
+  the ego in multiple lanes / off the drivable area / its rear axle in an intersection, not behind (over 150 deg);
+* ``comfort`` (weight 2): nuPlan's 6 bounds on the 41 states with Savitzky-Golay windows of its own (below);
+  the lateral acceleration is read as 0, so it always holds.
+
+``score = prod(multipliers) (5 progress + 5 ttc + 2 comfort) / 12``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import torch
+
+from ...geometry import box_corners, boxes_overlap, points_in_polygons_sparse, segment_box_overlap, unit
+from .forecast import Forecast
+from .route import Paths
+
+WEIGHTS = {"progress": 5.0, "ttc": 5.0, "comfort": 2.0}
+DRIVING_DIRECTION_COMPLIANCE_THRESHOLD = 2.0  # m
+DRIVING_DIRECTION_VIOLATION_THRESHOLD = 6.0  # m
+TTC_STOPPED_SPEED_THRESHOLD = 5e-3  # m/s
+COLLISION_STOPPED_SPEED_THRESHOLD = 5e-2  # m/s (nuPlan's collision type, ego and track)
+PROGRESS_DISTANCE_THRESHOLD = 0.1  # m
+TTC_OFFSETS = (0, 3, 6, 9)  # steps of 0.1 s
+AHEAD_DEG, BEHIND_DEG = 30.0, 150.0
+# nuPlan's comfort bounds (pdm_comfort_metrics.py)
+MAX_ABS_MAG_JERK = 8.37
+MAX_ABS_LAT_ACCEL = 4.89
+MAX_LON_ACCEL = 2.40
+MIN_LON_ACCEL = -4.05
+MAX_ABS_YAW_ACCEL = 1.93
+MAX_ABS_LON_JERK = 4.13
+MAX_ABS_YAW_RATE = 0.95
+
+
+@dataclass
+class Scores:
+    score: torch.Tensor
+    """``(B, N)``."""
+    no_collision: torch.Tensor
+    drivable_area: torch.Tensor
+    driving_direction: torch.Tensor
+    progress: torch.Tensor
+    """``(B, N)`` normalised."""
+    progress_raw: torch.Tensor
+    ttc: torch.Tensor
+    comfort: torch.Tensor
+    collision_time: torch.Tensor
+    """``(B, N)`` s to the first at-fault collision (inf without)."""
+    ttc_time: torch.Tensor
+
+
+def relative_angle(origin: torch.Tensor, heading: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """nuPlan ``get_agent_relative_angle`` (rad, 0..pi)."""
+    v = target - origin
+    n = torch.linalg.norm(v, dim=-1).clamp_min(1e-12)
+    return torch.arccos(((heading.cos() * v[..., 0] + heading.sin() * v[..., 1]) / n).clamp(-1.0, 1.0))
+
+
+def _pairs(ego_c: torch.Tensor, obj_c: torch.Tensor, ego_r: torch.Tensor, obj_r: torch.Tensor, obj_valid: torch.Tensor):
+    """Overlapping (ego box, object box) pairs: ``ego_c`` ``(B, N, J, 4, 2)``, ``obj_c`` ``(B, O, J, 4, 2)`` (J
+    time slots, each ego slot against the object at the same slot); circle pre-check, then the separating-axis
+    test on the survivors.  Returns index tensors ``(b, n, j, o)``."""
+    ec, oc = ego_c.mean(-2), obj_c.mean(-2)  # (B, N, J, 2), (B, O, J, 2)
+    d = torch.linalg.norm(ec[:, :, :, None] - oc.transpose(1, 2)[:, None], dim=-1)  # (B, N, J, O)
+    near = (d <= ego_r[:, None, None, None] + obj_r[:, None, None, :]) & obj_valid[:, None, None, :]
+    b, n, j, o = near.nonzero(as_tuple=True)
+    hit = boxes_overlap(ego_c[b, n, j], obj_c[b, o, j])
+    return b[hit], n[hit], j[hit], o[hit]
+
+
+@lru_cache(maxsize=32)
+def _savgol(n: int, window: int, poly: int, deriv: int, delta: float) -> np.ndarray:
+    """``(n, n)``: ``scipy.signal.savgol_filter(y, window, poly, deriv, delta)`` (mode ``interp``) = ``M @ y``."""
+    from scipy.signal import savgol_filter
+
+    return savgol_filter(np.eye(n), window_length=min(window, n), polyorder=poly, deriv=deriv, delta=delta, axis=0)
+
+
+def _filt(y: torch.Tensor, window: int, poly: int, deriv: int = 0, delta: float = 1.0) -> torch.Tensor:
+    M = torch.as_tensor(_savgol(y.shape[-1], window, poly, deriv, delta), dtype=y.dtype, device=y.device)
+    return y @ M.T
+
+
+def comfort(states: torch.Tensor, dt: float = 0.1) -> torch.Tensor:
+    """``(..., T + 1)`` rear-axle states ``(..., T + 1, 6)`` -> ``(...)`` bool: all 6 bounds hold."""
+    n = states.shape[-2]
+    ax = states[..., 5]
+    r8 = lambda x: torch.round(x, decimals=8)  # noqa: E731
+    within = lambda x, lo, hi: ((x > lo) & (x < hi)).all(-1)  # noqa: E731
+    lon = r8(_filt(ax, n, 2))
+    lat = torch.zeros_like(ax)  # ACCELERATION_Y of the state array: 0 for the kinematic bicycle
+    jerk = r8(_filt(r8(_filt(ax.abs(), 8, 2)), n, 2, 1, dt))
+    lon_jerk = r8(_filt(r8(_filt(ax, 8, 2)), n, 2, 1, dt))
+    h = states[..., 2]
+    adj = torch.zeros_like(h)
+    adj[..., 1:] = torch.cumsum(torch.round(torch.diff(h, dim=-1) / (2 * math.pi)), -1)
+    h = h - 2 * math.pi * adj
+    yaw_acc = r8(_filt(h, 5, 3, 2, dt))
+    yaw_rate = r8(_filt(h, 5, 2, 1, dt))
+    return (within(lon, MIN_LON_ACCEL, MAX_LON_ACCEL) & within(lat, -MAX_ABS_LAT_ACCEL, MAX_ABS_LAT_ACCEL)
+            & within(jerk, -MAX_ABS_MAG_JERK, MAX_ABS_MAG_JERK) & within(lon_jerk, -MAX_ABS_LON_JERK, MAX_ABS_LON_JERK)
+            & within(yaw_acc, -MAX_ABS_YAW_ACCEL, MAX_ABS_YAW_ACCEL) & within(yaw_rate, -MAX_ABS_YAW_RATE, MAX_ABS_YAW_RATE))
+
+
+def ego_areas(center: torch.Tensor, corners: torch.Tensor, batch, route_lanes: torch.Tensor):
+    """MULTIPLE_LANES, NON_DRIVABLE, ONCOMING ``(B, N, T)`` from ``center`` ``(B, N, T, 2)`` and ``corners``
+    ``(B, N, T, 4, 2)`` in the lane polygons."""
+    B, N, T = center.shape[:3]
+    pts = torch.cat([corners, center[..., None, :]], -2).reshape(B, N * T * 5, 2)
+    poly = batch.lane_polygon
+    inside = points_in_polygons_sparse(pts.to(poly.dtype), poly, batch.lane_polygon_valid, batch.lane_bounds)
+    inside = (inside & batch.lane_valid[:, None]).view(B, N, T, 5, -1)
+    ci, ce = inside[..., :4, :], inside[..., 4, :]
+    per_poly = ci.sum(-2)  # (B, N, T, L)
+    multiple = ((per_poly > 0).sum(-1) > 1) & (per_poly != 4).all(-1)
+    nondrivable = ci.any(-1).sum(-1) < 4
+    oncoming = ~(ce & route_lanes[:, None, None]).any(-1)
+    return multiple, nondrivable, oncoming
+
+
+def score(states: torch.Tensor, fc: Forecast, paths: Paths, batch, route_lanes: torch.Tensor, length: torch.Tensor,
+          width: torch.Tensor, rear_to_center: torch.Tensor, dt: float = 0.1) -> Scores:
+    """Scores ``(B, N)`` of the simulated states ``(B, N, T + 1, 6)``."""
+    B, N, T1, _ = states.shape
+    dev, dtype = states.device, states.dtype
+    rear, h, v = states[..., :2], states[..., 2], states[..., 3]
+    center = rear + rear_to_center[:, None, None, None] * unit(h)
+    expand = lambda x: x[:, None, None].expand(B, N, T1)  # noqa: E731
+    corners = box_corners(center, h, expand(length), expand(width))  # (B, N, T1, 4, 2)
+    multiple, nondrivable, oncoming = ego_areas(center, corners, batch, route_lanes)
+    bad_area = multiple | nondrivable
+    speed = v.abs()  # hypot(vx, vy) with vy = 0
+    ego_r = torch.hypot(length, width) / 2
+    obj_r = torch.hypot(fc.length, fc.width) / 2
+    O = fc.valid.shape[1]
+    t_idx = torch.arange(T1, device=dev)
+    samples = fc.sample(t_idx).clamp_max(fc.center.shape[2] - 1)
+
+    # at-fault collisions
+    no_col = torch.ones(B, N, dtype=dtype, device=dev)
+    col_t = torch.full((B, N), math.inf, dtype=dtype, device=dev)
+    if O:
+        obj_c = fc.corners[:, :, samples]  # (B, O, T1, 4, 2)
+        b, n, t, o = _pairs(corners, obj_c, ego_r, obj_r, fc.valid)
+        if b.numel():
+            first = torch.full((B * N * O,), T1, dtype=torch.long, device=dev).scatter_reduce(0, (b * N + n) * O + o, t, "amin").view(B, N, O)
+            b, n, o = (first < T1).nonzero(as_tuple=True)
+            t = first[b, n, o]
+            stopped_ego = speed[b, n, t] <= COLLISION_STOPPED_SPEED_THRESHOLD
+            agent = fc.is_agent[b, o]
+            stopped_track = ~agent | (fc.speed[b, o] <= COLLISION_STOPPED_SPEED_THRESHOLD)
+            oc = fc.center[b, o, samples[t]]
+            behind = relative_angle(rear[b, n, t], h[b, n, t], oc) > math.radians(BEHIND_DEG)
+            ec = corners[b, n, t]
+            front = segment_box_overlap(ec[..., 0, :], ec[..., 3, :], fc.corners[b, o, samples[t]])
+            fault = ~stopped_ego & (stopped_track | (~behind & (front | bad_area[b, n, t])))
+            value = torch.where(agent, 0.0, 0.5).to(dtype)
+            bf, nf = b[fault], n[fault]
+            no_col.view(-1).scatter_reduce_(0, bf * N + nf, value[fault], "amin")
+            col_t.view(-1).scatter_reduce_(0, bf * N + nf, t[fault].to(dtype) * dt, "amin")
+
+    # drivable area, driving direction
+    drivable = torch.where(nondrivable.any(-1), 0.0, 1.0).to(dtype)
+    step = torch.zeros(B, N, T1, dtype=dtype, device=dev)
+    step[..., 1:] = torch.linalg.norm(center[..., 1:, :] - center[..., :-1, :], dim=-1)
+    step = torch.where(oncoming, step, torch.zeros_like(step))
+    run_id = torch.cumsum(torch.cat([torch.zeros_like(oncoming[..., :1], dtype=torch.long),
+                                     (oncoming[..., 1:] != oncoming[..., :-1]).long()], -1), -1)
+    runs = torch.zeros(B, N, T1, dtype=dtype, device=dev).scatter_add_(-1, run_id, step)
+    worst = runs.amax(-1)
+    direction = torch.where(worst < DRIVING_DIRECTION_COMPLIANCE_THRESHOLD, 1.0,
+                            torch.where(worst < DRIVING_DIRECTION_VIOLATION_THRESHOLD, 0.5, 0.0)).to(dtype)
+
+    # progress along the centreline (path 0)
+    ends = torch.stack([center[:, :, 0], center[:, :, -1]], 2).reshape(B, 1, N * 2, 2)
+    K = paths.length.shape[1]
+    arc = paths.project(ends.expand(B, K, N * 2, 2))["arc"][:, 0].view(B, N, 2)
+    raw = (arc[..., 1] - arc[..., 0]).clamp_min(0)
+
+    # time to collision
+    ttc = torch.ones(B, N, dtype=dtype, device=dev)
+    ttc_t = torch.full((B, N), math.inf, dtype=dtype, device=dev)
+    if O:
+        offs = torch.tensor(TTC_OFFSETS, device=dev)
+        shift = (speed[..., None, None] * unit(h)[..., None, :])[..., None, :, :] * (offs.to(dtype) * dt)[:, None, None]  # (B,N,T1,F,1,2)
+        ego_f = (corners[..., None, :, :] + shift).reshape(B, N, T1 * len(TTC_OFFSETS), 4, 2)
+        slot_t = (t_idx[:, None] + offs[None]).reshape(-1)  # (T1 F,)
+        slot_s = fc.sample(slot_t).clamp_max(fc.center.shape[2] - 1)
+        obj_c = fc.corners[:, :, slot_s]
+        b, n, j, o = _pairs(ego_f, obj_c, ego_r, obj_r, fc.valid)
+        t = j // len(TTC_OFFSETS)
+        moving = speed[b, n, t] >= TTC_STOPPED_SPEED_THRESHOLD
+        b, n, j, o, t = b[moving], n[moving], j[moving], o[moving], t[moving]
+        if b.numel():
+            F = T1 * len(TTC_OFFSETS)
+            first = torch.full((B * N * O,), F, dtype=torch.long, device=dev).scatter_reduce(0, (b * N + n) * O + o, j, "amin").view(B, N, O)
+            b, n, o = (first < F).nonzero(as_tuple=True)
+            j = first[b, n, o]
+            t = j // len(TTC_OFFSETS)
+            oc = fc.center[b, o, slot_s[j]]
+            ang = relative_angle(rear[b, n, t], h[b, n, t], oc)
+            in_inter = _in_intersection(rear, batch)[b, n, t]
+            counted = (ang < math.radians(AHEAD_DEG)) | ((bad_area[b, n, t] | in_inter) & ~(ang > math.radians(BEHIND_DEG)))
+            bc, nc = b[counted], n[counted]
+            ttc.view(-1).scatter_reduce_(0, bc * N + nc, torch.zeros_like(bc, dtype=dtype), "amin")
+            ttc_t.view(-1).scatter_reduce_(0, bc * N + nc, t[counted].to(dtype) * dt, "amin")
+
+    comf = comfort(states, dt).to(dtype)
+    mult = no_col * drivable * direction
+    prog = raw * mult
+    best = prog.amax(-1, keepdim=True)
+    norm = torch.where(best > PROGRESS_DISTANCE_THRESHOLD, prog / best.clamp_min(1e-12),
+                       torch.where(mult == 0, 0.0, 1.0).to(dtype))
+    w = WEIGHTS
+    weighted = (w["progress"] * norm + w["ttc"] * ttc + w["comfort"] * comf) / sum(w.values())
+    return Scores(mult * weighted, no_col, drivable, direction, norm, raw, ttc, comf, col_t, ttc_t)
+
+
+def _in_intersection(rear: torch.Tensor, batch) -> torch.Tensor:
+    """``(B, N, T)`` the rear axle in an intersection polygon."""
+    B, N, T1, _ = rear.shape
+    poly = batch.intersection_polygons
+    if poly is None or poly.shape[1] == 0:
+        return torch.zeros(B, N, T1, dtype=torch.bool, device=rear.device)
+    inside = points_in_polygons_sparse(rear.reshape(B, N * T1, 2).to(poly.dtype), poly, batch.intersection_point_valid)
+    return inside.any(-1).view(B, N, T1)

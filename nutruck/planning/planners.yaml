@@ -1,0 +1,29 @@
+# Planner parameters, one section per planner (each planner reads its own section only).
+
+pdm-closed:
+  # tuplan_garage pdm_closed_planner.yaml and its modules' defaults (reference nuplan-evaluation.md section 5)
+  trajectory_poses: {value: 80, unit: "", note: "output poses at 0.1 s (8 s)"}
+  proposal_poses: {value: 40, unit: "", note: "simulated and scored poses at 0.1 s (4 s)"}
+  speed_limit_fraction: {value: [0.2, 0.4, 0.6, 0.8, 1.0], unit: "", note: "one IDM policy per fraction of the start lane's speed limit"}
+  fallback_target_velocity: {value: 15.0, unit: m/s, note: "speed limit where the lane has none"}
+  min_gap_to_lead_agent: {value: 1.0, unit: m, note: IDM}
+  headway_time: {value: 1.5, unit: s, note: IDM}
+  accel_max: {value: 1.5, unit: m/s^2, note: IDM}
+  decel_max: {value: 3.0, unit: m/s^2, note: IDM}
+  acceleration_exponent: {value: 10, unit: "", note: "hard-coded in batch_idm_policy.py"}
+  lateral_offsets: {value: [-1.0, 1.0], unit: m, note: "paths beside the centreline (left positive)"}
+  map_radius: {value: 50.0, unit: m, note: "objects within this of the ego centre"}
+  leading_agent_update_rate: {value: 2, unit: steps, note: "leading agent searched every 2nd step, copied otherwise"}
+  observation_sample_res: {value: 2, unit: steps, note: "forecast occupancy every 0.2 s"}
+  max_vehicles: {value: 50, unit: "", note: "nearest vehicles kept"}
+  max_pedestrians: {value: 25, unit: "", note: ""}
+  max_bicycles: {value: 10, unit: "", note: ""}
+  max_static: {value: 50, unit: "", note: "nearest static objects kept"}
+  search_depth: {value: 30, unit: roadblocks, note: "Dijkstra target: the last route roadblock of this window"}
+  route_search_depth_backward: {value: 15, unit: roadblocks, note: "route correction"}
+  route_search_depth_forward: {value: 30, unit: roadblocks, note: "route correction"}
+  brake_time_to_collision: {value: 2.0, unit: s, note: "emergency brake when the best proposal collides (at fault) this soon"}
+  brake_max_ego_speed: {value: 5.0, unit: m/s, note: "... and the ego is at most this fast"}
+  brake_max_long_accel: {value: 2.40, unit: m/s^2, note: ""}
+  brake_min_long_accel: {value: -4.05, unit: m/s^2, note: ""}
+  simulate_with_det: {value: false, unit: "", note: "simulate proposals with the DET and its controller instead of the bicycle (not implemented)"}
