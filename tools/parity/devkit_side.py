@@ -70,7 +70,7 @@ from nuplan.planning.utils.multithreading.worker_sequential import Sequential
 from omegaconf import OmegaConf
 
 CONF = Path(nuplan.__file__).resolve().parent / "planning" / "script" / "config"
-PLANNERS = ("log_future", "idm")
+PLANNERS = ("log_future", "idm", "pdm_closed")
 CONTROLLERS = ("log_playback", "two_stage")
 OBSERVATIONS = ("tracks", "idm_agents")
 DIGITS = 6
@@ -194,7 +194,29 @@ def make_planner(name: str, scenario):
                            scenario=scenario)
     if name == "idm":
         return instantiate(OmegaConf.create(yaml("simulation/planner/idm_planner.yaml")["idm_planner"]))
+    if name == "pdm_closed":  # tuplan_garage (pip install --no-deps -e into this venv, tools/parity/README.md)
+        import tuplan_garage
+
+        cfg = Path(tuplan_garage.__file__).resolve().parent / "planning/script/config/simulation/planner/pdm_closed_planner.yaml"
+        planner = instantiate(OmegaConf.to_container(OmegaConf.load(cfg))["pdm_closed_planner"])
+        _record_choices(planner)
+        return planner
     raise ValueError(name)
+
+
+def _record_choices(planner) -> None:
+    """Keep, per call, the index of PDM-Closed's best proposal and whether its emergency brake fired (the
+    planner's own emergency-brake object is wrapped; the planner's code is not changed)."""
+    brake = planner._emergency_brake
+    planner.choices = []
+    inner = brake.brake_if_emergency
+
+    def recording(ego_state, scores, scorer):
+        out = inner(ego_state, scores, scorer)
+        planner.choices.append([int(np.argmax(scores)), out is not None, [round(float(x), DIGITS) for x in scores]])
+        return out
+
+    brake.brake_if_emergency = recording
 
 
 def make_controller(name: str, scenario):
@@ -376,6 +398,8 @@ def run(args) -> dict:
             "ego": ego_record(states)}
         if args.plans:
             results[scenario.log_name]["plans"] = plans
+        if hasattr(planner, "choices"):
+            results[scenario.log_name]["choices"] = planner.choices
         log.info("%s: %d samples, %.1f s", scenario.log_name, len(samples), time.perf_counter() - t0)
 
     # the aggregator reads the metric files whose path names its challenge (the devkit's job name)

@@ -50,6 +50,7 @@ class PDMClosedPlanner(TrajectoryPlanner):
     def reset(self, batch) -> None:
         self.paths = None
         self.last = {}
+        self._anchor = None
 
     # --- once per scenario ----------------------------------------------------------------------------------
     def _init(self, obs: Observation, rear: torch.Tensor, heading: torch.Tensor, center: torch.Tensor) -> None:
@@ -127,8 +128,9 @@ class PDMClosedPlanner(TrajectoryPlanner):
         bidx = torch.arange(B, device=rear.device)
         # the best proposal's unroll to 8 s
         un.run(M + 1, p.trajectory_poses, best[:, None])
-        traj = un.poses[bidx, best, 1:]  # (B, H, 3) rear axle
-        out = torch.cat([traj[..., :2] + r[:, None, None] * unit(traj[..., 2]), traj[..., 2:]], -1)
+        traj = un.poses[bidx, best]  # (B, H + 1, 3) rear axle, from t = 0
+        traj = torch.cat([traj[..., :2] + r[:, None, None] * unit(traj[..., 2]), traj[..., 2:]], -1)
+        anchor, out = traj[:, 0], traj[:, 1:]
         # emergency brake
         speed = torch.linalg.norm(rear_vel, dim=-1)
         brake = (sc.collision_time[bidx, best] <= p.brake_time_to_collision) & (speed <= p.brake_max_ego_speed)
@@ -141,8 +143,18 @@ class PDMClosedPlanner(TrajectoryPlanner):
             line = center[:, None] + (v_c[:, None, None] * tau[None, :, None]) * u[:, None]
             braking = torch.cat([line, h[:, None, None].expand(B, self.horizon, 1)], -1)
             out = torch.where(brake[:, None, None], braking, out)
+            anchor = torch.where(brake[:, None], torch.cat([center, h[:, None]], -1), anchor)
         self.last = {"scores": sc, "best": best, "brake": brake, "proposals": un.poses[:, :, :M + 1], "states": states,
-                     "speed_limit": limit, "forecast": fc}
+                     "speed_limit": limit, "forecast": fc, "unroll": un}
         if not math.isclose(DT, 0.1):
             raise ValueError("pdm-closed plans at 0.1 s")
+        self._anchor = (obs.step, anchor.to(obs.ego_xy.dtype))
         return out.to(obs.ego_xy.dtype)
+
+    def anchor(self, obs: Observation) -> torch.Tensor:
+        """The plan's own pose now: the chosen path at the ego's projection (its box centre), as PDM's
+        trajectory starts (not the ego's pose: the tracker sees the offset to an offset path), or the ego's pose
+        when braking."""
+        if getattr(self, "_anchor", None) is not None and self._anchor[0] == obs.step:
+            return self._anchor[1]
+        return super().anchor(obs)

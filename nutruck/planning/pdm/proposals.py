@@ -29,7 +29,7 @@ import torch
 
 from ...geometry import box_corners, boxes_overlap, points_in_polygons, polygons_distance, unit
 from .forecast import Forecast
-from .route import Paths
+from .route import Paths, project_polyline
 
 
 class Unroll:
@@ -87,20 +87,46 @@ class Unroll:
 
     def _box_corridor(self, sample: int) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, K, O)`` objects at ``sample`` meeting each path's corridor, and their centres' progress."""
+        if not hasattr(self, "_corr"):
+            self._corr = self._box_corridor_all()
+        inside, s = self._corr
+        return inside[..., sample], s[..., sample]
+
+    def _box_corridor_all(self, margin: float = 20.0, chunk: int = 16384) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B, K, O, S)`` for every occupancy sample at once: each object centre projected on the window of its
+        path around the corridor (``margin`` m either side), only where it lies in the window's bounding box
+        grown by the half width and the object's half diagonal (elsewhere it cannot meet the corridor)."""
         fc = self.fc
         B, K = self.B, self.K
-        O = fc.valid.shape[1]
-        c = fc.center[:, :, sample]  # (B, O, 2)
-        pr = self.paths.project(c[:, None].expand(B, K, O, 2))
-        s, d, hs = pr["arc"], pr["lateral"], pr["heading"]
-        rel = fc.heading[:, None] - hs
-        cs, sn = torch.cos(rel).abs(), torch.sin(rel).abs()
-        L, W = fc.length[:, None], fc.width[:, None]
-        ext_s = cs * L / 2 + sn * W / 2
-        ext_d = sn * L / 2 + cs * W / 2
-        s0, s1, half = self.s0[..., None], self.s1[..., None], self.half[..., None]
-        inside = (d.abs() <= half + ext_d) & (s + ext_s >= s0 - half) & (s - ext_s <= s1 + half) & fc.valid[:, None]
-        return inside, s
+        O, S = fc.center.shape[1], fc.center.shape[2]
+        dev, dt = self.x0.device, self.x0.dtype
+        inside = torch.zeros(B, K, O, S, dtype=torch.bool, device=dev)
+        s_out = torch.full((B, K, O, S), -torch.inf, dtype=dt, device=dev)
+        if O == 0:
+            return inside, s_out
+        xy, cum, valid = self.paths.window(self.s0 - margin, self.s1 + margin)  # (B, K, W, ...)
+        big = torch.full_like(xy[..., 0], torch.inf)
+        lo = torch.stack([torch.where(valid, xy[..., 0], big).amin(-1), torch.where(valid, xy[..., 1], big).amin(-1)], -1)
+        hi = torch.stack([torch.where(valid, xy[..., 0], -big).amax(-1), torch.where(valid, xy[..., 1], -big).amax(-1)], -1)
+        grow = self.half[..., None] + (torch.hypot(fc.length, fc.width) / 2)[:, None]  # (B, K, O)
+        c = fc.center[:, None]  # (B, 1, O, S, 2)
+        box = ((c >= (lo[:, :, None, None] - grow[..., None, None])) & (c <= (hi[:, :, None, None] + grow[..., None, None]))).all(-1)
+        box &= fc.valid[:, None, :, None]
+        b, k, o, t = box.nonzero(as_tuple=True)
+        self.stats = (b.numel(), xy.shape[2])
+        for i in range(0, b.numel(), chunk):
+            bi, ki, oi, ti = b[i:i + chunk], k[i:i + chunk], o[i:i + chunk], t[i:i + chunk]
+            pr = project_polyline(xy[bi, ki], cum[bi, ki], valid[bi, ki], fc.center[bi, oi, ti][:, None])
+            sc, d, hs = pr["arc"][:, 0], pr["lateral"][:, 0], pr["heading"][:, 0]
+            rel = fc.heading[bi, oi] - hs
+            cs, sn = torch.cos(rel).abs(), torch.sin(rel).abs()
+            L, W = fc.length[bi, oi], fc.width[bi, oi]
+            ext_s, ext_d = cs * L / 2 + sn * W / 2, sn * L / 2 + cs * W / 2
+            half = self.half[bi, 0]
+            ok = (d.abs() <= half + ext_d) & (sc + ext_s >= self.s0[bi, ki] - half) & (sc - ext_s <= self.s1[bi, ki] + half)
+            inside[bi, ki, oi, ti] = ok
+            s_out[bi, ki, oi, ti] = sc
+        return inside, s_out
 
     def _red_progress(self) -> torch.Tensor:
         fc = self.fc

@@ -277,25 +277,45 @@ class Paths:
     def project(self, points: torch.Tensor) -> dict[str, torch.Tensor]:
         """Projection of ``points`` ``(B, K, M, 2)`` on each path (shapely ``project``: the nearest point's arc
         length): ``arc``, ``lateral`` (signed, left positive), ``heading`` of the nearest segment, ``(B, K, M)``."""
-        a, b = self.xyh[..., :-1, None, :2], self.xyh[..., 1:, None, :2]  # (B, K, P-1, 1, 2)
-        seg_ok = (self.valid[..., :-1] & self.valid[..., 1:])[..., None]  # (B, K, P-1, 1)
-        d = b - a
-        dd = (d * d).sum(-1).clamp_min(1e-18)
-        q = points[..., None, :, :]  # (B, K, 1, M, 2)
-        rel = q - a
-        t = ((rel * d).sum(-1) / dd).clamp(0, 1)  # (B, K, P-1, M)
-        foot = a + t[..., None] * d
-        dist2 = ((q - foot) ** 2).sum(-1)
-        dist2 = torch.where(seg_ok, dist2, torch.full_like(dist2, math.inf))
-        k = dist2.argmin(-2, keepdim=True)  # (B, K, 1, M)
-        seg_len = (self.cum[..., 1:] - self.cum[..., :-1])[..., None].expand_as(dist2)
-        arc = self.cum[..., :-1, None].expand_as(dist2).gather(-2, k) + t.gather(-2, k) * seg_len.gather(-2, k)
-        dx = d[..., 0].expand_as(dist2).gather(-2, k)
-        dy = d[..., 1].expand_as(dist2).gather(-2, k)
-        rx, ry = rel[..., 0].gather(-2, k), rel[..., 1].gather(-2, k)
-        dist = dist2.gather(-2, k).sqrt()
-        lateral = torch.where(dx * ry - dy * rx >= 0, dist, -dist)
-        return {"arc": arc[..., 0, :], "lateral": lateral[..., 0, :], "heading": torch.atan2(dy, dx)[..., 0, :]}
+        return project_polyline(self.xyh[..., :2], self.cum, self.valid, points)
+
+    def window(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The vertices ``(B, K, W, 2)``, arc lengths and validity of the segments of each path that meet the
+        arc-length interval ``[lo, hi]`` ``(B, K)`` (W: the most over the batch; shorter windows repeat their last
+        vertex, a zero-length segment)."""
+        P = self.cum.shape[-1]
+        cum = self.cum.contiguous()
+        first = (torch.searchsorted(cum, lo[..., None].contiguous()) - 1).clamp(0, P - 1)[..., 0]
+        last = torch.searchsorted(cum, hi[..., None].contiguous()).clamp(0, P - 1)[..., 0]
+        last = torch.maximum(last, (first + 1).clamp_max(P - 1))
+        W = int((last - first).max()) + 1 if last.numel() else 1
+        idx = torch.minimum(first[..., None] + torch.arange(W, device=lo.device), last[..., None])  # (B, K, W)
+        xy = self.xyh[..., :2].gather(-2, idx[..., None].expand(*idx.shape, 2))
+        return xy, cum.gather(-1, idx), self.valid.gather(-1, idx)
+
+
+def project_polyline(xy: torch.Tensor, cum: torch.Tensor, valid: torch.Tensor, points: torch.Tensor) -> dict[str, torch.Tensor]:
+    """:meth:`Paths.project` on polylines ``xy`` ``(..., P, 2)`` with arc lengths ``cum`` ``(..., P)``; ``points``
+    ``(..., M, 2)``."""
+    ax, ay = xy[..., :-1, 0, None], xy[..., :-1, 1, None]  # (..., P-1, 1)
+    dx, dy = xy[..., 1:, 0, None] - ax, xy[..., 1:, 1, None] - ay
+    seg_ok = (valid[..., :-1] & valid[..., 1:])[..., None]  # (..., P-1, 1)
+    dd = (dx * dx + dy * dy).clamp_min(1e-18)
+    qx, qy = points[..., None, :, 0], points[..., None, :, 1]  # (..., 1, M)
+    rx, ry = qx - ax, qy - ay  # (..., P-1, M)
+    t = ((rx * dx + ry * dy) / dd).clamp(0, 1)
+    ex, ey = rx - t * dx, ry - t * dy
+    dist2 = ex * ex + ey * ey
+    dist2 = torch.where(seg_ok, dist2, torch.full_like(dist2, math.inf))
+    k = dist2.argmin(-2, keepdim=True)  # (..., 1, M)
+    M = points.shape[-2]
+    pick = lambda v: v.expand(*v.shape[:-1], M).gather(-2, k) if v.shape[-1] == 1 else v.gather(-2, k)  # noqa: E731
+    seg_len = (cum[..., 1:] - cum[..., :-1])[..., None]
+    arc = pick(cum[..., :-1, None]) + t.gather(-2, k) * pick(seg_len)
+    sdx, sdy = pick(dx), pick(dy)
+    dist = dist2.gather(-2, k).sqrt()
+    lateral = torch.where(sdx * ry.gather(-2, k) - sdy * rx.gather(-2, k) >= 0, dist, -dist)
+    return {"arc": arc[..., 0, :], "lateral": lateral[..., 0, :], "heading": torch.atan2(sdy, sdx)[..., 0, :]}
 
 
 def starting_lanes(batch, route_lanes: torch.Tensor, rear: torch.Tensor, heading: torch.Tensor, center: torch.Tensor) -> torch.Tensor:

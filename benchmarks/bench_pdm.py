@@ -1,0 +1,107 @@
+"""PDM-Closed closed-loop throughput: PDM-Closed + iLQR + the DET (100 Hz) + reactive IDM agents + the metrics, in
+scenario-steps per second, against the expert + iLQR baseline in the same run.
+
+    .venv/bin/python benchmarks/bench_pdm.py                          # B = 256, one thread, full windows
+    .venv/bin/python benchmarks/bench_pdm.py --batch 256 --max-steps 20 --profile
+
+The shipped scenes are repeated to fill B scenarios.  ``--max-steps N`` cuts every window to its first N planner
+steps (the same steps for both planners; throughput is per step, PDM's first-plan route search included).  A
+scenario-step is one 0.1 s planner step of one scenario inside its window.  Times are this process's CPU time
+(one thread: the compute time, steadier than wall time on a shared machine) and wall time; the planner's own
+time is measured around its ``plan`` calls, so "where the time goes" splits PDM from the rest of the loop, and
+inside PDM by stage with ``--profile``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import pstats
+import time
+
+import torch
+
+from nutruck.datatypes.interfaces import TrajectoryPlanner
+
+
+class Timed(TrajectoryPlanner):
+    """A planner whose ``plan`` calls are timed (CPU seconds)."""
+
+    def __init__(self, planner):
+        self.planner, self.cpu = planner, 0.0
+        self.horizon = planner.horizon
+
+    def reset(self, batch):
+        self.planner.reset(batch)
+
+    def anchor(self, obs):
+        return self.planner.anchor(obs)
+
+    def plan(self, obs):
+        c = time.process_time()
+        out = self.planner.plan(obs)
+        self.cpu += time.process_time() - c
+        return out
+
+
+def run(batch, planner_name: str, challenge: str) -> dict:
+    from nutruck.control import build_controller
+    from nutruck.metrics import compute_metrics
+    from nutruck.planning import PLANNERS
+    from nutruck.sim.engine import simulate
+
+    planner = Timed(PLANNERS[planner_name]())
+    w, c = time.perf_counter(), time.process_time()
+    history = simulate(batch, planner, build_controller("ilqr"), challenge=challenge, vehicle="det")
+    sim_cpu = time.process_time() - c
+    c2 = time.process_time()
+    scores = compute_metrics(history, batch)
+    met_cpu = time.process_time() - c2
+    return dict(wall=time.perf_counter() - w, cpu=sim_cpu + met_cpu, planner=planner.cpu, sim=sim_cpu, metrics=met_cpu,
+                failed=int(history.failed.sum()), score=float(scores["score"].mean()) if "score" in scores else float("nan"))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--challenge", default="reactive")
+    ap.add_argument("--max-steps", type=int, default=0, help="cut every window to its first N steps (0: full windows)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--profile", action="store_true", help="cProfile the PDM run and print the top functions")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+
+    from nutruck.scenario.batch import collate
+    from nutruck.scenario.io import load_scenarios
+
+    scenes = load_scenarios()
+    if args.max_steps:
+        for s in scenes:
+            s.sim_num_steps = min(s.sim_num_steps, args.max_steps)
+    batch = collate([scenes[i % len(scenes)] for i in range(args.batch)])
+    steps = int(batch.sim_steps.sum())
+    print(f"B = {args.batch} ({len(scenes)} shipped scenes repeated), {steps} scenario-steps, challenge {args.challenge}, "
+          f"iLQR + DET + metrics, {args.threads} thread(s)")
+    rows = {}
+    for name in ("expert", "pdm-closed"):
+        if name == "pdm-closed" and args.profile:
+            prof = cProfile.Profile()
+            prof.enable()
+        rows[name] = run(batch, name, args.challenge)
+        if name == "pdm-closed" and args.profile:
+            prof.disable()
+            s = io.StringIO()
+            pstats.Stats(prof, stream=s).sort_stats("cumulative").print_stats(30)
+            print(s.getvalue())
+    print("| planner | scenario-steps/s (CPU) | CPU s | planner CPU s | engine (rest) CPU s | metrics CPU s | wall s | failed |")
+    print("|---|--:|--:|--:|--:|--:|--:|--:|")
+    for name, r in rows.items():
+        print(f"| {name} | {steps / r['cpu']:,.1f} | {r['cpu']:.1f} | {r['planner']:.1f} | {r['sim'] - r['planner']:.1f} | "
+              f"{r['metrics']:.1f} | {r['wall']:.1f} | {r['failed']} |")
+    ratio = (steps / rows["pdm-closed"]["cpu"]) / (steps / rows["expert"]["cpu"])
+    print(f"PDM-Closed / expert throughput: {ratio:.3f}")
+
+
+if __name__ == "__main__":
+    main()

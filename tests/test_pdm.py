@@ -1,0 +1,283 @@
+"""PDM-Closed (nutruck.planning.pdm): the scorer against hand-computed scores, the proposals' IDM quirks, the
+emergency brake, and closed-loop behaviour on hand-made scenarios (the straight two-lane road of
+engine_scenarios: lane a at y = 0 on the route, lane b at y = 3.5 beside it, not on the route)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from engine_scenarios import straight_scenario
+
+from nutruck.control import build_controller
+from nutruck.geometry import box_corners
+from nutruck.planning import PLANNERS
+from nutruck.planning.pdm import PDMClosedPlanner, load_params
+from nutruck.planning.pdm.forecast import Forecast
+from nutruck.planning.pdm.route import Paths
+from nutruck.planning.pdm.scorer import comfort, score
+from nutruck.scenario.batch import collate
+from nutruck.scenario.schema import ObjectType
+from nutruck.sim.engine import Simulation, simulate
+from nutruck.vehicle.params import BicycleParams
+
+CAR = BicycleParams()
+F64 = torch.float64
+T1 = 41
+
+
+# --- the scorer on hand-made proposals ------------------------------------------------------------------------
+
+def _batch():
+    return collate([straight_scenario("s")])
+
+
+def _forecast(objects=(), S=41):
+    """Objects: dicts x, y, heading, vx, length, width, agent (constant velocity along x)."""
+    O = len(objects)
+    t = torch.arange(S, dtype=F64) * 0.2
+    center = torch.zeros(1, O, S, 2, dtype=F64)
+    L, W, H, V, A = (torch.zeros(1, O, dtype=F64) for _ in range(5))
+    agent = torch.zeros(1, O, dtype=torch.bool)
+    for i, o in enumerate(objects):
+        center[0, i, :, 0] = o["x"] + o.get("vx", 0.0) * t
+        center[0, i, :, 1] = o["y"]
+        L[0, i], W[0, i], H[0, i], V[0, i] = o.get("length", 4.0), o.get("width", 2.0), o.get("heading", 0.0), abs(o.get("vx", 0.0))
+        agent[0, i] = o.get("agent", True)
+    corners = box_corners(center, H[..., None].expand(1, O, S), L[..., None].expand(1, O, S), W[..., None].expand(1, O, S))
+    return Forecast(torch.arange(O)[None], torch.ones(1, O, dtype=torch.bool), agent, H, V, center, corners, L, W,
+                    torch.zeros(1, 0, 3, 2, dtype=F64), torch.zeros(1, 0, 3, dtype=torch.bool), torch.zeros(1, 0, dtype=torch.bool), 2)
+
+
+def _states(x, y=0.0, heading=0.0, accel=None):
+    """``(41, 6)`` rear-axle states along x (m) at the 41 times."""
+    x = torch.as_tensor(x, dtype=F64)
+    v = torch.cat([torch.diff(x) / 0.1, (x[-1:] - x[-2:-1]) / 0.1])
+    s = torch.zeros(T1, 6, dtype=F64)
+    s[:, 0], s[:, 1], s[:, 2], s[:, 3] = x, y, heading, v
+    if accel is not None:
+        s[:, 5] = accel
+    return s
+
+
+def _score(props, objects=()):
+    batch = _batch()
+    line = np.stack([np.linspace(-100, 500, 61), np.zeros(61), np.zeros(61)], 1)
+    paths = Paths([[line]], device="cpu")
+    route = batch.lane_on_route.clone()
+    states = torch.stack(props)[None]
+    size = lambda v: torch.tensor([v], dtype=F64)  # noqa: E731
+    return score(states, _forecast(objects), paths, batch, route, size(CAR.length), size(CAR.width), size(CAR.rear_axle_to_center))
+
+
+def _const(v, x0=0.0):
+    return x0 + v * 0.1 * torch.arange(T1, dtype=F64)
+
+
+def test_scorer_progress_is_normalised_by_the_best_proposal():
+    sc = _score([_states(_const(8.0)), _states(_const(4.0))])
+    assert sc.progress_raw[0].tolist() == pytest.approx([32.0, 16.0])
+    assert sc.progress[0].tolist() == pytest.approx([1.0, 0.5])
+    assert sc.score[0].tolist() == pytest.approx([1.0, (5 * 0.5 + 5 + 2) / 12])
+
+
+def test_scorer_progress_below_a_tenth_of_a_metre_gives_everyone_one_except_zero_multipliers():
+    still = _states(_const(0.0005))  # 2 cm in 4 s
+    off_road = _states(_const(0.0005), y=-3.0)  # every corner off the lanes: drivable area 0
+    sc = _score([still, off_road])
+    assert sc.progress_raw[0, 0] < 0.1
+    assert sc.drivable_area[0].tolist() == [1.0, 0.0]
+    assert sc.progress[0].tolist() == [1.0, 0.0]
+    assert sc.score[0].tolist() == pytest.approx([1.0, 0.0])
+
+
+def test_scorer_drivable_area_and_driving_direction_runs():
+    straight = _states(_const(8.0))
+    wrong_lane = _states(_const(8.0), y=3.5)  # centre in lane b (off the route) for 32 m: direction 0
+    # samples 10 and 11 in lane b: the run sums the steps ending there, hypot(0.8, 3.5) + 0.8 = 4.39 m -> 0.5;
+    # samples 10-13: 3.59 + 3 x 0.8 = 5.99 m -> 0.5; samples 10-14: 6.79 m -> 0
+    runs = []
+    for last in (11, 13, 14):
+        s = _states(_const(8.0))
+        s[10:last + 1, 1] = 3.5
+        runs.append(s)
+    sc = _score([straight, wrong_lane, *runs])
+    assert sc.driving_direction[0].tolist() == [1.0, 0.0, 0.5, 0.5, 0.0]
+    assert sc.drivable_area[0].tolist() == [1.0] * 5
+    assert sc.score[0, 1].item() == 0.0
+    # progress is normalised after the multipliers: 0.5 x 32 / 32; ttc and comfort hold (the jump is sideways
+    # but the heading stays 0)
+    assert sc.progress[0, 2].item() == pytest.approx(0.5)
+    assert sc.ttc[0, 2].item() == 1.0 and sc.comfort[0, 2].item() == 1.0
+    assert sc.score[0, 2].item() == pytest.approx(0.5 * (5 * 0.5 + 5 + 2) / 12)
+
+
+def test_scorer_collision_multiplier_static_half_agent_zero_and_first_time():
+    fast = _states(_const(8.0))
+    # a static object 20 m ahead of the rear axle: the front (rear axle + 3.849 m) reaches its rear (20 - 2) at
+    # x = 14.15 -> t = 1.77 s, first contact at step 18
+    sc = _score([fast], [dict(x=20.0, y=0.0, agent=False)])
+    assert sc.no_collision[0, 0].item() == 0.5
+    assert sc.collision_time[0, 0].item() == pytest.approx(1.8)
+    sc = _score([fast], [dict(x=20.0, y=0.0, agent=True)])  # a stopped vehicle: STOPPED_TRACK, at fault, 0
+    assert sc.no_collision[0, 0].item() == 0.0
+    assert sc.score[0, 0].item() == 0.0
+    # a vehicle driving away faster than the ego: no contact
+    sc = _score([fast], [dict(x=20.0, y=0.0, vx=10.0)])
+    assert sc.no_collision[0, 0].item() == 1.0 and math.isinf(sc.collision_time[0, 0].item())
+    # hit from behind (the ego stopped, a vehicle runs into it): not at fault
+    stop = _states(torch.zeros(T1, dtype=F64))
+    sc = _score([stop], [dict(x=-12.0, y=0.0, vx=5.0)])
+    assert sc.no_collision[0, 0].item() == 1.0
+
+
+def test_scorer_ttc_counts_an_object_the_ego_would_reach_within_0_9_s():
+    # the ego brakes from 8 m/s to a stop 1.2 m before a static object: no collision, but the box moved on at
+    # its speed for 0.3 - 0.9 s meets the object
+    v = torch.clamp(8.0 - 4.0 * 0.1 * torch.arange(T1, dtype=F64), min=0.0)
+    x = torch.cat([torch.zeros(1, dtype=F64), torch.cumsum(v[:-1] * 0.1, 0)])
+    front_stop = x[-1].item() + CAR.rear_axle_to_center + CAR.length / 2
+    ttc_hit = _states(x, accel=torch.full((T1,), -4.0, dtype=F64))
+    sc = _score([ttc_hit], [dict(x=front_stop + 1.2 + 2.0, y=0.0, agent=False)])
+    assert sc.no_collision[0, 0].item() == 1.0
+    assert sc.ttc[0, 0].item() == 0.0
+    # the same object 10 m further: no ttc violation
+    sc = _score([ttc_hit], [dict(x=front_stop + 12.0, y=0.0, agent=False)])
+    assert sc.ttc[0, 0].item() == 1.0
+
+
+def test_scorer_comfort_bounds():
+    ok = _states(_const(8.0))
+    hard = _states(_const(8.0), accel=torch.full((T1,), -5.0, dtype=F64))  # below -4.05
+    sway = _states(_const(8.0))
+    sway[:, 2] = 0.2 * torch.sin(torch.arange(T1, dtype=F64))  # yaw rate about 0.2 rad / 0.1 s
+    c = comfort(torch.stack([ok, hard, sway]), 0.1)
+    assert c.tolist() == [True, False, False]
+    sc = _score([ok, hard])
+    assert sc.comfort[0].tolist() == [1.0, 0.0]
+    assert sc.score[0, 1].item() == pytest.approx((5 * 1 + 5 * 1 + 0) / 12)
+
+
+# --- the planner ----------------------------------------------------------------------------------------------
+
+def _obs(scenario, vehicle="car"):
+    batch = collate([scenario] if not isinstance(scenario, list) else scenario)
+    sim = Simulation(batch, PDMClosedPlanner(), build_controller("lqr"), "nonreactive", vehicle)
+    return batch, sim.observe()
+
+
+def test_registered_and_configured():
+    assert PLANNERS["pdm-closed"] is PDMClosedPlanner
+    p = load_params()
+    assert p.num_proposals == 15 and p.acceleration_exponent == 10 and p.trajectory_poses == 80
+
+
+def test_first_step_quirk_and_idm_unroll():
+    batch, obs = _obs(straight_scenario("q", speed=5.0))
+    pl = PDMClosedPlanner()
+    pl.reset(batch)
+    out = pl.plan(obs)
+    un = pl.last["unroll"]
+    assert torch.all(un.lead[:, :, 1] == 0)  # t = 1 copies the all-zero row of t = 0
+    # t = 1: gap clamped to 1 m, s* = 1 + 5 x 1.5 = 8.5 -> 1.5 (1 - (5 / v0)^10 - 72.25) clipped to -3
+    assert torch.allclose(un.speed[0, :, 1], torch.full((15,), 5.0 - 0.3, dtype=F64))
+    # t = 2: free road (the path's end), the policies accelerate towards their targets
+    assert torch.allclose(un.lead[0, :, 2, 2], torch.full((15,), CAR.length / 2, dtype=F64))
+    assert out.shape == (1, 80, 3) and torch.isfinite(out).all()
+
+
+def test_emergency_brake_fires_under_its_rule_only():
+    obstacle = [dict(x=6.5, y=0.0, vx=0.0, type=int(ObjectType.VEHICLE))]  # 1.3 m ahead of the front
+    for speed, fires in ((3.0, True), (6.0, False)):
+        batch, obs = _obs(straight_scenario("b", speed=speed, objects=obstacle))
+        pl = PDMClosedPlanner()
+        pl.reset(batch)
+        out = pl.plan(obs)
+        sc, best = pl.last["scores"], pl.last["best"]
+        assert sc.collision_time[0, best[0]].item() <= 2.0
+        assert bool(pl.last["brake"][0]) is fires
+        if fires:
+            v_c = 1.1 * (speed + max(-10 * speed, -4.05))
+            tau = 0.1 * torch.arange(1, 81, dtype=F64)
+            assert torch.allclose(out[0, :, 0].double(), obs.ego_xy[0, 0].double() + v_c * tau, atol=1e-4)
+            assert torch.allclose(out[0, :, 1].double(), torch.zeros(80, dtype=F64), atol=1e-4)
+    batch, obs = _obs(straight_scenario("n", speed=3.0))  # nothing ahead: no brake
+    pl = PDMClosedPlanner()
+    pl.reset(batch)
+    pl.plan(obs)
+    assert not bool(pl.last["brake"][0])
+
+
+def _run(scenarios, vehicle="car", controller="lqr"):
+    batch = collate(scenarios)
+    pl = PDMClosedPlanner()
+    h = simulate(batch, pl, build_controller(controller), challenge="nonreactive", vehicle=vehicle)
+    return batch, h
+
+
+def _min_gap(h, xy, length=4.5, width=2.0):
+    """Whether the ego box ever overlaps an object box at ``xy`` (T, 2), heading 0."""
+    from nutruck.geometry import boxes_overlap
+    ec = box_corners(h.ego_xy[0].double(), h.ego_heading[0].double(), h.ego_size[0, 0].double(), h.ego_size[0, 1].double())
+    oc = box_corners(xy, torch.zeros(len(xy), dtype=F64), torch.tensor(length, dtype=F64), torch.tensor(width, dtype=F64))
+    return boxes_overlap(ec, oc).any().item()
+
+
+def test_takes_the_offset_proposal_around_a_static_obstacle_half_in_its_lane():
+    obstacle = dict(x=40.0, y=-1.4, vx=0.0, length=4.0, width=2.0, type=int(ObjectType.GENERIC_OBJECT))
+    batch, h = _run([straight_scenario("o", speed=8.0, objects=[obstacle])])
+    x, y = h.ego_xy[0, :, 0].double(), h.ego_xy[0, :, 1].double()
+    assert torch.isfinite(h.plan).all()
+    assert x[-1] > 60.0  # passed it
+    passing = (x > 34.0) & (x < 46.0)
+    assert y[passing].min() > 0.6  # on the +1 m path while beside it
+    assert not _min_gap(h, torch.tensor([[40.0, -1.4]], dtype=F64).expand(len(x), 2), 4.0, 2.0)
+
+
+def test_brakes_for_a_cut_in():
+    T = 171
+    t = (np.arange(T) - 20) * 0.1
+    # a vehicle in lane b, 14 m ahead at 5 m/s, moves into lane a over 1.5 s from the window's start
+    xa = 14.0 + 5.0 * np.clip(t, 0, None)
+    ya = np.where(t < 0, 3.5, np.where(t < 1.5, 3.5 - 3.5 * t / 1.5, 0.0))
+    ha = np.where((t >= 0) & (t < 1.5), -math.atan2(3.5 / 1.5, 5.0), 0.0)
+    cut = dict(x=xa, y=ya, heading=ha, vx=5.0 * np.cos(ha), vy=5.0 * np.sin(ha), type=int(ObjectType.VEHICLE))
+    _, h = _run([straight_scenario("c", speed=10.0, objects=[cut])])
+    _, free = _run([straight_scenario("f", speed=10.0)])
+    v = torch.linalg.norm(h.ego_vel[0], dim=-1)
+    v_free = torch.linalg.norm(free.ego_vel[0], dim=-1)
+    assert v[:40].min() < 7.0 < v_free[:40].min()
+    assert not _min_gap(h, torch.tensor(np.stack([xa, ya], 1)[20:20 + h.ego_xy.shape[1]], dtype=F64))
+
+
+def test_batch_of_mixed_equals_each_alone():
+    scen = [
+        straight_scenario("m0", speed=8.0, objects=[dict(x=40.0, y=-1.4, vx=0.0, type=int(ObjectType.GENERIC_OBJECT))]),
+        straight_scenario("m1", speed=12.0, objects=[dict(x=30.0, y=0.0, vx=6.0, type=int(ObjectType.VEHICLE)),
+                                                      dict(x=10.0, y=3.5, vx=9.0, type=int(ObjectType.VEHICLE))]),
+        straight_scenario("m2", speed=4.0),
+    ]
+    for s in scen:
+        s.sim_num_steps = 40
+    _, together = _run(scen)
+    for b, s in enumerate(scen):
+        _, alone = _run([s])
+        assert torch.allclose(together.ego_xy[b], alone.ego_xy[0], atol=1e-5)
+        assert torch.isfinite(alone.plan).all()
+
+
+def test_truck_runs_with_its_own_footprint():
+    s = straight_scenario("t", speed=8.0)
+    s.sim_num_steps = 20
+    batch, obs = _obs(s, vehicle="det")
+    pl = PDMClosedPlanner()
+    pl.reset(batch)
+    out = pl.plan(obs)
+    assert torch.isfinite(out).all()
+    assert obs.ego_size[0, 0] > 7.0  # the truck's box, scored as the truck
+    st = pl.last["states"]
+    h = obs.ego_heading[0].double()
+    rear = obs.ego_xy[0].double() - obs.rear_axle_to_center[0].double() * torch.stack([torch.cos(h), torch.sin(h)])
+    assert torch.allclose(st[0, :, 0, :2].double(), rear.expand(15, 2))

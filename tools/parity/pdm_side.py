@@ -1,0 +1,118 @@
+"""PDM-Closed parity (run with nuTruck's venv): nuTruck's ``pdm-closed`` + ``lqr`` on the car beside tuplan_garage's
+PDM-Closed in the devkit (``devkit_side.py LOGS DK.json --planner pdm_closed --controller two_stage``).
+
+``pdm_side.py LOGS OUT.json [--devkit DK.json]``
+
+Every log is read with ``read_nuplan`` and the scenes are run together (``collate(float64)``,
+``simulate(batch, PDMClosedPlanner(), LQRController(), 'nonreactive', 'car')``, metrics with
+``MetricConfig(nuplan_parity=True)``).  Writes per log the rear-axle poses per sample (map frame), the chosen
+proposal and whether the emergency brake fired per planner step, the metric scores; with ``--devkit``, also the
+comparison: the largest rear-axle position difference per log, the first sample over 0.05 m, the steps whose
+chosen proposal differs, the score differences.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nutruck.control.lqr import LQRController
+from nutruck.metrics import METRICS, compute_metrics
+from nutruck.metrics.config import MetricConfig
+from nutruck.planning.pdm import PDMClosedPlanner
+from nutruck.scenario.batch import collate
+from nutruck.sim.engine import simulate
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from nutruck_side import read_logs  # noqa: E402
+
+
+class Recording(PDMClosedPlanner):
+    """PDM-Closed that keeps its chosen proposal and brake flag per step."""
+
+    def reset(self, batch):
+        super().reset(batch)
+        self.choices = []
+
+    def plan(self, obs):
+        out = super().plan(obs)
+        self.choices.append((self.last["best"].tolist(), self.last["brake"].tolist(), self.last["scores"].score.tolist()))
+        return out
+
+
+def evaluate(logs: Path) -> dict:
+    names, scenes = read_logs(logs)
+    batch = collate(scenes, dtype=torch.float64)
+    planner = Recording()
+    h = simulate(batch, planner, LQRController(), challenge="nonreactive", vehicle="car")
+    m = compute_metrics(h, batch, MetricConfig(nuplan_parity=True))
+    out = {}
+    for b, name in enumerate(names):
+        n = int(h.sample_valid[b].sum())
+        d = float(h.rear_axle_to_center[b])
+        xy = h.ego_xy[b, :n].double().numpy() + batch.origin[b]
+        hd = h.ego_heading[b, :n].double().numpy()
+        rear = np.stack([xy[:, 0] - d * np.cos(hd), xy[:, 1] - d * np.sin(hd), hd], 1)
+        steps = int(batch.sim_steps[b])
+        out[name] = {
+            "rear_axle": rear.round(6).tolist(),
+            "choices": [[c[0][b], bool(c[1][b]), [round(x, 6) for x in c[2][b]]] for c in planner.choices[:steps]],
+            "metrics": {k: float(m[k][b]) for k in METRICS + ("score",)},
+        }
+    return out
+
+
+def compare(nt: dict, dk: dict) -> dict:
+    rows = {}
+    for name, mine in nt.items():
+        theirs = dk["scenarios"][name]
+        a = np.array(mine["rear_axle"])
+        b = np.array(theirs["ego"]["rear_axle"])
+        k = min(len(a), len(b))
+        dist = np.linalg.norm(a[:k, :2] - b[:k, :2], axis=1)
+        over = np.flatnonzero(dist > 0.05)
+        ch_nt = [c[0] for c in mine["choices"]]
+        ch_dk = [c[0] for c in theirs.get("choices", [])]
+        kk = min(len(ch_nt), len(ch_dk))
+        differ = [i for i in range(kk) if ch_nt[i] != ch_dk[i]]
+        dk_metrics = {m: theirs["metrics"].get(m, {}).get("score") if isinstance(theirs["metrics"].get(m), dict) else theirs["metrics"].get(m)
+                      for m in mine["metrics"]}
+        dk_metrics["score"] = theirs.get("score")
+        rows[name] = {
+            "samples": k, "max_position_diff_m": float(dist.max()) if k else None,
+            "first_sample_over_0.05m": int(over[0]) if len(over) else None,
+            "steps": kk, "choice_differs_at": differ[:20], "choice_differs": len(differ),
+            "score_nutruck": mine["metrics"]["score"], "score_devkit": dk_metrics["score"],
+            "metrics_devkit": dk_metrics,
+        }
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("logs")
+    p.add_argument("out")
+    p.add_argument("--devkit", default=None, help="devkit_side.py --planner pdm_closed JSON to compare with")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    res = evaluate(Path(args.logs))
+    doc = {"scenarios": res}
+    if args.devkit:
+        doc["comparison"] = compare(res, json.loads(Path(args.devkit).read_text()))
+        for name, row in doc["comparison"].items():
+            print(f"{name}: max |dxy| {row['max_position_diff_m']:.4f} m (first > 0.05 m at sample {row['first_sample_over_0.05m']}), "
+                  f"choice differs at {row['choice_differs']} of {row['steps']} steps, score {row['score_nutruck']:.4f} vs {row['score_devkit']}")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(doc, indent=1))
+    print(f"wrote {args.out} ({len(res)} scenarios)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
