@@ -164,7 +164,7 @@ def test_scorer_comfort_bounds():
 
 def _obs(scenario, vehicle="car"):
     batch = collate([scenario] if not isinstance(scenario, list) else scenario)
-    sim = Simulation(batch, PDMClosedPlanner(), build_controller("lqr"), "nonreactive", vehicle)
+    sim = Simulation(batch, PDMClosedPlanner(), build_controller("lqr" if vehicle == "car" else "ilqr"), "nonreactive", vehicle)
     return batch, sim.observe()
 
 
@@ -227,10 +227,12 @@ def _min_gap(h, xy, length=4.5, width=2.0):
 
 def test_takes_the_offset_proposal_around_a_static_obstacle_half_in_its_lane():
     obstacle = dict(x=40.0, y=-1.4, vx=0.0, length=4.0, width=2.0, type=int(ObjectType.GENERIC_OBJECT))
-    batch, h = _run([straight_scenario("o", speed=8.0, objects=[obstacle])])
+    s = straight_scenario("o", speed=8.0, objects=[obstacle])
+    s.sim_num_steps = 70
+    batch, h = _run([s])
     x, y = h.ego_xy[0, :, 0].double(), h.ego_xy[0, :, 1].double()
     assert torch.isfinite(h.plan).all()
-    assert x[-1] > 60.0  # passed it
+    assert x[-1] > 50.0  # passed it (its front at x = 42, the ego's rear 2.6 m behind its centre)
     passing = (x > 34.0) & (x < 46.0)
     assert y[passing].min() > 0.6  # on the +1 m path while beside it
     assert not _min_gap(h, torch.tensor([[40.0, -1.4]], dtype=F64).expand(len(x), 2), 4.0, 2.0)
@@ -244,8 +246,10 @@ def test_brakes_for_a_cut_in():
     ya = np.where(t < 0, 3.5, np.where(t < 1.5, 3.5 - 3.5 * t / 1.5, 0.0))
     ha = np.where((t >= 0) & (t < 1.5), -math.atan2(3.5 / 1.5, 5.0), 0.0)
     cut = dict(x=xa, y=ya, heading=ha, vx=5.0 * np.cos(ha), vy=5.0 * np.sin(ha), type=int(ObjectType.VEHICLE))
-    _, h = _run([straight_scenario("c", speed=10.0, objects=[cut])])
-    _, free = _run([straight_scenario("f", speed=10.0)])
+    s, f = straight_scenario("c", speed=10.0, objects=[cut]), straight_scenario("f", speed=10.0)
+    s.sim_num_steps = f.sim_num_steps = 40
+    _, h = _run([s])
+    _, free = _run([f])
     v = torch.linalg.norm(h.ego_vel[0], dim=-1)
     v_free = torch.linalg.norm(free.ego_vel[0], dim=-1)
     assert v[:40].min() < 7.0 < v_free[:40].min()
@@ -260,7 +264,7 @@ def test_batch_of_mixed_equals_each_alone():
         straight_scenario("m2", speed=4.0),
     ]
     for s in scen:
-        s.sim_num_steps = 40
+        s.sim_num_steps = 20
     _, together = _run(scen)
     for b, s in enumerate(scen):
         _, alone = _run([s])

@@ -68,7 +68,18 @@ def evaluate(logs: Path) -> dict:
     return out
 
 
+def devkit_scores(sc: dict) -> dict:
+    """Per-metric scores and ``score`` of a devkit scenario record, full (devkit_side.py) or compact (compact.py)."""
+    if "scores" in sc:
+        return dict(sc["scores"])
+    from compare import devkit_row
+
+    row = devkit_row(sc)
+    return {k: row[k] for k in METRICS + ("score",)}
+
+
 def compare(nt: dict, dk: dict) -> dict:
+    """Per log: rear-axle position differences per sample, chosen-proposal differences per step, score differences."""
     rows = {}
     for name, mine in nt.items():
         theirs = dk["scenarios"][name]
@@ -78,18 +89,16 @@ def compare(nt: dict, dk: dict) -> dict:
         dist = np.linalg.norm(a[:k, :2] - b[:k, :2], axis=1)
         over = np.flatnonzero(dist > 0.05)
         ch_nt = [c[0] for c in mine["choices"]]
-        ch_dk = [c[0] for c in theirs.get("choices", [])]
+        ch_dk = [c[0] if isinstance(c, list) else c for c in theirs.get("choices", [])]
         kk = min(len(ch_nt), len(ch_dk))
         differ = [i for i in range(kk) if ch_nt[i] != ch_dk[i]]
-        dk_metrics = {m: theirs["metrics"].get(m, {}).get("score") if isinstance(theirs["metrics"].get(m), dict) else theirs["metrics"].get(m)
-                      for m in mine["metrics"]}
-        dk_metrics["score"] = theirs.get("score")
+        dks = devkit_scores(theirs)
         rows[name] = {
             "samples": k, "max_position_diff_m": float(dist.max()) if k else None,
             "first_sample_over_0.05m": int(over[0]) if len(over) else None,
             "steps": kk, "choice_differs_at": differ[:20], "choice_differs": len(differ),
-            "score_nutruck": mine["metrics"]["score"], "score_devkit": dk_metrics["score"],
-            "metrics_devkit": dk_metrics,
+            "score_nutruck": mine["metrics"]["score"], "score_devkit": dks["score"],
+            "max_metric_diff": max(abs(mine["metrics"][m] - dks[m]) for m in dks),
         }
     return rows
 
@@ -99,7 +108,17 @@ def main(argv=None) -> int:
     p.add_argument("logs")
     p.add_argument("out")
     p.add_argument("--devkit", default=None, help="devkit_side.py --planner pdm_closed JSON to compare with")
+    p.add_argument("--write-compact", default=None, help="also write the devkit run's compact file (tests/data/parity/) here")
     args = p.parse_args(argv)
+    if args.write_compact:
+        from compact import compact
+
+        run = json.loads(Path(args.devkit).read_text())
+        small = compact(run)
+        for name, sc in run["scenarios"].items():
+            small["scenarios"][name]["choices"] = [[c[0], c[1]] for c in sc.get("choices", [])]
+        Path(args.write_compact).write_text(json.dumps(small, separators=(",", ":")) + "\n")
+        print(f"wrote {args.write_compact}")
     torch.set_num_threads(1)
     res = evaluate(Path(args.logs))
     doc = {"scenarios": res}
