@@ -112,6 +112,9 @@ class Unroll:
         c = fc.center[:, None]  # (B, 1, O, S, 2)
         box = ((c >= (lo[:, :, None, None] - grow[..., None, None])) & (c <= (hi[:, :, None, None] + grow[..., None, None]))).all(-1)
         box &= fc.valid[:, None, :, None]
+        # objects that stay put (static, or at zero speed): their sample 0 stands for every sample
+        still = (fc.center[:, :, -1] == fc.center[:, :, 0]).all(-1)  # (B, O)
+        box[..., 1:] &= ~still[:, None, :, None]
         b, k, o, t = box.nonzero(as_tuple=True)
         self.stats = (b.numel(), xy.shape[2])
         for i in range(0, b.numel(), chunk):
@@ -126,6 +129,9 @@ class Unroll:
             ok = (d.abs() <= half + ext_d) & (sc + ext_s >= self.s0[bi, ki] - half) & (sc - ext_s <= self.s1[bi, ki] + half)
             inside[bi, ki, oi, ti] = ok
             s_out[bi, ki, oi, ti] = sc
+        st = still[:, None, :, None]
+        inside = torch.where(st, inside[..., :1], inside)
+        s_out = torch.where(st, s_out[..., :1], s_out)
         return inside, s_out
 
     def _red_progress(self) -> torch.Tensor:

@@ -324,23 +324,28 @@ def starting_lanes(batch, route_lanes: torch.Tensor, rear: torch.Tensor, heading
 
     pts = torch.stack([rear, center], 1).to(batch.lane_polygon.dtype)  # (B, 2, 2)
     inside = points_in_polygons_sparse(pts, batch.lane_polygon, batch.lane_polygon_valid, batch.lane_bounds) & route_lanes[:, None]
-    line, pv = batch.lane_centerline.double(), batch.lane_point_valid
-    # heading at the nearest centreline vertex
-    dv = torch.linalg.norm(line - rear[:, None, None, :].double(), dim=-1)
-    dv = torch.where(pv, dv, torch.full_like(dv, math.inf))
-    k = dv.argmin(-1)  # (B, L)
-    nxt = torch.minimum(k + 1, pv.sum(-1).clamp_min(1) - 1)
+    line, pv = batch.lane_centerline, batch.lane_point_valid
+    # heading at the nearest centreline vertex, for the lanes that hold the rear axle only
+    bi, li = inside[:, 0].nonzero(as_tuple=True)
+    ln, lv = line[bi, li].double(), pv[bi, li]  # (n, P, 2)
+    dv = torch.linalg.norm(ln - rear[bi, None, :].double(), dim=-1)
+    dv = torch.where(lv, dv, torch.full_like(dv, math.inf))
+    k = dv.argmin(-1)  # (n,)
+    nxt = torch.minimum(k + 1, lv.sum(-1).clamp_min(1) - 1)
     prv = torch.where(nxt == k, (k - 1).clamp_min(0), k)
-    g = lambda j: line.gather(2, j[..., None, None].expand(*j.shape, 1, 2))[..., 0, :]  # noqa: E731
-    seg = g(nxt) - g(prv)
-    err = (torch.atan2(seg[..., 1], seg[..., 0]) - heading[:, None].double() + math.pi).remainder(2 * math.pi) - math.pi
-    err = torch.where(inside[:, 0], err.abs(), torch.full_like(err, math.inf))
+    ar = torch.arange(len(k), device=k.device)
+    seg = ln[ar, nxt] - ln[ar, prv]
+    e = ((torch.atan2(seg[..., 1], seg[..., 0]) - heading[bi].double() + math.pi).remainder(2 * math.pi) - math.pi).abs()
+    err = torch.full(inside.shape[::2], math.inf, dtype=torch.float64, device=rear.device)
+    err[bi, li] = e
     by_rear = err.argmin(-1)
     has_rear = torch.isfinite(err.min(-1).values)
     L = route_lanes.shape[1]
     first_c = torch.where(inside[:, 1], torch.arange(L, device=rear.device), L).min(-1).values
-    proj = project_on_polylines(center[:, None].to(line.dtype), line, pv)["distance"][:, 0]  # (B, L)
-    proj = torch.where(route_lanes, proj, torch.full_like(proj, math.inf))
-    near = proj.argmin(-1)
-    out = torch.where(has_rear, by_rear, torch.where(first_c < L, first_c, near))
+    out = torch.where(has_rear, by_rear, first_c)
+    rest = (~has_rear & (first_c >= L)).nonzero(as_tuple=True)[0]  # the nearest route lane, only where needed
+    if rest.numel():
+        proj = project_on_polylines(center[rest, None].double(), line[rest].double(), pv[rest])["distance"][:, 0]
+        proj = torch.where(route_lanes[rest], proj, torch.full_like(proj, math.inf))
+        out[rest] = proj.argmin(-1)
     return torch.where(route_lanes.any(-1), out, torch.full_like(out, -1))

@@ -84,13 +84,17 @@ def relative_angle(origin: torch.Tensor, heading: torch.Tensor, target: torch.Te
     return torch.arccos(((heading.cos() * v[..., 0] + heading.sin() * v[..., 1]) / n).clamp(-1.0, 1.0))
 
 
-def _pairs(ego_c: torch.Tensor, obj_c: torch.Tensor, ego_r: torch.Tensor, obj_r: torch.Tensor, obj_valid: torch.Tensor):
+def _pairs(ego_c: torch.Tensor, obj_c: torch.Tensor, ego_r: torch.Tensor, obj_r: torch.Tensor, obj_valid: torch.Tensor,
+           ego_xy: torch.Tensor, obj_xy: torch.Tensor):
     """Overlapping (ego box, object box) pairs: ``ego_c`` ``(B, N, J, 4, 2)``, ``obj_c`` ``(B, O, J, 4, 2)`` (J
-    time slots, each ego slot against the object at the same slot); circle pre-check, then the separating-axis
-    test on the survivors.  Returns index tensors ``(b, n, j, o)``."""
-    ec, oc = ego_c.mean(-2), obj_c.mean(-2)  # (B, N, J, 2), (B, O, J, 2)
-    d = torch.linalg.norm(ec[:, :, :, None] - oc.transpose(1, 2)[:, None], dim=-1)  # (B, N, J, O)
-    near = (d <= ego_r[:, None, None, None] + obj_r[:, None, None, :]) & obj_valid[:, None, None, :]
+    time slots, each ego slot against the object at the same slot) with their centres ``ego_xy`` ``(B, N, J, 2)``,
+    ``obj_xy`` ``(B, O, J, 2)``; circle pre-check, then the separating-axis test on the survivors.  Returns index
+    tensors ``(b, n, j, o)``."""
+    ox, oy = obj_xy[..., 0].transpose(1, 2)[:, None], obj_xy[..., 1].transpose(1, 2)[:, None]  # (B, 1, J, O)
+    dx = ego_xy[..., 0, None] - ox
+    dy = ego_xy[..., 1, None] - oy
+    reach = (ego_r[:, None, None, None] + obj_r[:, None, None, :]) ** 2
+    near = (dx * dx + dy * dy <= reach) & obj_valid[:, None, None, :]
     b, n, j, o = near.nonzero(as_tuple=True)
     hit = boxes_overlap(ego_c[b, n, j], obj_c[b, o, j])
     return b[hit], n[hit], j[hit], o[hit]
@@ -169,7 +173,7 @@ def score(states: torch.Tensor, fc: Forecast, paths: Paths, batch, route_lanes: 
     col_t = torch.full((B, N), math.inf, dtype=dtype, device=dev)
     if O:
         obj_c = fc.corners[:, :, samples]  # (B, O, T1, 4, 2)
-        b, n, t, o = _pairs(corners, obj_c, ego_r, obj_r, fc.valid)
+        b, n, t, o = _pairs(corners, obj_c, ego_r, obj_r, fc.valid, center, fc.center[:, :, samples])
         if b.numel():
             first = torch.full((B * N * O,), T1, dtype=torch.long, device=dev).scatter_reduce(0, (b * N + n) * O + o, t, "amin").view(B, N, O)
             b, n, o = (first < T1).nonzero(as_tuple=True)
@@ -212,10 +216,11 @@ def score(states: torch.Tensor, fc: Forecast, paths: Paths, batch, route_lanes: 
         offs = torch.tensor(TTC_OFFSETS, device=dev)
         shift = (speed[..., None, None] * unit(h)[..., None, :])[..., None, :, :] * (offs.to(dtype) * dt)[:, None, None]  # (B,N,T1,F,1,2)
         ego_f = (corners[..., None, :, :] + shift).reshape(B, N, T1 * len(TTC_OFFSETS), 4, 2)
+        ego_fc = (center[..., None, :] + shift[..., 0, :]).reshape(B, N, T1 * len(TTC_OFFSETS), 2)
         slot_t = (t_idx[:, None] + offs[None]).reshape(-1)  # (T1 F,)
         slot_s = fc.sample(slot_t).clamp_max(fc.center.shape[2] - 1)
         obj_c = fc.corners[:, :, slot_s]
-        b, n, j, o = _pairs(ego_f, obj_c, ego_r, obj_r, fc.valid)
+        b, n, j, o = _pairs(ego_f, obj_c, ego_r, obj_r, fc.valid, ego_fc, fc.center[:, :, slot_s])
         t = j // len(TTC_OFFSETS)
         moving = speed[b, n, t] >= TTC_STOPPED_SPEED_THRESHOLD
         b, n, j, o, t = b[moving], n[moving], j[moving], o[moving], t[moving]
