@@ -1,7 +1,7 @@
 """PDM-Closed parity (run with nuTruck's venv): nuTruck's ``pdm-closed`` + ``lqr`` on the car beside tuplan_garage's
 PDM-Closed in the devkit (``devkit_side.py LOGS DK.json --planner pdm_closed --controller two_stage``).
 
-``pdm_side.py LOGS OUT.json [--devkit DK.json]``
+``pdm_side.py LOGS OUT.json [--devkit DK.json [--ours OUT.json] [--write-compact SMALL.json]]``
 
 Every log is read with ``read_nuplan`` and the scenes are run together (``collate(float64)``,
 ``simulate(batch, PDMClosedPlanner(), LQRController(), 'nonreactive', 'car')``, metrics with
@@ -108,6 +108,7 @@ def main(argv=None) -> int:
     p.add_argument("logs")
     p.add_argument("out")
     p.add_argument("--devkit", default=None, help="devkit_side.py --planner pdm_closed JSON to compare with")
+    p.add_argument("--ours", default=None, help="a previous pdm_side.py OUT.json to compare instead of running again")
     p.add_argument("--write-compact", default=None, help="also write the devkit run's compact file (tests/data/parity/) here")
     args = p.parse_args(argv)
     if args.write_compact:
@@ -117,10 +118,11 @@ def main(argv=None) -> int:
         small = compact(run)
         for name, sc in run["scenarios"].items():
             small["scenarios"][name]["choices"] = [[c[0], c[1]] for c in sc.get("choices", [])]
+            small["scenarios"][name]["first_scores"] = sc["choices"][0][2] if sc.get("choices") else None
         Path(args.write_compact).write_text(json.dumps(small, separators=(",", ":")) + "\n")
         print(f"wrote {args.write_compact}")
     torch.set_num_threads(1)
-    res = evaluate(Path(args.logs))
+    res = json.loads(Path(args.ours).read_text())["scenarios"] if args.ours else evaluate(Path(args.logs))
     doc = {"scenarios": res}
     if args.devkit:
         doc["comparison"] = compare(res, json.loads(Path(args.devkit).read_text()))
