@@ -79,6 +79,9 @@ def test_ego_poses_and_first_choices_against_the_devkit(devkit, ours):
 
 def test_the_comparison_is_not_vacuous(devkit, ours):
     for name, dk in devkit["scenarios"].items():
-        a = np.array(ours[name]["rear_axle"])
-        assert np.linalg.norm(a[-1, :2] - a[0, :2]) > 5.0, name  # the ego moved
+        b = np.array(dk["ego"]["rear_axle"])
+        assert np.linalg.norm(b[-1, :2] - b[0, :2]) > 5.0, name  # the devkit's ego moved
         assert len(dk["choices"]) >= 140
+    for name in CLOSE_SAMPLES:  # and nuTruck's (on scene-0553 it stops at its route's end, see above)
+        a = np.array(ours[name]["rear_axle"])
+        assert np.linalg.norm(a[-1, :2] - a[0, :2]) > 5.0, name
