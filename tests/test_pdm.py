@@ -285,3 +285,22 @@ def test_truck_runs_with_its_own_footprint():
     h = obs.ego_heading[0].double()
     rear = obs.ego_xy[0].double() - obs.rear_axle_to_center[0].double() * torch.stack([torch.cos(h), torch.sin(h)])
     assert torch.allclose(st[0, :, 0, :2].double(), rear.expand(15, 2))
+
+
+def test_stops_before_a_red_route_connector_and_passes_a_green_one():
+    from engine_scenarios import light_states
+
+    from nutruck.scenario.schema import TrafficLightState
+
+    ends = {}
+    for state in (TrafficLightState.RED, TrafficLightState.GREEN):
+        # lane a2 (x = 100 .. 200) made a connector with a light; the ego starts at x = 60, 40 m before it
+        s = straight_scenario("l", speed=8.0, lights={"a2": light_states(171, state)}, ego_x0=60.0)
+        s.map.lanes["a2"].is_connector = True
+        s.sim_num_steps = 60
+        _, h = _run([s])
+        assert torch.isfinite(h.plan).all()
+        ends[state] = h.ego_xy[0, :, 0].max().item()  # local frame: the connector starts at x = 40
+    front = CAR.length / 2  # box centre to front bumper
+    assert 25.0 < ends[TrafficLightState.RED] < 40.0 - front
+    assert ends[TrafficLightState.GREEN] > 45.0
