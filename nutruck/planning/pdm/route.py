@@ -40,7 +40,6 @@ class ScenarioMap:
 
     def __init__(self, batch, b: int):
         valid = batch.lane_valid[b].cpu().numpy()
-        self.n = int(valid.sum()) if valid.all() else int(valid.size)
         self.valid = valid
         cl = batch.lane_centerline[b].double().cpu().numpy()
         pv = batch.lane_point_valid[b].cpu().numpy()
