@@ -6,12 +6,14 @@
 from .constant_velocity import ConstantVelocityPlanner
 from .expert import ExpertPlanner, LogFuturePlanner
 from .idm import IDMPlanner
+from .pdm import PDMClosedPlanner
 
 PLANNERS = {
     "expert": ExpertPlanner,
     "log-future": LogFuturePlanner,
     "constant-velocity": ConstantVelocityPlanner,
     "idm": IDMPlanner,
+    "pdm-closed": PDMClosedPlanner,
 }
 
-__all__ = ["PLANNERS", "ConstantVelocityPlanner", "ExpertPlanner", "IDMPlanner", "LogFuturePlanner"]
+__all__ = ["PLANNERS", "ConstantVelocityPlanner", "ExpertPlanner", "IDMPlanner", "LogFuturePlanner", "PDMClosedPlanner"]

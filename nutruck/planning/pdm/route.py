@@ -1,0 +1,350 @@
+"""PDM-Closed's route and centreline, once per scenario at the first plan (tuplan_garage ``route_utils.py``,
+``graph_search/dijkstra.py``, ``abstract_pdm_planner.py``), and the batched paths that every later step uses.
+
+Per scenario (host, numpy and shapely; the only per-scenario Python of the planner):
+
+1. Route roadblocks: the roadblocks (``batch.lane_roadblock``) of the on-route lanes, ordered along the lane
+   graph (the batch holds the route as a lane set, so the order is the roadblock graph's breadth-first order
+   from the route's first roadblock); the route's lanes are **every** lane of those roadblocks, as nuPlan's
+   ``route_lane_dict``.
+2. Route correction (fix 1 of ``route_roadblock_correction``): the starting roadblock among those with a lane
+   polygon within 1 m of the rear axle whose nearest centreline vertex is within 3 m with a heading error
+   under pi/4 (on-route ones preferred, then the least displacement); when it is off the route, a backward
+   breadth-first search (depth 15) from the route's first roadblock to the candidates, else a forward one
+   (depth 30) from it to the route's first three roadblocks, joins it to the route.
+3. Starting lane: among the route lanes whose polygon holds the rear axle the least heading error at the
+   nearest centreline vertex; else the first route lane holding the centre; else the nearest to the centre.
+4. Dijkstra over the route lanes from the starting lane (edge cost: the successor's length, start cost 1,
+   the goal tested when a lane is popped) to any lane of the last roadblock of the window of ``search_depth``
+   route roadblocks from the start's; if none is reached, the cheapest of the deepest expanded lanes.
+5. The centreline: the lanes' centrelines concatenated (repeated vertices dropped), vertex headings from the
+   segment leaving each vertex, unwrapped.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+import shapely
+import torch
+
+
+def _wrap(a):
+    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
+
+
+class ScenarioMap:
+    """One scenario's lane graph on the host (from the batch row ``b``)."""
+
+    def __init__(self, batch, b: int):
+        valid = batch.lane_valid[b].cpu().numpy()
+        self.valid = valid
+        cl = batch.lane_centerline[b].double().cpu().numpy()
+        pv = batch.lane_point_valid[b].cpu().numpy()
+        self.lines = [cl[i][pv[i]] if valid[i] else np.zeros((0, 2)) for i in range(len(valid))]
+        poly = batch.lane_polygon[b].double().cpu().numpy()
+        ppv = batch.lane_polygon_valid[b].cpu().numpy()
+        self.polys = [shapely.Polygon(poly[i][ppv[i]]) if valid[i] and ppv[i].sum() >= 3 else None for i in range(len(valid))]
+        self.rb = batch.lane_roadblock[b].cpu().numpy()
+        self.on_route = batch.lane_on_route[b].cpu().numpy() & valid
+        succ = batch.lane_successors[b].cpu().numpy()
+        self.succ = [[int(j) for j in succ[i] if j >= 0] if valid[i] else [] for i in range(len(valid))]
+        self.length = np.array([np.linalg.norm(np.diff(x, axis=0), axis=1).sum() if len(x) > 1 else 0.0 for x in self.lines])
+        self.rb_lanes: dict[int, list[int]] = {}
+        for i in range(len(valid)):
+            if valid[i]:
+                self.rb_lanes.setdefault(int(self.rb[i]), []).append(i)
+        self.rb_succ: dict[int, set[int]] = {r: set() for r in self.rb_lanes}
+        self.rb_pred: dict[int, set[int]] = {r: set() for r in self.rb_lanes}
+        for i in range(len(valid)):
+            for j in self.succ[i]:
+                if self.rb[i] != self.rb[j]:
+                    self.rb_succ[int(self.rb[i])].add(int(self.rb[j]))
+                    self.rb_pred[int(self.rb[j])].add(int(self.rb[i]))
+
+    def headings(self, i: int) -> np.ndarray:
+        x = self.lines[i]
+        if len(x) < 2:
+            return np.zeros(len(x))
+        d = np.diff(x, axis=0)
+        h = np.arctan2(d[:, 1], d[:, 0])
+        return np.concatenate([h, h[-1:]])
+
+    def nearest_vertex(self, i: int, point: np.ndarray) -> tuple[float, float]:
+        """Distance to, and heading at, lane ``i``'s centreline vertex nearest ``point``."""
+        d = np.linalg.norm(self.lines[i] - point, axis=1)
+        k = int(np.argmin(d))
+        return float(d[k]), float(self.headings(i)[k])
+
+
+def _bfs(start: int, graph: dict[int, set[int]], targets: set[int], depth: int) -> list[int] | None:
+    """Shortest roadblock path ``[start, ..., target]`` within ``depth`` hops, or None."""
+    if start in targets:
+        return [start]
+    parent = {start: None}
+    q = deque([(start, 0)])
+    while q:
+        r, d = q.popleft()
+        if d >= depth:
+            continue
+        for n in sorted(graph.get(r, ())):
+            if n in parent:
+                continue
+            parent[n] = r
+            if n in targets:
+                path = [n]
+                while parent[path[-1]] is not None:
+                    path.append(parent[path[-1]])
+                return path[::-1]
+            q.append((n, d + 1))
+    return None
+
+
+def route_roadblocks(m: ScenarioMap, rear: np.ndarray, heading: float, depth_backward: int, depth_forward: int) -> list[int]:
+    """The ordered, corrected route roadblocks (steps 1-2)."""
+    on = sorted({int(m.rb[i]) for i in np.flatnonzero(m.on_route)})
+    route_set = set(on)
+    # order: breadth-first along the roadblock graph from the route roadblocks without a route predecessor
+    sources = [r for r in on if not (m.rb_pred[r] & route_set)] or on[:1]
+    order, seen = [], set()
+    q = deque(sources)
+    while q:
+        r = q.popleft()
+        if r in seen:
+            continue
+        seen.add(r)
+        order.append(r)
+        q.extend(sorted(m.rb_succ[r] & route_set - seen))
+    # starting roadblock candidates
+    pt = shapely.Point(*rear)
+    cand, on_c, off_c, disp_all = [], [], [], []
+    for r, lanes in m.rb_lanes.items():
+        if not any(m.polys[i] is not None and m.polys[i].distance(pt) <= 1.0 for i in lanes):
+            continue
+        cand.append(r)
+        best = math.inf
+        for i in lanes:
+            if len(m.lines[i]) == 0:
+                continue
+            dist, h = m.nearest_vertex(i, rear)
+            best = min(best, dist)
+            if abs(_wrap(h - heading)) < math.pi / 4 and dist < 3.0:
+                (on_c if r in route_set else off_c).append((dist, r))
+        disp_all.append((best, r))
+    if on_c:
+        start = min(on_c)[1]
+    elif off_c:
+        start = min(off_c)[1]
+    elif disp_all:
+        start = min(disp_all)[1]
+    else:
+        return order
+    if start not in route_set and order:
+        cands = {r for _, r in on_c + off_c} or set(cand)
+        path = _bfs(order[0], m.rb_pred, cands, depth_backward)
+        if path is not None:
+            order = path[::-1][:-1] + order
+        else:
+            path = _bfs(start, m.rb_succ, set(order[:3]), depth_forward)
+            if path is not None:
+                end = order.index(path[-1])
+                order = path + order[end + 1:]
+    return order
+
+
+def starting_lane(m: ScenarioMap, route_lanes: np.ndarray, rear: np.ndarray, heading: float, center: np.ndarray) -> int:
+    """Step 3 (the host twin of :func:`starting_lanes`)."""
+    pr, pc = shapely.Point(*rear), shapely.Point(*center)
+    best, best_err = -1, math.inf
+    for i in np.flatnonzero(route_lanes):
+        if m.polys[i] is not None and m.polys[i].covers(pr) and len(m.lines[i]):
+            err = abs(_wrap(m.nearest_vertex(i, rear)[1] - heading))
+            if err < best_err:
+                best, best_err = int(i), err
+    if best >= 0:
+        return best
+    near, near_d = -1, math.inf
+    for i in np.flatnonzero(route_lanes):
+        if m.polys[i] is not None and m.polys[i].covers(pc):
+            return int(i)
+        d = m.polys[i].distance(pc) if m.polys[i] is not None else math.inf
+        if d < near_d:
+            near, near_d = int(i), d
+    return near
+
+
+def dijkstra(m: ScenarioMap, start: int, route_lanes: np.ndarray, target_rb: int) -> list[int]:
+    """Step 4: the lanes from ``start`` to the target roadblock (tuplan_garage's search, its quirks kept)."""
+    parent = {start: None}
+    queue, dist, depth = [start], [1.0], [1]
+    expanded, exp_dist, exp_depth = [], [], []
+    end, found = start, False
+    while queue:
+        k = min(range(len(dist)), key=lambda j: (dist[j], j))
+        cur, d, dep = queue.pop(k), dist.pop(k), depth.pop(k)
+        if int(m.rb[cur]) == target_rb:
+            end, found = cur, True
+            break
+        expanded.append(cur)
+        exp_dist.append(d)
+        exp_depth.append(dep)
+        for n in m.succ[cur]:
+            if not route_lanes[n]:
+                continue
+            alt = d + m.length[n]
+            if n not in expanded and n not in queue:
+                parent[n] = cur
+                queue.append(n)
+                dist.append(alt)
+                depth.append(dep + 1)
+            elif n in queue:
+                j = queue.index(n)
+                if alt < dist[j]:
+                    parent[n] = cur
+                    dist[j] = alt
+                    depth[j] = dep + 1
+    if not found and expanded:
+        top = max(exp_depth)
+        end = min((exp_dist[j], j) for j in range(len(expanded)) if exp_depth[j] == top)
+        end = expanded[end[1]]
+    path = [end]
+    while parent[path[-1]] is not None:
+        path.append(parent[path[-1]])
+    return path[::-1]
+
+
+def centreline(m: ScenarioMap, lanes: list[int]) -> np.ndarray:
+    """Step 5: ``(P, 3)`` x, y, unwrapped heading."""
+    pts = np.concatenate([m.lines[i] for i in lanes if len(m.lines[i])], 0)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6])
+    pts = pts[keep]
+    if len(pts) == 1:
+        pts = np.concatenate([pts, pts + [1e-3, 0.0]])
+    d = np.diff(pts, axis=0)
+    h = np.arctan2(d[:, 1], d[:, 0])
+    h = np.unwrap(np.concatenate([h, h[-1:]]))
+    return np.concatenate([pts, h[:, None]], 1)
+
+
+def offset_path(path: np.ndarray, offset: float) -> np.ndarray:
+    """Every vertex moved ``offset`` m along heading + pi/2 (tuplan_garage ``parallel_discrete_path``)."""
+    out = path.copy()
+    out[:, 0] += offset * np.cos(path[:, 2] + math.pi / 2)
+    out[:, 1] += offset * np.sin(path[:, 2] + math.pi / 2)
+    return out
+
+
+class Paths:
+    """Padded batched paths ``(B, K, P)``: vertices ``xyh`` ``(B, K, P, 3)``, arc length ``cum`` ``(B, K, P)``
+    (padding continues past ``length`` so that it stays sorted), ``length`` ``(B, K)``."""
+
+    def __init__(self, paths: list[list[np.ndarray]], device, dtype=torch.float64):
+        B, K = len(paths), len(paths[0])
+        P = max(len(p) for row in paths for p in row)
+        xyh = np.zeros((B, K, P, 3))
+        cum = np.zeros((B, K, P))
+        valid = np.zeros((B, K, P), bool)
+        for b, row in enumerate(paths):
+            for k, p in enumerate(row):
+                n = len(p)
+                c = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1))])
+                xyh[b, k, :n], cum[b, k, :n], valid[b, k, :n] = p, c, True
+                xyh[b, k, n:] = p[-1]
+                cum[b, k, n:] = c[-1] + 1.0 + np.arange(P - n)
+        f = dict(device=device, dtype=dtype)
+        self.xyh = torch.as_tensor(xyh, **f)
+        self.cum = torch.as_tensor(cum, **f)
+        self.valid = torch.as_tensor(valid, device=device)
+        self.length = torch.as_tensor(np.array([[c[v].max() for c, v in zip(cb, vb)] for cb, vb in zip(cum, valid)]), **f)
+
+    def interpolate(self, s: torch.Tensor) -> torch.Tensor:
+        """``(B, K, M, 3)`` poses at arc lengths ``s`` ``(B, K, M)`` (clipped to ``[1e-5, length]``, heading
+        wrapped), linear in x, y and the unwrapped heading (``PDMPath.interpolate``)."""
+        s = torch.minimum(s.clamp_min(1e-5), self.length[..., None])
+        P = self.cum.shape[-1]
+        i = torch.searchsorted(self.cum.contiguous(), s.contiguous(), right=True).clamp(1, P - 1)
+        c0, c1 = self.cum.gather(-1, i - 1), self.cum.gather(-1, i)
+        w = ((s - c0) / (c1 - c0).clamp_min(1e-12)).clamp(0, 1)[..., None]
+        idx = lambda j: j[..., None].expand(*j.shape, 3)  # noqa: E731
+        p0, p1 = self.xyh.gather(-2, idx(i - 1)), self.xyh.gather(-2, idx(i))
+        out = p0 + w * (p1 - p0)
+        h = torch.remainder(out[..., 2] + math.pi, 2 * math.pi) - math.pi
+        return torch.cat([out[..., :2], h[..., None]], -1)
+
+    def project(self, points: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Projection of ``points`` ``(B, K, M, 2)`` on each path (shapely ``project``: the nearest point's arc
+        length): ``arc``, ``lateral`` (signed, left positive), ``heading`` of the nearest segment, ``(B, K, M)``."""
+        return project_polyline(self.xyh[..., :2], self.cum, self.valid, points)
+
+    def window(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The vertices ``(B, K, W, 2)``, arc lengths and validity of the segments of each path that meet the
+        arc-length interval ``[lo, hi]`` ``(B, K)`` (W: the most over the batch; shorter windows repeat their last
+        vertex, a zero-length segment)."""
+        P = self.cum.shape[-1]
+        cum = self.cum.contiguous()
+        first = (torch.searchsorted(cum, lo[..., None].contiguous()) - 1).clamp(0, P - 1)[..., 0]
+        last = torch.searchsorted(cum, hi[..., None].contiguous()).clamp(0, P - 1)[..., 0]
+        last = torch.maximum(last, (first + 1).clamp_max(P - 1))
+        W = int((last - first).max()) + 1 if last.numel() else 1
+        idx = torch.minimum(first[..., None] + torch.arange(W, device=lo.device), last[..., None])  # (B, K, W)
+        xy = self.xyh[..., :2].gather(-2, idx[..., None].expand(*idx.shape, 2))
+        return xy, cum.gather(-1, idx), self.valid.gather(-1, idx)
+
+
+def project_polyline(xy: torch.Tensor, cum: torch.Tensor, valid: torch.Tensor, points: torch.Tensor) -> dict[str, torch.Tensor]:
+    """:meth:`Paths.project` on polylines ``xy`` ``(..., P, 2)`` with arc lengths ``cum`` ``(..., P)``; ``points``
+    ``(..., M, 2)``."""
+    ax, ay = xy[..., :-1, 0, None], xy[..., :-1, 1, None]  # (..., P-1, 1)
+    dx, dy = xy[..., 1:, 0, None] - ax, xy[..., 1:, 1, None] - ay
+    seg_ok = (valid[..., :-1] & valid[..., 1:])[..., None]  # (..., P-1, 1)
+    dd = (dx * dx + dy * dy).clamp_min(1e-18)
+    qx, qy = points[..., None, :, 0], points[..., None, :, 1]  # (..., 1, M)
+    rx, ry = qx - ax, qy - ay  # (..., P-1, M)
+    t = ((rx * dx + ry * dy) / dd).clamp(0, 1)
+    ex, ey = rx - t * dx, ry - t * dy
+    dist2 = ex * ex + ey * ey
+    dist2 = torch.where(seg_ok, dist2, torch.full_like(dist2, math.inf))
+    k = dist2.argmin(-2, keepdim=True)  # (..., 1, M)
+    M = points.shape[-2]
+    pick = lambda v: v.expand(*v.shape[:-1], M).gather(-2, k) if v.shape[-1] == 1 else v.gather(-2, k)  # noqa: E731
+    seg_len = (cum[..., 1:] - cum[..., :-1])[..., None]
+    arc = pick(cum[..., :-1, None]) + t.gather(-2, k) * pick(seg_len)
+    sdx, sdy = pick(dx), pick(dy)
+    dist = dist2.gather(-2, k).sqrt()
+    lateral = torch.where(sdx * ry.gather(-2, k) - sdy * rx.gather(-2, k) >= 0, dist, -dist)
+    return {"arc": arc[..., 0, :], "lateral": lateral[..., 0, :], "heading": torch.atan2(sdy, sdx)[..., 0, :]}
+
+
+def starting_lanes(batch, route_lanes: torch.Tensor, rear: torch.Tensor, heading: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
+    """Step 3 batched (every step, for the speed limit): ``(B,)`` lane index, -1 where no route lane."""
+    from ...geometry import points_in_polygons_sparse, project_on_polylines
+
+    pts = torch.stack([rear, center], 1).to(batch.lane_polygon.dtype)  # (B, 2, 2)
+    inside = points_in_polygons_sparse(pts, batch.lane_polygon, batch.lane_polygon_valid, batch.lane_bounds) & route_lanes[:, None]
+    line, pv = batch.lane_centerline, batch.lane_point_valid
+    # heading at the nearest centreline vertex, for the lanes that hold the rear axle only
+    bi, li = inside[:, 0].nonzero(as_tuple=True)
+    ln, lv = line[bi, li].double(), pv[bi, li]  # (n, P, 2)
+    dv = torch.linalg.norm(ln - rear[bi, None, :].double(), dim=-1)
+    dv = torch.where(lv, dv, torch.full_like(dv, math.inf))
+    k = dv.argmin(-1)  # (n,)
+    nxt = torch.minimum(k + 1, lv.sum(-1).clamp_min(1) - 1)
+    prv = torch.where(nxt == k, (k - 1).clamp_min(0), k)
+    ar = torch.arange(len(k), device=k.device)
+    seg = ln[ar, nxt] - ln[ar, prv]
+    e = ((torch.atan2(seg[..., 1], seg[..., 0]) - heading[bi].double() + math.pi).remainder(2 * math.pi) - math.pi).abs()
+    err = torch.full(inside.shape[::2], math.inf, dtype=torch.float64, device=rear.device)
+    err[bi, li] = e
+    by_rear = err.argmin(-1)
+    has_rear = torch.isfinite(err.min(-1).values)
+    L = route_lanes.shape[1]
+    first_c = torch.where(inside[:, 1], torch.arange(L, device=rear.device), L).min(-1).values
+    out = torch.where(has_rear, by_rear, first_c)
+    rest = (~has_rear & (first_c >= L)).nonzero(as_tuple=True)[0]  # the nearest route lane, only where needed
+    if rest.numel():
+        proj = project_on_polylines(center[rest, None].double(), line[rest].double(), pv[rest])["distance"][:, 0]
+        proj = torch.where(route_lanes[rest], proj, torch.full_like(proj, math.inf))
+        out[rest] = proj.argmin(-1)
+    return torch.where(route_lanes.any(-1), out, torch.full_like(out, -1))
