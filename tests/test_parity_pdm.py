@@ -29,12 +29,11 @@ import nutruck_side  # noqa: E402
 import pdm_side  # noqa: E402
 
 TOL_SCORE = 1e-3
-# measured 2026-12-16 (docs/parity.md, "PDM-Closed"): on scene-0061 and scene-0103 the closed loops agree to
-# within 0.05 m for the first 32 and 42 samples and the first step's 15 proposal scores to within 4.8e-3 and 3.6e-4;
-# on scene-0553 nuTruck's route (the scenario's own, one roadblock) ends 4.6 m ahead where the devkit's scene
-# route runs on, so its PDM stops at the route's end: left out here (the target, 0.05 m at every sample, is not met)
-CLOSE_SAMPLES = {"scenarionet_scene-0061": 30, "scenarionet_scene-0103": 40}
-FIRST_SCORES = {"scenarionet_scene-0061": 5e-3, "scenarionet_scene-0103": 5e-4}
+# measured 2026-12-16 (docs/parity.md, "PDM-Closed"): the closed loops agree to within 0.05 m for the first 33, 45
+# and 98 samples and the first step's 15 proposal scores to within 6.8e-4, 3.6e-4 and 3.6e-4 (the target, 0.05 m
+# at every sample, is not met)
+CLOSE_SAMPLES = {"scenarionet_scene-0061": 30, "scenarionet_scene-0103": 40, "scenarionet_scene-0553": 90}
+FIRST_SCORES = {"scenarionet_scene-0061": 1e-3, "scenarionet_scene-0103": 5e-4, "scenarionet_scene-0553": 5e-4}
 
 pytestmark = pytest.mark.skipif(not DEVKIT.exists(), reason="no stored tuplan_garage run")
 
@@ -82,6 +81,6 @@ def test_the_comparison_is_not_vacuous(devkit, ours):
         b = np.array(dk["ego"]["rear_axle"])
         assert np.linalg.norm(b[-1, :2] - b[0, :2]) > 5.0, name  # the devkit's ego moved
         assert len(dk["choices"]) >= 140
-    for name in CLOSE_SAMPLES:  # and nuTruck's (on scene-0553 it stops at its route's end, see above)
+    for name in CLOSE_SAMPLES:  # and nuTruck's
         a = np.array(ours[name]["rear_axle"])
         assert np.linalg.norm(a[-1, :2] - a[0, :2]) > 5.0, name

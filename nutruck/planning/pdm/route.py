@@ -3,9 +3,10 @@
 
 Per scenario (host, numpy and shapely; the only per-scenario Python of the planner):
 
-1. Route roadblocks: the roadblocks (``batch.lane_roadblock``) of the on-route lanes, ordered along the lane
-   graph (the batch holds the route as a lane set, so the order is the roadblock graph's breadth-first order
-   from the route's first roadblock); the route's lanes are **every** lane of those roadblocks, as nuPlan's
+1. Route roadblocks: the route's own ordered roadblocks (``batch.route_roadblocks``, nuPlan's
+   ``route_roadblock_ids``: a nuPlan log's mission, which runs on past the expert) where the batch has them;
+   else the roadblocks (``batch.lane_roadblock``) of the on-route lanes, ordered along the lane graph (the
+   roadblock graph's breadth-first order from the route's first roadblock); the route's lanes are **every** lane of those roadblocks, as nuPlan's
    ``route_lane_dict``.
 2. Route correction (fix 1 of ``route_roadblock_correction``): the starting roadblock among those with a lane
    polygon within 1 m of the rear axle whose nearest centreline vertex is within 3 m with a heading error
@@ -49,6 +50,10 @@ class ScenarioMap:
         self.polys = [shapely.Polygon(poly[i][ppv[i]]) if valid[i] and ppv[i].sum() >= 3 else None for i in range(len(valid))]
         self.rb = batch.lane_roadblock[b].cpu().numpy()
         self.on_route = batch.lane_on_route[b].cpu().numpy() & valid
+        # the route's roadblocks in order, where the batch has them (nuPlan's route_roadblock_ids: the scene's
+        # mission, which a nuPlan log carries on past the expert); else ordered from the on-route lanes
+        rr = batch.route_roadblocks[b].cpu().numpy() if batch.route_roadblocks is not None else np.zeros(0, np.int64)
+        self.mission = [int(r) for r in rr if r >= 0]
         succ = batch.lane_successors[b].cpu().numpy()
         self.succ = [[int(j) for j in succ[i] if j >= 0] if valid[i] else [] for i in range(len(valid))]
         self.length = np.array([np.linalg.norm(np.diff(x, axis=0), axis=1).sum() if len(x) > 1 else 0.0 for x in self.lines])
@@ -104,19 +109,23 @@ def _bfs(start: int, graph: dict[int, set[int]], targets: set[int], depth: int) 
 
 def route_roadblocks(m: ScenarioMap, rear: np.ndarray, heading: float, depth_backward: int, depth_forward: int) -> list[int]:
     """The ordered, corrected route roadblocks (steps 1-2)."""
-    on = sorted({int(m.rb[i]) for i in np.flatnonzero(m.on_route)})
-    route_set = set(on)
-    # order: breadth-first along the roadblock graph from the route roadblocks without a route predecessor
-    sources = [r for r in on if not (m.rb_pred[r] & route_set)] or on[:1]
-    order, seen = [], set()
-    q = deque(sources)
-    while q:
-        r = q.popleft()
-        if r in seen:
-            continue
-        seen.add(r)
-        order.append(r)
-        q.extend(sorted(m.rb_succ[r] & route_set - seen))
+    if m.mission:
+        order = list(dict.fromkeys(r for r in m.mission if r in m.rb_lanes))
+        route_set = set(order)
+    else:
+        on = sorted({int(m.rb[i]) for i in np.flatnonzero(m.on_route)})
+        route_set = set(on)
+        # order: breadth-first along the roadblock graph from the route roadblocks without a route predecessor
+        sources = [r for r in on if not (m.rb_pred[r] & route_set)] or on[:1]
+        order, seen = [], set()
+        q = deque(sources)
+        while q:
+            r = q.popleft()
+            if r in seen:
+                continue
+            seen.add(r)
+            order.append(r)
+            q.extend(sorted(m.rb_succ[r] & route_set - seen))
     # starting roadblock candidates
     pt = shapely.Point(*rear)
     cand, on_c, off_c, disp_all = [], [], [], []
