@@ -52,8 +52,8 @@ import torch
 
 from .. import _kernels
 from ..agents.idm import _project
-from ..control.config import controller_params
 from ..datatypes.interfaces import MIN_HORIZON, Observation, TrajectoryPlanner
+from ..datatypes.params import section_params
 from ..geometry import box_corners, points_in_polygons, wrap_angle
 from ..scenario.batch import ScenarioBatch
 from ..scenario.schema import AGENT_TYPES, DT, TrafficLightState
@@ -90,7 +90,7 @@ class IDMPlannerParams:
 
 def planner_params(name: str, overrides: dict | None = None) -> IDMPlannerParams:
     """Section ``name`` of ``planners.yaml`` (``idm``, ``idm-truck``) with ``overrides``."""
-    return controller_params(name, IDMPlannerParams, overrides, path=CONFIG_PATH)
+    return section_params(CONFIG_PATH, name, IDMPlannerParams, overrides, what="planner")
 
 
 # ------------------------------------------------------------------------------------------------- the route

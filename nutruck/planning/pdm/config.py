@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-import yaml
+from ...datatypes.params import section_params
 
 CONFIG_PATH = Path(__file__).resolve().parent.parent / "planners.yaml"
 SECTION = "pdm-closed"
@@ -54,17 +53,5 @@ class PDMParams:
 
 
 def load_params(path: Path | str = CONFIG_PATH, **overrides) -> PDMParams:
-    """The ``pdm-closed`` section (entries ``{value, unit, note}`` or plain values), with ``overrides``."""
-    raw = yaml.safe_load(Path(path).read_text()) or {}
-    if SECTION not in raw:
-        raise KeyError(f"{path}: no {SECTION!r} section")
-    values = {k: (e["value"] if isinstance(e, dict) else e) for k, e in raw[SECTION].items()}
-    values.update(overrides)
-    names = {f.name for f in dataclasses.fields(PDMParams)}
-    unknown = set(values) - names
-    missing = names - set(values)
-    if unknown or missing:
-        raise KeyError(f"{path}: {SECTION}: unknown {sorted(unknown)}, missing {sorted(missing)}")
-    for k in ("speed_limit_fraction", "lateral_offsets"):
-        values[k] = tuple(float(x) for x in values[k])
-    return PDMParams(**values)
+    """The ``pdm-closed`` section, with ``overrides`` (values, or ``key=value`` strings' values)."""
+    return section_params(path, SECTION, PDMParams, overrides, what="planner")
