@@ -352,3 +352,30 @@ def polygons_distance(corners_a: torch.Tensor, corners_b: torch.Tensor, valid_b:
     if overlap is not None:
         d = torch.where(overlap, torch.zeros_like(d), d)
     return d
+
+
+def project_on_paths(q: torch.Tensor, line: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Project points ``q`` ``(b, V, J, 2)`` onto polylines ``line`` ``(b, V, W, 2)`` (one per agent; repeated
+    points allowed, zero-length pieces are skipped).  Returns the arc length from the line's start, the
+    signed lateral offset (left positive; inf where the line has no piece) and the direction of the nearest
+    piece, each ``(b, V, J)``."""
+    ax, ay = line[..., :-1, 0], line[..., :-1, 1]  # (b, V, W-1), x and y apart: no size-2 reductions
+    dx, dy = line[..., 1:, 0] - ax, line[..., 1:, 1] - ay
+    seg = torch.hypot(dx, dy)
+    cum = torch.cat([torch.zeros_like(seg[..., :1]), seg.cumsum(-1)[..., :-1]], -1)
+    ax, ay, dx, dy = (x[..., None, :] for x in (ax, ay, dx, dy))  # (b, V, 1, W-1)
+    rx = q[..., 0, None] - ax  # (b, V, J, W-1)
+    ry = q[..., 1, None] - ay
+    t = ((rx * dx + ry * dy) / (dx * dx + dy * dy).clamp_min(1e-12)).clamp(0, 1)
+    ex, ey = rx - t * dx, ry - t * dy
+    dist2 = ex * ex + ey * ey
+    dist2 = torch.where((seg > 1e-6)[..., None, :], dist2, torch.full_like(dist2, float("inf")))
+    best = dist2.argmin(-1, keepdim=True)
+    pick = lambda x: x.gather(-1, best)[..., 0]  # noqa: E731
+    segb = lambda x: x.expand_as(dist2).gather(-1, best)[..., 0]  # noqa: E731
+    dist = pick(dist2).sqrt()
+    bdx, bdy = segb(dx), segb(dy)
+    arc = segb(cum[..., None, :]) + pick(t) * segb(seg[..., None, :])
+    cross = bdx * pick(ey) - bdy * pick(ex)
+    lat = torch.where(torch.isfinite(dist), torch.where(cross < 0, -dist, dist), torch.full_like(dist, float("inf")))
+    return arc, lat, torch.atan2(bdy, bdx)

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import torch
 
 from .. import _kernels
-from ..geometry import box_corners, boxes_overlap, lane_polygons, points_in_polygons, project_on_polylines, wrap_angle
+from ..geometry import box_corners, boxes_overlap, lane_polygons, points_in_polygons, project_on_paths, project_on_polylines, wrap_angle
 from ..scenario.schema import DT, ObjectType, TrafficLightState
 from . import _idm_kernels
 from .replay import AgentTracks
@@ -543,7 +543,7 @@ class IDMAgents:
         sel_key = key.gather(1, pick)
         obj = self.obj_dense.gather(1, pick)  # (n, k)
         # fine: the candidates against the full window
-        arc, lat, seg_h = _project(o_xy[obj], win)
+        arc, lat, seg_h = project_on_paths(o_xy[obj], win)
         arc = arc + back[:, None]
         dpsi = o_h[obj] - seg_h
         cd, sd = torch.cos(dpsi).abs(), torch.sin(dpsi).abs()
@@ -612,33 +612,6 @@ def _at(buf: torch.Tensor, j: int) -> torch.Tensor:
     return buf.select(2, j).view(-1, *buf.shape[3:])
 
 
-def _project(q: torch.Tensor, line: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Project points ``q`` ``(b, V, J, 2)`` onto polylines ``line`` ``(b, V, W, 2)`` (one per agent; repeated
-    points allowed, zero-length pieces are skipped).  Returns the arc length from the line's start, the
-    signed lateral offset (left positive; inf where the line has no piece) and the direction of the nearest
-    piece, each ``(b, V, J)``."""
-    ax, ay = line[..., :-1, 0], line[..., :-1, 1]  # (b, V, W-1), x and y apart: no size-2 reductions
-    dx, dy = line[..., 1:, 0] - ax, line[..., 1:, 1] - ay
-    seg = torch.hypot(dx, dy)
-    cum = torch.cat([torch.zeros_like(seg[..., :1]), seg.cumsum(-1)[..., :-1]], -1)
-    ax, ay, dx, dy = (x[..., None, :] for x in (ax, ay, dx, dy))  # (b, V, 1, W-1)
-    rx = q[..., 0, None] - ax  # (b, V, J, W-1)
-    ry = q[..., 1, None] - ay
-    t = ((rx * dx + ry * dy) / (dx * dx + dy * dy).clamp_min(1e-12)).clamp(0, 1)
-    ex, ey = rx - t * dx, ry - t * dy
-    dist2 = ex * ex + ey * ey
-    dist2 = torch.where((seg > 1e-6)[..., None, :], dist2, torch.full_like(dist2, float("inf")))
-    best = dist2.argmin(-1, keepdim=True)
-    pick = lambda x: x.gather(-1, best)[..., 0]  # noqa: E731
-    segb = lambda x: x.expand_as(dist2).gather(-1, best)[..., 0]  # noqa: E731
-    dist = pick(dist2).sqrt()
-    bdx, bdy = segb(dx), segb(dy)
-    arc = segb(cum[..., None, :]) + pick(t) * segb(seg[..., None, :])
-    cross = bdx * pick(ey) - bdy * pick(ex)
-    lat = torch.where(torch.isfinite(dist), torch.where(cross < 0, -dist, dist), torch.full_like(dist, float("inf")))
-    return arc, lat, torch.atan2(bdy, bdx)
-
-
 def _segments(line: torch.Tensor) -> torch.Tensor:
     """Pieces of polylines ``line`` ``(..., W, 2)`` for :func:`_project_pairs`: ``(8, ..., W - 1)`` holding the
     start x, y, direction dx, dy, squared length (clamped), length from the line's start, length, and 0 or
@@ -654,7 +627,7 @@ def _segments(line: torch.Tensor) -> torch.Tensor:
 def _project_pairs(seg: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Project points ``q`` ``(2, P)`` each onto its own polyline, given by :func:`_segments` ``(8, P, W - 1)``.
     Returns the arc length from the line's start and the distance (inf where the line has no piece), ``(P,)``;
-    the same numbers as :func:`_project`."""
+    the same numbers as :func:`~nutruck.geometry.project_on_paths`."""
     ax, ay, dx, dy, dd, cum, ln, skip = seg.unbind(0)
     rx, ry = q[0, :, None] - ax, q[1, :, None] - ay
     t = ((rx * dx + ry * dy) / dd).clamp(0, 1)

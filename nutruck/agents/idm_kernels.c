@@ -40,7 +40,7 @@ static inline REAL KN(idm_clamp01)(REAL t) {  /* torch's clamp(0, 1): NaN stays 
   return t > (REAL)1 ? (REAL)1 : t;
 }
 
-/* pieces of the polyline pts[0 .. np-1] (x, y interleaved), as _segments / _project build them; their lengths
+/* pieces of the polyline pts[0 .. np-1] (x, y interleaved), as _segments / geometry.project_on_paths build them; their lengths
    len come from torch (its vectorised float64 hypot need not match libm's) */
 static inline void KN(idm_pieces)(const REAL* pts, long np, long stride, const REAL* len, REAL* ax, REAL* ay,
                                REAL* dx, REAL* dy, REAL* dd, REAL* cum, uint8_t* ok) {

@@ -51,10 +51,9 @@ import shapely
 import torch
 
 from .. import _kernels
-from ..agents.idm import _project
 from ..datatypes.interfaces import MIN_HORIZON, Observation, TrajectoryPlanner
 from ..datatypes.params import section_params
-from ..geometry import box_corners, points_in_polygons, wrap_angle
+from ..geometry import box_corners, points_in_polygons, project_on_paths, wrap_angle
 from ..scenario.batch import ScenarioBatch
 from ..scenario.schema import AGENT_TYPES, DT, TrafficLightState
 from . import _idm_kernel
@@ -326,7 +325,7 @@ def path_extent(points: torch.Tensor, valid: torch.Tensor, window: torch.Tensor,
     B, C, J, _ = points.shape
     W = window.shape[1]
     line = window[:, None].expand(B, C, W, 2)
-    arc, lat, _ = _project(points, line)  # (B, C, J)
+    arc, lat, _ = project_on_paths(points, line)  # (B, C, J)
     arc = arc + window_start[:, None, None]
     nxt = _ring_next(valid)
     s1, l1 = arc, lat
@@ -458,7 +457,7 @@ class IDMPlanner(TrajectoryPlanner):
         bi = torch.arange(B, device=ego_xy.device)
 
         # progress now: the centre projected on the full polyline
-        s = _project(ego_xy[:, None, None], route.line[:, None])[0][:, 0, 0]
+        s = project_on_paths(ego_xy[:, None, None], route.line[:, None])[0][:, 0, 0]
         v = v_ego
         v0 = route.v0
         horizon_len = v0 * p.planned_trajectory_samples * p.planned_trajectory_sample_interval
