@@ -26,8 +26,6 @@ demo:
   q: {value: [1, 2.5], unit: "1/m^2"}
   flag: {value: false, unit: "-"}
   limit: {value: null, unit: m/s}
-bad:
-  n: 3
 """
 
 
@@ -48,7 +46,7 @@ def test_a_section_with_overrides_from_the_command_line(tmp_path):
 
 def test_an_entry_without_its_value_and_unit_is_refused(tmp_path):
     path = tmp_path / "p.yaml"
-    path.write_text(FILE.replace("demo:", "demo:\n  extra: {value: 1}") .split("bad:")[0] + "bad:\n  n: 3\n")
+    path.write_text(FILE + "bad:\n  n: 3\n")
     with pytest.raises(ParamsError, match="bad.n must be a mapping"):
         section_params(path, "demo", P)
 
