@@ -19,14 +19,13 @@ from dataclasses import replace
 
 import torch
 
-from nutruck.benchmark.kept_list import feasibility_entries
+from nutruck.benchmark.kept_list import feasible_scenarios
 from nutruck.control import build_controller
 from nutruck.metrics import compute_metrics
 from nutruck.metrics.score import summarize
 from nutruck.planning.idm import IDMPlanner, planner_params
 from nutruck.scenario.batch import collate
 from nutruck.scenario.io import load_scenarios
-from nutruck.scenario.reassign import reassigned_scenarios
 from nutruck.sim.engine import simulate
 
 CANDIDATES = {
@@ -44,14 +43,8 @@ CANDIDATES = {
 
 
 def scenes(reassign: int) -> list:
-    base = load_scenarios()
-    kept = {e["id"] for e in feasibility_entries(base) if e["kept"]}
-    out = [s for s in base if s.id in kept]
-    if reassign:
-        extra = [r for s in base for r in reassigned_scenarios(s, max_per_scene=reassign)]
-        kept_extra = {e["id"] for e in feasibility_entries(extra) if e["kept"]}
-        out += [s for s in extra if s.id in kept_extra]
-    return out
+    kept, reassigned = feasible_scenarios(load_scenarios(), reassign)
+    return kept + reassigned
 
 
 def main(argv=None) -> int:

@@ -18,7 +18,7 @@ import time
 
 import torch
 
-from nutruck.benchmark.kept_list import feasibility_entries
+from nutruck.benchmark.kept_list import feasible_scenarios
 from nutruck.control import ILQRController, build_controller, controller_params
 from nutruck.control.ilqr import ILQRParams
 from nutruck.metrics import COMFORT_CHECKS, compute_metrics
@@ -26,7 +26,6 @@ from nutruck.metrics.tracking import tracking_errors
 from nutruck.planning import ExpertPlanner
 from nutruck.scenario.batch import collate
 from nutruck.scenario.io import load_scenarios
-from nutruck.scenario.reassign import reassigned_scenarios
 from nutruck.sim.engine import expert_history, simulate
 
 CANDIDATES = {
@@ -45,14 +44,8 @@ CANDIDATES = {
 
 
 def scenes(reassign: int) -> list:
-    base = load_scenarios()
-    kept = {e["id"] for e in feasibility_entries(base) if e["kept"]}
-    out = [s for s in base if s.id in kept]
-    if reassign:
-        extra = [r for s in base for r in reassigned_scenarios(s, max_per_scene=reassign)]
-        kept_extra = {e["id"] for e in feasibility_entries(extra) if e["kept"]}
-        out += [s for s in extra if s.id in kept_extra]
-    return out
+    kept, reassigned = feasible_scenarios(load_scenarios(), reassign)
+    return kept + reassigned
 
 
 TURNS = ((12.0, 30.0), (13.0, 30.0), (14.0, 30.0), (12.0, 25.0), (15.0, 40.0))

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from ..metrics.feasibility import feasibility
 from ..scenario.batch import collate
+from ..scenario.reassign import reassigned_scenarios
 from ..scenario.schema import Scenario, ScenarioError
 from ..sim.engine import expert_history
 
@@ -105,6 +106,14 @@ def read_kept_list(path: Path) -> dict[str, dict]:
         except (json.JSONDecodeError, KeyError, TypeError) as e:
             raise ScenarioError(f"{path}: not a kept list ({e})") from e
     return {e["id"]: e for e in entries}
+
+
+def feasible_scenarios(base: list[Scenario], reassign_per_scene: int = 0, batch_size: int = 64) -> tuple[list[Scenario], list[Scenario]]:
+    """The scenarios of ``base`` the filter keeps, and the kept ego-reassigned ones (up to ``reassign_per_scene``
+    per scene; none for 0): the scenario sets of the tuning scripts, filtered without a cache."""
+    extra = [r for s in base for r in reassigned_scenarios(s, max_per_scene=reassign_per_scene)] if reassign_per_scene else []
+    kept = {e["id"] for e in feasibility_entries(base + extra, batch_size) if e["kept"]}
+    return [s for s in base if s.id in kept], [s for s in extra if s.id in kept]
 
 
 def cached_entries(scenarios: list[Scenario], cache: Path, batch_size: int = 64, device: str = "cpu", progress=None) -> dict[str, dict]:
