@@ -3,7 +3,8 @@
 Every kernel family is a C file next to the torch code it transcribes (``nutruck/pip_kernel.c``,
 ``nutruck/metrics/box_kernels.c``, ``nutruck/metrics/lane_kernels.c``, ``nutruck/agents/idm_kernels.c``,
 ``nutruck/vehicle/det_kernel.c``, the controllers' ``nutruck/vehicle/linearize_kernel.c`` and
-``nutruck/control/ilqr_kernel.c``, and ``nutruck/kernels.c`` for ``nutruck/_kernels.py``), each declared once in
+``nutruck/control/ilqr_kernel.c``, the raster observation's ``nutruck/features/raster_kernel.c``, and ``nutruck/kernels.c`` for
+``nutruck/_kernels.py``), each declared once in
 ``nutruck/kernels.h``.  They are linked into one extension module, ``nutruck._clib``, a cffi module in API mode:
 
 - cffi generates the module's C wrapper from ``kernels.h`` itself (run through the C preprocessor, which expands the
@@ -61,6 +62,7 @@ SOURCES = {  # each kernel family: its compile flags
     f"{PACKAGE}/vehicle/linearize_kernel.c": IEEE,
     f"{PACKAGE}/control/ilqr_kernel.c": IEEE,
     f"{PACKAGE}/planning/idm_kernel.c": IEEE,
+    f"{PACKAGE}/features/raster_kernel.c": EXACT,
 }
 # built with -march=native unless NUTRUCK_PORTABLE=1: where it was measured to help (BENCHMARKS.md, "C kernels: build
 # flags"; the metrics kernels stay exact with it: -ffp-contract=off); not the IDM kernels (no measurable gain)

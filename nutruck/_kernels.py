@@ -157,7 +157,7 @@ def taken() -> Counter:
 
 _SUFFIX = {torch.float32: "f32", torch.float64: "f64"}
 _CTYPE = {torch.float32: "float *", torch.float64: "double *", torch.int64: "int64_t *", torch.bool: "uint8_t *",
-          torch.uint8: "uint8_t *", torch.int8: "int8_t *"}
+          torch.uint8: "uint8_t *", torch.int8: "int8_t *", torch.int16: "int16_t *"}
 
 
 def variant(name: str, dtype: torch.dtype):

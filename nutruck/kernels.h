@@ -23,6 +23,9 @@ const char *kernels_native_cpu(void);
 /* the kernels without floating-point data */
 #include "metrics/lane_kernels.h"
 
+/* the raster observation's static sampling, float32 only */
+#include "features/raster_kernel.h"
+
 /* the model-based controllers' kernels, float64 only */
 #include "vehicle/linearize_kernel.h"
 #include "control/ilqr_kernel.h"

@@ -16,6 +16,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from engine_scenarios import make_tracks
 
 from nutruck.datatypes.interfaces import Observation
 from nutruck.features.raster import (
@@ -41,8 +42,6 @@ from nutruck.scenario.schema import (
     TrafficLights,
     TrafficLightState,
 )
-
-from engine_scenarios import make_tracks
 
 T = 40
 START = 20
@@ -262,3 +261,26 @@ def test_cuda_matches_cpu(image):
     r = BEVRenderer()
     out = r.render(observation(batch), r.prepare(batch))
     assert torch.equal(out[0].cpu(), image)
+
+
+def test_the_c_sampling_equals_the_torch_code(monkeypatch, kernels):
+    """The C static sampling (nutruck/features/raster_kernel.c) gives the torch code's pixels, at poses all over the
+    map (headings of every quadrant, the ego off the map too)."""
+    from nutruck import _kernels
+
+    batch = collate([scene("near", car_x=30.0), scene("far", car_x=60.0, turn=True)], crop_radius=None)
+    g = torch.Generator().manual_seed(0)
+    rows = torch.arange(12) % 2
+    obs = observation(collate([scene("near", car_x=30.0), scene("far", car_x=60.0, turn=True)] * 6, crop_radius=None))
+    shift = torch.rand(12, 2, generator=g) * torch.tensor([200.0, 20.0]) - torch.tensor([50.0, 10.0])
+    shift[-1] = torch.tensor([0.0, 300.0])
+    obs = dataclasses.replace(obs, ego_xy=obs.ego_xy + shift, ego_heading=torch.rand(12, generator=g) * 2 * math.pi - math.pi)
+    r = BEVRenderer()
+    maps = r.prepare(batch)
+    before = _kernels.taken()["raster_sample"]
+    fast = r.render(obs, maps, rows)
+    assert _kernels.taken()["raster_sample"] == before + 1
+    monkeypatch.setenv("NUTRUCK_NO_FASTPATH", "1")
+    slow = r.render(obs, maps, rows)
+    assert torch.equal(fast, slow)
+    assert fast[:, CH["drivable_area"]].float().mean() > 5.0  # the poses see the road

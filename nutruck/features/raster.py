@@ -32,7 +32,7 @@ Two stages:
 
 - :meth:`BEVRenderer.prepare` (once per pool of scenarios): the static layers (drivable area, route, lane boundaries,
   speed limits) rasterised into one world-aligned raster per scenario at :data:`MAP_RESOLUTION` over the scenario's
-  map extent, two bytes a pixel, stored back to back (ragged, no padding to the largest map); and the points along
+  map extent, one int16 word a pixel, stored back to back (ragged, no padding to the largest map); and the points along
   the centrelines of the lanes that have a light, for the lights channel;
 - :meth:`BEVRenderer.render` (every step): every output pixel's world raster pixel (nearest) from one affine map
   per row, two layers read with one gather and unpacked into channels 0, 1, 2 and 5; the light points moved into the
@@ -48,9 +48,11 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from .. import _kernels
 from ..datatypes.interfaces import Observation
 from ..scenario.batch import ScenarioBatch
 from ..scenario.schema import ObjectType, TrafficLightState
+from ._raster_kernel import sample_static
 
 RASTER_SIZE = 256
 """Pixels per side of the raster."""
@@ -128,7 +130,7 @@ class MapRasters:
     offset: torch.Tensor
     """``(P,)`` long: index of the scenario's pixel (0, 0) in ``layers``."""
     layers: torch.Tensor
-    """``(N, 2)`` uint8: per world pixel the flag byte (bit 0 drivable, bit 1 route, bit 2 lane boundary) and the
+    """``(N,)`` int16, one word per world pixel: bit 0 drivable, bit 1 route, bit 2 lane boundary, bits 8-15 the
     speed-limit value."""
     light_xy: torch.Tensor
     """``(P, M, 2)`` points along the centrelines of the lanes that have a light somewhere in the log, m."""
@@ -172,7 +174,6 @@ class BEVRenderer:
         """Rasterise the static layers of every scenario of ``batch`` (module docstring), on the batch's device."""
         res = self.map_resolution
         dev = batch.lane_centerline.device
-        P = batch.batch_size
         lane_ok = batch.lane_valid
         lane_pt = batch.lane_point_valid & lane_ok[..., None]
         lane_poly_ok = batch.lane_polygon_valid & lane_ok[..., None]
@@ -188,7 +189,7 @@ class BEVRenderer:
         height = last[:, 1] - first[:, 1]
         size = height * width
         offset = torch.cumsum(size, 0) - size
-        layers = torch.zeros(int(size.sum()), 2, dtype=torch.uint8, device=dev)
+        layers = torch.zeros(int(size.sum()), dtype=torch.int16, device=dev)
 
         on_route = _route_lanes(batch)
         speed_key = torch.where(batch.lane_speed_limit_is_default, torch.full_like(batch.lane_speed_limit, 255.0, dtype=torch.float32),
@@ -207,8 +208,8 @@ class BEVRenderer:
             pix, lane = grid.line_pixels(batch.lane_centerline[s:e], lane_pt[s:e])
             speed.scatter_reduce_(0, pix, speed_key[s:e].flatten()[lane].int(), "amax")
             out = layers[int(offset[s]) : int(offset[s]) + grid.n]
-            out[:, 0] = drivable.to(torch.uint8) | (route.to(torch.uint8) << 1) | (boundary.to(torch.uint8) << 2)
-            out[:, 1] = (speed & 255).to(torch.uint8)
+            word = drivable.int() | (route.int() << 1) | (boundary.int() << 2) | ((speed & 255) << 8)
+            out.copy_(torch.where(word >= 1 << 15, word - (1 << 16), word))  # bits 8-15 as a signed int16
 
         lit = (batch.lane_traffic_light != TrafficLightState.UNKNOWN).any(1) & lane_ok  # (P, L)
         light_xy, light_lane, light_valid = _line_points(batch.lane_centerline, lane_pt & lit[..., None], LIGHT_POINT_SPACING)
@@ -256,39 +257,40 @@ class BEVRenderer:
         ahead, left = self._ahead.to(dev)[None] / res, self._left.to(dev)[None] / res
         u_row, u_col = (rel[:, :1] + ahead * cos).float(), (-left * sin).float()
         v_row, v_col = (rel[:, 1:] + ahead * sin).float(), (left * cos).float()
-        idx_dtype = torch.int32 if maps.layers.shape[0] < 2**31 else torch.int64
         u_max = (maps.width[rows] - 1).float()[:, None, None]
         v_max = (maps.height[rows] - 1).float()[:, None, None]
-        width = maps.width[rows].to(idx_dtype)[:, None, None]
-        offset = maps.offset[rows].to(idx_dtype)[:, None, None]
-        zero = torch.zeros((), device=dev)
-        words = maps.layers.view(torch.int16).view(-1)  # one gather reads both bytes of a world pixel
+        width = maps.width[rows][:, None, None]
+        offset = maps.offset[rows][:, None, None]
+        words = maps.layers  # one gather reads both layers of a world pixel
+        if _kernels.takes("raster_sample", u_row, u_col, v_row, v_col, u_max, v_max, words, out):
+            sample_static(u_row, u_col, v_row, v_col, u_max, v_max, width, offset, words, tuple(ch for ch, _ in _FLAG_BITS), SPEED, out)
+            return
 
         C = B if self.chunk_rows is None or dev.type != "cpu" else min(self.chunk_rows, B)
         u = torch.empty(C, S, S, device=dev)
         v = torch.empty(C, S, S, device=dev)
-        iu = torch.empty(C, S, S, dtype=idx_dtype, device=dev)
-        iv = torch.empty(C, S, S, dtype=idx_dtype, device=dev)
-        got = torch.empty(C * S * S, dtype=torch.int16, device=dev)
-        tmp = torch.empty(C, S, S, dtype=torch.uint8, device=dev)
+        iu = torch.empty(C, S, S, dtype=torch.long, device=dev)
+        iv = torch.empty(C, S, S, dtype=torch.long, device=dev)
+        got = torch.empty(C, S, S, dtype=torch.int16, device=dev)
+        tmp = torch.empty(C, S, S, dtype=torch.int16, device=dev)
         for s in range(0, B, C):
             e = min(s + C, B)
             n = e - s
-            uu, vv, ju, jv, tt = u[:n], v[:n], iu[:n], iv[:n], tmp[:n]
+            uu, vv, ju, jv, g, tt = u[:n], v[:n], iu[:n], iv[:n], got[:n], tmp[:n]
             torch.add(u_row[s:e, :, None], u_col[s:e, None, :], out=uu)
             torch.add(v_row[s:e, :, None], v_col[s:e, None, :], out=vv)
-            torch.clamp(uu, zero, u_max[s:e], out=uu)  # off the map: the raster's zero border
-            torch.clamp(vv, zero, v_max[s:e], out=vv)
+            torch.minimum(uu.clamp_min_(0.0), u_max[s:e], out=uu)  # off the map: the raster's zero border
+            torch.minimum(vv.clamp_min_(0.0), v_max[s:e], out=vv)
             ju.copy_(uu)  # truncation = floor (non-negative)
             jv.copy_(vv)
-            ju.add_(offset[s:e])
-            torch.addcmul(ju, jv, width[s:e], out=jv)  # offset + row * width + column
-            g = torch.index_select(words, 0, jv.view(-1), out=got[: n * S * S]).view(torch.uint8).view(n, S, S, 2)
-            flags = g[..., 0]
-            out[s:e, SPEED].copy_(g[..., 1])
-            for ch, bit in _FLAG_BITS:  # bit -> 0 / 255: to the sign bit, then an arithmetic shift
-                torch.bitwise_left_shift(flags, 7 - bit, out=tt)
-                torch.bitwise_right_shift(tt.view(torch.int8), 7, out=out[s:e, ch].view(torch.int8))
+            torch.addcmul(offset[s:e], jv, width[s:e], out=jv)
+            jv.add_(ju)  # offset + row * width + column
+            torch.gather(words, 0, jv.view(-1), out=g.view(-1))
+            # a flag bit to the sign bit, then an arithmetic shift: 0 / -1, which is 255 as uint8
+            for ch, bit in _FLAG_BITS:
+                torch.bitwise_left_shift(g, 15 - bit, out=tt)
+                torch.bitwise_right_shift(tt, 15, out=out[s:e, ch])
+            torch.bitwise_right_shift(g, 8, out=out[s:e, SPEED])  # the low byte of the shifted word
 
     def _ego_frame(self, obs: Observation, xy: torch.Tensor, heading: torch.Tensor | None = None):
         """Positions ``xy`` ``(B, ..., 2)`` (and headings ``(B, ...)``) in the ego frame: metres ahead, to the left
