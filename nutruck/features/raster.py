@@ -307,18 +307,19 @@ class BEVRenderer:
         if maps.light_xy.shape[1] == 0 or obs.traffic_light.shape[1] == 0:
             return
         S, ppm = RASTER_SIZE, PIXELS_PER_METER
-        B = rows.shape[0]
-        ahead, left, _ = self._ego_frame(obs, maps.light_xy[rows].to(obs.ego_xy.dtype))
-        r = torch.floor((FRONT_M - ahead) * ppm).long()
-        c = torch.floor((SIDE_M - left) * ppm).long()
-        lane = maps.light_lane[rows]
+        b, m = maps.light_valid[rows].nonzero(as_tuple=True)  # only the rows whose lanes have lights
+        p = rows[b]
+        rel = maps.light_xy[p, m].to(obs.ego_xy.dtype) - obs.ego_xy[b]
+        cos, sin = torch.cos(obs.ego_heading[b]), torch.sin(obs.ego_heading[b])
+        r = torch.floor((FRONT_M - (rel[:, 0] * cos + rel[:, 1] * sin)) * ppm).long()
+        c = torch.floor((SIDE_M - (-rel[:, 0] * sin + rel[:, 1] * cos)) * ppm).long()
+        lane = maps.light_lane[p, m]
         L = obs.traffic_light.shape[1]
-        state = obs.traffic_light.long().gather(1, lane.clamp(0, L - 1))
+        state = obs.traffic_light[b, lane.clamp(0, L - 1)].long()
         state = torch.where(lane < L, state, int(TrafficLightState.UNKNOWN))
         lut = torch.tensor([LIGHT_VALUES[TrafficLightState(i)] for i in range(len(LIGHT_VALUES))], dtype=torch.uint8, device=flat.device)
         value = lut[state.clamp(0, len(LIGHT_VALUES) - 1)]
-        keep = maps.light_valid[rows] & (value > 0) & (r >= 0) & (r < S) & (c >= 0) & (c < S)
-        b = torch.arange(B, device=flat.device)[:, None].expand_as(r)
+        keep = (value > 0) & (r >= 0) & (r < S) & (c >= 0) & (c < S)
         index = ((b * len(CHANNELS) + LIGHT) * S + r) * S + c
         flat.scatter_reduce_(0, index[keep], value[keep], "amax")
 
