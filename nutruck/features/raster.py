@@ -390,15 +390,13 @@ def _fill_boxes(flat: torch.Tensor, batch: torch.Tensor, channel: torch.Tensor, 
     hi = torch.minimum(hi1, hi2).clamp(-4.0 * S, 4.0 * S)
     c0 = torch.ceil(col_c[k] + lo - 0.5).clamp(0, S).long()
     c1 = torch.floor(col_c[k] + hi - 0.5).clamp(-1, S - 1).long()
-    j, col = _expand(c0, (c1 - c0 + 1).clamp_min(0))
-    box = k[j]
     plane = batch * nc + channel  # (N,)
-    index = (plane[box] * S + row[j]) * S + col
+    j, index = _expand((plane[k] * S + row) * S + c0, (c1 - c0 + 1).clamp_min(0))  # the span's pixels
     # the pixel under each centre
     rc, cc = torch.floor(row_c).long(), torch.floor(col_c).long()
     inside = (rc >= 0) & (rc < S) & (cc >= 0) & (cc < S)
     centre = (plane * S + rc) * S + cc
-    flat.scatter_reduce_(0, torch.cat([index, centre[inside]]), torch.cat([value[box], value[inside]]), "amax")
+    flat.scatter_reduce_(0, torch.cat([index, centre[inside]]), torch.cat([value[k][j], value[inside]]), "amax")
 
 
 def _expand(start: torch.Tensor, count: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
