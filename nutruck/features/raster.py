@@ -283,8 +283,7 @@ class BEVRenderer:
             torch.minimum(vv.clamp_min_(0.0), v_max[s:e], out=vv)
             ju.copy_(uu)  # truncation = floor (non-negative)
             jv.copy_(vv)
-            torch.addcmul(offset[s:e], jv, width[s:e], out=jv)
-            jv.add_(ju)  # offset + row * width + column
+            jv.mul_(width[s:e]).add_(offset[s:e]).add_(ju)  # offset + row * width + column
             torch.gather(words, 0, jv.view(-1), out=g.view(-1))
             # a flag bit to the sign bit, then an arithmetic shift: 0 / -1, which is 255 as uint8
             for ch, bit in _FLAG_BITS:
