@@ -38,7 +38,8 @@ Two stages:
   per row, two layers read with one gather and unpacked into channels 0, 1, 2 and 5; the light points moved into the
   ego frame and coloured by the step's light states; the boxes filled row by row (the column span of each box on
   each pixel row, then its pixels) with one scatter-max.  No per-scenario Python loop: rows are processed in chunks
-  of :data:`CHUNK_ROWS` on the CPU (the intermediates stay in cache), all at once on CUDA.
+  of :data:`CHUNK_ROWS` on the CPU (the intermediates stay in cache; a C kernel does it in one pass where it is built),
+  :data:`DEVICE_CHUNK_ROWS` on CUDA.
 """
 
 from __future__ import annotations
@@ -97,6 +98,9 @@ LIGHT_POINT_SPACING = 0.25
 CHUNK_ROWS = 8
 """Output rows processed together on the CPU by the static sampling (8 x 256 x 256 pixels: the int32 / float32
 intermediates stay in the L2 cache)."""
+DEVICE_CHUNK_ROWS = 256
+"""Output rows processed together off the CPU (e.g. CUDA), and on the CPU with ``chunk_rows=None``: about 0.5 GB of
+intermediates."""
 PREPARE_CHUNK_PIXELS = 1 << 25
 """World pixels rasterised together in :meth:`BEVRenderer.prepare` (its int32 winding canvas: 128 MB)."""
 
@@ -157,8 +161,8 @@ class MapRasters:
 
 class BEVRenderer:
     """CaRL's 9-channel raster, batched (module docstring).  ``map_resolution``: m per pixel of the static world
-    rasters; ``chunk_rows``: output rows per chunk of the static sampling on the CPU (None: all rows at once, the
-    default on CUDA)."""
+    rasters; ``chunk_rows``: output rows per chunk of the static sampling's torch code on the CPU (None:
+    :data:`DEVICE_CHUNK_ROWS`, as on CUDA)."""
 
     def __init__(self, map_resolution: float = MAP_RESOLUTION, chunk_rows: int | None = CHUNK_ROWS):
         self.map_resolution = float(map_resolution)
@@ -266,7 +270,7 @@ class BEVRenderer:
             sample_static(u_row, u_col, v_row, v_col, u_max, v_max, width, offset, words, tuple(ch for ch, _ in _FLAG_BITS), SPEED, out)
             return
 
-        C = B if self.chunk_rows is None or dev.type != "cpu" else min(self.chunk_rows, B)
+        C = min(B, self.chunk_rows if self.chunk_rows is not None and dev.type == "cpu" else DEVICE_CHUNK_ROWS)
         u = torch.empty(C, S, S, device=dev)
         v = torch.empty(C, S, S, device=dev)
         iu = torch.empty(C, S, S, dtype=torch.long, device=dev)
