@@ -233,7 +233,9 @@ def test_rows_are_not_mixed():
     assert all(torch.equal(same[i], same[0]) for i in range(4))
 
 
-def test_chunking_and_out_buffer():
+def test_chunking_and_out_buffer(monkeypatch):
+    """The torch code of the static sampling (the C kernel off) in chunks of 1, 4 and all rows, into a given buffer."""
+    monkeypatch.setenv("NUTRUCK_NO_FASTPATH", "1")
     batch = collate([scene("near", car_x=30.0), scene("far", car_x=60.0)] * 3, crop_radius=None)
     obs = observation(batch)
     one = BEVRenderer(chunk_rows=1)
