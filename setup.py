@@ -66,7 +66,7 @@ SOURCES = {  # each kernel family: its compile flags
 }
 # built with -march=native unless NUTRUCK_PORTABLE=1: where it was measured to help (BENCHMARKS.md, "C kernels: build
 # flags"; the metrics kernels stay exact with it: -ffp-contract=off); not the IDM kernels (no measurable gain)
-NATIVE = {f"{PACKAGE}/pip_kernel.c", f"{PACKAGE}/metrics/box_kernels.c", f"{PACKAGE}/metrics/lane_kernels.c",
+NATIVE = {f"{PACKAGE}/pip_kernel.c", f"{PACKAGE}/features/raster_kernel.c", f"{PACKAGE}/metrics/box_kernels.c", f"{PACKAGE}/metrics/lane_kernels.c",
           f"{PACKAGE}/vehicle/det_kernel.c", f"{PACKAGE}/vehicle/linearize_kernel.c", f"{PACKAGE}/control/ilqr_kernel.c"}
 
 

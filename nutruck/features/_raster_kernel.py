@@ -26,7 +26,12 @@ def sample_static(u_row: torch.Tensor, u_col: torch.Tensor, v_row: torch.Tensor,
     lib = library()
     args = [ptr(t) for t in f32] + [ptr(t) for t in i64]
 
+    failed = []
+
     def run(lo: int, hi: int) -> None:
-        lib.rk_sample(lo, hi, S, planes, *args, ptr(w), ptr(fp), speed_plane, ptr(out))
+        if lib.rk_sample(lo, hi, S, planes, *args, ptr(w), ptr(fp), speed_plane, ptr(out)):
+            failed.append((lo, hi))
 
     parallel(run, B, min_rows=16)
+    if failed:
+        raise ValueError(f"sample_static: the C kernel takes rasters of at most 1024 pixels a side, not {S}")

@@ -148,6 +148,11 @@ class MapRasters:
         return self.origin.shape[0]
 
     @property
+    def max_pixels(self) -> int:
+        """Pixels of the largest world raster."""
+        return int((self.height * self.width).max()) if self.num_scenarios else 0
+
+    @property
     def nbytes(self) -> int:
         """Memory held, bytes."""
         return sum(getattr(self, f.name).numel() * getattr(self, f.name).element_size()
@@ -266,7 +271,7 @@ class BEVRenderer:
         width = maps.width[rows][:, None, None]
         offset = maps.offset[rows][:, None, None]
         words = maps.layers  # one gather reads both layers of a world pixel
-        if _kernels.takes("raster_sample", u_row, u_col, v_row, v_col, u_max, v_max, words, out):
+        if _kernels.takes("raster_sample", u_row, u_col, v_row, v_col, u_max, v_max, words, out, when=maps.max_pixels < 2**31):
             sample_static(u_row, u_col, v_row, v_col, u_max, v_max, width, offset, words, tuple(ch for ch, _ in _FLAG_BITS), SPEED, out)
             return
 
