@@ -286,3 +286,26 @@ def test_the_c_sampling_equals_the_torch_code(monkeypatch, kernels):
     slow = r.render(obs, maps, rows)
     assert torch.equal(fast, slow)
     assert fast[:, CH["drivable_area"]].float().mean() > 5.0  # the poses see the road
+
+
+def test_the_c_boxes_equal_the_torch_code(monkeypatch, kernels):
+    """The C box filling (rk_boxes) paints the torch code's pixels: boxes of every size, heading and place, partly off
+    the raster, overlapping, and smaller than a pixel."""
+    from nutruck import _kernels
+    from nutruck.features.raster import _fill_boxes
+
+    g = torch.Generator().manual_seed(1)
+    N, B = 600, 3
+    kw = dict(batch=torch.randint(0, B, (N,), generator=g), channel=torch.randint(6, 9, (N,), generator=g),
+              ahead=torch.rand(N, generator=g) * 160 - 70, left=torch.rand(N, generator=g) * 150 - 75,
+              heading=torch.rand(N, generator=g) * 8 - 4, length=torch.rand(N, generator=g) ** 2 * 20,
+              width=torch.rand(N, generator=g) * 3, value=torch.randint(1, 256, (N,), generator=g, dtype=torch.uint8))
+    kw["heading"][:20] = torch.tensor([0.0, math.pi / 2, -math.pi / 2, math.pi] * 5)
+    fast = torch.zeros(B * len(CHANNELS) * RASTER_SIZE**2, dtype=torch.uint8)
+    before = _kernels.taken()["raster_boxes"]
+    _fill_boxes(fast, **kw)
+    assert _kernels.taken()["raster_boxes"] == before + 1
+    monkeypatch.setenv("NUTRUCK_NO_FASTPATH", "1")
+    slow = torch.zeros_like(fast)
+    _fill_boxes(slow, **kw)
+    assert torch.equal(fast, slow) and (fast > 0).sum() > 10_000

@@ -1,8 +1,10 @@
-"""The C static sampling of :mod:`nutruck.features.raster` (``nutruck/features/raster_kernel.c``): one pass per output
-pixel instead of about a dozen torch passes, pixel for pixel equal to the torch code (the C file says how).
+"""The C kernels of :mod:`nutruck.features.raster` (``nutruck/features/raster_kernel.c``): the static sampling, one pass
+per output pixel instead of about a dozen torch passes, and the box filling, pixel for pixel equal to the torch code
+(the C file says how).
 
-:meth:`~nutruck.features.raster.BEVRenderer._sample_static` calls it where :func:`nutruck._kernels.takes` lets the
-kernel take the call (CPU tensors, the C module usable); rows are split over ``torch.get_num_threads()`` threads.
+:meth:`~nutruck.features.raster.BEVRenderer._sample_static` and :func:`~nutruck.features.raster._fill_boxes` call them
+where :func:`nutruck._kernels.takes` lets a kernel take the call (CPU tensors, the C module usable); the sampling
+splits its rows over ``torch.get_num_threads()`` threads.
 """
 
 from __future__ import annotations
@@ -35,3 +37,16 @@ def sample_static(u_row: torch.Tensor, u_col: torch.Tensor, v_row: torch.Tensor,
     parallel(run, B, min_rows=16)
     if failed:
         raise ValueError(f"sample_static: the C kernel takes rasters of at most 1024 pixels a side, not {S}")
+
+
+def fill_boxes(plane: torch.Tensor, row_c: torch.Tensor, col_c: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, hl: torch.Tensor,
+               hw: torch.Tensor, value: torch.Tensor, flat: torch.Tensor, S: int) -> None:
+    """Max ``value`` ``(N,)`` uint8 into the boxes' pixels of the flat ``(planes * S * S,)`` rasters ``flat``: box n in
+    plane ``plane[n]``, centre ``row_c, col_c``, ``cos, sin`` of its heading relative to the ego's, half length ``hl``
+    and half width ``hw`` in pixels ((N,) float32; ``rk_boxes`` in ``nutruck/features/raster_kernel.h``).  One thread:
+    boxes of one raster may overlap."""
+    N = plane.shape[0]
+    f32 = [t.detach().to(torch.float32).contiguous() for t in (row_c, col_c, cos, sin, hl, hw)]
+    p = plane.to(torch.int64).contiguous()
+    v = value.to(torch.uint8).contiguous()
+    library().rk_boxes(0, N, S, ptr(p), *[ptr(t) for t in f32], ptr(v), ptr(flat))

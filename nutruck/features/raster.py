@@ -53,7 +53,7 @@ from .. import _kernels
 from ..datatypes.interfaces import Observation
 from ..scenario.batch import ScenarioBatch
 from ..scenario.schema import ObjectType, TrafficLightState
-from ._raster_kernel import sample_static
+from ._raster_kernel import fill_boxes, sample_static
 
 RASTER_SIZE = 256
 """Pixels per side of the raster."""
@@ -370,7 +370,8 @@ def _fill_boxes(flat: torch.Tensor, batch: torch.Tensor, channel: torch.Tensor, 
     """Scatter-max ``value`` ``(N,)`` uint8 over the pixels of N boxes into the flat ``(B * 9 * S * S,)`` rasters:
     the pixels whose centre lies inside the box (centre ``ahead, left`` m in the ego frame, ``heading`` relative to
     the ego's, ``length`` x ``width`` m), and the pixel under the centre.  Row by row: the box's pixel rows, the column
-    span of the box on each row's centre line, then the pixels of the span."""
+    span of the box on each row's centre line, then the pixels of the span (``rk_boxes`` in C where it takes the call,
+    the same arithmetic)."""
     if batch.numel() == 0:
         return
     S, ppm, nc = RASTER_SIZE, PIXELS_PER_METER, len(CHANNELS)
@@ -380,6 +381,10 @@ def _fill_boxes(flat: torch.Tensor, batch: torch.Tensor, channel: torch.Tensor, 
     cos, sin = torch.cos(heading), torch.sin(heading)
     hl, hw = 0.5 * length * ppm, 0.5 * width * ppm
     # in pixel coordinates (column, row) the box's forward axis is (-sin, -cos) and its left axis (-cos, sin)
+    plane = batch * nc + channel  # (N,)
+    if _kernels.takes("raster_boxes", row_c, col_c, cos, sin, hl, hw, flat):
+        fill_boxes(plane, row_c, col_c, cos, sin, hl, hw, value, flat, S)
+        return
     extent = hl * cos.abs() + hw * sin.abs()  # half height of the box in rows
     r0 = torch.ceil(row_c - extent - 0.5).clamp(0, S).long()
     r1 = torch.floor(row_c + extent - 0.5).clamp(-1, S - 1).long()
@@ -398,7 +403,6 @@ def _fill_boxes(flat: torch.Tensor, batch: torch.Tensor, channel: torch.Tensor, 
     hi = torch.minimum(hi1, hi2).clamp(-4.0 * S, 4.0 * S)
     c0 = torch.ceil(col_c[k] + lo - 0.5).clamp(0, S).long()
     c1 = torch.floor(col_c[k] + hi - 0.5).clamp(-1, S - 1).long()
-    plane = batch * nc + channel  # (N,)
     j, index = _expand((plane[k] * S + row) * S + c0, (c1 - c0 + 1).clamp_min(0))  # the span's pixels
     # the pixel under each centre
     rc, cc = torch.floor(row_c).long(), torch.floor(col_c).long()

@@ -1,8 +1,11 @@
-/* The static sampling of nutruck.features.raster.BEVRenderer (_sample_static): the same float32 sums, clamps and
-   truncations as its torch code, so the two agree pixel for pixel (built with the exact flags of setup.py: no
-   contraction of the sums into fused multiply-adds).  Per output pixel row, three loops: the world indices (the
-   compiler vectorises it), the gather of the world words, and their unpacking into the four planes (vectorised);
-   about 2.7x faster than one loop doing all three per pixel (BENCHMARKS.md, "Raster observation"). */
+/* The static sampling (BEVRenderer._sample_static) and the box filling (_fill_boxes) of nutruck.features.raster:
+   the same float32 sums, clamps and truncations as their torch code, so the two agree pixel for pixel (built with
+   the exact flags of setup.py: no contraction into fused multiply-adds; the boxes take torch's cos and sin).  The
+   sampling runs three loops per output pixel row: the world indices (the compiler vectorises it), the gather of
+   the world words, and their unpacking into the four planes (vectorised); about 2.7x faster than one loop doing
+   all three per pixel (BENCHMARKS.md, "Raster observation"). */
+#include <math.h>
+
 #include "kernels.h"
 
 #define RK_MAX_S 1024
@@ -47,4 +50,45 @@ int64_t rk_sample(int64_t b0, int64_t b1, int64_t S, int64_t planes, const float
         }
     }
     return 0;
+}
+
+/* the dx with |a dx + bb dy| <= half (a ~ 0: all or nothing, through a tiny divisor), as the torch code's span() */
+static void rk_span(float a, float bb, float half, float dy, float* lo, float* hi) {
+    if ((a < 0.0f ? -a : a) < 1e-6f) a = 1e-6f;
+    const float x0 = (-half - bb * dy) / a, x1 = (half - bb * dy) / a;
+    *lo = x0 < x1 ? x0 : x1;
+    *hi = x0 < x1 ? x1 : x0;
+}
+
+static int64_t rk_clamp(int64_t x, int64_t lo, int64_t hi) { return x < lo ? lo : (x > hi ? hi : x); }
+
+void rk_boxes(int64_t n0, int64_t n1, int64_t S, const int64_t* plane, const float* row_c, const float* col_c, const float* cos,
+              const float* sin, const float* hl, const float* hw, const uint8_t* value, uint8_t* out) {
+    const float lim = 4.0f * (float)S;
+    for (int64_t n = n0; n < n1; n++) {
+        uint8_t* o = out + plane[n] * S * S;
+        const uint8_t val = value[n];
+        const float rc = row_c[n], cc = col_c[n], c = cos[n], s = sin[n], l = hl[n], w = hw[n];
+        const float extent = l * (c < 0.0f ? -c : c) + w * (s < 0.0f ? -s : s);
+        const int64_t r0 = rk_clamp((int64_t)ceilf(rc - extent - 0.5f), 0, S);
+        const int64_t r1 = rk_clamp((int64_t)floorf(rc + extent - 0.5f), -1, S - 1);
+        for (int64_t r = r0; r <= r1; r++) {
+            const float dy = (float)r + 0.5f - rc;
+            float lo1, hi1, lo2, hi2;
+            rk_span(-s, -c, l, dy, &lo1, &hi1);
+            rk_span(-c, s, w, dy, &lo2, &hi2);
+            float lo = lo1 > lo2 ? lo1 : lo2, hi = hi1 < hi2 ? hi1 : hi2;
+            lo = lo < -lim ? -lim : (lo > lim ? lim : lo);
+            hi = hi < -lim ? -lim : (hi > lim ? lim : hi);
+            const int64_t c0 = rk_clamp((int64_t)ceilf(cc + lo - 0.5f), 0, S);
+            const int64_t c1 = rk_clamp((int64_t)floorf(cc + hi - 0.5f), -1, S - 1);
+            uint8_t* row = o + r * S;
+            for (int64_t k = c0; k <= c1; k++) row[k] = row[k] > val ? row[k] : val;
+        }
+        const float fr = floorf(rc), fc = floorf(cc);
+        if (fr >= 0.0f && fr < (float)S && fc >= 0.0f && fc < (float)S) {
+            uint8_t* p = o + (int64_t)fr * S + (int64_t)fc;
+            *p = *p > val ? *p : val;
+        }
+    }
 }
