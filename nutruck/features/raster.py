@@ -11,6 +11,8 @@ so the ego's box centre is the corner shared by pixels ``(155, 127)`` and ``(156
 bottom edge, 64 m = 128 columns from either side).  The channels (:data:`CHANNELS`) and their values:
 
 ====  ===================  ==========================================================================================
+index name                 value (CaRL numbers the channels from 1)
+====  ===================  ==========================================================================================
  0    drivable area        255 inside a lane / connector polygon, a drivable-area polygon or an intersection
  1    route                255 inside the lanes and connectors of the route's roadblocks (``route_roadblocks``)
  2    lane boundaries      255 on the left and right boundaries of the lanes (not the connectors), about 1 px wide
@@ -37,9 +39,10 @@ Two stages:
 - :meth:`BEVRenderer.render` (every step): every output pixel's world raster pixel (nearest) from one affine map
   per row, two layers read with one gather and unpacked into channels 0, 1, 2 and 5; the light points moved into the
   ego frame and coloured by the step's light states; the boxes filled row by row (the column span of each box on
-  each pixel row, then its pixels) with one scatter-max.  No per-scenario Python loop: rows are processed in chunks
-  of :data:`CHUNK_ROWS` on the CPU (the intermediates stay in cache; a C kernel does it in one pass where it is built),
-  :data:`DEVICE_CHUNK_ROWS` on CUDA.
+  each pixel row, then its pixels) with one scatter-max.  No per-scenario Python loop.  On the CPU the sampling and
+  the box filling are C kernels (``nutruck/features/raster_kernel.c``, pixel for pixel this torch code) where they are
+  built; the torch sampling runs in chunks of :data:`CHUNK_ROWS` rows on the CPU (its intermediates stay in cache) and
+  of :data:`DEVICE_CHUNK_ROWS` on CUDA.
 """
 
 from __future__ import annotations
