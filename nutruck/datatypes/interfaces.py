@@ -122,6 +122,12 @@ class Observation:
     expert_valid: torch.Tensor
     """``(B, T)`` bool."""
 
+    # the truck's loads at the end of the last interval (zeros at a window's first step and for the car)
+    ego_ltr: torch.Tensor | None = None
+    """``(B,)`` load transfer ratio at the last substep of the previous interval."""
+    ego_wheel_load: torch.Tensor | None = None
+    """``(B, 6)`` N: wheel loads at the last substep of the previous interval."""
+
     @property
     def batch_size(self) -> int:
         return self.ego_xy.shape[0]

@@ -77,13 +77,15 @@ def phase_unwrap(h: torch.Tensor) -> torch.Tensor:
 
 def comfort_signals(frame: MetricFrame, nuplan_lateral: bool) -> dict[str, torch.Tensor]:
     """Raw signals ``(B, K)``: longitudinal, lateral acceleration and acceleration magnitude."""
-    a = frame.accel
+    return _signals(frame.accel, frame.yaw_rate, frame.dt, frame.rear_to_center, nuplan_lateral)
+
+
+def _signals(a: torch.Tensor, w: torch.Tensor, dt: float, rear_to_center: torch.Tensor, nuplan_lateral: bool) -> dict[str, torch.Tensor]:
     if not nuplan_lateral:
         return {"lon": a[..., 0], "lat": a[..., 1], "mag": torch.linalg.norm(a, dim=-1)}
-    w = frame.yaw_rate
     alpha = torch.zeros_like(w)
-    alpha[:, 1:] = (w[:, 1:] - w[:, :-1]) / frame.dt
-    d = frame.rear_to_center[:, None]
+    alpha[:, 1:] = (w[:, 1:] - w[:, :-1]) / dt
+    d = rear_to_center[:, None]
     lon = a[..., 0] + d * w**2 + d * alpha
     lat = torch.zeros_like(lon)
     lat[:, 0] = a[:, 0, 1]
@@ -94,17 +96,27 @@ def comfort_signals(frame: MetricFrame, nuplan_lateral: bool) -> dict[str, torch
 
 def comfort(frame: MetricFrame, config: MetricConfig, nuplan_lateral: bool) -> dict[str, torch.Tensor]:
     """The six within-bound checks (``(B,)`` 0/1 each), their filtered series and ``ego_is_comfortable``."""
-    n, dt, dec = frame.n_valid, frame.dt, config.comfort_decimals
-    sig = comfort_signals(frame, nuplan_lateral)
+    return comfort_checks(frame.accel, frame.heading, frame.yaw_rate, frame.valid, frame.n_valid, frame.dt, frame.rear_to_center,
+                          config, nuplan_lateral)
+
+
+def comfort_checks(accel: torch.Tensor, heading: torch.Tensor, yaw_rate: torch.Tensor, valid: torch.Tensor, n: torch.Tensor, dt: float,
+                   rear_to_center: torch.Tensor, config: MetricConfig, nuplan_lateral: bool = False) -> dict[str, torch.Tensor]:
+    """:func:`comfort` on explicit series: ``accel`` ``(B, K, 2)`` (vehicle frame), ``heading`` and ``yaw_rate``
+    ``(B, K)``, ``valid`` ``(B, K)`` with the ``n`` ``(B,)`` valid samples first, ``dt`` s, ``rear_to_center``
+    ``(B,)`` (nuPlan's lateral mode only).  The training reward (:mod:`nutruck.learning.reward`) runs it on the
+    episode's recent samples."""
+    dec = config.comfort_decimals
+    sig = _signals(accel, yaw_rate, dt, rear_to_center, nuplan_lateral)
     lon = _round(savgol(sig["lon"], n, config.accel_window, 2), dec)
     lat = _round(savgol(sig["lat"], n, config.accel_window, 2), dec)
     mag = _round(savgol(sig["mag"], n, config.accel_window, 2), dec)
     jerk = _round(savgol(mag, n, config.jerk_window, 2, 1, dt), dec)
     lon_jerk = _round(savgol(lon, n, config.jerk_window, 2, 1, dt), dec)
-    heading = phase_unwrap(frame.heading)
+    heading = phase_unwrap(heading)
     yaw_rate = _round(savgol(heading, n, config.yaw_window, 2, 1, dt), dec)
     yaw_acc = _round(savgol(heading, n, config.yaw_window, 3, 2, dt), dec)
-    v = frame.valid
+    v = valid
 
     def within(x, lo, hi):
         return (((x > lo) & (x < hi)) | ~v).all(-1).to(x.dtype)

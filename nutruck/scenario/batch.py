@@ -81,6 +81,8 @@ class ScenarioBatch:
     lane_polygon_valid: torch.Tensor | None = None
     """``(B, L, Q)`` bool."""
     drivable_bounds: torch.Tensor | None = None
+    intersection_bounds: torch.Tensor | None = None
+    """``(B, G, 4)`` bounds of the intersection polygons."""
     """``(B, G, 4)`` bounds of the drivable polygons."""
     # added for the engine (placing the simulated ego on the recorded pose)
     ego_rear_axle_to_center: torch.Tensor | None = None
@@ -415,7 +417,7 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
         lane_ids=[[l.id for l in x] for x in lane_lists],
         lane_roadblock=long(roadblock),
         intersection_polygons=f(ip), intersection_point_valid=boolean(iv),
-        lane_bounds=f(lane_box), drivable_bounds=f(drivable_box),
+        lane_bounds=f(lane_box), drivable_bounds=f(drivable_box), intersection_bounds=f(bounds(ip, iv)),
         lane_polygon=f(lp), lane_polygon_valid=boolean(lpv),
         ego_rear_axle_to_center=f([s.ego.rear_axle_to_center for s in scenarios]),
         route_roadblocks=long(_pad_ints(route_rb)),
@@ -452,3 +454,39 @@ def _pad_ints(rows: list[list[int]]) -> np.ndarray:
     for i, r in enumerate(rows):
         out[i, : len(r)] = r
     return out
+
+
+def take_rows(batch: ScenarioBatch, idx: torch.Tensor) -> ScenarioBatch:
+    """The scenarios ``idx`` (``(R,)`` long, repeats allowed) of ``batch`` as a batch of the same padding
+    (every per-scenario tensor indexed on its first dimension, lists and the origin picked)."""
+    rows = idx.tolist()
+    kw = {}
+    for f in fields(batch):
+        v = getattr(batch, f.name)
+        if isinstance(v, torch.Tensor):
+            kw[f.name] = v.index_select(0, idx.to(v.device))
+        elif isinstance(v, np.ndarray):
+            kw[f.name] = v[np.asarray(rows, dtype=np.int64)]
+        elif isinstance(v, list):
+            kw[f.name] = [v[r] for r in rows]
+        else:
+            kw[f.name] = v
+    return ScenarioBatch(**kw)
+
+
+def assign_rows(dst: ScenarioBatch, rows: torch.Tensor, src: ScenarioBatch) -> None:
+    """Write the scenarios of ``src`` into the rows ``rows`` of ``dst`` in place (``src`` padded like ``dst``,
+    e.g. from :func:`take_rows` of the same pool)."""
+    r = rows.tolist()
+    for f in fields(dst):
+        v, w = getattr(dst, f.name), getattr(src, f.name)
+        if isinstance(v, torch.Tensor):
+            if v.shape[1:] != w.shape[1:]:
+                raise ValueError(f"ScenarioBatch.{f.name}: rows of shape {tuple(w.shape[1:])} do not fit {tuple(v.shape[1:])} "
+                                 "(collate the windows with the same padding)")
+            v[rows.to(v.device)] = w.to(v.device)
+        elif isinstance(v, np.ndarray):
+            v[np.asarray(r, dtype=np.int64)] = w
+        elif isinstance(v, list):
+            for i, j in enumerate(r):
+                v[j] = w[i]

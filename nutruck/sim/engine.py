@@ -14,6 +14,12 @@ control or vehicle state fails only that scenario, with the reason in ``history.
 
 Everything is a tensor over the batch; the only Python loop is over planner steps.  See
 ``docs/simulation.md`` for the timing, the placement of the truck on the recorded pose and the challenges.
+
+**Per-slot episodes** (``resettable=True``, what the training environment :mod:`nutruck.learning.env` runs):
+every scenario slot keeps its own step ``t[b]`` and :meth:`Simulation.reset_rows` starts new windows in some
+slots while the others run on.  The new windows' state is built by the same constructor (a simulation of
+just those rows), then copied into the slots; buffers are sized by ``horizon``.  Only action planners
+(no controller) and the static and non-reactive challenges run this way so far.
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ from ..datatypes.history import SimHistory
 from ..datatypes.interfaces import MIN_HORIZON, ActionPlanner, Controller, Observation, TrajectoryPlanner
 from ..datatypes.placement import log_offset, log_yaw_rate, place_on_log
 from ..planning.expert import ExpertPlanner
-from ..scenario.batch import ScenarioBatch
+from ..scenario.batch import ScenarioBatch, assign_rows
 from ..scenario.schema import DT, HISTORY_STEPS
 from ..vehicle.actions import expand_action
 from .vehicles import DETVehicle, make_vehicle
@@ -48,7 +54,8 @@ class Simulation:
     """
 
     def __init__(self, batch: ScenarioBatch, planner, controller=None, challenge: str = "nonreactive", vehicle: str = "det",
-                 det_params=None, car_params=None, fast: bool = True):
+                 det_params=None, car_params=None, fast: bool = True, horizon: int | None = None, resettable: bool = False,
+                 _reset_components: bool = True):
         if challenge not in CHALLENGES:
             raise ValueError(f"unknown challenge {challenge!r}; expected one of {', '.join(CHALLENGES)}")
         if not isinstance(planner, (TrajectoryPlanner, ActionPlanner)):
@@ -63,7 +70,12 @@ class Simulation:
             raise TypeError(f"controller must be a Controller, got {type(controller).__name__}")
         if controller is not None and getattr(controller, "vehicle", None) not in (None, vehicle):
             raise ValueError(f"controller {type(controller).__name__} is for vehicle {controller.vehicle!r}, not {vehicle!r}")
+        if resettable and (challenge == "reactive" or not isinstance(planner, ActionPlanner)):
+            raise NotImplementedError("per-slot episodes (resettable=True) run action planners in the static and nonreactive "
+                                      "challenges; reactive IDM agents and trajectory planners with controllers keep one "
+                                      "clock per batch (nutruck.sim.engine)")
         self.batch, self.planner, self.controller = batch, planner, controller
+        self.resettable = resettable
         self.challenge, self.vehicle_name = challenge, vehicle
         self.veh = make_vehicle(vehicle, det_params, car_params, fast=fast)
         self.playback = bool(controller is not None and controller.plays_back_log)
@@ -72,10 +84,19 @@ class Simulation:
         self.dtype, self.device = ref.dtype, ref.device
         B = batch.batch_size
         self.B, self.K = B, HISTORY_STEPS
-        self.N = N = int(batch.sim_steps.max().item()) if B else 0
+        N = int(batch.sim_steps.max().item()) if B else 0
+        if horizon is not None:
+            if N > horizon:
+                raise ValueError(f"a window of {N} steps does not fit the simulation's horizon of {horizon} steps")
+            N = int(horizon)
+        self.N = N
         self.S = S = self.veh.substeps
         self.steps = batch.sim_steps.to(self.device)
         self.k = 0
+        self.t = torch.zeros(B, dtype=torch.long, device=self.device)
+        """``(B,)`` each slot's own planner step (equal to ``k`` everywhere until :meth:`reset_rows` runs)."""
+        self._lockstep = True
+        self._rows = torch.arange(B, device=self.device)
         self._window_k, self._window = -1, None  # (k < steps) of step _window_k
         f = dict(dtype=self.dtype, device=self.device)
         self._ego_size = torch.tensor([self.veh.length, self.veh.width, self.veh.height], **f).expand(B, 3)
@@ -139,16 +160,18 @@ class Simulation:
             self._write_ego(0, self.state, acc0, torch.ones(B, dtype=torch.bool, device=self.device))
 
         # agents: the log replayed; none over the window (static); IDM agents that own the tracks (reactive)
-        self.tracks = replay_agents(batch, N + 1, self.K, copy=challenge == "reactive")  # IDM edits them in place
+        # IDM edits them in place; reset_rows writes into them
+        self.tracks = replay_agents(batch, N + 1, self.K, copy=challenge == "reactive" or resettable)
         self.idm = None
         if challenge == "static":
             self.tracks.valid[:, :, self.K :] = False
         elif challenge == "reactive":
             self.idm = IDMAgents(batch, self.tracks, N, self.ego_xy[:, self.K], self.ego_heading[:, self.K], self.ego_size)
 
-        self.planner.reset(batch)
-        if self.controller is not None:
-            self.controller.reset(batch)
+        if _reset_components:
+            self.planner.reset(batch)
+            if self.controller is not None:
+                self.controller.reset(batch)
 
     def _robust_start(self, v0: torch.Tensor, w0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The truck's initial velocity ``(B, 2)`` and yaw rate ``(B,)`` with the yaw rate measured over
@@ -173,29 +196,86 @@ class Simulation:
             for i in torch.nonzero(new).flatten().tolist():
                 self._fail_one(i, reason)
 
-    def _write_ego(self, sample: int, state: torch.Tensor, accel: torch.Tensor, valid: torch.Tensor) -> None:
+    def _write_ego(self, sample: int | torch.Tensor, state: torch.Tensor, accel: torch.Tensor, valid: torch.Tensor) -> None:
+        """The ego's pose at window sample ``sample`` (an int, or ``(B,)`` per slot) from the vehicle ``state``."""
         p = self.veh.pose(state)
-        j = self.K + sample
-        self.ego_xy[:, j] = p["xy"]
-        self.ego_heading[:, j] = p["heading"]
-        self.ego_vel[:, j] = p["vel"]
-        self.ego_yaw_rate[:, j] = p["yaw_rate"]
-        self.ego_accel[:, j] = accel
-        self.ego_valid[:, j] = valid
+        j = (self._rows, self.K + sample) if isinstance(sample, torch.Tensor) else (slice(None), self.K + sample)
+        self.ego_xy[j] = p["xy"]
+        self.ego_heading[j] = p["heading"]
+        self.ego_vel[j] = p["vel"]
+        self.ego_yaw_rate[j] = p["yaw_rate"]
+        self.ego_accel[j] = accel
+        self.ego_valid[j] = valid
+
+    def _at(self, offset: int = 0, limit: int | None = None):
+        """The index of each slot's step ``t + offset`` into a per-step buffer: ``k + offset`` in lockstep (an int,
+        so that the buffer is sliced), else ``(rows, t + offset)`` clamped to ``limit - 1`` (a slot past its window
+        writes its frozen values there; :meth:`reset_rows` restarts it before they are read)."""
+        if self._lockstep:
+            return (slice(None), self.k + offset)
+        i = self.t + offset
+        return (self._rows, i.clamp_max(limit - 1) if limit is not None else i)
 
     @property
     def active(self) -> torch.Tensor:
         """``(B,)`` bool: inside its window and not failed, at the current step."""
+        if not self._lockstep:
+            return (self.t < self.steps) & ~self.failed
         if self._window_k != self.k:
             self._window_k, self._window = self.k, self.k < self.steps
         return self._window & ~self.failed
 
     @property
     def done(self) -> bool:
+        if not self._lockstep:
+            return False  # slots are restarted by reset_rows; the caller decides when to stop
         return self.k >= self.N or not bool(self.active.any())
 
+    # ----- per-slot episodes ---------------------------------------------------------------------------------
+    _ROW_STATE = ("steps", "buf_index", "buf_inside", "ego_xy", "ego_heading", "ego_vel", "ego_yaw_rate", "ego_accel",
+                  "ego_valid", "failed", "state", "u_prev", "vehicle_state", "control", "ltr", "wheel_load", "substep_valid",
+                  "sample_valid", "t")
+    """The per-slot tensors (first dimension B) that :meth:`reset_rows` replaces; with ``expert``, ``tracks``,
+    ``plan``, ``failure`` and the batch's rows."""
+
+    def reset_rows(self, rows: torch.Tensor, windows: ScenarioBatch) -> None:
+        """Start new windows in the slots ``rows`` (``(R,)`` long, distinct), the others running on: slot
+        ``rows[i]`` takes scenario ``i`` of ``windows`` (a batch padded like this one, e.g. rows of the same
+        pool: :func:`nutruck.scenario.batch.take_rows`) at its ``sim_start``, step 0.
+
+        The new state is what the constructor builds for ``windows`` alone (the same placement, initial
+        state and log replay), copied into the slots.  Needs ``resettable=True``."""
+        if not self.resettable:
+            raise RuntimeError("reset_rows needs a Simulation built with resettable=True")
+        rows = rows.to(self.device)
+        if rows.numel() == 0:
+            return
+        if windows.batch_size != rows.numel():
+            raise ValueError(f"{rows.numel()} rows to reset but {windows.batch_size} windows")
+        fresh = Simulation(windows, self.planner, None, self.challenge, self.vehicle_name, fast=self.veh.model.fast
+                           if isinstance(self.veh, DETVehicle) else True, horizon=self.N, resettable=True,
+                           _reset_components=False, det_params=getattr(self.veh, "params", None) if self.vehicle_name == "det" else None)
+        for name in self._ROW_STATE:
+            getattr(self, name)[rows] = getattr(fresh, name)
+        for key, value in self.expert.items():
+            value[rows] = fresh.expert[key]
+        for name in ("xy", "heading", "vel", "size", "valid", "type"):
+            getattr(self.tracks, name)[rows] = getattr(fresh.tracks, name)
+        if self.plan is not None:
+            self.plan[rows] = 0.0
+        for i, r in enumerate(rows.tolist()):
+            self.failure[r] = fresh.failure[i]
+        assign_rows(self.batch, rows, windows)
+        self._tl_rows = self.batch.lane_traffic_light.reshape(self.B * self.batch.lane_traffic_light.shape[1], -1)
+        self._lockstep = False
+
     # ----- one step ----------------------------------------------------------------------------------------
-    def observe(self) -> Observation:
+    def observe(self, agent_history: bool = True) -> Observation:
+        """The observation of the current step.  ``agent_history=False`` (per-slot episodes only) leaves the agents'
+        history out: ``agent_history_*`` then hold the current sample alone (``K' = 1``), which saves copying
+        every track's last 2 s each step where the caller does not use them (the training environment)."""
+        if not self._lockstep:
+            return self._observe_slots(agent_history)
         k, K, j, tr = self.k, self.K, self.K + self.k, self.tracks
         batch = self.batch
         log_index = batch.sim_start + k
@@ -220,6 +300,48 @@ class Simulation:
             traffic_light=tl, batch=batch,
             expert_xy=self.expert["xy"], expert_heading=self.expert["heading"], expert_vel=self.expert["vel"],
             expert_valid=self.expert["valid"],
+            ego_ltr=self.ltr[:, k * self.S - 1] if k > 0 else self.ltr.new_zeros(self.B),
+            ego_wheel_load=self.wheel_load[:, k * self.S - 1] if k > 0 else self.wheel_load.new_zeros(self.B, 6),
+        )
+
+    def _observe_slots(self, agent_history: bool = True) -> Observation:
+        """:meth:`observe` with each slot at its own step ``t[b]`` (gathers instead of slices)."""
+        K, tr, batch, b = self.K, self.tracks, self.batch, self._rows
+        j = self.K + self.t  # (B,)
+        h = j[:, None] + torch.arange(-K, 1, device=self.device)  # (B, K + 1) the history's buffer samples
+        def now(x):  # (B, A, J, ...) -> (B, A, ...) at each slot's sample j (index dims 0 and 2: no index tensor)
+            return x[b, :, j]
+
+        def hist(x):  # (B, A, J, ...) -> (B, A, K + 1, ...), or (B, A, 1, ...) (the current sample) without history
+            if not agent_history:
+                return x[b, :, j].unsqueeze(2)
+            return x.unfold(2, K + 1, 1)[b, :, j - K].movedim(-1, 2)
+
+        log_index = batch.sim_start + self.t
+        T = batch.lane_traffic_light.shape[1]
+        tl = self._tl_rows.index_select(0, log_index.clamp_max(T - 1) + self._tl_base)
+        last = (self.t * self.S - 1).clamp(0, max(self.N * self.S - 1, 0))  # the previous interval's last substep
+        return Observation(
+            step=self.k,
+            time_s=self.t.to(self.dtype) * DT,
+            log_index=log_index,
+            active=self.active,
+            ego_xy=self.ego_xy[b, j], ego_heading=self.ego_heading[b, j], ego_vel=self.ego_vel[b, j],
+            ego_accel=self.ego_accel[b, j], ego_yaw_rate=self.ego_yaw_rate[b, j],
+            ego_size=self.ego_size, rear_axle_to_center=self.rear_axle_to_center,
+            ego_history_xy=self.ego_xy[b[:, None], h], ego_history_heading=self.ego_heading[b[:, None], h],
+            ego_history_vel=self.ego_vel[b[:, None], h], ego_history_valid=self.ego_valid[b[:, None], h],
+            vehicle=self.vehicle_name, vehicle_params=self.veh.params,
+            vehicle_state=self.state, control_prev=self.u_prev,
+            agent_xy=now(tr.xy), agent_heading=now(tr.heading), agent_vel=now(tr.vel),
+            agent_size=now(tr.size), agent_type=tr.type, agent_valid=now(tr.valid),
+            agent_history_xy=hist(tr.xy), agent_history_heading=hist(tr.heading),
+            agent_history_vel=hist(tr.vel), agent_history_valid=hist(tr.valid),
+            traffic_light=tl, batch=batch,
+            expert_xy=self.expert["xy"], expert_heading=self.expert["heading"], expert_vel=self.expert["vel"],
+            expert_valid=self.expert["valid"],
+            ego_ltr=torch.where(self.t > 0, self.ltr[b, last], 0.0),
+            ego_wheel_load=torch.where((self.t > 0)[:, None], self.wheel_load[b, last], 0.0),
         )
 
     @property
@@ -230,63 +352,73 @@ class Simulation:
     def rear_axle_to_center(self) -> torch.Tensor:
         return self._rear_axle_to_center
 
-    def step(self) -> None:
-        """Advance every running scenario by one planner step (0.1 s)."""
+    def step(self, action: torch.Tensor | None = None) -> None:
+        """Advance every running scenario by one planner step (0.1 s).  ``action`` ``(B, k)``: the action planner's
+        action for this step, given by the caller (the training environment) instead of asked for (no
+        observation is built)."""
         if self.done:
             return
-        k, S = self.k, self.S
+        k, S, N = self.k, self.S, self.N
         active = self.active
-        obs = self.observe()
-        u = self._decide(obs)
-        if k == 0 and isinstance(self.veh, DETVehicle):
+        if action is not None:
+            if not isinstance(self.planner, ActionPlanner):
+                raise TypeError("an action can be given only to a simulation of an action planner")
+            u = self._expand(action, k)
+        else:
+            u = self._decide(self.observe())
+        first = self.t == 0  # (B,) slots at their window's first step (all of them at k = 0 in lockstep)
+        any_first = k == 0 if self._lockstep else bool(first.any())
+        if any_first and isinstance(self.veh, DETVehicle):
             # the truck starts in the steady state of its first command (no ramp up from zero torque and
             # straight wheels, no steering-rate limit on the first command)
-            self.u_prev = self.veh.model.clip_controls(u, u)
+            start = self.veh.model.clip_controls(u, u)
+            self.u_prev = start if self._lockstep else torch.where(first[:, None], start, self.u_prev)
         if self.playback:
             nxt, applied, ltr, fz, acc = self._playback(k)
         else:
-            r = self.veh.advance(self.state, self.u_prev, u, start_accel=k == 0)
+            r = self.veh.advance(self.state, self.u_prev, u, start_accel=any_first)
             nxt, applied, ltr, fz, acc = r.state, r.control, r.ltr, r.fz, r.accel
         if not _all_finite(nxt, acc):
             self._fail(~torch.isfinite(nxt).all(-1) | ~torch.isfinite(acc).all(-1), f"vehicle state became non-finite at step {k}")
         ok = active & ~self.failed
         self.state = torch.where(ok[:, None], nxt, self.state)
         self.u_prev = torch.where(ok[:, None], applied, self.u_prev)
-        self.vehicle_state[:, k + 1] = self.state
-        self.control[:, k] = torch.where(ok[:, None], applied, 0.0)
+        B = self.B
+        self.vehicle_state[self._at(1, N + 1)] = self.state
+        self.control[self._at(0, N)] = torch.where(ok[:, None], applied, 0.0)
         # non-finite loads (a failed scenario's) are recorded as 0
-        self.ltr[:, k * S : (k + 1) * S] = torch.where(ok[:, None], ltr.nan_to_num(0.0, 0.0, 0.0), 0.0)
-        self.wheel_load[:, k * S : (k + 1) * S] = torch.where(ok[:, None, None], fz.nan_to_num(0.0, 0.0, 0.0), 0.0)
-        self.substep_valid[:, k * S : (k + 1) * S] = ok[:, None]
-        prev = self.K + k
-        if k == 0 and not self.playback and r.accel_start is not None:
+        self.ltr.view(B, N, S)[self._at(0, N)] = torch.where(ok[:, None], ltr.nan_to_num(0.0, 0.0, 0.0), 0.0)
+        self.wheel_load.view(B, N, S, 6)[self._at(0, N)] = torch.where(ok[:, None, None], fz.nan_to_num(0.0, 0.0, 0.0), 0.0)
+        self.substep_valid.view(B, N, S)[self._at(0, N)] = ok[:, None]
+        prev = self._at(self.K, self.K + N + 1)  # the buffer sample of this step
+        if any_first and not self.playback and r.accel_start is not None:
             # the first sample's acceleration is the truck's own at the start, not 0: a zero there would put
             # a spurious jerk into the comfort metrics
-            self.ego_accel[:, prev] = torch.where(ok[:, None], r.accel_start, self.ego_accel[:, prev])
-        acc = torch.where(ok[:, None], acc, self.ego_accel[:, prev])
+            at_start = ok if self._lockstep else ok & first
+            self.ego_accel[prev] = torch.where(at_start[:, None], r.accel_start, self.ego_accel[prev])
+        acc = torch.where(ok[:, None], acc, self.ego_accel[prev])
         if self.playback:  # the buffers already hold the placed log: keep its exact poses and velocities
-            j = prev + 1
+            j = self.K + k + 1
+            p = self.K + k
             for buf in (self.ego_xy, self.ego_heading, self.ego_vel, self.ego_yaw_rate):
-                buf[:, j] = torch.where(ok.reshape(-1, *[1] * (buf.dim() - 2)), buf[:, j], buf[:, prev])
+                buf[:, j] = torch.where(ok.reshape(-1, *[1] * (buf.dim() - 2)), buf[:, j], buf[:, p])
             self.ego_accel[:, j] = acc
             self.ego_valid[:, j] = ok
         else:
-            self._write_ego(k + 1, self.state, acc, ok)
-        self.sample_valid[:, k + 1] = ok
+            self._write_ego(k + 1 if self._lockstep else (self.t + 1).clamp_max(N), self.state, acc, ok)
+        self.sample_valid[self._at(1, N + 1)] = ok
         if self.idm is not None:
             j = self.K + k
             self.idm.step(k, self.ego_xy[:, j], self.ego_heading[:, j], self.ego_vel[:, j], self.active)
         self.k += 1
+        self.t += 1
 
     def _decide(self, obs: Observation) -> torch.Tensor:
         """The control ``(B, C)`` for this step; records the plan; fails scenarios with non-finite output."""
         k = self.k
         active = obs.active
         if isinstance(self.planner, ActionPlanner):
-            a = self.planner.act(obs)
-            bad = ~torch.isfinite(a).reshape(self.B, -1).all(-1)
-            self._fail(bad, f"action planner returned a non-finite action at step {k}")
-            u = expand_action(self.planner.pattern, torch.where(bad[:, None], torch.zeros_like(a), a))
+            u = self._expand(self.planner.act(obs), k)
         else:
             plan = self.planner.plan(obs)
             if plan.dim() != 3 or plan.shape[0] != self.B or plan.shape[2] != 3:
@@ -302,7 +434,7 @@ class Simulation:
                 self._fail(bad, f"planner returned non-finite trajectory at step {k}")
                 hold = torch.cat([obs.ego_xy, obs.ego_heading[:, None]], -1)[:, None].expand_as(plan)
                 plan = torch.where(bad[:, None, None], hold, plan)
-            self.plan[:, k] = torch.where((active & ~self.failed)[:, None, None], plan, 0.0)
+            self.plan[self._at(0, self.N)] = torch.where((active & ~self.failed)[:, None, None], plan, 0.0)
             anchor = self.planner.anchor(obs).to(self.dtype)
             u = self.controller.control(obs, plan, anchor)
         u = u.to(self.dtype)
@@ -311,6 +443,12 @@ class Simulation:
         bad = ~torch.isfinite(u).all(-1)
         self._fail(bad, f"controller returned a non-finite control at step {k}")
         return torch.where(bad[:, None], self.u_prev, u)
+
+    def _expand(self, a: torch.Tensor, k: int) -> torch.Tensor:
+        """The 12 controls of the action ``a`` ``(B, k)``; a non-finite row fails its scenario (and drives nothing)."""
+        bad = ~torch.isfinite(a).reshape(self.B, -1).all(-1)
+        self._fail(bad, f"action planner returned a non-finite action at step {k}")
+        return expand_action(self.planner.pattern, torch.where(bad[:, None], torch.zeros_like(a), a))
 
     def _playback(self, k: int):
         """Log playback: the next state is the recorded ego (placed with the simulated footprint) at k + 1.

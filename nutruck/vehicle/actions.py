@@ -51,3 +51,28 @@ def reduce_control(pattern: str, control: torch.Tensor) -> torch.Tensor:
     if pattern == "A4":
         return torch.cat((torque, axles), -1)
     return torch.cat((torque, axles[..., :1]), -1)
+
+
+STEER_RANGE = 0.83775804
+"""rad (48 deg): the steering angle an action of 1 commands, CaRL's steering scale (its target tyre angle for an
+action of 1).  The DET's own limit is pi/2 (``steer_max``); the wheel actuators' slew rate (``steer_rate_max``)
+still applies to every command."""
+
+
+def scale_action(pattern: str, action: torch.Tensor, torque_drive_max: float, torque_brake_max: float,
+                 steer_range: float = STEER_RANGE) -> torch.Tensor:
+    """A normalised action ``(..., k)`` in ``[-1, 1]`` (a policy's Beta sample ``x`` in ``[0, 1]`` as ``2x - 1``) as
+    the pattern's physical action: every torque entry ``a >= 0`` -> ``a * torque_drive_max``, ``a < 0`` ->
+    ``a * torque_brake_max`` (N*m per wheel: drive and brake scaled apart, as CaRL scales acceleration 2.4 and
+    deceleration 3.2 m/s^2), every steering entry -> ``a * steer_range`` rad.  Values outside ``[-1, 1]`` are
+    clipped."""
+    if pattern not in ACTION_DIMS:
+        raise ValueError(f"unknown action pattern {pattern!r}; expected one of {sorted(ACTION_DIMS)}")
+    k = ACTION_DIMS[pattern]
+    if action.shape[-1:] != (k,):
+        raise ValueError(f"action pattern {pattern} takes (..., {k}) actions, got {tuple(action.shape)}")
+    a = action.clamp(-1.0, 1.0)
+    n_torque = 6 if pattern == "A12" else 1
+    t = a[..., :n_torque]
+    torque = torch.where(t >= 0, t * torque_drive_max, t * torque_brake_max)
+    return torch.cat([torque, a[..., n_torque:] * steer_range], -1)

@@ -1,0 +1,253 @@
+"""nuTruck as a batched RL environment: B scenario slots step together over the closed-loop engine, each
+starting a new window on its own when its episode ends.
+
+It runs the engine itself (:class:`nutruck.sim.engine.Simulation` with ``resettable=True``): the same DET at
+100 Hz, the same log-replayed agents, the same observation; the reward (:mod:`.reward`) is CaRL's; the
+observations are :mod:`nutruck.features`' (vectorised; CaRL's raster).  Interface, all batched tensors on the
+environment's device::
+
+    env = TruckEnv(scenarios, num_envs=256, pattern="A2-FRO", obs="vector", challenge="static", seed=0)
+    obs = env.reset()                                       # dict of (B, ...) tensors, env.obs_shapes
+    obs, reward, terminated, truncated, info = env.step(a)  # a (B, k) in [-1, 1]
+
+Episodes end on termination (CaRL's hard constraints: a collision with a moving agent, leaving the drivable
+area; or a failed simulation) or truncation (the window's end); a slot that ended is restarted at once (its
+``obs`` is already the new episode's first, "same-step" auto-reset) and ``info`` holds the finished
+episodes' return, length and route completion.  Windows are drawn by a seeded sampler from the scenarios:
+a scene at random, then (``random_start``) a start at random among the log samples where the recorded ego is
+valid for at least ``min_steps`` more steps, for up to ``window_steps`` steps.  See ``docs/learning.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from ..datatypes.interfaces import ActionPlanner
+from ..features import vector as vector_features
+from ..features.lanes import current_lane
+from ..features.route import compact_path, window_path
+from ..scenario.batch import collate, take_rows
+from ..scenario.schema import SIM_STEPS
+from ..sim.engine import Simulation
+from ..vehicle.actions import ACTION_DIMS, expand_action, scale_action
+from ..vehicle.params import DETParams
+from .reward import CaRLReward, RewardConfig, route_completion
+
+OBS_KINDS = ("vector", "raster")
+ENV_CHALLENGES = ("static", "nonreactive")
+
+
+class _GivenAction(ActionPlanner):
+    """The action planner of the environment's simulation: the environment gives each step's action to
+    :meth:`Simulation.step` itself."""
+
+    def __init__(self, pattern: str):
+        self.pattern = pattern
+
+    def act(self, obs):
+        raise RuntimeError("the environment passes its actions to Simulation.step")
+
+
+class WindowSampler:
+    """Draws ``(scene, start, steps)`` windows from a pool of scenarios, seeded (its state is :attr:`generator`)."""
+
+    def __init__(self, pool, window_steps: int, min_steps: int, random_start: bool, seed: int):
+        self.window_steps, self.random_start = window_steps, random_start
+        self.generator = torch.Generator().manual_seed(seed)
+        valid = pool.ego_valid.cpu().numpy()
+        T = valid.shape[1]
+        n = pool.num_steps.cpu().numpy()
+        # run[b, s]: valid samples from s on without a gap (0 where s is invalid)
+        run = np.zeros_like(valid, dtype=np.int64)
+        nxt = np.zeros(valid.shape[0], dtype=np.int64)
+        for s in range(T - 1, -1, -1):
+            nxt = np.where(valid[:, s] & (s < n), nxt + 1, 0)
+            run[:, s] = nxt
+        self.run = torch.from_numpy(run)
+        if random_start:
+            self.starts = self.run > min_steps  # (P, T): a start with at least min_steps steps after it
+        else:
+            start = pool.sim_start.cpu()
+            self.starts = torch.zeros_like(self.run, dtype=torch.bool)
+            self.starts[torch.arange(len(start)), start] = True
+        self.scenes = torch.nonzero(self.starts.any(1)).flatten()
+        if self.scenes.numel() == 0:
+            raise ValueError(f"no scenario has a window of at least {min_steps} steps with a valid recorded ego")
+        self.own_steps = pool.sim_steps.cpu()
+
+    def draw(self, count: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``count`` windows: pool rows, start log indices, planner steps (each ``(count,)`` long, CPU)."""
+        g = self.generator
+        scene = self.scenes[torch.randint(len(self.scenes), (count,), generator=g)]
+        start = torch.multinomial(self.starts[scene].float(), 1, generator=g)[:, 0]
+        if self.random_start:
+            steps = (self.run[scene, start] - 1).clamp_max(self.window_steps)
+        else:
+            steps = self.own_steps[scene].clamp_max(self.window_steps)
+        return scene, start, steps
+
+
+class TruckEnv:
+    """The batched environment (module docstring).  ``scenarios``: a list of
+    :class:`~nutruck.scenario.schema.Scenario` (collated once into the pool); ``pattern``: ``A12``, ``A4``,
+    ``A2-FRO`` or ``A2-RWL``; ``obs``: ``vector`` or ``raster``; ``challenge``: ``static`` or ``nonreactive``."""
+
+    def __init__(self, scenarios, num_envs: int = 64, pattern: str = "A2-FRO", obs: str = "vector", challenge: str = "static",
+                 seed: int = 0, device: str | torch.device = "cpu", window_steps: int = SIM_STEPS, min_steps: int = 30,
+                 random_start: bool = True, reward: RewardConfig | None = None, det_params: DETParams | None = None,
+                 final_obs: bool = False):
+        if pattern not in ACTION_DIMS:
+            raise ValueError(f"unknown action pattern {pattern!r}; expected one of {sorted(ACTION_DIMS)}")
+        if obs not in OBS_KINDS:
+            raise ValueError(f"unknown observation {obs!r}; expected one of {', '.join(OBS_KINDS)}")
+        if challenge not in ENV_CHALLENGES:
+            raise ValueError(f"the training environment runs the challenges {', '.join(ENV_CHALLENGES)}; got {challenge!r} "
+                             "(reactive IDM agents with per-slot resets are not built yet)")
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        if not scenarios:
+            raise ValueError("the environment needs at least one scenario")
+        self.num_envs, self.pattern, self.obs_kind, self.challenge = num_envs, pattern, obs, challenge
+        self.action_dim = ACTION_DIMS[pattern]
+        self.device = torch.device(device)
+        self.window_steps = window_steps
+        self.final_obs = final_obs
+        self.pool = collate(list(scenarios), device=self.device)
+        self.sampler = WindowSampler(self.pool, window_steps, min_steps, random_start, seed)
+        self._given = _GivenAction(pattern)
+        self._det_params = det_params
+        self.reward_config = reward or RewardConfig()
+        self._renderer = self._maps = None
+        if obs == "raster":
+            from ..features.raster import BEVRenderer  # noqa: PLC0415  (same layer; only the raster needs it)
+
+            self._renderer = BEVRenderer()
+            self._maps = self._renderer.prepare(self.pool)
+        self.sim: Simulation | None = None
+        k = self.action_dim
+        M = k + vector_features.MEASUREMENT_DIM
+        self.obs_shapes = {"measurements": (M,), "value": (4,)}
+        self.obs_dtypes = {"measurements": torch.float32, "value": torch.float32}
+        if obs == "vector":
+            self.obs_shapes["vector"] = (vector_features.VECTOR_DIM,)
+            self.obs_dtypes["vector"] = torch.float32
+        else:
+            from ..features.raster import CHANNELS, RASTER_SIZE  # noqa: PLC0415
+
+            self.obs_shapes["raster"] = (len(CHANNELS), RASTER_SIZE, RASTER_SIZE)
+            self.obs_dtypes["raster"] = torch.uint8
+
+    # ----- windows -------------------------------------------------------------------------------------------
+    def _windows(self, count: int):
+        scene, start, steps = self.sampler.draw(count)
+        sub = take_rows(self.pool, scene.to(self.device))
+        sub = dataclasses.replace(sub, sim_start=start.to(self.device), sim_steps=steps.to(self.device))
+        return scene.to(self.device), sub
+
+    def _paths(self, sim: Simulation, rows: torch.Tensor | None = None):
+        b = sim.batch if rows is None else None
+        start = sim.batch.sim_start if rows is None else sim.batch.sim_start[rows]
+        steps = sim.steps if rows is None else sim.steps[rows]
+        exy = sim.expert["xy"] if rows is None else sim.expert["xy"][rows]
+        ev = sim.expert["valid"] if rows is None else sim.expert["valid"][rows]
+        del b
+        return compact_path(*window_path(exy, ev, start, steps, self.window_steps + 1))
+
+    def reset(self, seed: int | None = None) -> dict[str, torch.Tensor]:
+        """Start a new episode in every slot (``seed`` reseeds the window sampler)."""
+        if seed is not None:
+            self.sampler.generator.manual_seed(seed)
+        B = self.num_envs
+        self.scene, batch = self._windows(B)
+        self.sim = Simulation(batch, self._given, None, self.challenge, "det", det_params=self._det_params, horizon=self.window_steps,
+                              resettable=True)
+        f = dict(dtype=self.sim.dtype, device=self.device)
+        self.path = self._paths(self.sim)
+        self.reward = CaRLReward(B, self.device, self.sim.dtype, self.reward_config)
+        self.reward.reset(torch.arange(B, device=self.device), route_completion(self.sim.ego_xy[:, self.sim.K], self.path))
+        self.last_action = torch.zeros(B, self.action_dim, **f)
+        self.prev_steer = torch.zeros(B, **f)
+        self.episode_return = torch.zeros(B, **f)
+        self.episode_length = torch.zeros(B, dtype=torch.long, device=self.device)
+        self._static_load = float(self.sim.veh.params.mass * self.sim.veh.params.gravity / 6)
+        return self._observe()
+
+    def _observe(self, obs=None, lane=None) -> dict[str, torch.Tensor]:
+        sim = self.sim
+        obs = obs if obs is not None else sim.observe(agent_history=False)
+        out = {"measurements": vector_features.measurements(obs, self.last_action, self._static_load, self.prev_steer),
+               "value": self.reward.value_inputs(sim)}
+        if self.obs_kind == "vector":
+            lane = lane if lane is not None else current_lane(obs.batch, obs.ego_xy, obs.ego_heading)
+            out["vector"] = vector_features.vector(obs, lane, self.path)
+        else:
+            out["raster"] = self._renderer.render(obs, self._maps, rows=self.scene)
+        return out
+
+    # ----- one step ------------------------------------------------------------------------------------------
+    def step(self, action: torch.Tensor):
+        """Apply ``action`` ``(B, k)`` in ``[-1, 1]`` for 0.1 s.  Returns ``obs, reward (B,), terminated (B,),
+        truncated (B,), info``."""
+        if self.sim is None:
+            raise RuntimeError("call reset() before step()")
+        sim = self.sim
+        a = torch.as_tensor(action, device=self.device)
+        if a.shape != (self.num_envs, self.action_dim):
+            raise ValueError(f"action of shape {tuple(a.shape)}, expected ({self.num_envs}, {self.action_dim})")
+        a = a.to(sim.dtype)
+        bad = ~torch.isfinite(a).all(-1)
+        a = torch.where(bad[:, None], torch.zeros_like(a), a).clamp(-1.0, 1.0)
+        p = sim.veh.params
+        self.prev_steer = sim.u_prev[:, 6:8].mean(-1)
+        sim.step(scale_action(self.pattern, a, p.torque_drive_max, p.torque_brake_max))
+        self.last_action = a
+        obs = sim.observe(agent_history=False)
+        lane = current_lane(obs.batch, obs.ego_xy, obs.ego_heading)
+        reward, terminated, parts = self.reward(sim, obs, lane, self.path)
+        terminated = terminated | bad
+        truncated = (sim.t >= sim.steps) & ~terminated
+        done = terminated | truncated
+        self.episode_return += reward
+        self.episode_length += 1
+        info = {"episode_return": self.episode_return.clone(), "episode_length": self.episode_length.clone(),
+                "route_completion": parts["route_completion"], "collision": parts["collision"], "off_road": parts["off_road"],
+                "done": done, "reward_parts": parts}
+        if self.final_obs and bool(done.any()):
+            info["final_obs"] = self._observe(obs, lane)
+        if bool(done.any()):
+            rows = done.nonzero().flatten()
+            self._restart(rows)
+            out = self._observe()
+        else:
+            out = self._observe(obs, lane)
+        return out, reward.float(), terminated, truncated, info
+
+    def _restart(self, rows: torch.Tensor) -> None:
+        scene, windows = self._windows(rows.numel())
+        sim = self.sim
+        sim.reset_rows(rows, windows)
+        self.scene[rows] = scene
+        pts, ok, cum = self._paths(sim, rows)
+        for dst, src in zip(self.path, (pts, ok, cum)):
+            dst[rows] = src
+        self.reward.reset(rows, route_completion(sim.ego_xy[rows, sim.K], (pts, ok, cum)))
+        self.last_action[rows] = 0.0
+        self.prev_steer[rows] = 0.0
+        self.episode_return[rows] = 0.0
+        self.episode_length[rows] = 0
+
+    # ----- resume --------------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """The sampler's state; after :meth:`load_state_dict` and :meth:`reset` the windows drawn continue."""
+        return {"sampler": self.sampler.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.sampler.generator.set_state(state["sampler"])
+
+
+def expanded(pattern: str, action: torch.Tensor, params: DETParams) -> torch.Tensor:
+    """The 12 wheel controls ``(B, 12)`` a normalised ``action`` ``(B, k)`` commands (before the actuator limits)."""
+    return expand_action(pattern, scale_action(pattern, action, params.torque_drive_max, params.torque_brake_max))

@@ -1,0 +1,230 @@
+"""CaRL's reward as its default configuration computes it, batched over the environment's slots, with the truck's
+footprint.
+
+``r_t = 100 * dRC_t * prod(soft factors) * (0 if terminated)`` (CaRL's "regular" accumulation, ``reward_factor``
+100, no terminal penalties):
+
+* ``dRC``: the increase of route completion, the ego centre's projection on the recorded ego path over the window
+  divided by its length (``route_completion_type: human``), monotone;
+* hard constraints, which terminate the episode: a collision with a moving agent (``collision_type:
+  non_stationary``: a vehicle, pedestrian or bicycle faster than 0.05 m/s whose box overlaps the ego's), any
+  corner of the ego's box outside the drivable area (threshold 0 m); red lights are off by default in CaRL;
+* soft factors in ``[0, 1]``: lane-centre distance (``1 - 0.5 * clip((d_c - 0.5) / (d_c + d_b - 0.5), 0, 1)``, on a
+  lane, not a connector; ``d_c`` to its centreline, ``d_b`` to the nearer boundary), too fast (``1 - overspeed /
+  2.23 m/s``, at least 0), off route (0 while the ego's centre is off the route lanes and the expert's is on
+  them), comfort (the share of nuPlan's six comfort checks that hold, latched), TTC (0.5 once a constant-velocity
+  projection of the ego and an object overlap within 1 s at 0.2 s steps, latched for the episode);
+* optional (off by default, so that the paper is reproduced): a rollover factor ``1 - clip((max |LTR| -
+  s_safe) / (s_max - s_safe), 0, 1)`` over the last interval, NRS's thresholds.
+
+Readings of CaRL's code that differ, on purpose or by necessity (``docs/learning.md``): comfort is checked on the
+episode's last 2 s with nuPlan's filters (:func:`nutruck.metrics.comfort.comfort_checks`) and latched per check,
+where CaRL refilters the whole episode every step; TTC tests every object (CaRL's v2 builds a relevance filter and
+then uses all tracks too) at the box-centre speed; the route test uses the route lanes' polygons (CaRL's v1: the
+route roadblocks' polygons, whose union they are).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..features.lanes import CurrentLane
+from ..features.route import project
+from ..geometry import box_corners, boxes_overlap, points_in_polygons_sparse, polygon_bounds
+from ..metrics.comfort import CHECKS, comfort_checks
+from ..metrics.config import MetricConfig
+from ..metrics.ttc import first_overlap_step
+from ..scenario.schema import AGENT_TYPES, DT
+
+COMFORT_WINDOW = 20
+"""Samples (2 s) of the episode on which the comfort checks run each step."""
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    reward_factor: float = 100.0
+    lane_distance_threshold: float = 0.5  # m
+    max_overspeed: float = 2.23  # m/s
+    moving_speed: float = 5e-2  # m/s: a colliding agent faster than this terminates the episode
+    ttc_horizon_steps: int = 5  # 0.2 s steps: the projections at 0.2, 0.4, ..., 1.0 s
+    ttc_step: float = 0.2  # s
+    ttc_fail: float = 0.5
+    ttc_stopped_speed: float = 5e-3  # m/s: a slower ego never fails TTC
+    rollover: bool = False
+    """Multiply the reward by the rollover factor (not in CaRL; off to reproduce the paper)."""
+    s_safe: float = 0.5
+    s_max: float = 0.9
+
+
+class CaRLReward:
+    """The reward's per-slot state (route completion so far, the latched TTC and comfort failures) and its rule."""
+
+    def __init__(self, num_envs: int, device, dtype, config: RewardConfig | None = None, metric_config: MetricConfig | None = None):
+        self.config = config or RewardConfig()
+        self.metric_config = metric_config or MetricConfig()
+        self.rc = torch.zeros(num_envs, dtype=dtype, device=device)
+        self.ttc_failed = torch.zeros(num_envs, dtype=torch.bool, device=device)
+        self.comfort_bad = torch.zeros(num_envs, len(CHECKS), dtype=torch.bool, device=device)
+
+    def reset(self, rows: torch.Tensor, rc0: torch.Tensor) -> None:
+        """New episodes in ``rows``, starting at route completion ``rc0`` ``(R,)`` (the ego's projection at the start)."""
+        self.rc[rows] = rc0
+        self.ttc_failed[rows] = False
+        self.comfort_bad[rows] = False
+
+    def __call__(self, sim, obs, lane: CurrentLane, path) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """The reward ``(B,)``, the termination ``(B,)`` bool and the components, for the state ``obs`` that
+        :meth:`Simulation.step` just reached (``sim`` the :class:`~nutruck.sim.engine.Simulation`)."""
+        c, batch = self.config, obs.batch
+        dtype = obs.ego_xy.dtype
+        rc_now = route_completion(obs.ego_xy, path)
+        d_rc = (rc_now - self.rc).clamp_min(0.0)
+        self.rc = torch.maximum(self.rc, rc_now)
+
+        corners = box_corners(obs.ego_xy, obs.ego_heading, obs.ego_size[:, 0], obs.ego_size[:, 1])  # (B, 4, 2)
+        collision = _moving_collision(obs, corners, c.moving_speed)
+        off_road = ~_in_drivable(batch, corners).all(-1)
+        terminated = collision | off_road | sim.failed
+
+        # soft factors
+        norm = ((lane.center_distance - c.lane_distance_threshold)
+                / (lane.center_distance + lane.boundary_distance - c.lane_distance_threshold + 1e-6)).clamp(0.0, 1.0)
+        on_lane = (lane.index >= 0) & ~lane.is_connector
+        lane_f = torch.where(on_lane, 1.0 - 0.5 * norm, torch.ones_like(norm))
+        speed = torch.linalg.norm(obs.ego_vel, dim=-1)
+        i = lane.index.clamp_min(0)[:, None]
+        limit = batch.lane_speed_limit.gather(1, i)[:, 0].to(dtype)
+        has_limit = (lane.index >= 0) & ~batch.lane_speed_limit_is_default.gather(1, i)[:, 0]
+        fast_f = torch.where(has_limit & (speed > limit), (1.0 - (speed - limit) / max(c.max_overspeed, 1e-3)).clamp_min(0.0),
+                             torch.ones_like(speed))
+        route_f = _route_factor(obs, lane, sim)
+        comfort_f = self._comfort(sim)
+        self.ttc_failed |= _ttc_fails(obs, corners, c)
+        ttc_f = torch.where(self.ttc_failed, torch.full_like(speed, c.ttc_fail), torch.ones_like(speed))
+        soft = lane_f * fast_f * route_f * comfort_f * ttc_f
+        out = {"route_completion": self.rc.clone(), "d_rc": d_rc, "collision": collision, "off_road": off_road,
+               "lane_distance": lane_f, "too_fast": fast_f, "off_route": route_f, "comfort": comfort_f, "ttc": ttc_f}
+        if c.rollover:
+            ltr = _interval_ltr(sim)
+            roll_f = 1.0 - ((ltr - c.s_safe) / (c.s_max - c.s_safe)).clamp(0.0, 1.0)
+            soft = soft * roll_f
+            out["rollover"] = roll_f
+        reward = c.reward_factor * d_rc * soft * (~terminated).to(dtype)
+        return reward, terminated, out
+
+    def _comfort(self, sim) -> torch.Tensor:
+        """Latch the comfort checks that fail on the episode's last ``COMFORT_WINDOW`` samples; the share that holds."""
+        K, t = sim.K, sim.t
+        W = COMFORT_WINDOW
+        n = (t + 1).clamp_max(W)  # samples of the episode so far, up to W
+        j = (t + 1 - n)[:, None] + torch.arange(W, device=t.device)[None]  # window samples, the n valid ones first
+        valid = torch.arange(W, device=t.device)[None] < n[:, None]
+        j = (K + j).clamp_max(sim.ego_xy.shape[1] - 1)
+        b = sim._rows[:, None]
+        accel, heading, yaw = sim.ego_accel[b, j], sim.ego_heading[b, j], sim.ego_yaw_rate[b, j]
+        zero = torch.zeros_like
+        accel = torch.where(valid[..., None], accel, zero(accel))
+        heading = torch.where(valid, heading, heading[:, :1].expand_as(heading))
+        yaw = torch.where(valid, yaw, zero(yaw))
+        checks = comfort_checks(accel, heading, yaw, valid, n, DT, sim.rear_axle_to_center, self.metric_config, False)
+        fails = torch.stack([checks[name] == 0 for name in CHECKS], -1)  # NaN (too few samples) is no failure
+        self.comfort_bad |= fails
+        return 1.0 - self.comfort_bad.sum(-1).to(sim.dtype) / len(CHECKS)
+
+    def value_inputs(self, sim) -> torch.Tensor:
+        """``(B, 4)`` CaRL's critic-only measurements: remaining time, remaining route, comfort and TTC scores."""
+        dtype = sim.dtype
+        remaining = 1.0 - sim.t.to(dtype) / sim.steps.clamp_min(1).to(dtype)
+        comfort = 1.0 - self.comfort_bad.sum(-1).to(dtype) / len(CHECKS)
+        ttc = torch.where(self.ttc_failed, torch.full_like(comfort, self.config.ttc_fail), torch.ones_like(comfort))
+        return torch.stack([remaining, 1.0 - self.rc, comfort, ttc], -1).float()
+
+
+def route_completion(xy: torch.Tensor, path) -> torch.Tensor:
+    """``(B,)`` the projection of ``xy`` on the compact path ``(points, ok, cum)`` over its length (0 for a path
+    of no length)."""
+    pts, ok, cum = path
+    total = cum.gather(1, (ok.sum(1, keepdim=True) - 1).clamp_min(0))[:, 0]
+    s = project(xy, pts, ok, cum)
+    return torch.where(total > 1e-6, s / total.clamp_min(1e-6), torch.zeros_like(s)).clamp(0.0, 1.0)
+
+
+def _moving_collision(obs, corners: torch.Tensor, moving_speed: float) -> torch.Tensor:
+    """``(B,)`` the ego's box overlaps a moving agent's (a vehicle, pedestrian or bicycle above ``moving_speed``)."""
+    agent = torch.zeros_like(obs.agent_valid)
+    for kind in AGENT_TYPES:
+        agent |= obs.agent_type == int(kind)
+    speed = torch.linalg.norm(obs.agent_vel, dim=-1)
+    reach = 0.5 * (torch.linalg.norm(obs.ego_size[:, :2], dim=-1)[:, None] + torch.linalg.norm(obs.agent_size[..., :2], dim=-1))
+    near = torch.linalg.norm(obs.agent_xy - obs.ego_xy[:, None], dim=-1) <= reach
+    cand = obs.agent_valid & agent & (speed > moving_speed) & near
+    bi, ai = cand.nonzero(as_tuple=True)
+    hit = torch.zeros(obs.batch_size, dtype=torch.bool, device=corners.device)
+    if bi.numel():
+        ac = box_corners(obs.agent_xy[bi, ai], obs.agent_heading[bi, ai], obs.agent_size[bi, ai, 0], obs.agent_size[bi, ai, 1])
+        hit = torch.zeros(obs.batch_size, dtype=torch.long, device=corners.device).index_add_(0, bi, boxes_overlap(corners[bi], ac).long()) > 0
+    return hit
+
+
+def _in_drivable(batch, corners: torch.Tensor) -> torch.Tensor:
+    """``(B, 4)`` each corner lies in a lane polygon, a drivable-area polygon or an intersection."""
+    dtype = corners.dtype
+    inside = points_in_polygons_sparse(corners, batch.lane_polygon.to(dtype), batch.lane_polygon_valid, bounds=batch.lane_bounds).any(-1)
+    for polys, valid, bounds in ((batch.drivable_polygons, batch.drivable_point_valid, batch.drivable_bounds),
+                                 (batch.intersection_polygons, batch.intersection_point_valid, batch.intersection_bounds)):
+        if polys is not None and polys.shape[1]:
+            if bounds is None:
+                bounds = polygon_bounds(polys, valid)
+            inside |= points_in_polygons_sparse(corners, polys.to(dtype), valid, bounds=bounds).any(-1)
+    return inside
+
+
+def _route_factor(obs, lane: CurrentLane, sim) -> torch.Tensor:
+    """``(B,)`` 0 where the ego's centre is off the route's lanes while the recorded ego's (at the same time) is on
+    them, else 1."""
+    batch = obs.batch
+    ego_on = (lane.in_lanes & batch.lane_on_route).any(-1)
+    j = sim.K + sim.t.clamp_max(sim.N)
+    b = sim._rows
+    expert_xy = sim.expert["xy"][b, sim.buf_index[b, j]]
+    expert_ok = sim.expert["valid"][b, sim.buf_index[b, j]] & sim.buf_inside[b, j]
+    inside = points_in_polygons_sparse(expert_xy[:, None].to(obs.ego_xy.dtype), batch.lane_polygon.to(obs.ego_xy.dtype),
+                                       batch.lane_polygon_valid, bounds=batch.lane_bounds)[:, 0]
+    expert_on = (inside & batch.lane_on_route).any(-1) & expert_ok
+    return torch.where(~ego_on & expert_on, torch.zeros_like(obs.ego_heading), torch.ones_like(obs.ego_heading))
+
+
+def _ttc_fails(obs, corners: torch.Tensor, c: RewardConfig) -> torch.Tensor:
+    """``(B,)`` the ego and an object, both moved at constant velocity (the ego along its heading at its speed,
+    agents along their box heading at their speed, static objects not at all), overlap at one of the
+    ``ttc_horizon_steps`` steps of ``ttc_step`` seconds."""
+    B = obs.batch_size
+    speed = torch.linalg.norm(obs.ego_vel, dim=-1)
+    ego_v = speed[:, None] * torch.stack([torch.cos(obs.ego_heading), torch.sin(obs.ego_heading)], -1)
+    agent = torch.zeros_like(obs.agent_valid)
+    for kind in AGENT_TYPES:
+        agent |= obs.agent_type == int(kind)
+    a_speed = torch.where(agent, torch.linalg.norm(obs.agent_vel, dim=-1), torch.zeros_like(obs.agent_heading))
+    a_v = a_speed[..., None] * torch.stack([torch.cos(obs.agent_heading), torch.sin(obs.agent_heading)], -1)
+    horizon = c.ttc_step * c.ttc_horizon_steps
+    reach = 0.5 * (torch.linalg.norm(obs.ego_size[:, :2], dim=-1)[:, None] + torch.linalg.norm(obs.agent_size[..., :2], dim=-1))
+    reach = reach + horizon * (speed[:, None] + a_speed)
+    near = torch.linalg.norm(obs.agent_xy - obs.ego_xy[:, None], dim=-1) <= reach
+    cand = obs.agent_valid & near & (speed > c.ttc_stopped_speed)[:, None]
+    bi, ai = cand.nonzero(as_tuple=True)
+    fail = torch.zeros(B, dtype=torch.bool, device=corners.device)
+    if bi.numel():
+        ac = box_corners(obs.agent_xy[bi, ai], obs.agent_heading[bi, ai], obs.agent_size[bi, ai, 0], obs.agent_size[bi, ai, 1])
+        shift = (a_v[bi, ai] - ego_v[bi]) * c.ttc_step
+        first = first_overlap_step(corners[bi], ac, shift, c.ttc_horizon_steps)
+        fail = torch.zeros(B, dtype=torch.long, device=corners.device).index_add_(0, bi, (first < c.ttc_horizon_steps).long()) > 0
+    return fail
+
+
+def _interval_ltr(sim) -> torch.Tensor:
+    """``(B,)`` max |LTR| over the substeps of the interval just simulated."""
+    S, N = sim.S, sim.N
+    k = (sim.t - 1).clamp(0, max(N - 1, 0))
+    return sim.ltr.view(sim.B, N, S)[sim._rows, k].abs().amax(-1)
