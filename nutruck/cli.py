@@ -155,6 +155,7 @@ CHALLENGE_HELP = "static | nonreactive | reactive | all (repeatable)."
 @app.command("benchmark")
 def benchmark(
     planner: str = typer.Option(..., "--planner", help="Planner name (nutruck.planning.PLANNERS)."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="A learned planner's policy file (carl: from `nutruck train carl`)."),
     controller: Optional[str] = typer.Option(None, "--controller", help="Controller name (nutruck.control.CONTROLLERS); none for action planners."),
     controller_param: Optional[List[str]] = typer.Option(
         None, "--controller-param", help="KEY=VALUE overriding a parameter of nutruck/control/controllers.yaml (repeatable; lists comma-separated)."),
@@ -175,7 +176,7 @@ def benchmark(
 ) -> None:
     """Simulate and score a planner (and controller) on the challenges; resumes an interrupted run."""
     from .benchmark.kept_list import apply_kept_list, cached_entries, read_kept_list
-    from .benchmark.runner import DTYPES, RunConfigError, check_names, run_benchmark
+    from .benchmark.runner import DTYPES, RunConfigError, check_names, planner_options, run_benchmark
     from .control import ControllerConfigError
     from .control.config import parse_overrides
     from .datatypes import CHALLENGES, VEHICLES
@@ -194,7 +195,8 @@ def benchmark(
         _fail(f"unknown dtype {dtype!r}; choose {' or '.join(DTYPES)}")
     try:
         overrides = parse_overrides(controller_param)
-        check_names(planner, controller, vehicle, overrides)
+        options = planner_options(planner, checkpoint)
+        check_names(planner, controller, vehicle, overrides, options)
     except KeyError as e:
         _fail(str(e.args[0]))
     except (ControllerConfigError, ValueError) as e:
@@ -219,7 +221,7 @@ def benchmark(
         result = run_benchmark(
             planner, controller, challenges, scenarios, out, batch_size=batch_size, workers=workers,
             ray_address=ray_address, device=device, save_rollouts=not no_rollouts, vehicle=vehicle, dtype=dtype,
-            run_info=run_info, console=console, controller_params=overrides,
+            run_info=run_info, console=console, controller_params=overrides, planner_options=options,
         )
     except (ScenarioError, RunConfigError, KeyError, ValueError) as e:
         _fail(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
@@ -370,3 +372,70 @@ def main() -> None:  # pragma: no cover
 
 if __name__ == "__main__":  # pragma: no cover
     main()
+
+
+train_app = typer.Typer(no_args_is_help=True, help="Train learned planners in nuTruck.")
+app.add_typer(train_app, name="train")
+
+PATTERNS = {"a12": "A12", "a4": "A4", "a2-fro": "A2-FRO", "a2-rwl": "A2-RWL"}
+
+
+@train_app.command("carl")
+def train_carl_cmd(
+    pattern: str = typer.Option("a2-fro", "--pattern", help="Action pattern: a12 | a4 | a2-fro | a2-rwl."),
+    obs: str = typer.Option("vector", "--obs", help="Observation: vector | raster."),
+    steps: int = typer.Option(1_000_000, "--steps", min=1, help="Environment steps to train for (all slots counted)."),
+    out: Path = typer.Option(..., "--out", help="Run folder (checkpoints/, train.csv, evals.csv, policy.pt, TensorBoard logs); rerun to resume."),
+    seed: int = typer.Option(1, "--seed", help="Seeds the network, the sampling and the scenario windows."),
+    num_envs: int = typer.Option(256, "--num-envs", min=1, help="Scenario slots stepped together (must divide the PPO batch of 4096)."),
+    challenge: str = typer.Option("static", "--challenge", help="Training challenge: static | nonreactive."),
+    paths: Optional[List[Path]] = typer.Option(None, "--data", help="Scenes to train on (default: data/)."),
+    reassign_ego: int = typer.Option(1000, "--reassign-ego", min=0, help="Add up to N ego-reassigned scenarios per scene to the training pool."),
+    eval_interval: int = typer.Option(10, "--eval-interval", min=0, help="Updates between evaluations on the kept shipped scenes (0: at the end only)."),
+    hidden: int = typer.Option(256, "--hidden", min=8, help="Width of the network's MLPs (256: CaRL's)."),
+    lr: float = typer.Option(2.5e-4, "--lr", help="Adam learning rate (annealed linearly to 0)."),
+    device: str = typer.Option("cpu", "--device", help="Torch device."),
+) -> None:
+    """Train CaRL (PPO, Beta policy) with an action pattern in the batched DET environment; resumes an interrupted run."""
+    from .benchmark.kept_list import feasible_scenarios
+    from .learning.carl import train_carl
+    from .scenario.schema import ScenarioError
+
+    if pattern.lower() not in PATTERNS:
+        _fail(f"unknown pattern {pattern!r}; choose from {', '.join(PATTERNS)}")
+    if obs not in ("vector", "raster"):
+        _fail(f"unknown observation {obs!r}; choose vector or raster")
+    if challenge not in ("static", "nonreactive"):
+        _fail(f"training runs the static or nonreactive challenge, not {challenge!r}")
+    _check_device(device)
+    try:
+        base, _ = _benchmark_scenarios(paths, None, 0)
+        if reassign_ego:
+            from .scenario.reassign import reassigned_scenarios
+
+            train_pool = base + [r for s in base for r in reassigned_scenarios(s, max_per_scene=reassign_ego)]
+        else:
+            train_pool = base
+        eval_set = feasible_scenarios(base)[0]
+        console.print(f"training pool: {len(train_pool)} scenarios; evaluation: the {len(eval_set)} scenes the filter keeps (static)")
+        train_carl(train_pool, eval_set, out, pattern=PATTERNS[pattern.lower()], obs=obs, challenge=challenge, steps=steps,
+                   num_envs=num_envs, seed=seed, eval_interval=eval_interval, ppo={"hidden": hidden, "learning_rate": lr},
+                   env_options={"device": device})
+    except (ScenarioError, ValueError) as e:
+        _fail(str(e))
+    console.print(f"wrote {out / 'policy.pt'} (use: nutruck benchmark --planner carl --checkpoint {out / 'policy.pt'} ...)")
+
+
+@app.command("train-curves")
+def train_curves_cmd(
+    runs: List[Path] = typer.Argument(..., help="Training run folders (each with evals.csv)."),
+    out: Path = typer.Option(..., "--out", help="The figure (PNG)."),
+) -> None:
+    """EPAR, NRS and CLS-Safe against training steps for several runs (the paper's scaling figure)."""
+    from .report.curves import plot_training_curves
+
+    missing = [str(r) for r in runs if not (Path(r) / "evals.csv").is_file()]
+    if missing:
+        _fail(f"no evals.csv in {', '.join(missing)}")
+    plot_training_curves(runs, out)
+    console.print(f"wrote {out}")

@@ -44,6 +44,7 @@ import torch
 from .. import _kernels
 from ..control import build_controller
 from ..datatypes import CHALLENGES, VEHICLES
+from ..datatypes.interfaces import ActionPlanner
 from ..metrics import ZERO_WHEN_FAILED, compute_metrics, summarize
 from ..planning import PLANNERS
 from ..scenario.batch import collate
@@ -109,7 +110,7 @@ def _atomic_write_bytes(path: Path, write) -> None:
 # ----------------------------------------------------------------------------------------------------------
 # run.json: one planner / controller / vehicle / dtype per run directory, and what produced it
 
-RUN_KEYS = ("planner", "controller", "controller_params", "vehicle", "dtype")
+RUN_KEYS = ("planner", "planner_options", "controller", "controller_params", "vehicle", "dtype")
 """What every row of a run directory shares; a later call with other values is refused."""
 
 
@@ -158,6 +159,7 @@ def _check_run_config(out_dir: Path, config: dict) -> dict:
         stored = read_run_config(out_dir)
         stored.setdefault("dtype", "float32")  # run directories written before the dtype was recorded
         stored.setdefault("controller_params", config["controller_params"])  # ... and before the controller parameters
+        stored.setdefault("planner_options", {})  # ... and before planners took options (a checkpoint)
         for key in RUN_KEYS:
             if stored.get(key) != config[key]:
                 raise RunConfigError(
@@ -198,19 +200,39 @@ def read_run_config(run_dir: Path) -> dict:
 # one batch: simulate, score, turn into rows and rollouts (runs in the driver or in a Ray worker)
 
 
-def _build_planner(name: str):
+def _build_planner(name: str, options: dict | None = None):
     if name not in PLANNERS:
         raise KeyError(f"unknown planner {name!r}; known: {', '.join(sorted(PLANNERS))}")
     entry = PLANNERS[name]
-    return entry() if callable(entry) else entry
+    kwargs = {k: v for k, v in (options or {}).items() if k != "sha256"}
+    return entry(**kwargs) if callable(entry) else entry
 
 
-def check_names(planner: str, controller: str | None, vehicle: str = "det", controller_params: dict | None = None) -> dict:
+def planner_options(planner: str, checkpoint: str | Path | None = None) -> dict:
+    """The planner's options as a run stores them: a learned planner's checkpoint path and the SHA-256 of its file
+    (a run directory never mixes the results of two policies)."""
+    if checkpoint is None:
+        return {}
+    path = Path(checkpoint).resolve()
+    if not path.is_file():
+        raise ValueError(f"{checkpoint}: no such checkpoint file")
+    return {"checkpoint": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+
+
+def check_names(planner: str, controller: str | None, vehicle: str = "det", controller_params: dict | None = None,
+                options: dict | None = None) -> dict:
     """Fail before the run (not once per scenario) on a planner or controller that does not exist, a controller
-    for the other vehicle, or a controller parameter that does not exist or has a bad value.  Returns the
+    for the other vehicle, or a controller parameter that does not exist or has a bad value, and on planner
+    options the planner refuses (a learned planner without its checkpoint, or a bad one).  Returns the
     controller's parameters in use (``{}`` for none)."""
     if planner not in PLANNERS:
         raise KeyError(f"unknown planner {planner!r}; known: {', '.join(sorted(PLANNERS))}")
+    if options or getattr(PLANNERS[planner], "needs_options", False):
+        built = _build_planner(planner, options)  # raises ValueError on a missing or bad checkpoint
+        if isinstance(built, ActionPlanner) and controller is not None:
+            raise ValueError(f"planner {planner!r} drives the wheels itself (pattern {built.pattern}); pass no --controller")
+        if isinstance(built, ActionPlanner) and vehicle != "det":
+            raise ValueError(f"planner {planner!r} drives the DET's wheels; it cannot run --vehicle {vehicle}")
     if controller is None:
         if controller_params:
             raise ValueError("controller parameters given without a controller")
@@ -231,7 +253,7 @@ def _to_numpy(v) -> np.ndarray:
 def _simulate_and_score(scenarios: list[Scenario], spec: dict) -> tuple[dict[str, np.ndarray], object]:
     """Simulate one batch and compute its metrics: ``{metric: (B,) float64}`` and the SimHistory."""
     batch = collate(scenarios, dtype=getattr(torch, spec.get("dtype", "float32")), device=spec["device"])
-    planner = _build_planner(spec["planner"])
+    planner = _build_planner(spec["planner"], spec.get("planner_options"))
     controller = build_controller(spec["controller"], spec.get("controller_params")) if spec["controller"] else None
     history = simulate(batch, planner, controller, challenge=spec["challenge"], vehicle=spec["vehicle"])
     metrics = {k: _to_numpy(v) for k, v in compute_metrics(history, batch).items()}
@@ -450,6 +472,7 @@ def run_benchmark(
     run_info: dict | None = None,
     console=None,
     controller_params: dict | None = None,
+    planner_options: dict | None = None,
 ) -> BenchmarkResult:
     """Simulate and score every (challenge, scenario) pair not yet finished in ``out_dir``.
 
@@ -478,8 +501,9 @@ def run_benchmark(
         raise ValueError(f"unknown vehicle {vehicle!r}; choose {' or '.join(VEHICLES)}")
     if dtype not in DTYPES:
         raise ValueError(f"unknown dtype {dtype!r}; choose {' or '.join(DTYPES)}")
-    used = check_names(planner, controller, vehicle, controller_params)
-    config = {"planner": planner, "controller": controller, "controller_params": _jsonable(used), "vehicle": vehicle,
+    options = _jsonable(planner_options or {})
+    used = check_names(planner, controller, vehicle, controller_params, options)
+    config = {"planner": planner, "planner_options": options, "controller": controller, "controller_params": _jsonable(used), "vehicle": vehicle,
               "dtype": dtype, "challenges": challenges, **(run_info or {})}
     stored = _check_run_config(out_dir, config)
 
@@ -488,7 +512,8 @@ def run_benchmark(
     tasks = []
     for c in challenges:
         pending = [s for s in scenarios if (c, s.id) not in finished]
-        spec = {"planner": planner, "controller": controller, "controller_params": dict(controller_params or {}), "challenge": c,
+        spec = {"planner": planner, "planner_options": options, "controller": controller,
+                "controller_params": dict(controller_params or {}), "challenge": c,
                 "vehicle": vehicle, "device": device, "dtype": dtype, "save_rollouts": save_rollouts}
         tasks += [(spec, b) for b in _batches(pending, batch_size)]
     total = len(scenarios) * len(challenges)

@@ -41,6 +41,8 @@ class CurrentLane:
 def _segment_distance(p: torch.Tensor, line: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """For points ``p`` ``(M, 2)`` and polylines ``line`` ``(M, P, 2)`` (``valid`` ``(M, P)``): the distance to the
     polyline, the signed lateral offset (left positive) and the direction of the nearest segment."""
+    n = int(valid.sum(1).max().item()) if valid.numel() else 0  # the valid points come first: drop the padding
+    line, valid = line[:, : max(n, 2)], valid[:, : max(n, 2)]
     a, b = line[:, :-1], line[:, 1:]
     ok = valid[:, :-1] & valid[:, 1:]
     d = b - a

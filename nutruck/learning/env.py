@@ -26,17 +26,15 @@ import numpy as np
 import torch
 
 from ..datatypes.interfaces import ActionPlanner
-from ..features import vector as vector_features
+from ..features.builder import OBS_KINDS, ObservationBuilder
 from ..features.lanes import current_lane
-from ..features.route import compact_path, window_path
 from ..scenario.batch import collate, take_rows
 from ..scenario.schema import SIM_STEPS
 from ..sim.engine import Simulation
 from ..vehicle.actions import ACTION_DIMS, expand_action, scale_action
-from ..vehicle.params import DETParams
+from ..vehicle.params import DETParams, load_params
 from .reward import CaRLReward, RewardConfig, route_completion
 
-OBS_KINDS = ("vector", "raster")
 ENV_CHALLENGES = ("static", "nonreactive")
 
 
@@ -98,7 +96,7 @@ class TruckEnv:
     def __init__(self, scenarios, num_envs: int = 64, pattern: str = "A2-FRO", obs: str = "vector", challenge: str = "static",
                  seed: int = 0, device: str | torch.device = "cpu", window_steps: int = SIM_STEPS, min_steps: int = 30,
                  random_start: bool = True, reward: RewardConfig | None = None, det_params: DETParams | None = None,
-                 final_obs: bool = False):
+                 final_obs: bool = False, max_points: int = 32):
         if pattern not in ACTION_DIMS:
             raise ValueError(f"unknown action pattern {pattern!r}; expected one of {sorted(ACTION_DIMS)}")
         if obs not in OBS_KINDS:
@@ -115,30 +113,18 @@ class TruckEnv:
         self.device = torch.device(device)
         self.window_steps = window_steps
         self.final_obs = final_obs
-        self.pool = collate(list(scenarios), device=self.device)
+        # the map at up to max_points vertices per lane (128 in the benchmark): the reward's lane distances and
+        # the observation are then within about a centimetre, and each step tests a quarter of the segments
+        self.pool = collate(list(scenarios), device=self.device, max_points=max_points)
         self.sampler = WindowSampler(self.pool, window_steps, min_steps, random_start, seed)
         self._given = _GivenAction(pattern)
         self._det_params = det_params
         self.reward_config = reward or RewardConfig()
-        self._renderer = self._maps = None
-        if obs == "raster":
-            from ..features.raster import BEVRenderer  # noqa: PLC0415  (same layer; only the raster needs it)
-
-            self._renderer = BEVRenderer()
-            self._maps = self._renderer.prepare(self.pool)
         self.sim: Simulation | None = None
-        k = self.action_dim
-        M = k + vector_features.MEASUREMENT_DIM
-        self.obs_shapes = {"measurements": (M,), "value": (4,)}
-        self.obs_dtypes = {"measurements": torch.float32, "value": torch.float32}
-        if obs == "vector":
-            self.obs_shapes["vector"] = (vector_features.VECTOR_DIM,)
-            self.obs_dtypes["vector"] = torch.float32
-        else:
-            from ..features.raster import CHANNELS, RASTER_SIZE  # noqa: PLC0415
-
-            self.obs_shapes["raster"] = (len(CHANNELS), RASTER_SIZE, RASTER_SIZE)
-            self.obs_dtypes["raster"] = torch.uint8
+        p = det_params or load_params()  # the shipped det_params.yaml
+        self.builder = ObservationBuilder(obs, self.action_dim, p.mass * p.gravity / 6)
+        self.builder.prepare(self.pool)
+        self.obs_shapes, self.obs_dtypes = self.builder.shapes, self.builder.dtypes
 
     # ----- windows -------------------------------------------------------------------------------------------
     def _windows(self, count: int):
@@ -147,14 +133,9 @@ class TruckEnv:
         sub = dataclasses.replace(sub, sim_start=start.to(self.device), sim_steps=steps.to(self.device))
         return scene.to(self.device), sub
 
-    def _paths(self, sim: Simulation, rows: torch.Tensor | None = None):
-        b = sim.batch if rows is None else None
-        start = sim.batch.sim_start if rows is None else sim.batch.sim_start[rows]
-        steps = sim.steps if rows is None else sim.steps[rows]
-        exy = sim.expert["xy"] if rows is None else sim.expert["xy"][rows]
-        ev = sim.expert["valid"] if rows is None else sim.expert["valid"][rows]
-        del b
-        return compact_path(*window_path(exy, ev, start, steps, self.window_steps + 1))
+    def _paths(self, sim: Simulation, rows: torch.Tensor):
+        return self.builder.paths(sim.expert["xy"][rows], sim.expert["valid"][rows], sim.batch.sim_start[rows], sim.steps[rows],
+                                  self.window_steps + 1)
 
     def reset(self, seed: int | None = None) -> dict[str, torch.Tensor]:
         """Start a new episode in every slot (``seed`` reseeds the window sampler)."""
@@ -165,27 +146,19 @@ class TruckEnv:
         self.sim = Simulation(batch, self._given, None, self.challenge, "det", det_params=self._det_params, horizon=self.window_steps,
                               resettable=True)
         f = dict(dtype=self.sim.dtype, device=self.device)
-        self.path = self._paths(self.sim)
+        self.path = self._paths(self.sim, torch.arange(B, device=self.device))
         self.reward = CaRLReward(B, self.device, self.sim.dtype, self.reward_config)
         self.reward.reset(torch.arange(B, device=self.device), route_completion(self.sim.ego_xy[:, self.sim.K], self.path))
         self.last_action = torch.zeros(B, self.action_dim, **f)
         self.prev_steer = torch.zeros(B, **f)
         self.episode_return = torch.zeros(B, **f)
         self.episode_length = torch.zeros(B, dtype=torch.long, device=self.device)
-        self._static_load = float(self.sim.veh.params.mass * self.sim.veh.params.gravity / 6)
         return self._observe()
 
     def _observe(self, obs=None, lane=None) -> dict[str, torch.Tensor]:
         sim = self.sim
         obs = obs if obs is not None else sim.observe(agent_history=False)
-        out = {"measurements": vector_features.measurements(obs, self.last_action, self._static_load, self.prev_steer),
-               "value": self.reward.value_inputs(sim)}
-        if self.obs_kind == "vector":
-            lane = lane if lane is not None else current_lane(obs.batch, obs.ego_xy, obs.ego_heading)
-            out["vector"] = vector_features.vector(obs, lane, self.path)
-        else:
-            out["raster"] = self._renderer.render(obs, self._maps, rows=self.scene)
-        return out
+        return self.builder(obs, self.last_action, self.prev_steer, self.reward.value_inputs(sim), self.path, lane=lane, rows=self.scene)
 
     # ----- one step ------------------------------------------------------------------------------------------
     def step(self, action: torch.Tensor):

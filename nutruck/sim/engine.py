@@ -41,6 +41,8 @@ from ..scenario.schema import DT, HISTORY_STEPS
 from ..vehicle.actions import expand_action
 from .vehicles import DETVehicle, make_vehicle
 
+_TRACK_FIELDS = ("xy", "heading", "vel", "size", "valid")
+
 STANDSTILL_SPEED = 0.3
 """m/s: below this recorded speed the initial yaw rate and lateral velocity are set to 0 (heading jitter
 of a standing car is not a rotation)."""
@@ -167,6 +169,8 @@ class Simulation:
             self.tracks.valid[:, :, self.K :] = False
         elif challenge == "reactive":
             self.idm = IDMAgents(batch, self.tracks, N, self.ego_xy[:, self.K], self.ego_heading[:, self.K], self.ego_size)
+        # per-slot episodes read one sample per slot each step: a time-major copy makes that a row copy
+        self._tracks_tm = {name: getattr(self.tracks, name).movedim(2, 1).contiguous() for name in _TRACK_FIELDS} if resettable else None
 
         if _reset_components:
             self.planner.reset(batch)
@@ -259,8 +263,10 @@ class Simulation:
             getattr(self, name)[rows] = getattr(fresh, name)
         for key, value in self.expert.items():
             value[rows] = fresh.expert[key]
-        for name in ("xy", "heading", "vel", "size", "valid", "type"):
+        for name in (*_TRACK_FIELDS, "type"):
             getattr(self.tracks, name)[rows] = getattr(fresh.tracks, name)
+        for name, value in self._tracks_tm.items():
+            value[rows] = fresh._tracks_tm[name]
         if self.plan is not None:
             self.plan[rows] = 0.0
         for i, r in enumerate(rows.tolist()):
@@ -309,13 +315,15 @@ class Simulation:
         K, tr, batch, b = self.K, self.tracks, self.batch, self._rows
         j = self.K + self.t  # (B,)
         h = j[:, None] + torch.arange(-K, 1, device=self.device)  # (B, K + 1) the history's buffer samples
-        def now(x):  # (B, A, J, ...) -> (B, A, ...) at each slot's sample j (index dims 0 and 2: no index tensor)
-            return x[b, :, j]
+        tm = self._tracks_tm  # (B, J, A, ...) each
 
-        def hist(x):  # (B, A, J, ...) -> (B, A, K + 1, ...), or (B, A, 1, ...) (the current sample) without history
+        def now(name):  # (B, A, ...) at each slot's sample j
+            return tm[name][b, j]
+
+        def hist(name):  # (B, A, K + 1, ...), or (B, A, 1, ...) (the current sample) without history
             if not agent_history:
-                return x[b, :, j].unsqueeze(2)
-            return x.unfold(2, K + 1, 1)[b, :, j - K].movedim(-1, 2)
+                return tm[name][b, j].unsqueeze(2)
+            return tm[name][b[:, None], h].movedim(1, 2)
 
         log_index = batch.sim_start + self.t
         T = batch.lane_traffic_light.shape[1]
@@ -333,10 +341,10 @@ class Simulation:
             ego_history_vel=self.ego_vel[b[:, None], h], ego_history_valid=self.ego_valid[b[:, None], h],
             vehicle=self.vehicle_name, vehicle_params=self.veh.params,
             vehicle_state=self.state, control_prev=self.u_prev,
-            agent_xy=now(tr.xy), agent_heading=now(tr.heading), agent_vel=now(tr.vel),
-            agent_size=now(tr.size), agent_type=tr.type, agent_valid=now(tr.valid),
-            agent_history_xy=hist(tr.xy), agent_history_heading=hist(tr.heading),
-            agent_history_vel=hist(tr.vel), agent_history_valid=hist(tr.valid),
+            agent_xy=now("xy"), agent_heading=now("heading"), agent_vel=now("vel"),
+            agent_size=now("size"), agent_type=tr.type, agent_valid=now("valid"),
+            agent_history_xy=hist("xy"), agent_history_heading=hist("heading"),
+            agent_history_vel=hist("vel"), agent_history_valid=hist("valid"),
             traffic_light=tl, batch=batch,
             expert_xy=self.expert["xy"], expert_heading=self.expert["heading"], expert_vel=self.expert["vel"],
             expert_valid=self.expert["valid"],
