@@ -19,7 +19,7 @@ $(BIN)/nutruck: pyproject.toml $(KERNEL_SOURCES)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip >/dev/null || true
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[test,ray]'
+	$(BIN)/pip install -q -e '.[test,ray,train]'
 	$(BIN)/python -m nutruck._kernels
 	touch $(BIN)/nutruck
 
