@@ -18,6 +18,16 @@ from nutruck.report.curves import plot_training_curves
 VECTOR_SHAPES = {"measurements": (5,), "vector": (7,), "value": (4,)}
 
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """One torch thread: the tiny matrices here gain nothing from two, and on a loaded 2-core machine every
+    two-thread parallel region waits for a time slice (the tests ran 10x slower)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def small_config(**kw) -> PPOConfig:
     """CaRL's PPO with a test-sized batch and network."""
     base = dict(total_timesteps=4 * 256, total_batch_size=256, minibatch_size=64, hidden=32, seed=3, checkpoint_interval=0)
@@ -209,17 +219,18 @@ def test_checkpoint_evals_and_policy_round_trip(tmp_path):
 
 
 def test_ppo_learns_to_drive_forward(tmp_path):
-    """The random initial policy reaches about half of the route (mean return ~40-50 of 100); 40 updates of 512
-    samples (~20k env steps, a few seconds of CPU) bring it above 75."""
-    torch.set_num_threads(1)
-    cfg = PPOConfig(total_timesteps=40 * 512, total_batch_size=512, minibatch_size=128, hidden=64, seed=1, checkpoint_interval=0,
-                    stats_window=1, save_interval=40)
+    """The initial policy (Beta(1.7, 1.7): mean acceleration 0) covers about a quarter of the route (mean return
+    20-35 of 100); 25 updates of 512 samples (12,800 env steps, ~6 s of one CPU core) bring it above 90 (seeds 1-3
+    reach 98-100). CaRL's settings but for the test-sized batch, a narrow network (hidden 64) and lr 1e-3 (with
+    CaRL's 2.5e-4 this budget ends near 65)."""
+    cfg = PPOConfig(total_timesteps=25 * 512, total_batch_size=512, minibatch_size=128, hidden=64, learning_rate=1e-3, seed=1,
+                    checkpoint_interval=0, stats_window=1, save_interval=25)
     train(ToyDriveEnv(num_envs=16, action_dim=2), cfg, tmp_path, progress=False)
     with open(tmp_path / "train.csv") as f:
         returns = [float(r["mean_return"]) for r in csv.DictReader(f)]
     first, last = returns[0], sum(returns[-3:]) / 3
-    assert not math.isnan(first) and first < 60
-    assert last > 75 and last > first + 25, returns
+    assert not math.isnan(first) and first < 40
+    assert last > 90 and last > first + 50, returns
 
 
 # --- the figure -------------------------------------------------------------------------------------------------
