@@ -146,3 +146,17 @@ def test_bad_options_are_refused():
         TruckEnv([s], pattern="A3")
     with pytest.raises(ValueError, match="observation"):
         TruckEnv([s], obs="lidar")
+
+
+def test_the_observation_after_a_restart_is_built_afresh():
+    long_, short = straight_scenario("long", num_steps=171), straight_scenario("short", speed=5.0, num_steps=41)
+    env = TruckEnv([long_, short], num_envs=6, random_start=False, seed=2)
+    env.reset()
+    for _ in range(21):
+        obs, _, term, trunc, _ = env.step(torch.full((6, 2), 0.1))
+        if (term | trunc).any():
+            break
+    assert (term | trunc).any()
+    fresh = env._observe()  # everything recomputed for every slot
+    for k in obs:
+        torch.testing.assert_close(obs[k], fresh[k], rtol=0, atol=0)

@@ -8,7 +8,7 @@ to that lane's centreline and to the nearer of its two boundaries (only on a lan
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 
@@ -36,6 +36,11 @@ class CurrentLane:
     """rad: ego heading minus the centreline's direction at the nearest point, wrapped (0 where no lane)."""
     in_lanes: torch.Tensor
     """``(B, L)`` bool: every lane polygon holding the centre (the route test of the off-route term uses it)."""
+
+    def put(self, rows: torch.Tensor, other: "CurrentLane") -> None:
+        """Write ``other`` (of the scenarios ``rows``) into these rows, in place."""
+        for f in fields(self):
+            getattr(self, f.name)[rows] = getattr(other, f.name)
 
 
 def _segment_distance(p: torch.Tensor, line: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

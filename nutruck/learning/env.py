@@ -193,7 +193,10 @@ class TruckEnv:
         if bool(done.any()):
             rows = done.nonzero().flatten()
             self._restart(rows)
-            out = self._observe()
+            obs = sim.observe(agent_history=False)
+            if self.obs_kind == "vector":  # the current lane changes only in the restarted slots
+                lane.put(rows, current_lane(take_rows(sim.batch, rows), obs.ego_xy[rows], obs.ego_heading[rows]))
+            out = self._observe(obs, lane)
         else:
             out = self._observe(obs, lane)
         return out, reward.float(), terminated, truncated, info
