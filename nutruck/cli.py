@@ -240,6 +240,8 @@ def paper_tables_cmd(
     reassign_ego: int = typer.Option(1000, "--reassign-ego", min=0, help="Re-assigned scenarios per scene in the 'reassigned' set (0: no such set)."),
     batch_size: int = typer.Option(64, "--batch-size", min=1, help="Scenarios simulated together."),
     workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Run batches on N Ray workers."),
+    only: Optional[List[str]] = typer.Option(None, "--planner", help="Only the rows of these planners (repeatable: idm, pdm-closed, carl, expert)."),
+    sets: Optional[List[str]] = typer.Option(None, "--set", help="Only these scenario sets (repeatable: kept, reassigned)."),
 ) -> None:
     """The paper's tables on the shipped scenes (the DET filter's kept set) and on the ego-reassigned scenarios."""
     from .benchmark.kept_list import apply_kept_list, cached_entries
@@ -253,11 +255,16 @@ def paper_tables_cmd(
         console.print(f"feasibility filter over {len(base) + len(extra)} scenarios (cached in {out / 'kept.json'})")
         entries = cached_entries(base + extra, out / "kept.json")
         _report_filter_errors(entries, "they are left out of the tables and filtered again next time")
-        sets = {"kept": apply_kept_list(base, entries), "reassigned": apply_kept_list(extra, entries)}
-        for k, v in sets.items():
+        chosen = {"kept": apply_kept_list(base, entries), "reassigned": apply_kept_list(extra, entries)}
+        bad = [s for s in sets or [] if s not in chosen]
+        if bad:
+            _fail(f"unknown scenario set {bad[0]!r}; choose kept or reassigned")
+        chosen = {k: v for k, v in chosen.items() if not sets or k in sets}
+        for k, v in chosen.items():
             console.print(f"scenario set {k}: {len(v)} scenarios")
         run_info = {"data": [str(p) for p in paths] if paths else None, "reassign_ego": reassign_ego}
-        written = paper_tables(out, sets, tables, batch_size=batch_size, workers=workers, console=console, run_info=run_info)
+        written = paper_tables(out, chosen, tables, batch_size=batch_size, workers=workers, console=console, run_info=run_info,
+                               planners=only)
     except (ScenarioError, KeyError, ValueError) as e:
         _fail(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
     for p in written:

@@ -9,9 +9,10 @@ against their score.
 
 Tables (:data:`TABLES`): ``intro``, the paper's introductory table (the nuPlan car with nuPlan's tracker,
 the DET with iLQR and with iLQR-S, all tracking the expert, non-reactive); ``main``, the paper's main table
-(Tab. "Closed-loop performance of existing planners"), so far its rule-based rows: IDM and PDM-Closed, each
-with iLQR and iLQR-S, in the three challenges.  A row whose planner is not registered
-(:data:`nutruck.planning.PLANNERS`) is left out of the table with a note, not run.
+(Tab. "Closed-loop performance of existing planners"): the rule-based rows (IDM and PDM-Closed, each with iLQR and
+iLQR-S) and the CaRL rows (the policies shipped in ``checkpoints/``, one per action pattern), in the three
+challenges.  A row whose planner is not registered (:data:`nutruck.planning.PLANNERS`) or whose checkpoint is not
+there is left out of the table with a note, not run.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from ..benchmark.runner import run_benchmark  # noqa: E402
+from ..benchmark.runner import planner_options, run_benchmark  # noqa: E402
 from ..planning import PLANNERS  # noqa: E402
 from ..scenario.schema import Scenario  # noqa: E402
 from .tables import CHALLENGE_TITLES, write_summary  # noqa: E402
@@ -44,10 +45,21 @@ class Row:
     vehicle: str = "det"
     paper: dict[str, float] = field(default_factory=dict)
     """The paper's numbers, ``{"<challenge> <metric>": value}`` (or ``{"<metric>": value}`` for one challenge)."""
+    checkpoint: str | None = None
+    """A learned planner's policy file, relative to the repository root (:data:`CHECKPOINTS`)."""
 
     @property
     def key(self) -> str:
-        return "-".join(x for x in (self.planner, self.controller or "none", self.vehicle))
+        name = self.planner if self.checkpoint is None else f"{self.planner}-{Path(self.checkpoint).stem}"
+        return "-".join(x for x in (name, self.controller or "none", self.vehicle))
+
+    @property
+    def checkpoint_path(self) -> Path | None:
+        return None if self.checkpoint is None else CHECKPOINTS.parent / self.checkpoint
+
+
+CHECKPOINTS = Path(__file__).resolve().parents[2] / "checkpoints"
+"""Where the shipped policies lie (``checkpoints/carl-<pattern>.pt``, with ``checkpoints/README.md``)."""
 
 
 def _paper_cells(values: tuple[float, ...]) -> dict[str, float]:
@@ -84,26 +96,38 @@ TABLES = {
                   ("IDM", "idm", "iLQR-S", "ilqr-s", (73.67, 59.22, 74.85, 83.28, 57.94, 47.12, 75.06, 74.08, 62.04, 50.35, 75.53, 73.73)),
                   ("PDM", "pdm-closed", "iLQR", "ilqr", (69.96, 14.90, 20.79, 68.77, 56.72, 18.94, 31.54, 60.11, 59.72, 17.02, 28.54, 59.53)),
                   ("PDM", "pdm-closed", "iLQR-S", "ilqr-s", (70.60, 23.62, 32.92, 74.69, 59.40, 26.92, 44.14, 65.60, 61.36, 27.28, 42.33, 64.05)),
-              ))),
+              ))
+        + tuple(Row({"Planner": label, "Controller": "-"}, "carl", None, "det", _paper_cells(values), f"checkpoints/carl-{pattern}.pt")
+                for label, pattern, values in (
+                    ("CaRL-A12", "a12", (75.09, 67.11, 89.83, 68.99, 68.33, 55.83, 81.77, 70.99, 70.14, 59.16, 85.28, 69.72)),
+                    ("CaRL-A2-FRO", "a2-fro", (78.80, 77.36, 97.67, 73.71, 71.09, 64.44, 90.38, 74.62, 73.44, 68.17, 92.85, 73.25)),
+                    ("CaRL-A2-RWL", "a2-rwl", (92.61, 68.70, 74.24, 90.39, 82.47, 61.99, 74.84, 86.35, 81.73, 61.58, 75.17, 84.87)),
+                    ("CaRL-A4", "a4", (78.29, 66.45, 84.51, 75.05, 67.43, 53.82, 74.36, 76.96, 72.85, 59.27, 80.18, 73.51)),
+                ))),
 }
 
 
 def paper_tables(out: Path, scenario_sets: dict[str, list[Scenario]], names: list[str] | None = None, batch_size: int = 64,
-                 workers: int | None = None, progress: bool = True, console=None, run_info: dict | None = None) -> list[Path]:
+                 workers: int | None = None, progress: bool = True, console=None, run_info: dict | None = None,
+                 planners: list[str] | None = None) -> list[Path]:
     """Run (or resume) every row of the tables ``names`` (default: all) on every scenario set and write the
-    tables; returns the written files."""
+    tables; returns the written files.  ``planners``: only the rows of these planners (the tables then hold those
+    rows alone)."""
     out = Path(out)
     written = []
     for name in names or list(TABLES):
         if name not in TABLES:
             raise KeyError(f"unknown paper table {name!r}; known: {', '.join(TABLES)}")
         table = TABLES[name]
+        if planners:
+            table = replace(table, rows=tuple(r for r in table.rows if r.planner in planners))
         for set_name, scenarios in scenario_sets.items():
             if not scenarios:
                 continue
             results = {}
-            rows = [r for r in table.rows if r.planner in PLANNERS]
+            rows = [r for r in table.rows if r.planner in PLANNERS and (r.checkpoint is None or r.checkpoint_path.is_file())]
             missing = sorted({r.planner for r in table.rows} - {r.planner for r in rows})
+            missing += sorted(f"{r.checkpoint} (not trained)" for r in table.rows if r.planner in PLANNERS and r not in rows)
             table = replace(table, rows=tuple(rows))
             stem = out / f"{name}-{set_name}"
             if not rows:
@@ -113,12 +137,13 @@ def paper_tables(out: Path, scenario_sets: dict[str, list[Scenario]], names: lis
             for row in table.rows:
                 run_dir = out / "runs" / set_name / row.key
                 res = run_benchmark(row.planner, row.controller, list(table.challenges), scenarios, run_dir, batch_size=batch_size,
-                                    workers=workers, progress=progress, vehicle=row.vehicle, run_info=run_info, console=console)
+                                    workers=workers, progress=progress, vehicle=row.vehicle, run_info=run_info, console=console,
+                                    planner_options=planner_options(row.planner, row.checkpoint_path))
                 write_summary(run_dir, row.planner, row.controller, res.summary, row.vehicle)
                 results[row.key] = res
             frame = _frame(table, results)
             frame.to_csv(stem.with_suffix(".csv"), index=False)
-            note = f"\nNot in this table yet (planner not built): {', '.join(missing)}.\n" if missing else ""
+            note = f"\nNot in this table yet (planner not built or policy not trained): {', '.join(missing)}.\n" if missing else ""
             stem.with_suffix(".md").write_text(_markdown(table, frame, set_name, len(scenarios)) + note)
             _plot(table, results, stem.with_suffix(".png"), set_name)
             written += [stem.with_suffix(s) for s in (".md", ".csv", ".png")]
