@@ -160,3 +160,14 @@ def test_the_observation_after_a_restart_is_built_afresh():
     fresh = env._observe()  # everything recomputed for every slot
     for k in obs:
         torch.testing.assert_close(obs[k], fresh[k], rtol=0, atol=0)
+
+
+def test_the_rewards_per_row_filters_are_the_metrics_filters():
+    from nutruck.metrics.comfort import savgol, savgol_rows
+
+    g = torch.Generator().manual_seed(0)
+    n = torch.randint(1, 21, (64,), generator=g)
+    y = torch.randn(64, 20, dtype=torch.float64, generator=g)
+    y = torch.where(torch.arange(20)[None] < n[:, None], y, 0.0)
+    for args in ((8, 2), (15, 2, 1, 0.1), (5, 3, 2, 0.1)):
+        torch.testing.assert_close(savgol_rows(y, n, *args), savgol(y, n, *args), rtol=0, atol=1e-9)

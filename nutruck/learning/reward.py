@@ -128,7 +128,7 @@ class CaRLReward:
         accel = torch.where(valid[..., None], accel, zero(accel))
         heading = torch.where(valid, heading, heading[:, :1].expand_as(heading))
         yaw = torch.where(valid, yaw, zero(yaw))
-        checks = comfort_checks(accel, heading, yaw, valid, n, DT, sim.rear_axle_to_center, self.metric_config, False)
+        checks = comfort_checks(accel, heading, yaw, valid, n, DT, sim.rear_axle_to_center, self.metric_config, False, per_row_filters=True)
         fails = torch.stack([checks[name] == 0 for name in CHECKS], -1)  # NaN (too few samples) is no failure
         self.comfort_bad |= fails
         return 1.0 - self.comfort_bad.sum(-1).to(sim.dtype) / len(CHECKS)

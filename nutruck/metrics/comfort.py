@@ -63,6 +63,31 @@ def savgol(y: torch.Tensor, n: torch.Tensor, window: int, polyorder: int, deriv:
     return out
 
 
+@lru_cache(maxsize=64)
+def _savgol_stack(K: int, window: int, polyorder: int, deriv: int, delta: float) -> np.ndarray:
+    """``(K + 1, K, K)``: entry ``n`` is :func:`savgol_matrix` of length ``n`` in the top-left corner, zeros elsewhere
+    (zeros for lengths too short for ``polyorder``)."""
+    out = np.zeros((K + 1, K, K))
+    for n in range(1, K + 1):
+        w = min(window, n)
+        if polyorder < w:
+            out[n, :n, :n] = savgol_matrix(n, w, polyorder, deriv, delta)
+    return out
+
+
+def savgol_rows(y: torch.Tensor, n: torch.Tensor, window: int, polyorder: int, deriv: int = 0, delta: float = 1.0) -> torch.Tensor:
+    """:func:`savgol` as one batched product, each row with the matrix of its own length (for short rows of many
+    lengths at once: the training reward's recent samples).  The same filter; the sums may differ from
+    :func:`savgol`'s in the last bits."""
+    K = y.shape[-1]
+    M = torch.as_tensor(_savgol_stack(K, window, polyorder, deriv, float(delta)), dtype=y.dtype, device=y.device)
+    return torch.bmm(M.index_select(0, n.clamp(0, K)), y.unsqueeze(-1)).squeeze(-1)
+
+
+def _savgol_by_length(y, n, window, polyorder, deriv=0, delta=1.0):
+    return savgol(y, n, window, polyorder, deriv, delta)
+
+
 def _round(x: torch.Tensor, decimals: int) -> torch.Tensor:
     return torch.round(x, decimals=decimals)
 
@@ -101,11 +126,13 @@ def comfort(frame: MetricFrame, config: MetricConfig, nuplan_lateral: bool) -> d
 
 
 def comfort_checks(accel: torch.Tensor, heading: torch.Tensor, yaw_rate: torch.Tensor, valid: torch.Tensor, n: torch.Tensor, dt: float,
-                   rear_to_center: torch.Tensor, config: MetricConfig, nuplan_lateral: bool = False) -> dict[str, torch.Tensor]:
+                   rear_to_center: torch.Tensor, config: MetricConfig, nuplan_lateral: bool = False,
+                   per_row_filters: bool = False) -> dict[str, torch.Tensor]:
     """:func:`comfort` on explicit series: ``accel`` ``(B, K, 2)`` (vehicle frame), ``heading`` and ``yaw_rate``
     ``(B, K)``, ``valid`` ``(B, K)`` with the ``n`` ``(B,)`` valid samples first, ``dt`` s, ``rear_to_center``
     ``(B,)`` (nuPlan's lateral mode only).  The training reward (:mod:`nutruck.learning.reward`) runs it on the
-    episode's recent samples."""
+    episode's recent samples, with ``per_row_filters`` (:func:`savgol_rows`: one product for rows of many lengths)."""
+    savgol = savgol_rows if per_row_filters else _savgol_by_length
     dec = config.comfort_decimals
     sig = _signals(accel, yaw_rate, dt, rear_to_center, nuplan_lateral)
     lon = _round(savgol(sig["lon"], n, config.accel_window, 2), dec)
