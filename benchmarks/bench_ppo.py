@@ -3,10 +3,12 @@
 the same 4096 samples (``get_action_and_value`` in chunks of B = 1024, no grad).
 
     .venv/bin/python benchmarks/bench_ppo.py --obs vector --threads 1 2
-    .venv/bin/python benchmarks/bench_ppo.py --obs raster --threads 1 2 --repeats 1
+    .venv/bin/python benchmarks/bench_ppo.py --obs raster --threads 1 2 --samples 256 --repeats 1
 
-Prints wall and CPU (process) seconds per batch, best of ``--repeats`` after one untimed warm-up, and the
-parameter count.
+Prints wall and CPU (process) seconds per 4096 samples, best of ``--repeats`` after one untimed warm-up, and the
+parameter count. ``--samples N`` times a batch of N samples (minibatches of N / 4, as CaRL's 4096 / 1024) and
+scales to 4096: the cost is matrix products and convolutions, linear in the samples (the raster network's full
+batch would take minutes per repeat here).
 """
 
 from __future__ import annotations
@@ -53,12 +55,15 @@ def main() -> None:
     ap.add_argument("--hidden", type=int, nargs="+", default=[256], help="CarlNetwork MLP widths to time (256: CaRL's)")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--samples", type=int, default=4096, help="batch size timed (scaled to 4096)")
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args()
 
     shapes = {"measurements": (args.measurements,), "value": (4,)}
     shapes["raster" if args.obs == "raster" else "vector"] = (9, 256, 256) if args.obs == "raster" else (args.vector_dim,)
-    config = PPOConfig()
+    config = PPOConfig(total_batch_size=args.samples, minibatch_size=args.samples // 4)
+    scale = 4096 / args.samples
+    chunk = min(1024, args.samples)
     dev = torch.device(args.device)
     batch = fake_batch(shapes, args.action_dim, config.total_batch_size)
     batch = {k: ({kk: vv.to(dev) for kk, vv in v.items()} if isinstance(v, dict) else v.to(dev)) for k, v in batch.items()}
@@ -76,16 +81,16 @@ def main() -> None:
 
         def rollout_forward():
             with torch.no_grad():
-                for s in range(0, config.total_batch_size, 1024):
-                    model.get_action_and_value({k: v[s:s + 1024] for k, v in batch["obs"].items()})
+                for s in range(0, config.total_batch_size, chunk):
+                    model.get_action_and_value({k: v[s:s + chunk] for k, v in batch["obs"].items()})
             if dev.type == "cuda":
                 torch.cuda.synchronize()
 
-        uw, uc = timed(update, args.repeats)
-        fw, fc = timed(rollout_forward, args.repeats)
+        uw, uc = (scale * t for t in timed(update, args.repeats))
+        fw, fc = (scale * t for t in timed(rollout_forward, args.repeats))
         print(f"{args.obs:6s} hidden {hidden} threads {threads}  params {n_params:,}  update {uw:.3f} s wall {uc:.3f} s cpu  "
-              f"rollout forward {fw:.3f} s wall {fc:.3f} s cpu  (per {config.total_batch_size} samples; "
-              f"update alone caps training at {config.total_batch_size / uw:,.0f} steps/s)", flush=True)
+              f"rollout forward {fw:.3f} s wall {fc:.3f} s cpu  (per 4096 samples; "
+              f"update alone caps training at {4096 / uw:,.0f} steps/s, update + forward at {4096 / (uw + fw):,.0f})", flush=True)
 
 
 if __name__ == "__main__":

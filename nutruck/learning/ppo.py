@@ -360,9 +360,9 @@ def train(env, config: PPOConfig, out_dir: str | Path, eval_fn: Callable[[CarlNe
 
     bar = None
     if progress:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-        bar = Progress(TextColumn("PPO"), BarColumn(), MofNCompleteColumn(), TextColumn("steps"), TimeElapsedColumn(),
-                       TimeRemainingColumn(), TextColumn("{task.fields[info]}"))
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        bar = Progress(TextColumn("PPO {task.completed:,.0f}/{task.total:,.0f} steps"), BarColumn(bar_width=16), TimeElapsedColumn(),
+                       TextColumn("<"), TimeRemainingColumn(), TextColumn("{task.fields[info]}"))
         task = bar.add_task("train", total=num_updates * config.total_batch_size, completed=global_step, info="")
         bar.start()
     extra_keys: list[str] | None = None
@@ -428,7 +428,7 @@ def train(env, config: PPOConfig, out_dir: str | Path, eval_fn: Callable[[CarlNe
                         writer.add_scalar(f"train/{k}", v, global_step)
             if bar is not None:
                 bar.update(task, completed=global_step,
-                           info=f"{row['sps']:,.0f} steps/s  return {means[0]:.2f}  length {means[1]:.1f}  update {update}/{num_updates}")
+                           info=f"{row['sps']:,.0f}/s  return {means[0]:.2f}  length {means[1]:.1f}")
 
             # --- evaluations and checkpoints (the evaluation first: a checkpoint covers its row)
             last = update == num_updates

@@ -143,7 +143,7 @@ class CarlNetwork(nn.Module):
     def features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """The fused features (N, hidden) of a batch of observations (each (N, *shape)); never sees ``"value"``."""
         if self.obs_kind == "raster":
-            enc = self.encoder(obs["raster"].float() / 255.0)
+            enc = self.encoder(obs["raster"].float().mul_(1.0 / 255.0))  # in place: one full-size copy, not two
         else:
             enc = self.encoder(obs["vector"].float())
         return self.fusion(torch.cat([enc, self.measurements(obs["measurements"].float())], dim=-1))
