@@ -294,6 +294,8 @@ def train(env, config: PPOConfig, out_dir: str | Path, eval_fn: Callable[[CarlNe
     B = env.num_envs
     T = rollout_length(config, B)
     num_updates = config.total_timesteps // config.total_batch_size
+    if num_updates < 1:
+        raise ValueError(f"total_timesteps {config.total_timesteps} is less than one batch ({config.total_batch_size})")
 
     random.seed(config.seed)
     np.random.seed(config.seed)
@@ -302,8 +304,6 @@ def train(env, config: PPOConfig, out_dir: str | Path, eval_fn: Callable[[CarlNe
 
     model = CarlNetwork(env.obs_shapes, env.action_dim, config.hidden).to(device)
     optimizer = make_optimizer(model, config)
-    next_obs = env.reset(seed=config.seed)
-    next_done = torch.zeros(B, dtype=torch.bool, device=device)
     update, global_step, wall_before = 0, 0, 0.0
     windows: deque = deque(maxlen=config.stats_window)  # per update: (count, sums of return, length and extras)
 
@@ -328,6 +328,8 @@ def train(env, config: PPOConfig, out_dir: str | Path, eval_fn: Callable[[CarlNe
             next_done = torch.ones(B, dtype=torch.bool, device=device)
         set_rng_state(ckpt["rng"], device)  # last: nothing above may draw from the restored streams
     else:
+        next_obs = env.reset(seed=config.seed)
+        next_done = torch.zeros(B, dtype=torch.bool, device=device)
         for name in ("train.csv", "evals.csv"):
             (out_dir / name).unlink(missing_ok=True)
 
