@@ -10,7 +10,7 @@ import pytest
 import torch
 from toy_env import ToyDriveEnv
 
-from nutruck.learning.ppo import PPOConfig, compute_gae, train
+from nutruck.learning.ppo import PPOConfig, compute_gae, make_storage, train
 from nutruck.planning.carl import CarlNetwork, load_policy, save_policy
 from nutruck.planning.carl.network import beta_entropy, beta_log_prob, beta_mode
 from nutruck.report.curves import plot_training_curves
@@ -192,6 +192,17 @@ def test_resume_with_an_env_that_restarts_its_episodes(tmp_path):
     assert [r[:2] for r in _losses(tmp_path / "parts")] == [r[:2] for r in _losses(tmp_path / "whole")]
     assert _losses(tmp_path / "parts")[:2] == _losses(tmp_path / "whole")[:2]
     assert not all(torch.equal(a, b) for a, b in zip(params_of(whole), params_of(resumed)))
+
+
+def test_raster_training_keeps_uint8_storage(tmp_path):
+    env = ToyDriveEnv(num_envs=2, obs_kind="raster")
+    storage = make_storage(env, 4)
+    assert storage["obs"]["raster"].dtype == torch.uint8 and storage["obs"]["raster"].shape == (4, 2, 9, 256, 256)
+    assert storage["obs"]["measurements"].dtype == torch.float32
+    model = train(env, small_config(total_timesteps=8, total_batch_size=8, minibatch_size=4), tmp_path, progress=False)
+    assert model.obs_kind == "raster"
+    policy, meta = load_policy(tmp_path / "checkpoints" / "latest.pt")
+    assert meta["obs_kind"] == "raster" and meta["obs_shapes"]["raster"] == [9, 256, 256]
 
 
 def test_checkpoint_evals_and_policy_round_trip(tmp_path):
