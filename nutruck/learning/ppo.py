@@ -294,6 +294,8 @@ def train(env, config: PPOConfig, out_dir: str | Path, eval_fn: Callable[[CarlNe
     B = env.num_envs
     T = rollout_length(config, B)
     num_updates = config.total_timesteps // config.total_batch_size
+    if num_updates < 1:
+        raise ValueError(f"total_timesteps {config.total_timesteps} is less than one batch ({config.total_batch_size})")
 
     random.seed(config.seed)
     np.random.seed(config.seed)
@@ -302,8 +304,6 @@ def train(env, config: PPOConfig, out_dir: str | Path, eval_fn: Callable[[CarlNe
 
     model = CarlNetwork(env.obs_shapes, env.action_dim, config.hidden).to(device)
     optimizer = make_optimizer(model, config)
-    next_obs = env.reset(seed=config.seed)
-    next_done = torch.zeros(B, dtype=torch.bool, device=device)
     update, global_step, wall_before = 0, 0, 0.0
     windows: deque = deque(maxlen=config.stats_window)  # per update: (count, sums of return, length and extras)
 
@@ -328,6 +328,8 @@ def train(env, config: PPOConfig, out_dir: str | Path, eval_fn: Callable[[CarlNe
             next_done = torch.ones(B, dtype=torch.bool, device=device)
         set_rng_state(ckpt["rng"], device)  # last: nothing above may draw from the restored streams
     else:
+        next_obs = env.reset(seed=config.seed)
+        next_done = torch.zeros(B, dtype=torch.bool, device=device)
         for name in ("train.csv", "evals.csv"):
             (out_dir / name).unlink(missing_ok=True)
 
@@ -360,9 +362,9 @@ def train(env, config: PPOConfig, out_dir: str | Path, eval_fn: Callable[[CarlNe
 
     bar = None
     if progress:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-        bar = Progress(TextColumn("PPO"), BarColumn(), MofNCompleteColumn(), TextColumn("steps"), TimeElapsedColumn(),
-                       TimeRemainingColumn(), TextColumn("{task.fields[info]}"))
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        bar = Progress(TextColumn("PPO {task.completed:,.0f}/{task.total:,.0f} steps"), BarColumn(bar_width=16), TimeElapsedColumn(),
+                       TextColumn("<"), TimeRemainingColumn(), TextColumn("{task.fields[info]}"))
         task = bar.add_task("train", total=num_updates * config.total_batch_size, completed=global_step, info="")
         bar.start()
     extra_keys: list[str] | None = None
@@ -428,7 +430,7 @@ def train(env, config: PPOConfig, out_dir: str | Path, eval_fn: Callable[[CarlNe
                         writer.add_scalar(f"train/{k}", v, global_step)
             if bar is not None:
                 bar.update(task, completed=global_step,
-                           info=f"{row['sps']:,.0f} steps/s  return {means[0]:.2f}  length {means[1]:.1f}  update {update}/{num_updates}")
+                           info=f"{row['sps']:,.0f}/s  return {means[0]:.2f}  length {means[1]:.1f}")
 
             # --- evaluations and checkpoints (the evaluation first: a checkpoint covers its row)
             last = update == num_updates
