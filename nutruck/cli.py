@@ -402,6 +402,7 @@ def train_carl_cmd(
     hidden: int = typer.Option(256, "--hidden", min=8, help="Width of the network's MLPs (256: CaRL's)."),
     lr: float = typer.Option(2.5e-4, "--lr", help="Adam learning rate (annealed linearly to 0)."),
     device: str = typer.Option("cpu", "--device", help="Torch device."),
+    threads: int = typer.Option(1, "--threads", min=1, help="Torch threads (one is fastest on a small CPU: the steps are many small operations)."),
 ) -> None:
     """Train CaRL (PPO, Beta policy) with an action pattern in the batched DET environment; resumes an interrupted run."""
     from .benchmark.kept_list import feasible_scenarios
@@ -415,6 +416,9 @@ def train_carl_cmd(
     if challenge not in ("static", "nonreactive"):
         _fail(f"training runs the static or nonreactive challenge, not {challenge!r}")
     _check_device(device)
+    import torch
+
+    torch.set_num_threads(threads)
     try:
         base, _ = _benchmark_scenarios(paths, None, 0)
         if reassign_ego:

@@ -320,9 +320,11 @@ class Simulation:
         def now(name):  # (B, A, ...) at each slot's sample j
             return tm[name][b, j]
 
+        current = {name: now(name) for name in _TRACK_FIELDS}
+
         def hist(name):  # (B, A, K + 1, ...), or (B, A, 1, ...) (the current sample) without history
             if not agent_history:
-                return tm[name][b, j].unsqueeze(2)
+                return current[name].unsqueeze(2)
             return tm[name][b[:, None], h].movedim(1, 2)
 
         log_index = batch.sim_start + self.t
@@ -341,8 +343,8 @@ class Simulation:
             ego_history_vel=self.ego_vel[b[:, None], h], ego_history_valid=self.ego_valid[b[:, None], h],
             vehicle=self.vehicle_name, vehicle_params=self.veh.params,
             vehicle_state=self.state, control_prev=self.u_prev,
-            agent_xy=now("xy"), agent_heading=now("heading"), agent_vel=now("vel"),
-            agent_size=now("size"), agent_type=tr.type, agent_valid=now("valid"),
+            agent_xy=current["xy"], agent_heading=current["heading"], agent_vel=current["vel"],
+            agent_size=current["size"], agent_type=tr.type, agent_valid=current["valid"],
             agent_history_xy=hist("xy"), agent_history_heading=hist("heading"),
             agent_history_vel=hist("vel"), agent_history_valid=hist("valid"),
             traffic_light=tl, batch=batch,
