@@ -23,10 +23,10 @@ def _policy(env: TruckEnv, seed: int = 0) -> CarlNetwork:
     return model.eval()
 
 
-@pytest.mark.parametrize("pattern", ["A2-FRO", "A4"])
-def test_the_planner_drives_as_the_environment_does(pattern):
+@pytest.mark.parametrize("pattern,obs_kind", [("A2-FRO", "vector"), ("A4", "vector"), ("A2-RWL", "raster")])
+def test_the_planner_drives_as_the_environment_does(pattern, obs_kind):
     s = straight_scenario("s", speed=6.0, num_steps=60)
-    env = TruckEnv([s], num_envs=1, pattern=pattern, random_start=False, max_points=128, seed=0)
+    env = TruckEnv([s], num_envs=1, pattern=pattern, obs=obs_kind, random_start=False, max_points=128, seed=0)
     obs = env.reset()
     model = _policy(env)
     xs = []
@@ -39,7 +39,7 @@ def test_the_planner_drives_as_the_environment_does(pattern):
         xs.append(env.sim.ego_xy[0, env.sim.K + env.sim.t[0]].clone())
     assert len(xs) >= 5
     batch = collate([s])
-    hist = simulate(batch, CaRLPlanner.from_model(model, pattern, "vector"), None, challenge="static")
+    hist = simulate(batch, CaRLPlanner.from_model(model, pattern, obs_kind), None, challenge="static")
     torch.testing.assert_close(hist.ego_xy[0, 1 : len(xs) + 1], torch.stack(xs), rtol=0, atol=1e-5)
 
 

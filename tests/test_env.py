@@ -171,3 +171,18 @@ def test_the_rewards_per_row_filters_are_the_metrics_filters():
     y = torch.where(torch.arange(20)[None] < n[:, None], y, 0.0)
     for args in ((8, 2), (15, 2, 1, 0.1), (5, 3, 2, 0.1)):
         torch.testing.assert_close(savgol_rows(y, n, *args), savgol(y, n, *args), rtol=0, atol=1e-9)
+
+
+def test_the_raster_observation_steps_and_matches_a_fresh_render():
+    long_, short = straight_scenario("long", num_steps=171), straight_scenario("short", speed=5.0, num_steps=41)
+    env = TruckEnv([long_, short], num_envs=3, obs="raster", random_start=False, seed=2)
+    obs = env.reset()
+    assert obs["raster"].shape == (3, 9, 256, 256) and obs["raster"].dtype == torch.uint8
+    assert env.obs_shapes["raster"] == (9, 256, 256)
+    for _ in range(21):
+        obs, _, term, trunc, _ = env.step(torch.zeros(3, 2))
+        if (term | trunc).any():
+            break
+    assert (term | trunc).any()
+    assert obs["raster"][:, 8].sum() > 0  # the ego's own box is drawn in every slot
+    assert torch.equal(obs["raster"], env._observe()["raster"])
