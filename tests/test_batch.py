@@ -121,3 +121,32 @@ def test_collate_carries_the_maps_lane_polygon():
     # the lane's bounding box covers its polygon (the metrics' map-view prefilter uses it)
     np.testing.assert_allclose(b.lane_bounds[0, 0].numpy() + np.tile(b.origin[0], 2), [980, 4996, 1400, 5004], atol=1e-9)
     assert b.lane_point_valid[0, 0].sum() == 2  # the straight centreline keeps its endpoints
+
+
+def test_window_source_cuts_each_window_out_of_its_log():
+    import torch
+
+    from nutruck.scenario.batch import WindowSource, collate
+    from nutruck.scenario.schema import TrafficLightState
+
+    from engine_scenarios import straight_scenario  # noqa: I001
+
+    a = straight_scenario("a", num_steps=80, objects=[{"x": 5.0 + torch.arange(80).numpy() * 0.5, "y": 3.5}])
+    b = straight_scenario("b", speed=4.0, num_steps=50)
+    pool = collate([a, b])
+    src = WindowSource(pool, history=5, length=20)
+    idx, start = torch.tensor([0, 1, 0]), torch.tensor([3, 40, 70])
+    w = src.take(idx, start, torch.tensor([10, 9, 9]))
+    assert w.sim_start.tolist() == [5, 5, 5] and w.sim_steps.tolist() == [10, 9, 9] and w.ego_xy.shape[1] == 20
+    for r, (i, s0) in enumerate(zip(idx.tolist(), start.tolist())):
+        for j in range(20):
+            t = s0 - 5 + j
+            inside = 0 <= t < int(pool.num_steps[i])
+            assert bool(w.ego_valid[r, j]) == (inside and bool(pool.ego_valid[i, t]))
+            assert bool(w.agent_valid[r, 0, j]) == (inside and bool(pool.agent_valid[i, 0, t]))
+            if inside:
+                assert torch.equal(w.ego_xy[r, j], pool.ego_xy[i, t]) and torch.equal(w.agent_xy[r, 0, j], pool.agent_xy[i, 0, t])
+                assert torch.equal(w.lane_traffic_light[r, j], pool.lane_traffic_light[i, t])
+            else:
+                assert (w.ego_xy[r, j] == 0).all() and (w.lane_traffic_light[r, j] == int(TrafficLightState.UNKNOWN)).all()
+    assert w.lane_centerline.shape[1:] == pool.lane_centerline.shape[1:] and w.ids == ["a", "b", "a"]

@@ -20,16 +20,14 @@ valid for at least ``min_steps`` more steps, for up to ``window_steps`` steps.  
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import torch
 
 from ..datatypes.interfaces import ActionPlanner
 from ..features.builder import OBS_KINDS, ObservationBuilder
 from ..features.lanes import current_lane
-from ..scenario.batch import collate, take_rows
-from ..scenario.schema import SIM_STEPS
+from ..scenario.batch import WindowSource, collate, take_rows
+from ..scenario.schema import HISTORY_STEPS, SIM_STEPS
 from ..sim.engine import Simulation
 from ..vehicle.actions import ACTION_DIMS, expand_action, scale_action
 from ..vehicle.params import DETParams, load_params
@@ -117,6 +115,7 @@ class TruckEnv:
         # the observation are then within about a centimetre, and each step tests a quarter of the segments
         self.pool = collate(list(scenarios), device=self.device, max_points=max_points)
         self.sampler = WindowSampler(self.pool, window_steps, min_steps, random_start, seed)
+        self.windows = WindowSource(self.pool, HISTORY_STEPS, HISTORY_STEPS + window_steps + 1)
         self._given = _GivenAction(pattern)
         self._det_params = det_params
         self.reward_config = reward or RewardConfig()
@@ -129,9 +128,7 @@ class TruckEnv:
     # ----- windows -------------------------------------------------------------------------------------------
     def _windows(self, count: int):
         scene, start, steps = self.sampler.draw(count)
-        sub = take_rows(self.pool, scene.to(self.device))
-        sub = dataclasses.replace(sub, sim_start=start.to(self.device), sim_steps=steps.to(self.device))
-        return scene.to(self.device), sub
+        return scene.to(self.device), self.windows.take(scene, start, steps)
 
     def _paths(self, sim: Simulation, rows: torch.Tensor):
         return self.builder.paths(sim.expert["xy"][rows], sim.expert["valid"][rows], sim.batch.sim_start[rows], sim.steps[rows],

@@ -490,3 +490,58 @@ def assign_rows(dst: ScenarioBatch, rows: torch.Tensor, src: ScenarioBatch) -> N
         elif isinstance(v, list):
             for i, j in enumerate(r):
                 v[j] = w[i]
+
+
+
+_TIME_FIELDS = ("ego_xy", "ego_heading", "ego_vel", "ego_valid", "agent_xy", "agent_heading", "agent_vel", "agent_size", "agent_valid",
+                "lane_traffic_light")
+"""The ScenarioBatch fields with a log-time dimension (dim 1 for the ego and the lights, dim 2 for the agents)."""
+
+
+class WindowSource:
+    """Cuts windows out of the scenarios of a pool: what the training environment's slots hold (a window's own
+    samples, not the whole log of its scenario; the engine reads nothing outside ``sim_start - history ..
+    sim_start + sim_steps``).
+
+    The pool's time-indexed fields are padded once with ``history`` invalid samples before the log and ``length``
+    after it, so that every window is one slice (``Tensor.unfold``: a single copy, no index tensors)."""
+
+    def __init__(self, pool: ScenarioBatch, history: int, length: int):
+        self.pool, self.history, self.length = pool, history, length
+        self.padded = {}
+        for name in _TIME_FIELDS:
+            v = getattr(pool, name)
+            dim = 2 if name.startswith("agent_") else 1
+            shape = list(v.shape)
+            fill = int(TrafficLightState.UNKNOWN) if name == "lane_traffic_light" else 0
+            before, after = shape.copy(), shape.copy()
+            before[dim], after[dim] = history, length
+            self.padded[name] = torch.cat([torch.full(before, fill, dtype=v.dtype, device=v.device), v,
+                                           torch.full(after, fill, dtype=v.dtype, device=v.device)], dim)
+
+    def take(self, idx: torch.Tensor, start: torch.Tensor, steps: torch.Tensor) -> ScenarioBatch:
+        """The scenarios ``idx`` (``(R,)`` long) cut to the windows that start at log index ``start``: every
+        time-indexed field holds the ``length`` log samples from ``start - history`` on (samples outside the log
+        invalid and zero, lights ``UNKNOWN``), ``sim_start = history``, ``sim_steps = steps``, ``num_steps = length``."""
+        pool, dev = self.pool, self.pool.ego_xy.device
+        idx, start = idx.to(dev), start.to(dev)
+        R, J = idx.numel(), self.length
+        kw = {}
+        for f in fields(pool):
+            v = getattr(pool, f.name)
+            if f.name in self.padded:
+                dim = 2 if f.name.startswith("agent_") else 1
+                win = self.padded[f.name].unfold(dim, J, 1)  # (..., T', ..., J): the window starting at each sample
+                x = win[idx, :, start] if dim == 2 else win[idx, start]  # padded start - history + history = start
+                kw[f.name] = x.movedim(-1, dim).contiguous()
+            elif isinstance(v, torch.Tensor):
+                kw[f.name] = v.index_select(0, idx)
+            elif isinstance(v, np.ndarray):
+                kw[f.name] = v[idx.cpu().numpy()]
+            elif isinstance(v, list):
+                kw[f.name] = [v[i] for i in idx.tolist()]
+            else:
+                kw[f.name] = v
+        kw.update(sim_start=torch.full((R,), self.history, dtype=torch.long, device=dev), sim_steps=steps.to(dev).long(),
+                  num_steps=torch.full((R,), J, dtype=torch.long, device=dev))
+        return ScenarioBatch(**kw)

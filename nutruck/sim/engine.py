@@ -162,8 +162,10 @@ class Simulation:
             self._write_ego(0, self.state, acc0, torch.ones(B, dtype=torch.bool, device=self.device))
 
         # agents: the log replayed; none over the window (static); IDM agents that own the tracks (reactive)
-        # IDM edits them in place; reset_rows writes into them
-        self.tracks = replay_agents(batch, N + 1, self.K, copy=challenge == "reactive" or resettable)
+        # IDM edits the tracks in place, and reset_rows writes into them: copies, except where the batch holds just the
+        # window (window_rows: the tracks are then views of the whole time axis, and the batch's rows move with them)
+        windowed = bool((batch.sim_start == self.K).all()) and batch.ego_xy.shape[1] == self.K + N + 1
+        self.tracks = replay_agents(batch, N + 1, self.K, copy=challenge == "reactive" or (resettable and not windowed))
         self.idm = None
         if challenge == "static":
             self.tracks.valid[:, :, self.K :] = False
