@@ -125,11 +125,10 @@ def test_collate_carries_the_maps_lane_polygon():
 
 def test_window_source_cuts_each_window_out_of_its_log():
     import torch
+    from engine_scenarios import straight_scenario  # noqa: I001
 
     from nutruck.scenario.batch import WindowSource, collate
     from nutruck.scenario.schema import TrafficLightState
-
-    from engine_scenarios import straight_scenario  # noqa: I001
 
     a = straight_scenario("a", num_steps=80, objects=[{"x": 5.0 + torch.arange(80).numpy() * 0.5, "y": 3.5}])
     b = straight_scenario("b", speed=4.0, num_steps=50)

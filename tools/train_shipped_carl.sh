@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # Trains the four CaRL policies shipped in checkpoints/ (vectorised observation, static challenge, the shipped scenes
-# and their ego-reassigned scenarios), two at a time (one torch thread each), and copies each run's policy.pt to
-# checkpoints/carl-<pattern>.pt.  Usage: tools/train_shipped_carl.sh [RUNS_DIR] [STEPS]
+# and their ego-reassigned scenarios) and copies each run's policy.pt to
+# checkpoints/carl-<pattern>.pt; all four at once (one torch thread each).  Usage: tools/train_shipped_carl.sh [RUNS_DIR] [STEPS]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${1:-runs/carl}
-STEPS=${2:-1000000}
+STEPS=${2:-500000}
 train() {
   local p=$1
   /usr/bin/time -f "$p: %e s wall, %U s user" .venv/bin/nutruck train carl --pattern "$p" --obs vector --steps "$STEPS" \
@@ -13,7 +13,6 @@ train() {
   cp "$RUNS/$p/policy.pt" "checkpoints/carl-$p.pt"
 }
 mkdir -p "$RUNS" checkpoints
-train a2-fro & train a2-rwl & wait
-train a4 & train a12 & wait
+train a2-fro & train a2-rwl & train a4 & train a12 & wait
 .venv/bin/nutruck train-curves "$RUNS"/a12 "$RUNS"/a4 "$RUNS"/a2-fro "$RUNS"/a2-rwl --out "$RUNS/curves.png"
 tail -n 3 "$RUNS"/*.log
