@@ -61,6 +61,7 @@ SOURCES = {  # each kernel family: its compile flags
     f"{PACKAGE}/vehicle/linearize_kernel.c": IEEE,
     f"{PACKAGE}/control/ilqr_kernel.c": IEEE,
     f"{PACKAGE}/planning/idm_kernel.c": IEEE,
+    f"{PACKAGE}/planning/pdm/pdm_kernels.c": EXACT,
 }
 # built with -march=native unless NUTRUCK_PORTABLE=1: where it was measured to help (BENCHMARKS.md, "C kernels: build
 # flags"; the metrics kernels stay exact with it: -ffp-contract=off); not the IDM kernels (no measurable gain)

@@ -10,4 +10,5 @@ int KN(all_finite)(const REAL *p, int64_t n);
 #include "metrics/lane_kernels.h"
 #include "agents/idm_kernels.h"
 #include "planning/idm_kernel.h"
+#include "planning/pdm/pdm_kernels.h"
 #include "vehicle/det_kernel.h"

@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import torch
 
+from ... import _kernels
 from ...geometry import box_corners, boxes_overlap, points_in_polygons, polygons_distance, unit
+from . import _pdm_kernels
 from .forecast import Forecast
 from .route import Paths, project_polyline
 
@@ -109,30 +111,45 @@ class Unroll:
         lo = torch.stack([torch.where(valid, xy[..., 0], big).amin(-1), torch.where(valid, xy[..., 1], big).amin(-1)], -1)
         hi = torch.stack([torch.where(valid, xy[..., 0], -big).amax(-1), torch.where(valid, xy[..., 1], -big).amax(-1)], -1)
         grow = self.half[..., None] + (torch.hypot(fc.length, fc.width) / 2)[:, None]  # (B, K, O)
-        c = fc.center[:, None]  # (B, 1, O, S, 2)
-        box = ((c >= (lo[:, :, None, None] - grow[..., None, None])) & (c <= (hi[:, :, None, None] + grow[..., None, None]))).all(-1)
-        box &= fc.valid[:, None, :, None]
         # objects that stay put (static, or at zero speed): their sample 0 stands for every sample
         still = (fc.center[:, :, -1] == fc.center[:, :, 0]).all(-1)  # (B, O)
-        box[..., 1:] &= ~still[:, None, :, None]
-        b, k, o, t = box.nonzero(as_tuple=True)
-        self.stats = (b.numel(), xy.shape[2])
-        for i in range(0, b.numel(), chunk):
-            bi, ki, oi, ti = b[i:i + chunk], k[i:i + chunk], o[i:i + chunk], t[i:i + chunk]
-            pr = project_polyline(xy[bi, ki], cum[bi, ki], valid[bi, ki], fc.center[bi, oi, ti][:, None])
-            sc, d, hs = pr["arc"][:, 0], pr["lateral"][:, 0], pr["heading"][:, 0]
-            rel = fc.heading[bi, oi] - hs
-            cs, sn = torch.cos(rel).abs(), torch.sin(rel).abs()
-            L, W = fc.length[bi, oi], fc.width[bi, oi]
-            ext_s, ext_d = cs * L / 2 + sn * W / 2, sn * L / 2 + cs * W / 2
-            half = self.half[bi, 0]
-            ok = (d.abs() <= half + ext_d) & (sc + ext_s >= self.s0[bi, ki] - half) & (sc - ext_s <= self.s1[bi, ki] + half)
-            inside[bi, ki, oi, ti] = ok
-            s_out[bi, ki, oi, ti] = sc
+        if _kernels.takes("pdm_corridor", xy, cum, lo, hi, grow, fc.center):
+            flat, sc, d, sdx, sdy = _pdm_kernels.corridor(xy, cum, valid, lo, hi, grow, fc.center, fc.valid, still)
+            self.stats = (flat.numel(), xy.shape[2])
+            bk, o = flat // S // O, flat // S % O
+            b, k = bk // K, bk % K
+            inside.view(-1)[flat] = self._corridor_ok(b, k, o, sc, d, torch.atan2(sdy, sdx))
+            s_out.view(-1)[flat] = sc
+        else:
+            c = fc.center[:, None]  # (B, 1, O, S, 2)
+            box = ((c >= (lo[:, :, None, None] - grow[..., None, None])) & (c <= (hi[:, :, None, None] + grow[..., None, None]))).all(-1)
+            box &= fc.valid[:, None, :, None]
+            box[..., 1:] &= ~still[:, None, :, None]
+            b, k, o, t = box.nonzero(as_tuple=True)
+            self.stats = (b.numel(), xy.shape[2])
+            for i in range(0, b.numel(), chunk):
+                bi, ki, oi, ti = b[i:i + chunk], k[i:i + chunk], o[i:i + chunk], t[i:i + chunk]
+                pr = project_polyline(xy[bi, ki], cum[bi, ki], valid[bi, ki], fc.center[bi, oi, ti][:, None])
+                sc, d, hs = pr["arc"][:, 0], pr["lateral"][:, 0], pr["heading"][:, 0]
+                inside[bi, ki, oi, ti] = self._corridor_ok(bi, ki, oi, sc, d, hs)
+                s_out[bi, ki, oi, ti] = sc
         st = still[:, None, :, None]
         inside = torch.where(st, inside[..., :1], inside)
         s_out = torch.where(st, s_out[..., :1], s_out)
         return inside, s_out
+
+    def _corridor_ok(self, b: torch.Tensor, k: torch.Tensor, o: torch.Tensor, s: torch.Tensor, d: torch.Tensor,
+                     hs: torch.Tensor) -> torch.Tensor:
+        """Whether object ``o`` ``(n,)`` of scenario ``b`` meets path ``k``'s corridor, from its centre's projection
+        (arc length ``s``, lateral ``d``, the nearest segment's heading ``hs``): its box's half extents along and
+        across that segment against the half width and the progress interval."""
+        fc = self.fc
+        rel = fc.heading[b, o] - hs
+        cs, sn = torch.cos(rel).abs(), torch.sin(rel).abs()
+        L, W = fc.length[b, o], fc.width[b, o]
+        ext_s, ext_d = cs * L / 2 + sn * W / 2, sn * L / 2 + cs * W / 2
+        half = self.half[b, 0]
+        return (d.abs() <= half + ext_d) & (s + ext_s >= self.s0[b, k] - half) & (s - ext_s <= self.s1[b, k] + half)
 
     def _red_progress(self) -> torch.Tensor:
         fc = self.fc

@@ -1,0 +1,73 @@
+"""The C kernels of PDM-Closed's corridor test and box pairs on CPU (``nutruck/planning/pdm/pdm_kernels.c``).
+
+They walk the dense tensors directly and are faithful transcriptions, bit for bit, of the torch code they replace:
+the candidate filter and :func:`.route.project_polyline` of :meth:`.proposals.Unroll._box_corridor_all` (whose
+``atan2`` / ``cos`` / ``sin`` stay in torch, on the kernel's list) and :func:`.scorer._pairs` followed by the first
+overlapping slot per (scenario, proposal, object) (the ``scatter_reduce`` "amin" of the scorer).  Only exact IEEE
+operations run in C, in torch's order (``torch.linalg.norm`` of a 2-vector in its fused form: the callers ask
+:func:`nutruck._kernels.takes` with ``norm2="fused"``).  Far entries are dropped by conservative bounds first
+(the chunks of 8 path segments' bounding boxes, the centres' bounding boxes over the slots), with margins far
+above rounding, so they only drop what the exact tests reject.  The callers use these wrappers where
+:func:`nutruck._kernels.takes` lets the kernels take the call, and run their torch code otherwise.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..._kernels import ctype, parallel, ptr, struct, variant
+
+_MIN_ROWS_PER_THREAD = 8
+
+
+def corridor(xy: torch.Tensor, cum: torch.Tensor, valid: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, grow: torch.Tensor,
+             center: torch.Tensor, obj_valid: torch.Tensor, still: torch.Tensor):
+    """The corridor test's projections: windows ``xy`` ``(B, K, W, 2)``, ``cum``, ``valid`` ``(B, K, W)``, their
+    boxes ``lo``, ``hi`` ``(B, K, 2)``, ``grow`` ``(B, K, O)`` (or broadcast to it), forecast centres ``(B, O, S, 2)``, ``obj_valid``,
+    ``still`` ``(B, O)``.  Returns the flat indices into ``(B, K, O, S)`` of the entries projected (those in their
+    grown window box, valid, at sample 0 where still, and near the path) and their ``arc``, ``lateral`` and the
+    nearest segment's ``dx``, ``dy`` ``(n,)`` (as :func:`.route.project_polyline`)."""
+    B, K, W = cum.shape
+    O, S = center.shape[1], center.shape[2]
+    dt = xy.dtype
+    grow = grow.expand(B, K, O)
+    xy, cum, lo, hi, grow, center = (t.contiguous() for t in (xy, cum, lo, hi, grow, center))
+    v8, ov8, st8 = (t.to(torch.uint8).contiguous() for t in (valid, obj_valid, still))
+    args = struct(ctype("pdm_corridor_args", dt), K=K, W=W, O=O, S=S, wxy=ptr(xy), wcum=ptr(cum), wvalid=ptr(v8), lo=ptr(lo),
+                  hi=ptr(hi), grow=ptr(grow), center=ptr(center), valid=ptr(ov8), still=ptr(st8))
+    fn = variant("pdm_corridor", dt)
+    cap = max(1024, B * K * O * 4)
+    while True:
+        idx = torch.empty(cap, dtype=torch.long)
+        out = [torch.empty(cap, dtype=dt) for _ in range(4)]
+        n = fn(args, 0, B, cap, ptr(idx), *(ptr(t) for t in out))
+        if n <= cap:
+            return (idx[:n], *(t[:n] for t in out))
+        cap = n
+
+
+def pairs(ego_c: torch.Tensor, ego_xy: torch.Tensor, obj_c: torch.Tensor, obj_xy: torch.Tensor, ego_r: torch.Tensor,
+          obj_r: torch.Tensor, obj_valid: torch.Tensor, slot_t: torch.Tensor, slot_s: torch.Tensor, ud: torch.Tensor | None = None,
+          shift: torch.Tensor | None = None, ego_ok: torch.Tensor | None = None) -> torch.Tensor:
+    """``(B, N, O)`` the first slot ``j`` (``J`` without) at which proposal n's ego box meets object o's: ego boxes
+    ``ego_c`` ``(B, N, T, 4, 2)`` at centres ``ego_xy`` ``(B, N, T, 2)``, slot j the state ``slot_t[j]`` moved by
+    ``ud * shift[j]`` (``ud`` ``(B, N, T, 2)``; None: not moved) where ``ego_ok`` ``(B, N, T)`` (None: every
+    state), against the object boxes ``obj_c`` ``(B, O, S, 4, 2)`` at ``obj_xy`` ``(B, O, S, 2)`` of sample
+    ``slot_s[j]``; radii ``ego_r`` ``(B,)``, ``obj_r`` ``(B, O)``."""
+    B, N, T = ego_xy.shape[:3]
+    O, S = obj_xy.shape[1], obj_xy.shape[2]
+    J = slot_t.shape[0]
+    dt = ego_xy.dtype
+    ego_c, ego_xy, obj_c, obj_xy, ego_r, obj_r = (t.contiguous() for t in (ego_c, ego_xy, obj_c, obj_xy, ego_r, obj_r))
+    ud = ud.contiguous() if ud is not None else None
+    shift = shift.contiguous() if shift is not None else None
+    ok8 = ego_ok.to(torch.uint8).contiguous() if ego_ok is not None else None
+    ov8 = obj_valid.to(torch.uint8).contiguous()
+    st, ss = slot_t.to(torch.long).contiguous(), slot_s.to(torch.long).contiguous()
+    first = torch.empty(B, N, O, dtype=torch.long)
+    args = struct(ctype("pdm_pairs_args", dt), N=N, T=T, J=J, O=O, S=S, ego_c=ptr(ego_c), ego_xy=ptr(ego_xy), ud=ptr(ud),
+                  shift=ptr(shift), slot_t=ptr(st), slot_s=ptr(ss), ego_ok=ptr(ok8), obj_c=ptr(obj_c), obj_xy=ptr(obj_xy),
+                  ego_r=ptr(ego_r), obj_r=ptr(obj_r), obj_valid=ptr(ov8), first=ptr(first))
+    fn = variant("pdm_pairs", dt)
+    parallel(lambda lo, hi: fn(args, lo, hi), B, _MIN_ROWS_PER_THREAD)
+    return first

@@ -1,0 +1,196 @@
+/* PDM-Closed's corridor test and box pairs on CPU (wrappers: nutruck/planning/pdm/_pdm_kernels.py), walking the dense
+ * tensors directly.  Faithful transcriptions, bit for bit, of the torch code they replace: the candidate filter and
+ * route.project_polyline of proposals.Unroll._box_corridor_all (the transcendental rest of its test stays in torch),
+ * and scorer._pairs with the first overlapping slot per (b, n, o) (circle pre-check, then the separating-axis test of
+ * nutruck/box_sat.h).  Only exact IEEE operations, in torch's order.  Far entries are dropped early by conservative
+ * bounds with margins far above rounding, so they only drop what the exact tests reject.
+ *
+ * Exact IEEE flags (setup.py).  Written once for REAL; the end of the first part compiles it for float and double by
+ * including this file again with REAL defined. */
+#ifndef REAL
+
+#include <math.h>
+#include <stdlib.h>
+
+#include "../../kernels.h"
+
+#define REAL float
+#define KN(name) name##_f32
+#define MATH(fn) fn##f
+#include "pdm_kernels.c"
+#undef REAL
+#undef KN
+#undef MATH
+
+#define REAL double
+#define KN(name) name##_f64
+#define MATH(fn) fn
+#include "pdm_kernels.c"
+
+#else /* REAL */
+
+#include "../../box_sat.h"
+
+/* segments per box of the corridor test's coarse filter */
+#ifndef PDM_CHUNK
+#define PDM_CHUNK 8
+#endif
+
+static inline REAL KN(pdm_margin)(REAL g) { return g * (REAL)(1 + 1e-6) + (REAL)1e-4; }
+
+int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *a, int64_t b0, int64_t b1, int64_t cap, int64_t *idx,
+                         REAL *arc, REAL *lateral, REAL *sdx, REAL *sdy) {
+  const long K = a->K, W = a->W, O = a->O, S = a->S;
+  const long nch = W > 1 ? (W - 2) / PDM_CHUNK + 1 : 0;
+  REAL *box = (REAL *)malloc(sizeof(REAL) * 4 * (size_t)(nch + 1));
+  long n = 0;
+  for (long b = b0; b < b1; b++)
+    for (long k = 0; k < K; k++) {
+      const long bk = b * K + k;
+      const REAL *xy = a->wxy + bk * W * 2, *cum = a->wcum + bk * W;
+      const uint8_t *v = a->wvalid + bk * W;
+      /* the bounding box of each chunk's valid vertices (segments c * CHUNK .. + CHUNK - 1) */
+      for (long c = 0; c < nch; c++) {
+        REAL *q = box + 4 * c;
+        q[0] = q[1] = INFINITY;
+        q[2] = q[3] = -INFINITY;
+        const long p1 = (c + 1) * PDM_CHUNK < W - 1 ? (c + 1) * PDM_CHUNK : W - 1;
+        for (long p = c * PDM_CHUNK; p <= p1; p++) {
+          if (!v[p]) continue;
+          const REAL x = xy[2 * p], y = xy[2 * p + 1];
+          q[0] = x < q[0] ? x : q[0];
+          q[1] = y < q[1] ? y : q[1];
+          q[2] = x > q[2] ? x : q[2];
+          q[3] = y > q[3] ? y : q[3];
+        }
+      }
+      const REAL *lo = a->lo + 2 * bk, *hi = a->hi + 2 * bk;
+      for (long o = 0; o < O; o++) {
+        if (!a->valid[b * O + o]) continue;
+        const REAL g = a->grow[bk * O + o];
+        const REAL lx = lo[0] - g, ly = lo[1] - g, hx = hi[0] + g, hy = hi[1] + g;
+        const REAL gm = KN(pdm_margin)(g);
+        const int still = a->still[b * O + o];
+        for (long s = 0; s < S; s++) {
+          if (s > 0 && still) break;
+          const REAL *pt = a->center + ((b * O + o) * S + s) * 2;
+          const REAL cx = pt[0], cy = pt[1];
+          if (!(cx >= lx && cx <= hx && cy >= ly && cy <= hy)) continue;
+          /* beyond gm of every chunk's box, the centre is farther than grow from the path: the corridor test fails */
+          int near = 0;
+          for (long c = 0; c < nch && !near; c++) {
+            const REAL *q = box + 4 * c;
+            near = cx >= q[0] - gm && cx <= q[2] + gm && cy >= q[1] - gm && cy <= q[3] + gm;
+          }
+          if (!near) continue;
+          /* route.project_polyline: the first nearest valid segment */
+          REAL best = 0, bt = 0;
+          long kk = 0;
+          for (long p = 0; p < W - 1; p++) {
+            const REAL ax = xy[2 * p], ay = xy[2 * p + 1];
+            const REAL dx = xy[2 * p + 2] - ax, dy = xy[2 * p + 3] - ay;
+            REAL dd = dx * dx + dy * dy;
+            dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
+            const REAL rx = cx - ax, ry = cy - ay;
+            REAL t = (rx * dx + ry * dy) / dd;
+            t = t < 0 ? 0 : (t > 1 ? 1 : t);
+            const REAL ex = rx - t * dx, ey = ry - t * dy;
+            REAL d2 = ex * ex + ey * ey;
+            if (!(v[p] && v[p + 1])) d2 = INFINITY;
+            if (p == 0 || d2 < best) { best = d2; bt = t; kk = p; }
+          }
+          if (n < cap) {
+            const REAL ax = xy[2 * kk], ay = xy[2 * kk + 1];
+            const REAL dx = xy[2 * kk + 2] - ax, dy = xy[2 * kk + 3] - ay;
+            const REAL rx = cx - ax, ry = cy - ay;
+            const REAL dist = MATH(sqrt)(best);
+            idx[n] = (bk * O + o) * S + s;
+            arc[n] = cum[kk] + bt * (cum[kk + 1] - cum[kk]);
+            lateral[n] = dx * ry - dy * rx >= 0 ? dist : -dist;
+            sdx[n] = dx;
+            sdy[n] = dy;
+          }
+          n++;
+        }
+      }
+    }
+  free(box);
+  return n;
+}
+
+void KN(pdm_pairs)(const KN(pdm_pairs_args) *a, int64_t b0, int64_t b1) {
+  const long N = a->N, T = a->T, J = a->J, O = a->O, S = a->S;
+  REAL *obox = (REAL *)malloc(sizeof(REAL) * 4 * (size_t)(O + 1));
+  for (long b = b0; b < b1; b++) {
+    /* each object's centres' bounding box over its samples */
+    for (long o = 0; o < O; o++) {
+      REAL *q = obox + 4 * o;
+      q[0] = q[1] = INFINITY;
+      q[2] = q[3] = -INFINITY;
+      for (long s = 0; s < S; s++) {
+        const REAL *p = a->obj_xy + ((b * O + o) * S + s) * 2;
+        q[0] = p[0] < q[0] ? p[0] : q[0];
+        q[1] = p[1] < q[1] ? p[1] : q[1];
+        q[2] = p[0] > q[2] ? p[0] : q[2];
+        q[3] = p[1] > q[3] ? p[1] : q[3];
+      }
+    }
+    for (long n = 0; n < N; n++) {
+      const long bn = b * N + n;
+      /* the ego's slot centres' bounding box */
+      REAL e0 = INFINITY, e1 = INFINITY, e2 = -INFINITY, e3 = -INFINITY;
+      for (long j = 0; j < J; j++) {
+        const long t = a->slot_t[j];
+        const REAL *c = a->ego_xy + (bn * T + t) * 2;
+        REAL x = c[0], y = c[1];
+        if (a->ud) {
+          const REAL *u = a->ud + (bn * T + t) * 2;
+          x = x + u[0] * a->shift[j];
+          y = y + u[1] * a->shift[j];
+        }
+        e0 = x < e0 ? x : e0;
+        e1 = y < e1 ? y : e1;
+        e2 = x > e2 ? x : e2;
+        e3 = y > e3 ? y : e3;
+      }
+      for (long o = 0; o < O; o++) {
+        int64_t *f = a->first + bn * O + o;
+        *f = J;
+        if (!a->obj_valid[b * O + o]) continue;
+        const REAL r = a->ego_r[b] + a->obj_r[b * O + o], reach = r * r;
+        const REAL m = KN(pdm_margin)(r);
+        const REAL *q = obox + 4 * o;
+        if (e0 - m > q[2] || q[0] - m > e2 || e1 - m > q[3] || q[1] - m > e3) continue;
+        for (long j = 0; j < J; j++) {
+          const long t = a->slot_t[j], s = a->slot_s[j];
+          if (a->ego_ok && !a->ego_ok[bn * T + t]) continue;
+          const REAL *c = a->ego_xy + (bn * T + t) * 2;
+          const REAL *oc = a->obj_xy + ((b * O + o) * S + s) * 2;
+          REAL sx = 0, sy = 0, x = c[0], y = c[1];
+          if (a->ud) {
+            const REAL *u = a->ud + (bn * T + t) * 2;
+            sx = u[0] * a->shift[j];
+            sy = u[1] * a->shift[j];
+            x = x + sx;
+            y = y + sy;
+          }
+          const REAL dx = x - oc[0], dy = y - oc[1];
+          if (!(dx * dx + dy * dy <= reach)) continue;
+          const REAL *ec = a->ego_c + (bn * T + t) * 8;
+          REAL eb[8];
+          for (int i = 0; i < 4; i++) {
+            eb[2 * i] = a->ud ? ec[2 * i] + sx : ec[2 * i];
+            eb[2 * i + 1] = a->ud ? ec[2 * i + 1] + sy : ec[2 * i + 1];
+          }
+          if (KN(bk_overlap)(eb, a->obj_c + ((b * O + o) * S + s) * 8)) {
+            *f = j;
+            break;
+          }
+        }
+      }
+    }
+  }
+  free(obox);
+}
+
+#endif /* REAL */

@@ -1,0 +1,38 @@
+/* nutruck/planning/pdm/pdm_kernels.c: PDM-Closed's two costliest searches on CPU, for one REAL (see
+   nutruck/kernels.h); wrappers in nutruck/planning/pdm/_pdm_kernels.py. */
+
+/* the corridor test of the leading-agent search (proposals.Unroll._box_corridor_all), pass 1: every (b, k, o, s) of
+   rows [b0, b1) whose object centre lies in its path window's bounding box grown by grow, valid, at s = 0 or not
+   still, projected on the window (route.project_polyline); up to cap of them listed: the flat index into
+   (B, K, O, S), the arc length, the signed lateral offset and the nearest segment's direction; returns how many */
+typedef struct {
+  int64_t K, W, O, S;
+  const REAL *wxy, *wcum;        /* (B, K, W, 2), (B, K, W): the path windows */
+  const uint8_t *wvalid;         /* (B, K, W) */
+  const REAL *lo, *hi;           /* (B, K, 2): the windows' bounding boxes */
+  const REAL *grow;              /* (B, K, O): half width + the object's half diagonal */
+  const REAL *center;            /* (B, O, S, 2) forecast centres */
+  const uint8_t *valid, *still;  /* (B, O) */
+} KN(pdm_corridor_args);
+
+int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *args, int64_t b0, int64_t b1, int64_t cap, int64_t *idx,
+                         REAL *arc, REAL *lateral, REAL *sdx, REAL *sdy);
+
+/* the scorer's box pairs (scorer._pairs and the first overlapping slot per (b, n, o)): slot j of proposal n is its
+   state slot_t[j] moved by ud * shift[j] (ud NULL: not moved) against object o at forecast sample slot_s[j];
+   circle pre-check, then the separating-axis test (nutruck.geometry.boxes_overlap); first (B, N, O) of rows
+   [b0, b1) is the first overlapping slot with ego_ok (NULL: every state), J without */
+typedef struct {
+  int64_t N, T, J, O, S;
+  const REAL *ego_c, *ego_xy;     /* (B, N, T, 4, 2), (B, N, T, 2) */
+  const REAL *ud;                 /* (B, N, T, 2) speed * unit(heading), or NULL */
+  const REAL *shift;              /* (J,) s */
+  const int64_t *slot_t, *slot_s; /* (J,) */
+  const uint8_t *ego_ok;          /* (B, N, T), or NULL */
+  const REAL *obj_c, *obj_xy;     /* (B, O, S, 4, 2), (B, O, S, 2) */
+  const REAL *ego_r, *obj_r;      /* (B,), (B, O) */
+  const uint8_t *obj_valid;       /* (B, O) */
+  int64_t *first;                 /* (B, N, O) out */
+} KN(pdm_pairs_args);
+
+void KN(pdm_pairs)(const KN(pdm_pairs_args) *args, int64_t b0, int64_t b1);
