@@ -1,5 +1,6 @@
 """PDM-Closed's C kernels (nutruck/planning/pdm/pdm_kernels.c) against their torch code, on the shipped scenes: the
-corridor test of the leading-agent search, equal bit for bit (the kernels are transcriptions; the torch code is the reference and the fallback)."""
+corridor test of the leading-agent search and the scorer's first at-fault-collision and time-to-collision slots,
+equal bit for bit (the kernels are transcriptions; the torch code is the reference and the fallback)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,9 @@ import torch
 
 from nutruck import _kernels
 from nutruck.control import build_controller
+from nutruck.geometry import box_corners, unit
 from nutruck.planning import PLANNERS
+from nutruck.planning.pdm import scorer
 from nutruck.scenario.batch import collate
 from nutruck.scenario.io import load_scenarios
 from nutruck.sim.engine import simulate
@@ -50,3 +53,26 @@ def test_corridor_kernel_equals_torch(last, monkeypatch):
     assert int(ref_in.sum()) > 100  # not vacuous: objects in the corridors
     assert torch.equal(ref_in, got_in)
     assert torch.equal(ref_s[ref_in], got_s[got_in])
+
+
+def test_pairs_kernel_equals_torch(last, monkeypatch):
+    pl, batch = last
+    fc, states = pl["forecast"], pl["states"]
+    B, N, T1, _ = states.shape
+    rear, h, v = states[..., :2], states[..., 2], states[..., 3]
+    length, width = torch.full((B,), 5.2, dtype=h.dtype), torch.full((B,), 2.3, dtype=h.dtype)  # a large box: many pairs
+    center = rear + 1.4 * unit(h)
+    corners = box_corners(center, h, length[:, None, None].expand(B, N, T1), width[:, None, None].expand(B, N, T1))
+    ego_r, obj_r = torch.hypot(length, width) / 2, torch.hypot(fc.length, fc.width) / 2
+    t_idx = torch.arange(T1)
+    samples = fc.sample(t_idx).clamp_max(fc.center.shape[2] - 1)
+    offs = torch.tensor(scorer.TTC_OFFSETS)
+    slot_t = t_idx.repeat_interleave(len(offs))
+    slot_s = fc.sample(t_idx[:, None] + offs[None]).reshape(-1).clamp_max(fc.center.shape[2] - 1)
+    shift = (offs.to(h.dtype) * 0.1).repeat(T1)
+    ud = v.abs()[..., None] * unit(h)
+    moving = v.abs() >= 0.5  # some states left out
+    for args, J in (((t_idx, samples), T1), ((slot_t, slot_s, ud, shift, moving), T1 * len(offs))):
+        ref, got = _both(monkeypatch, lambda: scorer._first_overlaps(corners, center, ego_r, obj_r, fc, *args), "pdm_pairs")
+        assert int((ref < J).sum()) > 10 and bool((ref == J).any())  # not vacuous
+        assert torch.equal(ref, got)

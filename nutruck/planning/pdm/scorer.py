@@ -38,7 +38,9 @@ from functools import lru_cache
 import numpy as np
 import torch
 
+from ... import _kernels
 from ...geometry import box_corners, boxes_overlap, points_in_polygons_sparse, segment_box_overlap, unit
+from . import _pdm_kernels
 from .forecast import Forecast
 from .route import Paths
 
@@ -98,6 +100,30 @@ def _pairs(ego_c: torch.Tensor, obj_c: torch.Tensor, ego_r: torch.Tensor, obj_r:
     b, n, j, o = near.nonzero(as_tuple=True)
     hit = boxes_overlap(ego_c[b, n, j], obj_c[b, o, j])
     return b[hit], n[hit], j[hit], o[hit]
+
+
+def _first_overlaps(ego_c: torch.Tensor, ego_xy: torch.Tensor, ego_r: torch.Tensor, obj_r: torch.Tensor, fc: Forecast,
+                    slot_t: torch.Tensor, slot_s: torch.Tensor, ud: torch.Tensor | None = None, shift: torch.Tensor | None = None,
+                    ego_ok: torch.Tensor | None = None) -> torch.Tensor:
+    """``(B, N, O)`` the first slot j (J without) at which the ego box of proposal n meets object o: slot j is the
+    state ``slot_t[j]`` of ``ego_c`` ``(B, N, T, 4, 2)`` (centres ``ego_xy`` ``(B, N, T, 2)``) moved by ``ud *
+    shift[j]`` (``ud`` ``(B, N, T, 2)``, ``shift`` ``(J,)`` s; None: not moved), where ``ego_ok`` ``(B, N, T)``
+    (None: every state), against the forecast at sample ``slot_s[j]``.  On the CPU a C kernel runs the same tests
+    (:mod:`._pdm_kernels`)."""
+    B, N = ego_xy.shape[:2]
+    O, J = fc.valid.shape[1], slot_t.shape[0]
+    if _kernels.takes("pdm_pairs", ego_c, ego_xy, ego_r, obj_r, fc.corners, fc.center, ud, shift, norm2="fused"):
+        return _pdm_kernels.pairs(ego_c, ego_xy, fc.corners, fc.center, ego_r, obj_r, fc.valid, slot_t, slot_s, ud, shift, ego_ok)
+    c, xy = ego_c[:, :, slot_t], ego_xy[:, :, slot_t]
+    if ud is not None:
+        move = ud[:, :, slot_t] * shift[:, None]  # (B, N, J, 2)
+        c, xy = c + move[..., None, :], xy + move
+    b, n, j, o = _pairs(c, fc.corners[:, :, slot_s], ego_r, obj_r, fc.valid, xy, fc.center[:, :, slot_s])
+    if ego_ok is not None:
+        keep = ego_ok[b, n, slot_t[j]]
+        b, n, j, o = b[keep], n[keep], j[keep], o[keep]
+    first = torch.full((B * N * O,), J, dtype=torch.long, device=ego_xy.device)
+    return first.scatter_reduce(0, (b * N + n) * O + o, j, "amin").view(B, N, O)
 
 
 @lru_cache(maxsize=32)
@@ -172,11 +198,9 @@ def score(states: torch.Tensor, fc: Forecast, paths: Paths, batch, route_lanes: 
     no_col = torch.ones(B, N, dtype=dtype, device=dev)
     col_t = torch.full((B, N), math.inf, dtype=dtype, device=dev)
     if O:
-        obj_c = fc.corners[:, :, samples]  # (B, O, T1, 4, 2)
-        b, n, t, o = _pairs(corners, obj_c, ego_r, obj_r, fc.valid, center, fc.center[:, :, samples])
+        first = _first_overlaps(corners, center, ego_r, obj_r, fc, t_idx, samples)
+        b, n, o = (first < T1).nonzero(as_tuple=True)
         if b.numel():
-            first = torch.full((B * N * O,), T1, dtype=torch.long, device=dev).scatter_reduce(0, (b * N + n) * O + o, t, "amin").view(B, N, O)
-            b, n, o = (first < T1).nonzero(as_tuple=True)
             t = first[b, n, o]
             stopped_ego = speed[b, n, t] <= COLLISION_STOPPED_SPEED_THRESHOLD
             agent = fc.is_agent[b, o]
@@ -214,22 +238,16 @@ def score(states: torch.Tensor, fc: Forecast, paths: Paths, batch, route_lanes: 
     ttc_t = torch.full((B, N), math.inf, dtype=dtype, device=dev)
     if O:
         offs = torch.tensor(TTC_OFFSETS, device=dev)
-        shift = (speed[..., None, None] * unit(h)[..., None, :])[..., None, :, :] * (offs.to(dtype) * dt)[:, None, None]  # (B,N,T1,F,1,2)
-        ego_f = (corners[..., None, :, :] + shift).reshape(B, N, T1 * len(TTC_OFFSETS), 4, 2)
-        ego_fc = (center[..., None, :] + shift[..., 0, :]).reshape(B, N, T1 * len(TTC_OFFSETS), 2)
-        slot_t = (t_idx[:, None] + offs[None]).reshape(-1)  # (T1 F,)
-        slot_s = fc.sample(slot_t).clamp_max(fc.center.shape[2] - 1)
-        obj_c = fc.corners[:, :, slot_s]
-        b, n, j, o = _pairs(ego_f, obj_c, ego_r, obj_r, fc.valid, ego_fc, fc.center[:, :, slot_s])
-        t = j // len(TTC_OFFSETS)
-        moving = speed[b, n, t] >= TTC_STOPPED_SPEED_THRESHOLD
-        b, n, j, o, t = b[moving], n[moving], j[moving], o[moving], t[moving]
+        F = len(TTC_OFFSETS)
+        slot_t = t_idx.repeat_interleave(F)  # (T1 F,): slot j is state j // F shifted by offset j % F
+        slot_s = fc.sample(t_idx[:, None] + offs[None]).reshape(-1).clamp_max(fc.center.shape[2] - 1)
+        shift = (offs.to(dtype) * dt).repeat(T1)
+        ud = speed[..., None] * unit(h)  # (B, N, T1, 2)
+        first = _first_overlaps(corners, center, ego_r, obj_r, fc, slot_t, slot_s, ud, shift, speed >= TTC_STOPPED_SPEED_THRESHOLD)
+        b, n, o = (first < T1 * F).nonzero(as_tuple=True)
         if b.numel():
-            F = T1 * len(TTC_OFFSETS)
-            first = torch.full((B * N * O,), F, dtype=torch.long, device=dev).scatter_reduce(0, (b * N + n) * O + o, j, "amin").view(B, N, O)
-            b, n, o = (first < F).nonzero(as_tuple=True)
             j = first[b, n, o]
-            t = j // len(TTC_OFFSETS)
+            t = j // F
             oc = fc.center[b, o, slot_s[j]]
             ang = relative_angle(rear[b, n, t], h[b, n, t], oc)
             in_inter = _in_intersection(rear, batch)[b, n, t]
