@@ -1,6 +1,7 @@
 """PDM-Closed's C kernels (nutruck/planning/pdm/pdm_kernels.c) against their torch code, on the shipped scenes: the
 corridor test of the leading-agent search and the scorer's first at-fault-collision and time-to-collision slots,
-equal bit for bit (the kernels are transcriptions; the torch code is the reference and the fallback)."""
+equal bit for bit (the kernels are transcriptions; the torch code is the reference and the fallback); and the
+scorer's ego areas on the lanes near the proposals against every lane."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import torch
 
 from nutruck import _kernels
 from nutruck.control import build_controller
-from nutruck.geometry import box_corners, unit
+from nutruck.geometry import box_corners, points_in_polygons_sparse, unit
 from nutruck.planning import PLANNERS
 from nutruck.planning.pdm import scorer
 from nutruck.scenario.batch import collate
@@ -76,3 +77,24 @@ def test_pairs_kernel_equals_torch(last, monkeypatch):
         ref, got = _both(monkeypatch, lambda: scorer._first_overlaps(corners, center, ego_r, obj_r, fc, *args), "pdm_pairs")
         assert int((ref < J).sum()) > 10 and bool((ref == J).any())  # not vacuous
         assert torch.equal(ref, got)
+
+
+def test_ego_areas_on_the_lanes_near_equal_every_lane(last):
+    """The scorer's ego areas, tested on the lanes near each scenario's proposals only, equal the test on every lane."""
+    pl, batch = last
+    states = pl["states"]
+    B, N, T1, _ = states.shape
+    h = states[..., 2]
+    center = states[..., :2] + 1.4 * unit(h)
+    corners = box_corners(center, h, torch.full((B, N, T1), 5.2, dtype=h.dtype), torch.full((B, N, T1), 2.3, dtype=h.dtype))
+    route = batch.lane_on_route & batch.lane_valid
+    got = scorer.ego_areas(center, corners, batch, route)
+    pts = torch.cat([corners, center[..., None, :]], -2).reshape(B, N * T1 * 5, 2).to(batch.lane_polygon.dtype)
+    inside = points_in_polygons_sparse(pts, batch.lane_polygon, batch.lane_polygon_valid, batch.lane_bounds)
+    inside = (inside & batch.lane_valid[:, None]).view(B, N, T1, 5, -1)
+    ci, ce = inside[..., :4, :], inside[..., 4, :]
+    per_poly = ci.sum(-2)
+    ref = (((per_poly > 0).sum(-1) > 1) & (per_poly != 4).all(-1), ci.any(-1).sum(-1) < 4, ~(ce & route[:, None, None]).any(-1))
+    for r, g in zip(ref, got):
+        assert bool(r.any()) and bool((~r).any())  # not vacuous
+        assert torch.equal(r, g)

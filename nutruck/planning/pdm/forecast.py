@@ -59,9 +59,10 @@ class Forecast:
         return t // self.sample_res
 
 
-def _compact(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(B, N)`` mask -> ``(B, K)`` indices of its True entries first (K = the most per row) and their validity."""
-    K = int(mask.sum(-1).max()) if mask.numel() else 0
+def compact(mask: torch.Tensor, at_least: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(B, N)`` mask -> ``(B, K)`` indices of its True entries first (K = the most per row, at least ``at_least``)
+    and their validity."""
+    K = max(int(mask.sum(-1).max()) if mask.numel() else 0, at_least)
     order = torch.sort((~mask).to(torch.int8), dim=-1, stable=True).indices[:, :K]
     return order, mask.gather(1, order)
 
@@ -84,7 +85,7 @@ def build_forecast(obs, p, collided: torch.Tensor, red_collided: torch.Tensor, r
         dyn |= m
         keep |= _nearest(m, dist, cap)
     keep |= _nearest(base & ~dyn, dist, p.max_static)
-    idx, valid = _compact(keep)
+    idx, valid = compact(keep)
     g = lambda t: t.gather(1, idx) if t.dim() == 2 else t.gather(1, idx[..., None].expand(*idx.shape, t.shape[-1]))  # noqa: E731
     c0, h, v, s = g(xy), g(hd), g(vel), g(size)
     is_agent = g(dyn) & valid
@@ -100,7 +101,7 @@ def build_forecast(obs, p, collided: torch.Tensor, red_collided: torch.Tensor, r
     # red lights on the route
     light = obs.traffic_light
     red = (light == int(TrafficLightState.RED)) & route_lanes & obs.batch.lane_is_connector & obs.batch.lane_valid & ~red_collided
-    ridx, rvalid = _compact(red)
+    ridx, rvalid = compact(red)
     poly = obs.batch.lane_polygon.to(**f64)
     Q = poly.shape[2]
     red_poly = poly.gather(1, ridx[..., None, None].expand(-1, -1, Q, 2))

@@ -41,7 +41,7 @@ import torch
 from ... import _kernels
 from ...geometry import box_corners, boxes_overlap, points_in_polygons_sparse, segment_box_overlap, unit
 from . import _pdm_kernels
-from .forecast import Forecast
+from .forecast import Forecast, compact
 from .route import Paths
 
 WEIGHTS = {"progress": 5.0, "ttc": 5.0, "comfort": 2.0}
@@ -162,17 +162,26 @@ def comfort(states: torch.Tensor, dt: float = 0.1) -> torch.Tensor:
 
 def ego_areas(center: torch.Tensor, corners: torch.Tensor, batch, route_lanes: torch.Tensor):
     """MULTIPLE_LANES, NON_DRIVABLE, ONCOMING ``(B, N, T)`` from ``center`` ``(B, N, T, 2)`` and ``corners``
-    ``(B, N, T, 4, 2)`` in the lane polygons."""
+    ``(B, N, T, 4, 2)`` in the lane polygons.  Only the lanes whose bounding box meets the box of the scenario's
+    points are tested (the others hold none of them)."""
     B, N, T = center.shape[:3]
-    pts = torch.cat([corners, center[..., None, :]], -2).reshape(B, N * T * 5, 2)
     poly = batch.lane_polygon
-    inside = points_in_polygons_sparse(pts.to(poly.dtype), poly, batch.lane_polygon_valid, batch.lane_bounds)
-    inside = (inside & batch.lane_valid[:, None]).view(B, N, T, 5, -1)
+    pts = torch.cat([corners, center[..., None, :]], -2).reshape(B, N * T * 5, 2).to(poly.dtype)
+    lo, hi = pts.amin(1), pts.amax(1)  # (B, 2)
+    bd = batch.lane_bounds.to(poly.dtype)
+    near = ((bd[..., 0] <= hi[:, None, 0]) & (bd[..., 2] >= lo[:, None, 0]) & (bd[..., 1] <= hi[:, None, 1])
+            & (bd[..., 3] >= lo[:, None, 1]) & batch.lane_valid)  # (B, L)
+    lane, ok = compact(near, at_least=1)  # (B, Lc)
+    Q = poly.shape[2]
+    poly = poly.gather(1, lane[..., None, None].expand(-1, -1, Q, 2))
+    pv = batch.lane_polygon_valid.gather(1, lane[..., None].expand(-1, -1, Q)) & ok[..., None]
+    inside = points_in_polygons_sparse(pts, poly, pv, batch.lane_bounds.gather(1, lane[..., None].expand(-1, -1, 4)))
+    inside = (inside & ok[:, None]).view(B, N, T, 5, -1)
     ci, ce = inside[..., :4, :], inside[..., 4, :]
-    per_poly = ci.sum(-2)  # (B, N, T, L)
-    multiple = ((per_poly > 0).sum(-1) > 1) & (per_poly != 4).all(-1)
-    nondrivable = ci.any(-1).sum(-1) < 4
-    oncoming = ~(ce & route_lanes[:, None, None]).any(-1)
+    # a corner in more than one lane and no lane holding all four; a corner in no lane
+    multiple = (ci.any(-2).sum(-1) > 1) & ~ci.all(-2).any(-1)
+    nondrivable = ~ci.any(-1).all(-1)
+    oncoming = ~(ce & route_lanes.gather(1, lane)[:, None, None]).any(-1)
     return multiple, nondrivable, oncoming
 
 
