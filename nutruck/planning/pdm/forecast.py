@@ -55,6 +55,11 @@ class Forecast:
     """``(B, R)``."""
     sample_res: int
 
+    @property
+    def radius(self) -> torch.Tensor:
+        """``(B, O)`` the boxes' half diagonals."""
+        return torch.hypot(self.length, self.width) / 2
+
     def sample(self, t: int) -> int:
         return t // self.sample_res
 

@@ -49,6 +49,7 @@ class Unroll:
         self.target = (speed_limit[:, None] * frac[None]).repeat(1, K)  # (B, N)
         self.path_of = torch.arange(N, device=rear.device) // self.Np
         self.ego_length, self.ego_width, self.r = ego_length, ego_width, rear_to_center
+        self.ego_r = torch.hypot(ego_length, ego_width) / 2
         x0 = paths.project(rear[:, None, None, :2].expand(B, K, 1, 2))["arc"][..., 0]  # (B, K)
         self.x0 = x0
         self.progress = torch.zeros(B, N, T + 1, **f64)
@@ -110,7 +111,7 @@ class Unroll:
         big = torch.full_like(xy[..., 0], torch.inf)
         lo = torch.stack([torch.where(valid, xy[..., 0], big).amin(-1), torch.where(valid, xy[..., 1], big).amin(-1)], -1)
         hi = torch.stack([torch.where(valid, xy[..., 0], -big).amax(-1), torch.where(valid, xy[..., 1], -big).amax(-1)], -1)
-        grow = self.half[..., None] + (torch.hypot(fc.length, fc.width) / 2)[:, None]  # (B, K, O)
+        grow = self.half[..., None] + fc.radius[:, None]  # (B, 1, O)
         # objects that stay put (static, or at zero speed): their sample 0 stands for every sample
         still = (fc.center[:, :, -1] == fc.center[:, :, 0]).all(-1)  # (B, O)
         if _kernels.takes("pdm_corridor", xy, cum, lo, hi, grow, fc.center):
@@ -182,6 +183,13 @@ class Unroll:
             cand = inside[bi, kk] & (s[bi, kk] > prog[..., None])  # (B, n, O)
             if cand.any():
                 b, n, o = cand.nonzero(as_tuple=True)
+                # the box distance lies in [centre distance - both radii, centre distance]: only the candidates
+                # that can beat a proposal's nearest centre are measured
+                dc = torch.linalg.norm(center[b, n] - fc.center[b, o, sample], dim=-1)
+                upper = torch.full(cand.shape[:2], torch.inf, dtype=dc.dtype, device=dc.device)
+                upper = upper.view(-1).scatter_reduce(0, b * cand.shape[1] + n, dc, "amin").view(cand.shape[:2])
+                near = dc - (self.ego_r[b] + fc.radius[b, o]) <= upper[b, n] * (1 + 1e-9) + 1e-6
+                b, n, o = b[near], n[near], o[near]
                 oc = fc.corners[b, o, sample]
                 ec = ego_c[b, n]
                 d = polygons_distance(ec, oc, overlap=boxes_overlap(ec, oc))
