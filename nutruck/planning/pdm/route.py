@@ -282,9 +282,13 @@ class Paths:
         h = torch.remainder(out[..., 2] + math.pi, 2 * math.pi) - math.pi
         return torch.cat([out[..., :2], h[..., None]], -1)
 
-    def project(self, points: torch.Tensor) -> dict[str, torch.Tensor]:
+    def project(self, points: torch.Tensor, path: int | None = None) -> dict[str, torch.Tensor]:
         """Projection of ``points`` ``(B, K, M, 2)`` on each path (shapely ``project``: the nearest point's arc
-        length): ``arc``, ``lateral`` (signed, left positive), ``heading`` of the nearest segment, ``(B, K, M)``."""
+        length): ``arc``, ``lateral`` (signed, left positive), ``heading`` of the nearest segment, ``(B, K, M)``;
+        with ``path``, ``points`` ``(B, 1, M, 2)`` on that path only (``(B, 1, M)``)."""
+        if path is not None:
+            k = slice(path, path + 1)
+            return project_polyline(self.xyh[:, k, :, :2], self.cum[:, k], self.valid[:, k], points)
         return project_polyline(self.xyh[..., :2], self.cum, self.valid, points)
 
     def window(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -198,7 +198,7 @@ def score(states: torch.Tensor, fc: Forecast, paths: Paths, batch, route_lanes: 
     bad_area = multiple | nondrivable
     speed = v.abs()  # hypot(vx, vy) with vy = 0
     ego_r = torch.hypot(length, width) / 2
-    obj_r = torch.hypot(fc.length, fc.width) / 2
+    obj_r = fc.radius
     O = fc.valid.shape[1]
     t_idx = torch.arange(T1, device=dev)
     samples = fc.sample(t_idx).clamp_max(fc.center.shape[2] - 1)
@@ -238,8 +238,7 @@ def score(states: torch.Tensor, fc: Forecast, paths: Paths, batch, route_lanes: 
 
     # progress along the centreline (path 0)
     ends = torch.stack([center[:, :, 0], center[:, :, -1]], 2).reshape(B, 1, N * 2, 2)
-    K = paths.length.shape[1]
-    arc = paths.project(ends.expand(B, K, N * 2, 2))["arc"][:, 0].view(B, N, 2)
+    arc = paths.project(ends, path=0)["arc"][:, 0].view(B, N, 2)
     raw = (arc[..., 1] - arc[..., 0]).clamp_min(0)
 
     # time to collision
