@@ -36,6 +36,25 @@ def _wrap(a):
     return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
 
 
+class _Lazy:
+    """A read-only list of ``n`` items, each made by ``make(i)`` on first access."""
+
+    def __init__(self, n: int, make):
+        self.n, self.make, self.items = n, make, {}
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i):
+        i = int(i)
+        if i not in self.items:
+            self.items[i] = self.make(i)
+        return self.items[i]
+
+    def __iter__(self):
+        return (self[i] for i in range(self.n))
+
+
 class ScenarioMap:
     """One scenario's lane graph on the host (from the batch row ``b``)."""
 
@@ -44,10 +63,13 @@ class ScenarioMap:
         self.valid = valid
         cl = batch.lane_centerline[b].double().cpu().numpy()
         pv = batch.lane_point_valid[b].cpu().numpy()
-        self.lines = [cl[i][pv[i]] if valid[i] else np.zeros((0, 2)) for i in range(len(valid))]
+        # centrelines, polygons and lengths are made on first use (most lanes of a map are never looked at)
+        self.lines = _Lazy(len(valid), lambda i: cl[i][pv[i]] if valid[i] else np.zeros((0, 2)))
         poly = batch.lane_polygon[b].double().cpu().numpy()
         ppv = batch.lane_polygon_valid[b].cpu().numpy()
-        self.polys = [shapely.Polygon(poly[i][ppv[i]]) if valid[i] and ppv[i].sum() >= 3 else None for i in range(len(valid))]
+        self.polys = _Lazy(len(valid), lambda i: shapely.Polygon(poly[i][ppv[i]]) if valid[i] and ppv[i].sum() >= 3 else None)
+        inf = np.full_like(poly, np.inf)
+        self.box = np.concatenate([np.where(ppv[..., None], poly, inf).min(1), np.where(ppv[..., None], poly, -inf).max(1)], 1)
         self.rb = batch.lane_roadblock[b].cpu().numpy()
         self.on_route = batch.lane_on_route[b].cpu().numpy() & valid
         # the route's roadblocks in order, where the batch has them (nuPlan's route_roadblock_ids: the scene's
@@ -56,7 +78,7 @@ class ScenarioMap:
         self.mission = [int(r) for r in rr if r >= 0]
         succ = batch.lane_successors[b].cpu().numpy()
         self.succ = [[int(j) for j in succ[i] if j >= 0] if valid[i] else [] for i in range(len(valid))]
-        self.length = np.array([np.linalg.norm(np.diff(x, axis=0), axis=1).sum() if len(x) > 1 else 0.0 for x in self.lines])
+        self.length = _Lazy(len(valid), lambda i: np.linalg.norm(np.diff(x, axis=0), axis=1).sum() if len(x := self.lines[i]) > 1 else 0.0)
         self.rb_lanes: dict[int, list[int]] = {}
         for i in range(len(valid)):
             if valid[i]:
@@ -68,6 +90,13 @@ class ScenarioMap:
                 if self.rb[i] != self.rb[j]:
                     self.rb_succ[int(self.rb[i])].add(int(self.rb[j]))
                     self.rb_pred[int(self.rb[j])].add(int(self.rb[i]))
+
+    def near(self, i: int, point: np.ndarray, dist: float) -> bool:
+        """Whether lane ``i``'s polygon can lie within ``dist`` of ``point``: its bounding box, grown by ``dist`` (and a
+        margin far above rounding), holds it."""
+        d = dist * (1 + 1e-9) + 1e-9
+        x0, y0, x1, y1 = self.box[i]
+        return bool(x0 - d <= point[0] <= x1 + d and y0 - d <= point[1] <= y1 + d)
 
     def headings(self, i: int) -> np.ndarray:
         x = self.lines[i]
@@ -130,7 +159,7 @@ def route_roadblocks(m: ScenarioMap, rear: np.ndarray, heading: float, depth_bac
     pt = shapely.Point(*rear)
     cand, on_c, off_c, disp_all = [], [], [], []
     for r, lanes in m.rb_lanes.items():
-        if not any(m.polys[i] is not None and m.polys[i].distance(pt) <= 1.0 for i in lanes):
+        if not any(m.near(i, rear, 1.0) and m.polys[i] is not None and m.polys[i].distance(pt) <= 1.0 for i in lanes):
             continue
         cand.append(r)
         best = math.inf
@@ -168,7 +197,7 @@ def starting_lane(m: ScenarioMap, route_lanes: np.ndarray, rear: np.ndarray, hea
     pr, pc = shapely.Point(*rear), shapely.Point(*center)
     best, best_err = -1, math.inf
     for i in np.flatnonzero(route_lanes):
-        if m.polys[i] is not None and m.polys[i].covers(pr) and len(m.lines[i]):
+        if m.near(i, rear, 0.0) and m.polys[i] is not None and m.polys[i].covers(pr) and len(m.lines[i]):
             err = abs(_wrap(m.nearest_vertex(i, rear)[1] - heading))
             if err < best_err:
                 best, best_err = int(i), err
@@ -176,7 +205,7 @@ def starting_lane(m: ScenarioMap, route_lanes: np.ndarray, rear: np.ndarray, hea
         return best
     near, near_d = -1, math.inf
     for i in np.flatnonzero(route_lanes):
-        if m.polys[i] is not None and m.polys[i].covers(pc):
+        if m.near(i, center, 0.0) and m.polys[i] is not None and m.polys[i].covers(pc):
             return int(i)
         d = m.polys[i].distance(pc) if m.polys[i] is not None else math.inf
         if d < near_d:
