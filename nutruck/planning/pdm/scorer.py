@@ -177,10 +177,10 @@ def ego_areas(center: torch.Tensor, corners: torch.Tensor, batch, route_lanes: t
     pv = batch.lane_polygon_valid.gather(1, lane[..., None].expand(-1, -1, Q)) & ok[..., None]
     inside = points_in_polygons_sparse(pts, poly, pv, batch.lane_bounds.gather(1, lane[..., None].expand(-1, -1, 4)))
     inside = (inside & ok[:, None]).view(B, N, T, 5, -1)
-    ci, ce = inside[..., :4, :], inside[..., 4, :]
-    # a corner in more than one lane and no lane holding all four; a corner in no lane
-    multiple = (ci.any(-2).sum(-1) > 1) & ~ci.all(-2).any(-1)
-    nondrivable = ~ci.any(-1).all(-1)
+    c0, c1, c2, c3, ce = inside.unbind(-2)  # (B, N, T, Lc) each: the corners, the centre
+    # corners in more than one lane and no lane holding all four; a corner in no lane
+    multiple = ((c0 | c1 | c2 | c3).sum(-1) > 1) & ~(c0 & c1 & c2 & c3).any(-1)
+    nondrivable = ~inside[..., :4, :].any(-1).all(-1)
     oncoming = ~(ce & route_lanes.gather(1, lane)[:, None, None]).any(-1)
     return multiple, nondrivable, oncoming
 
