@@ -78,7 +78,7 @@ def build_forecast(obs, p, collided: torch.Tensor, red_collided: torch.Tensor, r
     f64 = dict(dtype=torch.float64, device=obs.ego_xy.device)
     B, A = obs.agent_valid.shape
     ego = obs.ego_xy.to(**f64)
-    xy, hd, vel, size = obs.agent_xy.to(**f64), obs.agent_heading.to(**f64), obs.agent_vel.to(**f64), obs.agent_size.to(**f64)
+    xy = obs.agent_xy.to(**f64)
     typ = obs.agent_type
     dist = torch.linalg.norm(xy - ego[:, None], dim=-1)
     base = obs.agent_valid & (typ >= 0) & (dist <= p.map_radius) & ~collided
@@ -92,7 +92,7 @@ def build_forecast(obs, p, collided: torch.Tensor, red_collided: torch.Tensor, r
     keep |= _nearest(base & ~dyn, dist, p.max_static)
     idx, valid = compact(keep)
     g = lambda t: t.gather(1, idx) if t.dim() == 2 else t.gather(1, idx[..., None].expand(*idx.shape, t.shape[-1]))  # noqa: E731
-    c0, h, v, s = g(xy), g(hd), g(vel), g(size)
+    c0, h, v, s = g(xy), g(obs.agent_heading).to(**f64), g(obs.agent_vel).to(**f64), g(obs.agent_size).to(**f64)
     is_agent = g(dyn) & valid
     speed = torch.linalg.norm(v, dim=-1)
     forward = wrap_angle(h - torch.atan2(v[..., 1], v[..., 0])).abs() < torch.pi / 2
@@ -102,7 +102,7 @@ def build_forecast(obs, p, collided: torch.Tensor, red_collided: torch.Tensor, r
     t = torch.arange(S, **f64) * (p.observation_sample_res * 0.1)
     center = c0[:, :, None] + dxy[:, :, None] * t[None, None, :, None]  # (B, O, S, 2)
     L, W = s[..., 0], s[..., 1]
-    corners = box_corners(center, h[..., None].expand(-1, -1, S), L[..., None].expand(-1, -1, S), W[..., None].expand(-1, -1, S))
+    corners = box_corners(center, h[..., None], L[..., None], W[..., None])  # the rotated box once per object, at S centres
     # red lights on the route
     light = obs.traffic_light
     red = (light == int(TrafficLightState.RED)) & route_lanes & obs.batch.lane_is_connector & obs.batch.lane_valid & ~red_collided
