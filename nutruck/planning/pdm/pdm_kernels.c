@@ -42,7 +42,7 @@ int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *a, int64_t b0, int64_t b1,
                          REAL *arc, REAL *lateral, REAL *sdx, REAL *sdy) {
   const long K = a->K, W = a->W, O = a->O, S = a->S;
   const long nch = W > 1 ? (W - 2) / PDM_CHUNK + 1 : 0;
-  REAL *box = (REAL *)malloc(sizeof(REAL) * 4 * (size_t)(nch + 1));
+  REAL *box = (REAL *)malloc(sizeof(REAL) * 5 * (size_t)(nch + 1)), *lb = box + 4 * (nch + 1);
   long n = 0;
   for (long b = b0; b < b1; b++)
     for (long k = 0; k < K; k++) {
@@ -78,26 +78,39 @@ int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *a, int64_t b0, int64_t b1,
           if (!(cx >= lx && cx <= hx && cy >= ly && cy <= hy)) continue;
           /* beyond gm of every chunk's box, the centre is farther than grow from the path: the corridor test fails */
           int near = 0;
-          for (long c = 0; c < nch && !near; c++) {
+          long seed = 0;
+          REAL seed_lb = INFINITY;
+          for (long c = 0; c < nch; c++) {
             const REAL *q = box + 4 * c;
-            near = cx >= q[0] - gm && cx <= q[2] + gm && cy >= q[1] - gm && cy <= q[3] + gm;
+            near |= cx >= q[0] - gm && cx <= q[2] + gm && cy >= q[1] - gm && cy <= q[3] + gm;
+            const REAL ex = cx < q[0] ? q[0] - cx : (cx > q[2] ? cx - q[2] : 0);
+            const REAL ey = cy < q[1] ? q[1] - cy : (cy > q[3] ? cy - q[3] : 0);
+            lb[c] = ex * ex + ey * ey; /* the squared distance to the chunk's box: at most any of its segments' */
+            if (lb[c] < seed_lb) { seed_lb = lb[c]; seed = c; }
           }
           if (!near) continue;
-          /* route.project_polyline: the first nearest valid segment */
-          REAL best = 0, bt = 0;
-          long kk = 0;
-          for (long p = 0; p < W - 1; p++) {
-            const REAL ax = xy[2 * p], ay = xy[2 * p + 1];
-            const REAL dx = xy[2 * p + 2] - ax, dy = xy[2 * p + 3] - ay;
-            REAL dd = dx * dx + dy * dy;
-            dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
-            const REAL rx = cx - ax, ry = cy - ay;
-            REAL t = (rx * dx + ry * dy) / dd;
-            t = t < 0 ? 0 : (t > 1 ? 1 : t);
-            const REAL ex = rx - t * dx, ey = ry - t * dy;
-            REAL d2 = ex * ex + ey * ey;
-            if (!(v[p] && v[p + 1])) d2 = INFINITY;
-            if (p == 0 || d2 < best) { best = d2; bt = t; kk = p; }
+          /* route.project_polyline: the first nearest valid segment, i.e. the least (squared distance, index); the
+             chunk nearest the centre first, then the others unless their box is surely farther than the best */
+          REAL best = INFINITY, bt = 0;
+          long kk = -1;
+          for (long i = -1; i < nch; i++) {
+            const long c = i < 0 ? seed : i;
+            if (i == seed) continue;
+            if (i >= 0 && lb[c] > best * (REAL)(1 + 1e-6) + (REAL)1e-9) continue;
+            const long p1 = (c + 1) * PDM_CHUNK < W - 1 ? (c + 1) * PDM_CHUNK : W - 1;
+            for (long p = c * PDM_CHUNK; p < p1; p++) {
+              const REAL ax = xy[2 * p], ay = xy[2 * p + 1];
+              const REAL dx = xy[2 * p + 2] - ax, dy = xy[2 * p + 3] - ay;
+              REAL dd = dx * dx + dy * dy;
+              dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
+              const REAL rx = cx - ax, ry = cy - ay;
+              REAL t = (rx * dx + ry * dy) / dd;
+              t = t < 0 ? 0 : (t > 1 ? 1 : t);
+              const REAL ex = rx - t * dx, ey = ry - t * dy;
+              REAL d2 = ex * ex + ey * ey;
+              if (!(v[p] && v[p + 1])) d2 = INFINITY;
+              if (kk < 0 || d2 < best || (d2 == best && p < kk)) { best = d2; bt = t; kk = p; }
+            }
           }
           if (n < cap) {
             const REAL ax = xy[2 * kk], ay = xy[2 * kk + 1];
