@@ -98,7 +98,9 @@ class Unroll:
     def _box_corridor_all(self, margin: float = 20.0, chunk: int = 16384) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, K, O, S)`` for every occupancy sample at once: each object centre projected on the window of its
         path around the corridor (``margin`` m either side), only where it lies in the window's bounding box
-        grown by the half width and the object's half diagonal (elsewhere it cannot meet the corridor)."""
+        grown by the half width and the object's half diagonal (elsewhere it cannot meet the corridor).  On the CPU a
+        C kernel lists and projects those entries (:mod:`._pdm_kernels`; it also drops the centres far from every
+        chunk of 8 segments), torch tests them."""
         fc = self.fc
         B, K = self.B, self.K
         O, S = fc.center.shape[1], fc.center.shape[2]
