@@ -3,13 +3,14 @@ scenario-steps per second, against the expert + iLQR baseline in the same run.
 
     .venv/bin/python benchmarks/bench_pdm.py                          # B = 256, one thread, full windows
     .venv/bin/python benchmarks/bench_pdm.py --batch 256 --max-steps 20 --profile
+    .venv/bin/python benchmarks/bench_pdm.py --batch 256 --max-steps 10 --stages     # CPU time per PDM stage
 
 The shipped scenes are repeated to fill B scenarios.  ``--max-steps N`` cuts every window to its first N planner
 steps (the same steps for both planners; throughput is per step, PDM's first-plan route search included).  A
 scenario-step is one 0.1 s planner step of one scenario inside its window.  Times are this process's CPU time
 (one thread: the compute time, steadier than wall time on a shared machine) and wall time; the planner's own
 time is measured around its ``plan`` calls, so "where the time goes" splits PDM from the rest of the loop, and
-inside PDM by stage with ``--profile``.
+inside PDM by stage with ``--stages`` (CPU time, inclusive) or ``--profile`` (cProfile).
 """
 
 from __future__ import annotations
@@ -45,6 +46,41 @@ class Timed(TrajectoryPlanner):
         return out
 
 
+STAGES = (  # (module, attribute, label) of PDM-Closed's stages, timed by --stages
+    ("planner", "PDMClosedPlanner._init", "route and centreline (first plan)"),
+    ("planner", "build_forecast", "forecast"),
+    ("proposals", "Unroll.leaders", "leading-agent search"),
+    ("proposals", "Unroll._box_corridor_all", "  of which the corridor test"),
+    ("proposals", "Unroll.idm", "IDM steps and path interpolation"),
+    ("planner", "simulate", "LQR + bicycle simulation"),
+    ("planner", "score", "scorer"),
+    ("scorer", "ego_areas", "  ego areas"),
+    ("scorer", "_first_overlaps", "  collision and TTC pairs"),
+    ("scorer", "comfort", "  comfort"),
+)
+
+
+def time_stages() -> dict:
+    """Wraps the functions of :data:`STAGES` with CPU-time counters (label -> seconds, filled as they run)."""
+    import importlib
+
+    spent = {label: 0.0 for _, _, label in STAGES}
+    for mod, attr, label in STAGES:
+        m = importlib.import_module(f"nutruck.planning.pdm.{mod}")
+        owner, name = (getattr(m, attr.split(".")[0]), attr.split(".")[1]) if "." in attr else (m, attr)
+        fn = getattr(owner, name)
+
+        def timed(*a, _fn=fn, _label=label, **k):
+            c = time.process_time()
+            try:
+                return _fn(*a, **k)
+            finally:
+                spent[_label] += time.process_time() - c
+
+        setattr(owner, name, timed)
+    return spent
+
+
 def run(batch, planner_name: str, challenge: str) -> dict:
     from nutruck.control import build_controller
     from nutruck.metrics import compute_metrics
@@ -69,8 +105,10 @@ def main() -> None:
     ap.add_argument("--max-steps", type=int, default=0, help="cut every window to its first N steps (0: full windows)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--profile", action="store_true", help="cProfile the PDM run and print the top functions")
+    ap.add_argument("--stages", action="store_true", help="CPU time of PDM-Closed's stages (inclusive) in the PDM run")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    spent = time_stages() if args.stages else None
 
     from nutruck.scenario.batch import collate
     from nutruck.scenario.io import load_scenarios
@@ -101,6 +139,10 @@ def main() -> None:
               f"{r['metrics']:.1f} | {r['wall']:.1f} | {r['failed']} |")
     ratio = (steps / rows["pdm-closed"]["cpu"]) / (steps / rows["expert"]["cpu"])
     print(f"PDM-Closed / expert throughput: {ratio:.3f}")
+    if spent is not None:
+        print(f"PDM-Closed's stages, CPU s over the run ({rows['pdm-closed']['planner']:.2f} s in plan):")
+        for label, sec in spent.items():
+            print(f"  {label:36s} {sec:7.2f}")
 
 
 if __name__ == "__main__":
