@@ -55,13 +55,19 @@ class Forecast:
     """``(B, R)``."""
     sample_res: int
 
+    @property
+    def radius(self) -> torch.Tensor:
+        """``(B, O)`` the boxes' half diagonals."""
+        return torch.hypot(self.length, self.width) / 2
+
     def sample(self, t: int) -> int:
         return t // self.sample_res
 
 
-def _compact(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(B, N)`` mask -> ``(B, K)`` indices of its True entries first (K = the most per row) and their validity."""
-    K = int(mask.sum(-1).max()) if mask.numel() else 0
+def compact(mask: torch.Tensor, at_least: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(B, N)`` mask -> ``(B, K)`` indices of its True entries first (K = the most per row, at least ``at_least``)
+    and their validity."""
+    K = max(int(mask.sum(-1).max()) if mask.numel() else 0, at_least)
     order = torch.sort((~mask).to(torch.int8), dim=-1, stable=True).indices[:, :K]
     return order, mask.gather(1, order)
 
@@ -72,7 +78,7 @@ def build_forecast(obs, p, collided: torch.Tensor, red_collided: torch.Tensor, r
     f64 = dict(dtype=torch.float64, device=obs.ego_xy.device)
     B, A = obs.agent_valid.shape
     ego = obs.ego_xy.to(**f64)
-    xy, hd, vel, size = obs.agent_xy.to(**f64), obs.agent_heading.to(**f64), obs.agent_vel.to(**f64), obs.agent_size.to(**f64)
+    xy = obs.agent_xy.to(**f64)
     typ = obs.agent_type
     dist = torch.linalg.norm(xy - ego[:, None], dim=-1)
     base = obs.agent_valid & (typ >= 0) & (dist <= p.map_radius) & ~collided
@@ -84,9 +90,9 @@ def build_forecast(obs, p, collided: torch.Tensor, red_collided: torch.Tensor, r
         dyn |= m
         keep |= _nearest(m, dist, cap)
     keep |= _nearest(base & ~dyn, dist, p.max_static)
-    idx, valid = _compact(keep)
+    idx, valid = compact(keep)
     g = lambda t: t.gather(1, idx) if t.dim() == 2 else t.gather(1, idx[..., None].expand(*idx.shape, t.shape[-1]))  # noqa: E731
-    c0, h, v, s = g(xy), g(hd), g(vel), g(size)
+    c0, h, v, s = g(xy), g(obs.agent_heading).to(**f64), g(obs.agent_vel).to(**f64), g(obs.agent_size).to(**f64)
     is_agent = g(dyn) & valid
     speed = torch.linalg.norm(v, dim=-1)
     forward = wrap_angle(h - torch.atan2(v[..., 1], v[..., 0])).abs() < torch.pi / 2
@@ -96,11 +102,11 @@ def build_forecast(obs, p, collided: torch.Tensor, red_collided: torch.Tensor, r
     t = torch.arange(S, **f64) * (p.observation_sample_res * 0.1)
     center = c0[:, :, None] + dxy[:, :, None] * t[None, None, :, None]  # (B, O, S, 2)
     L, W = s[..., 0], s[..., 1]
-    corners = box_corners(center, h[..., None].expand(-1, -1, S), L[..., None].expand(-1, -1, S), W[..., None].expand(-1, -1, S))
+    corners = box_corners(center, h[..., None], L[..., None], W[..., None])  # the rotated box once per object, at S centres
     # red lights on the route
     light = obs.traffic_light
     red = (light == int(TrafficLightState.RED)) & route_lanes & obs.batch.lane_is_connector & obs.batch.lane_valid & ~red_collided
-    ridx, rvalid = _compact(red)
+    ridx, rvalid = compact(red)
     poly = obs.batch.lane_polygon.to(**f64)
     Q = poly.shape[2]
     red_poly = poly.gather(1, ridx[..., None, None].expand(-1, -1, Q, 2))

@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import torch
 
+from ... import _kernels
 from ...geometry import box_corners, boxes_overlap, points_in_polygons, polygons_distance, unit
+from . import _pdm_kernels
 from .forecast import Forecast
 from .route import Paths, project_polyline
 
@@ -47,6 +49,7 @@ class Unroll:
         self.target = (speed_limit[:, None] * frac[None]).repeat(1, K)  # (B, N)
         self.path_of = torch.arange(N, device=rear.device) // self.Np
         self.ego_length, self.ego_width, self.r = ego_length, ego_width, rear_to_center
+        self.ego_r = torch.hypot(ego_length, ego_width) / 2
         x0 = paths.project(rear[:, None, None, :2].expand(B, K, 1, 2))["arc"][..., 0]  # (B, K)
         self.x0 = x0
         self.progress = torch.zeros(B, N, T + 1, **f64)
@@ -95,7 +98,9 @@ class Unroll:
     def _box_corridor_all(self, margin: float = 20.0, chunk: int = 16384) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, K, O, S)`` for every occupancy sample at once: each object centre projected on the window of its
         path around the corridor (``margin`` m either side), only where it lies in the window's bounding box
-        grown by the half width and the object's half diagonal (elsewhere it cannot meet the corridor)."""
+        grown by the half width and the object's half diagonal (elsewhere it cannot meet the corridor).  On the CPU a
+        C kernel lists and projects those entries (:mod:`._pdm_kernels`; it also drops the centres far from every
+        chunk of 8 segments), torch tests them."""
         fc = self.fc
         B, K = self.B, self.K
         O, S = fc.center.shape[1], fc.center.shape[2]
@@ -108,31 +113,46 @@ class Unroll:
         big = torch.full_like(xy[..., 0], torch.inf)
         lo = torch.stack([torch.where(valid, xy[..., 0], big).amin(-1), torch.where(valid, xy[..., 1], big).amin(-1)], -1)
         hi = torch.stack([torch.where(valid, xy[..., 0], -big).amax(-1), torch.where(valid, xy[..., 1], -big).amax(-1)], -1)
-        grow = self.half[..., None] + (torch.hypot(fc.length, fc.width) / 2)[:, None]  # (B, K, O)
-        c = fc.center[:, None]  # (B, 1, O, S, 2)
-        box = ((c >= (lo[:, :, None, None] - grow[..., None, None])) & (c <= (hi[:, :, None, None] + grow[..., None, None]))).all(-1)
-        box &= fc.valid[:, None, :, None]
+        grow = self.half[..., None] + fc.radius[:, None]  # (B, 1, O)
         # objects that stay put (static, or at zero speed): their sample 0 stands for every sample
         still = (fc.center[:, :, -1] == fc.center[:, :, 0]).all(-1)  # (B, O)
-        box[..., 1:] &= ~still[:, None, :, None]
-        b, k, o, t = box.nonzero(as_tuple=True)
-        self.stats = (b.numel(), xy.shape[2])
-        for i in range(0, b.numel(), chunk):
-            bi, ki, oi, ti = b[i:i + chunk], k[i:i + chunk], o[i:i + chunk], t[i:i + chunk]
-            pr = project_polyline(xy[bi, ki], cum[bi, ki], valid[bi, ki], fc.center[bi, oi, ti][:, None])
-            sc, d, hs = pr["arc"][:, 0], pr["lateral"][:, 0], pr["heading"][:, 0]
-            rel = fc.heading[bi, oi] - hs
-            cs, sn = torch.cos(rel).abs(), torch.sin(rel).abs()
-            L, W = fc.length[bi, oi], fc.width[bi, oi]
-            ext_s, ext_d = cs * L / 2 + sn * W / 2, sn * L / 2 + cs * W / 2
-            half = self.half[bi, 0]
-            ok = (d.abs() <= half + ext_d) & (sc + ext_s >= self.s0[bi, ki] - half) & (sc - ext_s <= self.s1[bi, ki] + half)
-            inside[bi, ki, oi, ti] = ok
-            s_out[bi, ki, oi, ti] = sc
+        if _kernels.takes("pdm_corridor", xy, cum, lo, hi, grow, fc.center):
+            flat, sc, d, sdx, sdy = _pdm_kernels.corridor(xy, cum, valid, lo, hi, grow, fc.center, fc.valid, still)
+            self.stats = (flat.numel(), xy.shape[2])
+            bk, o = flat // S // O, flat // S % O
+            b, k = bk // K, bk % K
+            inside.view(-1)[flat] = self._corridor_ok(b, k, o, sc, d, torch.atan2(sdy, sdx))
+            s_out.view(-1)[flat] = sc
+        else:
+            c = fc.center[:, None]  # (B, 1, O, S, 2)
+            box = ((c >= (lo[:, :, None, None] - grow[..., None, None])) & (c <= (hi[:, :, None, None] + grow[..., None, None]))).all(-1)
+            box &= fc.valid[:, None, :, None]
+            box[..., 1:] &= ~still[:, None, :, None]
+            b, k, o, t = box.nonzero(as_tuple=True)
+            self.stats = (b.numel(), xy.shape[2])
+            for i in range(0, b.numel(), chunk):
+                bi, ki, oi, ti = b[i:i + chunk], k[i:i + chunk], o[i:i + chunk], t[i:i + chunk]
+                pr = project_polyline(xy[bi, ki], cum[bi, ki], valid[bi, ki], fc.center[bi, oi, ti][:, None])
+                sc, d, hs = pr["arc"][:, 0], pr["lateral"][:, 0], pr["heading"][:, 0]
+                inside[bi, ki, oi, ti] = self._corridor_ok(bi, ki, oi, sc, d, hs)
+                s_out[bi, ki, oi, ti] = sc
         st = still[:, None, :, None]
         inside = torch.where(st, inside[..., :1], inside)
         s_out = torch.where(st, s_out[..., :1], s_out)
         return inside, s_out
+
+    def _corridor_ok(self, b: torch.Tensor, k: torch.Tensor, o: torch.Tensor, s: torch.Tensor, d: torch.Tensor,
+                     hs: torch.Tensor) -> torch.Tensor:
+        """Whether object ``o`` ``(n,)`` of scenario ``b`` meets path ``k``'s corridor, from its centre's projection
+        (arc length ``s``, lateral ``d``, the nearest segment's heading ``hs``): its box's half extents along and
+        across that segment against the half width and the progress interval."""
+        fc = self.fc
+        rel = fc.heading[b, o] - hs
+        cs, sn = torch.cos(rel).abs(), torch.sin(rel).abs()
+        L, W = fc.length[b, o], fc.width[b, o]
+        ext_s, ext_d = cs * L / 2 + sn * W / 2, sn * L / 2 + cs * W / 2
+        half = self.half[b, 0]
+        return (d.abs() <= half + ext_d) & (s + ext_s >= self.s0[b, k] - half) & (s - ext_s <= self.s1[b, k] + half)
 
     def _red_progress(self) -> torch.Tensor:
         fc = self.fc
@@ -165,6 +185,13 @@ class Unroll:
             cand = inside[bi, kk] & (s[bi, kk] > prog[..., None])  # (B, n, O)
             if cand.any():
                 b, n, o = cand.nonzero(as_tuple=True)
+                # the box distance lies in [centre distance - both radii, centre distance]: only the candidates
+                # that can beat a proposal's nearest centre are measured
+                dc = torch.linalg.norm(center[b, n] - fc.center[b, o, sample], dim=-1)
+                upper = torch.full(cand.shape[:2], torch.inf, dtype=dc.dtype, device=dc.device)
+                upper = upper.view(-1).scatter_reduce(0, b * cand.shape[1] + n, dc, "amin").view(cand.shape[:2])
+                near = dc - (self.ego_r[b] + fc.radius[b, o]) <= upper[b, n] * (1 + 1e-9) + 1e-6
+                b, n, o = b[near], n[near], o[near]
                 oc = fc.corners[b, o, sample]
                 ec = ego_c[b, n]
                 d = polygons_distance(ec, oc, overlap=boxes_overlap(ec, oc))

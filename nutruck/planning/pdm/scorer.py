@@ -38,8 +38,10 @@ from functools import lru_cache
 import numpy as np
 import torch
 
+from ... import _kernels
 from ...geometry import box_corners, boxes_overlap, points_in_polygons_sparse, segment_box_overlap, unit
-from .forecast import Forecast
+from . import _pdm_kernels
+from .forecast import Forecast, compact
 from .route import Paths
 
 WEIGHTS = {"progress": 5.0, "ttc": 5.0, "comfort": 2.0}
@@ -100,6 +102,30 @@ def _pairs(ego_c: torch.Tensor, obj_c: torch.Tensor, ego_r: torch.Tensor, obj_r:
     return b[hit], n[hit], j[hit], o[hit]
 
 
+def _first_overlaps(ego_c: torch.Tensor, ego_xy: torch.Tensor, ego_r: torch.Tensor, obj_r: torch.Tensor, fc: Forecast,
+                    slot_t: torch.Tensor, slot_s: torch.Tensor, ud: torch.Tensor | None = None, shift: torch.Tensor | None = None,
+                    ego_ok: torch.Tensor | None = None) -> torch.Tensor:
+    """``(B, N, O)`` the first slot j (J without) at which the ego box of proposal n meets object o: slot j is the
+    state ``slot_t[j]`` of ``ego_c`` ``(B, N, T, 4, 2)`` (centres ``ego_xy`` ``(B, N, T, 2)``) moved by ``ud *
+    shift[j]`` (``ud`` ``(B, N, T, 2)``, ``shift`` ``(J,)`` s; None: not moved), where ``ego_ok`` ``(B, N, T)``
+    (None: every state), against the forecast at sample ``slot_s[j]``.  On the CPU a C kernel runs the same tests
+    (:mod:`._pdm_kernels`)."""
+    B, N = ego_xy.shape[:2]
+    O, J = fc.valid.shape[1], slot_t.shape[0]
+    if _kernels.takes("pdm_pairs", ego_c, ego_xy, ego_r, obj_r, fc.corners, fc.center, ud, shift, norm2="fused"):
+        return _pdm_kernels.pairs(ego_c, ego_xy, fc.corners, fc.center, ego_r, obj_r, fc.valid, slot_t, slot_s, ud, shift, ego_ok)
+    c, xy = ego_c[:, :, slot_t], ego_xy[:, :, slot_t]
+    if ud is not None:
+        move = ud[:, :, slot_t] * shift[:, None]  # (B, N, J, 2)
+        c, xy = c + move[..., None, :], xy + move
+    b, n, j, o = _pairs(c, fc.corners[:, :, slot_s], ego_r, obj_r, fc.valid, xy, fc.center[:, :, slot_s])
+    if ego_ok is not None:
+        keep = ego_ok[b, n, slot_t[j]]
+        b, n, j, o = b[keep], n[keep], j[keep], o[keep]
+    first = torch.full((B * N * O,), J, dtype=torch.long, device=ego_xy.device)
+    return first.scatter_reduce(0, (b * N + n) * O + o, j, "amin").view(B, N, O)
+
+
 @lru_cache(maxsize=32)
 def _savgol(n: int, window: int, poly: int, deriv: int, delta: float) -> np.ndarray:
     """``(n, n)``: ``scipy.signal.savgol_filter(y, window, poly, deriv, delta)`` (mode ``interp``) = ``M @ y``."""
@@ -136,17 +162,26 @@ def comfort(states: torch.Tensor, dt: float = 0.1) -> torch.Tensor:
 
 def ego_areas(center: torch.Tensor, corners: torch.Tensor, batch, route_lanes: torch.Tensor):
     """MULTIPLE_LANES, NON_DRIVABLE, ONCOMING ``(B, N, T)`` from ``center`` ``(B, N, T, 2)`` and ``corners``
-    ``(B, N, T, 4, 2)`` in the lane polygons."""
+    ``(B, N, T, 4, 2)`` in the lane polygons.  Only the lanes whose bounding box meets the box of the scenario's
+    points are tested (the others hold none of them)."""
     B, N, T = center.shape[:3]
-    pts = torch.cat([corners, center[..., None, :]], -2).reshape(B, N * T * 5, 2)
     poly = batch.lane_polygon
-    inside = points_in_polygons_sparse(pts.to(poly.dtype), poly, batch.lane_polygon_valid, batch.lane_bounds)
-    inside = (inside & batch.lane_valid[:, None]).view(B, N, T, 5, -1)
-    ci, ce = inside[..., :4, :], inside[..., 4, :]
-    per_poly = ci.sum(-2)  # (B, N, T, L)
-    multiple = ((per_poly > 0).sum(-1) > 1) & (per_poly != 4).all(-1)
-    nondrivable = ci.any(-1).sum(-1) < 4
-    oncoming = ~(ce & route_lanes[:, None, None]).any(-1)
+    pts = torch.cat([corners, center[..., None, :]], -2).reshape(B, N * T * 5, 2).to(poly.dtype)
+    lo, hi = pts.amin(1), pts.amax(1)  # (B, 2)
+    bd = batch.lane_bounds.to(poly.dtype)
+    near = ((bd[..., 0] <= hi[:, None, 0]) & (bd[..., 2] >= lo[:, None, 0]) & (bd[..., 1] <= hi[:, None, 1])
+            & (bd[..., 3] >= lo[:, None, 1]) & batch.lane_valid)  # (B, L)
+    lane, ok = compact(near, at_least=1)  # (B, Lc)
+    Q = poly.shape[2]
+    poly = poly.gather(1, lane[..., None, None].expand(-1, -1, Q, 2))
+    pv = batch.lane_polygon_valid.gather(1, lane[..., None].expand(-1, -1, Q)) & ok[..., None]
+    inside = points_in_polygons_sparse(pts, poly, pv, batch.lane_bounds.gather(1, lane[..., None].expand(-1, -1, 4)))
+    inside = (inside & ok[:, None]).view(B, N, T, 5, -1)
+    c0, c1, c2, c3, ce = inside.unbind(-2)  # (B, N, T, Lc) each: the corners, the centre
+    # corners in more than one lane and no lane holding all four; a corner in no lane
+    multiple = ((c0 | c1 | c2 | c3).sum(-1) > 1) & ~(c0 & c1 & c2 & c3).any(-1)
+    nondrivable = ~inside[..., :4, :].any(-1).all(-1)
+    oncoming = ~(ce & route_lanes.gather(1, lane)[:, None, None]).any(-1)
     return multiple, nondrivable, oncoming
 
 
@@ -163,7 +198,7 @@ def score(states: torch.Tensor, fc: Forecast, paths: Paths, batch, route_lanes: 
     bad_area = multiple | nondrivable
     speed = v.abs()  # hypot(vx, vy) with vy = 0
     ego_r = torch.hypot(length, width) / 2
-    obj_r = torch.hypot(fc.length, fc.width) / 2
+    obj_r = fc.radius
     O = fc.valid.shape[1]
     t_idx = torch.arange(T1, device=dev)
     samples = fc.sample(t_idx).clamp_max(fc.center.shape[2] - 1)
@@ -172,11 +207,9 @@ def score(states: torch.Tensor, fc: Forecast, paths: Paths, batch, route_lanes: 
     no_col = torch.ones(B, N, dtype=dtype, device=dev)
     col_t = torch.full((B, N), math.inf, dtype=dtype, device=dev)
     if O:
-        obj_c = fc.corners[:, :, samples]  # (B, O, T1, 4, 2)
-        b, n, t, o = _pairs(corners, obj_c, ego_r, obj_r, fc.valid, center, fc.center[:, :, samples])
+        first = _first_overlaps(corners, center, ego_r, obj_r, fc, t_idx, samples)
+        b, n, o = (first < T1).nonzero(as_tuple=True)
         if b.numel():
-            first = torch.full((B * N * O,), T1, dtype=torch.long, device=dev).scatter_reduce(0, (b * N + n) * O + o, t, "amin").view(B, N, O)
-            b, n, o = (first < T1).nonzero(as_tuple=True)
             t = first[b, n, o]
             stopped_ego = speed[b, n, t] <= COLLISION_STOPPED_SPEED_THRESHOLD
             agent = fc.is_agent[b, o]
@@ -205,8 +238,7 @@ def score(states: torch.Tensor, fc: Forecast, paths: Paths, batch, route_lanes: 
 
     # progress along the centreline (path 0)
     ends = torch.stack([center[:, :, 0], center[:, :, -1]], 2).reshape(B, 1, N * 2, 2)
-    K = paths.length.shape[1]
-    arc = paths.project(ends.expand(B, K, N * 2, 2))["arc"][:, 0].view(B, N, 2)
+    arc = paths.project(ends, path=0)["arc"][:, 0].view(B, N, 2)
     raw = (arc[..., 1] - arc[..., 0]).clamp_min(0)
 
     # time to collision
@@ -214,22 +246,16 @@ def score(states: torch.Tensor, fc: Forecast, paths: Paths, batch, route_lanes: 
     ttc_t = torch.full((B, N), math.inf, dtype=dtype, device=dev)
     if O:
         offs = torch.tensor(TTC_OFFSETS, device=dev)
-        shift = (speed[..., None, None] * unit(h)[..., None, :])[..., None, :, :] * (offs.to(dtype) * dt)[:, None, None]  # (B,N,T1,F,1,2)
-        ego_f = (corners[..., None, :, :] + shift).reshape(B, N, T1 * len(TTC_OFFSETS), 4, 2)
-        ego_fc = (center[..., None, :] + shift[..., 0, :]).reshape(B, N, T1 * len(TTC_OFFSETS), 2)
-        slot_t = (t_idx[:, None] + offs[None]).reshape(-1)  # (T1 F,)
-        slot_s = fc.sample(slot_t).clamp_max(fc.center.shape[2] - 1)
-        obj_c = fc.corners[:, :, slot_s]
-        b, n, j, o = _pairs(ego_f, obj_c, ego_r, obj_r, fc.valid, ego_fc, fc.center[:, :, slot_s])
-        t = j // len(TTC_OFFSETS)
-        moving = speed[b, n, t] >= TTC_STOPPED_SPEED_THRESHOLD
-        b, n, j, o, t = b[moving], n[moving], j[moving], o[moving], t[moving]
+        F = len(TTC_OFFSETS)
+        slot_t = t_idx.repeat_interleave(F)  # (T1 F,): slot j is state j // F shifted by offset j % F
+        slot_s = fc.sample(t_idx[:, None] + offs[None]).reshape(-1).clamp_max(fc.center.shape[2] - 1)
+        shift = (offs.to(dtype) * dt).repeat(T1)
+        ud = speed[..., None] * unit(h)  # (B, N, T1, 2)
+        first = _first_overlaps(corners, center, ego_r, obj_r, fc, slot_t, slot_s, ud, shift, speed >= TTC_STOPPED_SPEED_THRESHOLD)
+        b, n, o = (first < T1 * F).nonzero(as_tuple=True)
         if b.numel():
-            F = T1 * len(TTC_OFFSETS)
-            first = torch.full((B * N * O,), F, dtype=torch.long, device=dev).scatter_reduce(0, (b * N + n) * O + o, j, "amin").view(B, N, O)
-            b, n, o = (first < F).nonzero(as_tuple=True)
             j = first[b, n, o]
-            t = j // len(TTC_OFFSETS)
+            t = j // F
             oc = fc.center[b, o, slot_s[j]]
             ang = relative_angle(rear[b, n, t], h[b, n, t], oc)
             in_inter = _in_intersection(rear, batch)[b, n, t]
