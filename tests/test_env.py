@@ -186,3 +186,24 @@ def test_the_raster_observation_steps_and_matches_a_fresh_render():
     assert (term | trunc).any()
     assert obs["raster"][:, 8].sum() > 0  # the ego's own box is drawn in every slot
     assert torch.equal(obs["raster"], env._observe()["raster"])
+
+
+def test_ppo_in_the_environment_learns_to_drive_forward_on_an_empty_road(tmp_path):
+    """The recorded ego speeds up from 3 m/s at 1 m/s^2 on an empty straight road; the truck starts at 3 m/s, so
+    coasting completes little of the route and driving forward is what the reward asks for.  Twelve updates of
+    1,024 samples (about a minute on one loaded core)."""
+    import csv
+
+    from nutruck.learning.ppo import PPOConfig, train
+
+    torch.set_num_threads(1)
+    s = straight_scenario("empty", speed=3.0, accel=1.0, num_steps=70)  # a 49-step window
+    env = TruckEnv([s], num_envs=64, random_start=False, seed=0)
+    cfg = PPOConfig(total_timesteps=12 * 1024, total_batch_size=1024, minibatch_size=256, hidden=32, learning_rate=3e-3,
+                    seed=1, checkpoint_interval=0)
+    train(env, cfg, tmp_path, progress=False)
+    rows = list(csv.DictReader(open(tmp_path / "train.csv")))
+    first = [float(r["mean_return"]) for r in rows[:2] if r["mean_return"] not in ("", "nan")]
+    last = [float(r["mean_return"]) for r in rows[-2:] if r["mean_return"] not in ("", "nan")]
+    assert first and last
+    assert min(last) > 1.5 * max(first), (first, last)  # the mean episode return rises by half at least (3.7-4.1 -> 7.9-8.5)
