@@ -70,6 +70,8 @@ WINDOW_SPACING = 2.0
 BOX_AHEAD = 70.0
 """m of path ahead of the ego's progress tested against the boxes (objects farther than the 40 m radius from the
 ego are gone before the test)."""
+BOX_WINDOW = int(round((WINDOW_BACK + BOX_AHEAD) / WINDOW_SPACING)) + 1
+"""Path points of the boxes' coarse filter."""
 
 
 @dataclass(frozen=True)
@@ -105,6 +107,8 @@ class Route:
     end: torch.Tensor  # (B,) the path's end progress
     line: torch.Tensor  # (B, N, 2) the full polyline (what the ego's progress is projected on)
     line_valid: torch.Tensor  # (B, N)
+    line_seg: torch.Tensor  # (B, N - 1) the polyline's pieces' lengths (as project_on_paths measures them)
+    line_cum: torch.Tensor  # (B, N - 1) the progress at their starts
     v0: torch.Tensor  # (B,) target velocity
     candidate: torch.Tensor  # (B, L) lanes of the route's roadblocks
     lanes: list[list[int]]  # the lanes of each path (for tests and reports)
@@ -240,8 +244,11 @@ def build_route(batch: ScenarioBatch, ego_xy: torch.Tensor, ego_heading: torch.T
         line[b, len(pl):] = pl[-1]  # padding: zero-length pieces, which the projection skips
         line_valid[b, : len(pl)] = True
     f = dict(dtype=torch.float64, device=dev)
+    line = torch.tensor(line, **f)
+    seg = torch.hypot(line[:, 1:, 0] - line[:, :-1, 0], line[:, 1:, 1] - line[:, :-1, 1])
+    cum = torch.cat([torch.zeros_like(seg[:, :1]), seg.cumsum(-1)[:, :-1]], -1)
     return Route(s=torch.tensor(s, **f), xy=torch.tensor(xy, **f), heading=torch.tensor(hd, **f), end=torch.tensor(end, **f),
-                 line=torch.tensor(line, **f), line_valid=torch.tensor(line_valid, device=dev), v0=torch.tensor(v0, **f),
+                 line=line, line_valid=torch.tensor(line_valid, device=dev), line_seg=seg, line_cum=cum, v0=torch.tensor(v0, **f),
                  candidate=torch.tensor(candidate, device=dev), lanes=lanes_of, found=found_of)
 
 
@@ -405,6 +412,28 @@ def _compact(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return order, mask.gather(1, order)
 
 
+def _red_connectors(obs: Observation, route: Route, s: torch.Tensor, r: torch.Tensor):
+    """The RED connectors among the route's candidate lanes: ``(lo, hi, poly, ok, poly_valid)``, their extent
+    along the path within half a width ``r`` ``(B,)`` of it (:func:`path_extent`, in the path frame from
+    ``WINDOW_BACK`` behind the progress ``s`` ``(B,)``), their polygons ``(B, C, Q, 2)`` (float64), or ``None``
+    where no scenario has one."""
+    red = route.candidate & obs.batch.lane_is_connector & (obs.traffic_light == int(TrafficLightState.RED))
+    if not bool(red.any()):
+        return None
+    f64 = dict(dtype=torch.float64, device=s.device)
+    B = s.shape[0]
+    bi = torch.arange(B, device=s.device)
+    wstart = torch.minimum((s - WINDOW_BACK).clamp_min(0.0), route.end)
+    W = int(round((WINDOW_BACK + RED_AHEAD) / WINDOW_SPACING)) + 1
+    warc = torch.minimum(wstart[:, None] + torch.arange(W, **f64) * WINDOW_SPACING, route.end[:, None])
+    rwindow, _ = path_pose(route, warc)
+    ridx, rok = _compact(red)
+    poly = obs.batch.lane_polygon[bi[:, None], ridx].to(**f64)  # (B, C2, Q, 2)
+    pvalid = obs.batch.lane_polygon_valid[bi[:, None], ridx] & rok[..., None]
+    r_lo, r_hi = path_extent(poly, pvalid, rwindow, wstart, r)
+    return r_lo, r_hi, poly, rok, pvalid
+
+
 # ------------------------------------------------------------------------------------------------- the planner
 
 
@@ -443,18 +472,30 @@ class IDMPlanner(TrajectoryPlanner):
     def plan(self, obs: Observation) -> torch.Tensor:
         p = self.params_for(obs.vehicle)
         f64 = dict(dtype=torch.float64, device=obs.ego_xy.device)
+        if self.route is None or self._batch is not obs.batch:
+            self._batch = obs.batch
+            self.route = build_route(obs.batch, obs.ego_xy.to(**f64), obs.ego_heading.to(**f64), obs.ego_size.to(**f64),
+                                     torch.linalg.norm(obs.ego_vel.to(**f64), dim=-1), p.target_velocity)
+        route = self.route
+        if self.record is None and _kernels.takes("idm_planner", obs.ego_xy, obs.ego_heading, obs.ego_vel, obs.ego_size,
+                                                  obs.rear_axle_to_center, obs.agent_xy, obs.agent_heading, obs.agent_vel,
+                                                  obs.agent_size):
+            step = _idm_kernel.Step(route, obs, p, self.horizon, DT, WINDOW_BACK, WINDOW_SPACING, BOX_WINDOW, BOX_AHEAD)
+            s = step.progress()
+            _, self._anchor, poses = step.plan(_red_connectors(obs, route, s, 0.5 * obs.ego_size[:, 1].to(**f64)))
+            return poses
+        return self._plan_torch(obs, p, route)
+
+    def _plan_torch(self, obs: Observation, p: IDMPlannerParams, route: Route) -> torch.Tensor:
+        """:meth:`plan` in torch (the reference of the C kernel, and where :attr:`record` is set)."""
+        f64 = dict(dtype=torch.float64, device=obs.ego_xy.device)
         ego_xy, ego_h = obs.ego_xy.to(**f64), obs.ego_heading.to(**f64)
         ego_vel = obs.ego_vel.to(**f64)
         size = obs.ego_size.to(**f64)
         length, width = size[:, 0], size[:, 1]
         u = torch.stack([torch.cos(ego_h), torch.sin(ego_h)], -1)
         v_ego = (ego_vel * u).sum(-1)  # centre velocity along the heading (the devkit's center_velocity_2d.x)
-        if self.route is None or self._batch is not obs.batch:
-            self._batch = obs.batch
-            self.route = build_route(obs.batch, ego_xy, ego_h, size, torch.linalg.norm(ego_vel, dim=-1), p.target_velocity)
-        route = self.route
         B = ego_xy.shape[0]
-        bi = torch.arange(B, device=ego_xy.device)
 
         # progress now: the centre projected on the full polyline
         s = project_on_paths(ego_xy[:, None, None], route.line[:, None])[0][:, 0, 0]
@@ -465,8 +506,7 @@ class IDMPlanner(TrajectoryPlanner):
 
         # path points every WINDOW_SPACING near the ego: the boxes' coarse filter
         wstart = torch.minimum((s - WINDOW_BACK).clamp_min(0.0), route.end)
-        W = int(round((WINDOW_BACK + BOX_AHEAD) / WINDOW_SPACING)) + 1
-        window, _ = path_pose(route, wstart[:, None] + torch.arange(W, **f64) * WINDOW_SPACING)
+        window, _ = path_pose(route, wstart[:, None] + torch.arange(BOX_WINDOW, **f64) * WINDOW_SPACING)
 
         # obstacles: boxes within the radius, then near the path (staged: each stage keeps fewer)
         a_xy = obs.agent_xy.to(**f64)
@@ -492,46 +532,27 @@ class IDMPlanner(TrajectoryPlanner):
         o_len = take(obs.agent_size[..., 0].to(**f64), idx)
         o_wid = take(obs.agent_size[..., 1].to(**f64), idx)
         o_speed = torch.where(take(dyn, idx), take(torch.linalg.norm(obs.agent_vel.to(**f64), dim=-1), idx), torch.zeros_like(o_h))
-        # every path piece near the ego against every box, once: pieces j0 .. j0 + J - 1
+        # every path piece near the ego against every box, once: pieces j0 .. j1 - 1 of each scenario (the
+        # BOX_AHEAD m from its progress), padded to the batch's most
         M = route.s.shape[1]
         j0 = (torch.searchsorted(route.s, torch.minimum(s.clamp_min(0.0), route.end)[:, None].contiguous(), right=True)[:, 0] - 1).clamp(0, M - 2)
         j1 = (torch.searchsorted(route.s, (s + BOX_AHEAD)[:, None].contiguous(), right=True)[:, 0]).clamp(max=M - 1)
-        J = max(int((j1 - j0).max()) if B else 1, 1)
+        n_pieces = (j1 - j0).clamp_min(1)
+        J = max(int(n_pieces.max()) if B else 1, 1)
         jw = (j0[:, None] + torch.arange(J, device=j0.device)).clamp_max(M - 2)  # (B, J)
         pa = route.xy.gather(1, jw[..., None].expand(B, J, 2))
         pb = route.xy.gather(1, (jw + 1)[..., None].expand(B, J, 2))
-        # the C loop computes the box-to-piece distances itself, the torch loop takes them from this table
-        fast = self.record is None and _kernels.takes("idm_planner", route.s, ego_xy, o_xy)
-        if not fast:
-            d_piece = box_segment_distance(o_xy, o_h, o_len, o_wid, pa, pb)  # (B, C, J)
-            d_piece = torch.where(ok[..., None], d_piece, torch.full_like(d_piece, float("inf")))
+        d_piece = box_segment_distance(o_xy, o_h, o_len, o_wid, pa, pb)  # (B, C, J)
+        own = torch.arange(J, device=j0.device) < n_pieces[:, None]
+        d_piece = torch.where(ok[..., None] & own[:, None], d_piece, torch.full_like(d_piece, float("inf")))
 
-        red = route.candidate & obs.batch.lane_is_connector & (obs.traffic_light == int(TrafficLightState.RED))
-        has_red = bool(red.any())
-        if has_red:  # in the path frame (red connectors hold or border the path: no close calls at half a width)
-            W = int(round((WINDOW_BACK + RED_AHEAD) / WINDOW_SPACING)) + 1
-            warc = torch.minimum(wstart[:, None] + torch.arange(W, **f64) * WINDOW_SPACING, route.end[:, None])
-            rwindow, _ = path_pose(route, warc)
-            ridx, rok = _compact(red)
-            poly = obs.batch.lane_polygon.to(**f64)[bi[:, None], ridx]  # (B, C2, Q, 2)
-            pvalid = obs.batch.lane_polygon_valid[bi[:, None], ridx] & rok[..., None]
-            r_lo, r_hi = path_extent(poly, pvalid, rwindow, wstart, r)
+        red = _red_connectors(obs, route, s, r)
+        has_red = red is not None
+        if has_red:
+            r_lo, r_hi, poly, rok, pvalid = red
 
         # 16 IDM steps on frozen obstacles
         sp, n_steps = p.planned_trajectory_sample_interval, p.planned_trajectory_samples
-        if not has_red:
-            R0 = torch.zeros(B, 1, **f64)
-            r_lo, r_hi, rok = R0, R0, torch.zeros(B, 1, dtype=torch.bool, device=R0.device)
-            poly, pvalid = torch.zeros(B, 1, 1, 2, **f64), torch.zeros(B, 1, 1, dtype=torch.bool, device=R0.device)
-        if fast:
-            prog = _idm_kernel.plan(
-                route_s=route.s, route_xy=route.xy, route_h=route.heading, end=route.end, v0=v0, s_init=s, v_init=v, ego_xy=ego_xy,
-                ego_h=ego_h, length=length, width=width, o_xy=o_xy, o_h=o_h, o_len=o_len, o_wid=o_wid, o_speed=o_speed, ok=ok, jw=jw,
-                r_lo=r_lo, r_hi=r_hi, poly=poly, rok=rok, pvalid=pvalid, steps=n_steps, interval=sp,
-                s0=p.min_gap_to_lead_agent, headway=p.headway_time, accel=p.accel_max, decel=p.decel_max, exponent=p.exponent)
-            knots_xy, knots_h = path_pose(route, prog)
-            self._anchor = torch.cat([knots_xy[:, 0], wrap_angle(knots_h[:, :1])], -1)
-            return self._interpolate(obs, knots_xy, knots_h, sp).to(obs.ego_xy.dtype)
         sqrt_ab = 2.0 * math.sqrt(p.accel_max * p.decel_max)
         inf = torch.tensor(float("inf"), **f64)
         prog = [s]
