@@ -85,8 +85,8 @@ def stopped_car_scenario(sid="stopped-car", car_x=60.0) -> Scenario:
                              sim_steps=150)
 
 
-def run(scenes, planner=None):
-    batch = collate(scenes, dtype=torch.float64)
+def run(scenes, planner=None, dtype=torch.float64):
+    batch = collate(scenes, dtype=dtype)
     planner = planner or IDMPlanner()
     h = simulate(batch, planner, LQRController(), challenge="nonreactive", vehicle="car")
     return batch, h, planner
@@ -200,15 +200,19 @@ def test_truck_uses_its_own_footprint_and_section():
     assert float(_gap_to_car(h, batch, xy, hd)[0]) > 0.2 and float(v) < 0.5
 
 
-def test_the_c_loop_equals_the_torch_loop(monkeypatch):
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_c_step_equals_the_torch_step(monkeypatch, dtype):
+    # the whole step in C (progress, filter, 16 steps, poses; the observation read in its dtype) against the torch
+    # code, closed loop: equal up to rounding (float32: the plans rounded to float32, then tracked)
     from nutruck import _kernels
 
     scenes = [stopped_car_scenario(), junction_scenario("red", red=True), junction_scenario("turn", turn=True)]
     before = _kernels.taken()["idm_planner"]
-    _, fast, _ = run(scenes)
+    _, fast, _ = run(scenes, dtype=dtype)
     if _kernels.library() is not None:
         assert _kernels.taken()["idm_planner"] > before  # the kernel really ran
     monkeypatch.setenv("NUTRUCK_NO_FASTPATH", "1")
-    _, ref, _ = run(scenes)
-    torch.testing.assert_close(fast.plan, ref.plan, rtol=0, atol=1e-9)
-    torch.testing.assert_close(fast.ego_xy, ref.ego_xy, rtol=0, atol=1e-9)
+    _, ref, _ = run(scenes, dtype=dtype)
+    tol = 1e-9 if dtype == torch.float64 else 1e-4
+    torch.testing.assert_close(fast.plan, ref.plan, rtol=0, atol=tol)
+    torch.testing.assert_close(fast.ego_xy, ref.ego_xy, rtol=0, atol=tol)

@@ -264,3 +264,18 @@ def test_controllers_at_the_command_line_names_and_parameters():
         build_controller("ilqr", {"q_typo": "1"})
     with pytest.raises(ValueError, match="bad value"):
         build_controller("ilqr", {"q": "1,2"})
+
+
+def test_only_running_scenarios_are_solved_and_the_others_do_not_change_them():
+    # "short" ends at step 10: from then on the controller solves "long" alone (0 iterations recorded for "short"),
+    # and "long" drives as it does in a batch of its own
+    scenes = [straight_scenario("long", speed=8.0, sim_steps=25), turn_scenario("short", speed=10.0)]
+    scenes[1].sim_num_steps = 10
+    batch = collate(scenes, dtype=torch.float64)
+    c = ILQRController()
+    h = simulate(batch, ExpertPlanner(), c, challenge="static")
+    alone = simulate(collate(scenes[:1], dtype=torch.float64), ExpertPlanner(), ILQRController(), challenge="static")
+    its = torch.stack(c.iterations)
+    assert its.shape == (25, 2) and (its[10:, 1] == 0).all() and its[:10].sum() > 0
+    torch.testing.assert_close(h.ego_xy[0], alone.ego_xy[0], rtol=0, atol=1e-9)
+    torch.testing.assert_close(h.control[0], alone.control[0], rtol=0, atol=1e-9)

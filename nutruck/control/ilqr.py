@@ -502,7 +502,7 @@ class ILQRController(Controller):
         self.params = params if params is not None else controller_params(self.name, ILQRParams)
         self._solver: ILQRSolver | None = None
         self._warm: torch.Tensor | None = None  # (B, N, 4) the previous step's solution
-        self.iterations: list[torch.Tensor] = []  # per step, (B,) iterations (for the benchmarks)
+        self.iterations: list[torch.Tensor] = []  # per step, (B,) iterations (for the benchmarks; 0 where not running)
 
     def reset(self, batch: ScenarioBatch) -> None:
         self._warm = None
@@ -529,11 +529,19 @@ class ILQRController(Controller):
             # braked to a standstill has no gradient out of it (friction and vx >= 0), so only a fresh guess
             # gets it going again
             init, alternative = torch.cat([self._warm[:, 1:], self._warm[:, -1:]], 1), guess
-        sol = solver.solve(s0, a_cur, ref, init, first, alternative=alternative)
-        self._warm = sol.actions
-        self.iterations.append(sol.iterations)
-        u = expand_action("A4", sol.actions[:, 0])
-        bad = ~torch.isfinite(sol.cost)
+        # only the running scenarios are solved (the engine ignores the others' control; they keep their guess)
+        run = None if bool(obs.active.all()) else torch.nonzero(obs.active).flatten()
+        pick = (lambda x: x) if run is None else (lambda x: None if x is None else x.index_select(0, run))  # noqa: E731
+        sol = solver.solve(pick(s0), pick(a_cur), pick(ref), pick(init), pick(first), alternative=pick(alternative))
+        actions, iterations, cost = sol.actions, sol.iterations, sol.cost
+        if run is not None:
+            actions = init.index_copy(0, run, actions)
+            iterations = torch.zeros(B, dtype=iterations.dtype, device=s0.device).index_copy(0, run, iterations)
+            cost = torch.zeros(B, **f64).index_copy(0, run, cost)
+        self._warm = actions
+        self.iterations.append(iterations)
+        u = expand_action("A4", actions[:, 0])
+        bad = ~torch.isfinite(cost)
         u = torch.where(bad[:, None], torch.full_like(u, float("nan")), u)
         return u.to(obs.ego_xy.dtype)
 

@@ -176,7 +176,7 @@ void KN(idmp_progress)(const KN(idmp_args) *a, int64_t b0, int64_t b1) {
   const long N = a->N;
   for (long b = b0; b < b1; b++) {
     const double *ln = a->line_xy + 2 * b * N, *seg = a->line_seg + b * (N - 1), *cum = a->line_cum + b * (N - 1);
-    const double qx = a->ego_xy[2 * b], qy = a->ego_xy[2 * b + 1];
+    const double qx = a->ego_xy[b * a->st_exy], qy = a->ego_xy[b * a->st_exy + 1];
     double best = INFINITY, tb = 0;
     long ib = 0;
     for (long i = 0; i + 1 < N; i++) {
@@ -204,11 +204,25 @@ void KN(idmp_plan)(const KN(idmp_args) *a, int64_t b0, int64_t b1) {
   for (long b = b0; b < b1; b++) {
     const double *rs = a->route_s + b * M, *rxy = a->route_xy + 2 * b * M, *rh = a->route_h + b * M;
     const double end = a->end[b], v0 = a->v0[b];
-    const double L = a->ego_size[3 * b], Wd = a->ego_size[3 * b + 1], r = 0.5 * Wd;
-    const double ex = a->ego_xy[2 * b], ey = a->ego_xy[2 * b + 1], eh = a->ego_h[b];
+    const double L = a->ego_size[b * a->st_es], Wd = a->ego_size[b * a->st_es + 1], r = 0.5 * Wd;
+    const double ex = a->ego_xy[b * a->st_exy], ey = a->ego_xy[b * a->st_exy + 1], eh = a->ego_h[b * a->st_eh];
     const double Hlen = v0 * (double)N * a->interval;
     double s = a->s_now[b];
-    double v = a->ego_vel[2 * b] * cos(eh) + a->ego_vel[2 * b + 1] * sin(eh);  /* along the heading */
+    double *prog = a->prog + b * (N + 1);
+    REAL *out = a->plan + 3 * b * H;
+    if (!a->active[b]) {  /* ignored by the engine: the pose now, held */
+      for (long i = 0; i <= N; i++) prog[i] = s;
+      a->anchor[3 * b] = ex;
+      a->anchor[3 * b + 1] = ey;
+      a->anchor[3 * b + 2] = KN(idmp_wrap)(eh);
+      for (long j = 0; j < H; j++) {
+        out[3 * j] = (REAL)ex;
+        out[3 * j + 1] = (REAL)ey;
+        out[3 * j + 2] = (REAL)KN(idmp_wrap)(eh);
+      }
+      continue;
+    }
+    double v = a->ego_vel[b * a->st_ev] * cos(eh) + a->ego_vel[b * a->st_ev + 1] * sin(eh);  /* along the heading */
     /* path points every window_spacing from s - window_back: the boxes' coarse filter */
     const double wstart = KN(idmp_min)(KN(idmp_max)(s - a->window_back, 0.0), end);
     for (long k = 0; k < W; k++) {
@@ -220,12 +234,14 @@ void KN(idmp_plan)(const KN(idmp_args) *a, int64_t b0, int64_t b1) {
     const double ego_reach = 0.5 * hypot(L, Wd);
     long C = 0;
     for (long k = 0; k < A; k++) {
-      long o = b * A + k;
-      if (!a->a_valid[o] || a->a_type[o] < 0) continue;
-      double ox = a->a_xy[2 * o], oy = a->a_xy[2 * o + 1];
+#define AT(f, st) (a->f + b * a->st[0] + k * a->st[1])
+      const long type = *AT(a_type, st_at);
+      if (!*AT(a_valid, st_aval) || type < 0) continue;
+      const REAL *pxy = AT(a_xy, st_axy), *psz = AT(a_size, st_as), *pv = AT(a_vel, st_av);
+      double ox = pxy[0], oy = pxy[1];
       double dx = ox - ex, dy = oy - ey, dc = sqrt(dx * dx + dy * dy);
       if (!(dc < a->radius)) continue;
-      double ol = a->a_size[3 * o], ow = a->a_size[3 * o + 1], rad = 0.5 * hypot(ol, ow);
+      double ol = psz[0], ow = psz[1], rad = 0.5 * hypot(ol, ow);
       int close = dc <= ego_reach + rad;
       if (!close) {
         double reach2 = INFINITY;
@@ -237,11 +253,10 @@ void KN(idmp_plan)(const KN(idmp_args) *a, int64_t b0, int64_t b1) {
       }
       if (!close) continue;
       KN(idmp_box) *bx = box + C++;
-      bx->x = ox; bx->y = oy; bx->h = a->a_h[o]; bx->c = cos(bx->h); bx->s = sin(bx->h);
+      bx->x = ox; bx->y = oy; bx->h = *AT(a_h, st_ah); bx->c = cos(bx->h); bx->s = sin(bx->h);
       bx->hl = ol / 2; bx->hw = ow / 2; bx->hd = rad;
-      long t = a->a_type[o];
-      double vx = a->a_vel[2 * o], vy = a->a_vel[2 * o + 1];
-      bx->speed = (t < 8 && a->moving[t]) ? sqrt(vx * vx + vy * vy) : 0.0;
+      bx->speed = (type < 8 && a->moving[type]) ? sqrt(pv[0] * pv[0] + pv[1] * pv[1]) : 0.0;
+#undef AT
     }
     /* the path pieces near the ego, j0 .. j0 + J - 1 (the BOX_AHEAD m from the progress): per box, those within
        half a width of it (exactly; a piece whose distance to the box centre exceeds that by the box's half diagonal
@@ -269,7 +284,6 @@ void KN(idmp_plan)(const KN(idmp_args) *a, int64_t b0, int64_t b1) {
         if (KN(idmp_box_seg)(bx->x, bx->y, bx->c, bx->s, bx->hl, bx->hw, pa[0], pa[1], pa[2], pa[3]) <= r) near[k * J + nnear[k]++] = j;
       }
     }
-    double *prog = a->prog + b * (N + 1);
     prog[0] = s;
     double cx = ex, cy = ey, ch = eh;  /* the first step's footprint: the ego's own; later ones on the path */
     for (long i = 0; i < N; i++) {
@@ -324,7 +338,7 @@ void KN(idmp_plan)(const KN(idmp_args) *a, int64_t b0, int64_t b1) {
     }
     /* the knots on the path, the rear axle interpolated linearly at 0.1 s (IDMPlanner._interpolate) */
     double kx[N + 1], ky[N + 1], kh[N + 1], rx[N + 1], ry[N + 1];
-    const double d = a->rear[b];
+    const double d = a->rear[b * a->st_rear];
     for (long i = 0; i <= N; i++) {
       KN(idmp_pose)(rs, rxy, rh, M, end, prog[i], kx + i, ky + i, kh + i);
       rx[i] = kx[i] - d * cos(kh[i]);
@@ -333,7 +347,6 @@ void KN(idmp_plan)(const KN(idmp_args) *a, int64_t b0, int64_t b1) {
     a->anchor[3 * b] = kx[0];
     a->anchor[3 * b + 1] = ky[0];
     a->anchor[3 * b + 2] = KN(idmp_wrap)(kh[0]);
-    REAL *out = a->plan + 3 * b * H;
     for (long j = 0; j < H; j++) {
       double t = (double)(j + 1) * a->dt / a->interval;  /* in knot units */
       if (t > (double)N) t = (double)N;

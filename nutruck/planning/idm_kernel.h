@@ -9,12 +9,16 @@ typedef struct {
   const double *end, *v0;                      /* (B,) path end, target velocity */
   const double *line_xy, *line_seg, *line_cum; /* (B, N, 2) the full polyline, (B, N - 1) x 2 its pieces' lengths and
                                                   the progress at their starts (project_on_paths') */
-  /* the observation (REAL) */
+  /* the observation (REAL), views of the engine's tensors: each with its strides (elements) over the scenarios and
+     the agents, a point's or a size's components adjacent */
   const REAL *ego_xy, *ego_h, *ego_vel, *ego_size, *rear;  /* (B, 2), (B,), (B, 2), (B, 3), (B,) rear axle to centre */
+  int64_t st_exy, st_eh, st_ev, st_es, st_rear;
   const REAL *a_xy, *a_h, *a_vel, *a_size;     /* (B, A, 2), (B, A), (B, A, 2), (B, A, 3) */
   const int64_t *a_type;                       /* (B, A) ObjectType, -1 padding */
   const uint8_t *a_valid;                      /* (B, A) */
+  int64_t st_axy[2], st_ah[2], st_av[2], st_as[2], st_at[2], st_aval[2];
   const uint8_t *moving;                       /* (8,) whether ObjectType t is an agent (AGENT_TYPES) */
+  const uint8_t *active;                       /* (B,) the scenarios still running (the others hold their pose) */
   /* the red connectors (float64, torch; R = 1 and rok 0 where none) */
   const double *r_lo, *r_hi, *poly;            /* (B, R) x 2 extents along the path, (B, R, Q, 2) polygons */
   const uint8_t *rok, *pvalid;                 /* (B, R), (B, R, Q) */
