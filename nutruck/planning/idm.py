@@ -149,11 +149,12 @@ def _bfs(start: int, successors: np.ndarray, candidate: np.ndarray, roadblock: n
 
 
 def _lane_shapes(batch: ScenarioBatch, b: int, lanes) -> list:
-    poly = batch.lane_polygon[b].double().cpu().numpy()
-    pv = batch.lane_polygon_valid[b].cpu().numpy()
+    sel = torch.as_tensor(lanes, dtype=torch.long, device=batch.lane_polygon.device)
+    poly = batch.lane_polygon[b].index_select(0, sel).double().cpu().numpy()  # only these lanes' rings
+    pv = batch.lane_polygon_valid[b].index_select(0, sel).cpu().numpy()
     out = []
-    for i in lanes:
-        ring = poly[i][pv[i]]
+    for k in range(len(lanes)):
+        ring = poly[k][pv[k]]
         out.append(shapely.Polygon(ring) if len(ring) >= 3 else shapely.Point(ring[0]) if len(ring) else shapely.Point())
     return out
 
