@@ -34,8 +34,11 @@ footprint (separating axes); the nearest is by exact box-box distance.  A red co
 path's frame (its outline's extent along the path within half a width; such polygons hold or border the path, with
 no close calls) and measured by exact box-polygon distance.  The square caps of the buffer are left out (the start
 one lies inside the footprint; the end one is 80 m ahead, past the 40 m radius).  Objects are filtered in stages
-(radius; within half a width plus their radius of the path near the ego) before the 16 steps, which run in the C
-kernel of :mod:`._idm_kernel` on CPU (the torch loop below is its reference and fallback; equal up to rounding).
+(radius; within half a width plus their radius of the path near the ego) before the 16 steps; the boxes are tested
+against each scenario's path pieces from its progress to ``BOX_AHEAD`` m ahead.  On CPU the whole step (progress,
+filter, 16 steps, knots and poses; the observation read in its own dtype, everything in float64) runs in the C
+kernel of :mod:`._idm_kernel`, all but the red connectors' extents (torch, where a scenario has one); the torch code
+below is its reference and fallback (equal up to rounding).  Scenarios no longer running hold their pose there.
 Ties among equally near obstacles (two boxes overlapping the footprint, distance 0) go to the first slot.
 """
 

@@ -1,14 +1,20 @@
-/* The 16 IDM steps of nuPlan's IDM planner (nutruck.planning.idm.IDMPlanner.plan) on CPU, scenario by scenario;
- * wrapper: nutruck/planning/_idm_kernel.py.
+/* One step of nuPlan's IDM planner (nutruck.planning.idm.IDMPlanner.plan) on CPU, scenario by scenario; wrapper:
+ * nutruck/planning/_idm_kernel.py.
  *
- * A transcription of the torch loop of IDMPlanner.plan (its reference and fallback), equal to it up to rounding
- * (libm's cos / hypot against torch's vectorised ones): each box's distance to each path piece near the ego once
- * (the torch code's d_piece), then per step the trimmed path [s, s + v0 * 8 s] (clamped to
- * the path), each box's distance to it (the pieces strictly inside from the precomputed table, the cut first and
- * last pieces here), its distance to the footprint (separating axes, then the nearest corner of either), the red
- * connectors (their extent along the path, their polygon's distance to the footprint), the nearest hit (the first
- * box among equals, a red light only where strictly nearer), the free road, the IDM law and the Euler step; the
- * next footprint on the path.
+ * A transcription of the torch code of IDMPlanner.plan (its reference and fallback), equal to it up to rounding
+ * (libm's cos / hypot against torch's vectorised ones; exact distances where the coarse filter's cdist multiplies
+ * matrices).  idmp_progress: the ego centre projected on the full polyline (project_on_paths, on the pieces' lengths
+ * and start progress torch computed once per route).  idmp_plan: the boxes within the radius, then near the path
+ * points from WINDOW_BACK behind the progress (or able to touch the footprint), in slot order; per box the path
+ * pieces of the BOX_AHEAD m from the progress within half a width of it (the torch code's d_piece <= r; a piece
+ * whose distance to the box centre exceeds half a width plus the box's half diagonal is not tested exactly); then
+ * per IDM step the trimmed path [s, s + v0 * 8 s] (clamped to the path): a box is on it where one of its near pieces
+ * lies strictly inside or the cut first or last piece is within half a width, it is hit where on the path or
+ * overlapping the footprint (separating axes), the nearest hit by box-box distance (the first among equals), the red
+ * connectors (their extent along the path, their polygon's distance to the footprint; only where strictly nearer),
+ * the free road, the IDM law and the Euler step, the next footprint on the path; last the 17 knots on the path and
+ * the rear axle interpolated at 0.1 s (IDMPlanner._interpolate).  Everything in double whatever REAL (the
+ * observation's type, converted exactly); the poses are rounded to REAL at the end, as the torch code's .to().
  *
  * IEEE flags (setup.py).  Written once for REAL; compiled for float and double by including this file again. */
 #ifndef REAL
