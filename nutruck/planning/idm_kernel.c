@@ -136,6 +136,16 @@ static double KN(idmp_point_seg)(double px, double py, double ax, double ay, dou
   return hypot(px - ax - t * dx, py - ay - t * dy);
 }
 
+/* whether point p lies farther than d from segment a-b (squared distances: the prefilters' bound, no square root) */
+static int KN(idmp_beyond)(double px, double py, double ax, double ay, double bx, double by, double d) {
+  double dx = bx - ax, dy = by - ay, dd = dx * dx + dy * dy;
+  if (dd < 1e-18) dd = 1e-18;
+  double t = ((px - ax) * dx + (py - ay) * dy) / dd;
+  t = t < 0 ? 0 : (t > 1 ? 1 : t);
+  double ex = px - ax - t * dx, ey = py - ay - t * dy;
+  return ex * ex + ey * ey > d * d;
+}
+
 static double KN(idmp_orient)(double px, double py, double qx, double qy, double rx, double ry) {
   return (qx - px) * (ry - py) - (qy - py) * (rx - px);
 }
@@ -286,7 +296,7 @@ void KN(idmp_plan)(const KN(idmp_args) *a, int64_t b0, int64_t b1) {
         if (j == last) continue;
         last = j;
         const double *pa = rxy + 2 * j;
-        if (KN(idmp_point_seg)(bx->x, bx->y, pa[0], pa[1], pa[2], pa[3]) > r + bx->hd + 1e-6) continue;
+        if (KN(idmp_beyond)(bx->x, bx->y, pa[0], pa[1], pa[2], pa[3], r + bx->hd + 1e-6)) continue;
         if (KN(idmp_box_seg)(bx->x, bx->y, bx->c, bx->s, bx->hl, bx->hw, pa[0], pa[1], pa[2], pa[3]) <= r) near[k * J + nnear[k]++] = j;
       }
     }
@@ -309,9 +319,9 @@ void KN(idmp_plan)(const KN(idmp_args) *a, int64_t b0, int64_t b1) {
         /* on the trimmed path: a piece strictly inside, or the cut first or last piece */
         int on_path = 0;
         for (long n = 0; n < nnear[k] && !on_path; n++) on_path = near[k * J + n] > ja && near[k * J + n] < jb;
-        if (!on_path && KN(idmp_point_seg)(bx->x, bx->y, xa, ya, cax, cay) <= r + bx->hd + 1e-6)
+        if (!on_path && !KN(idmp_beyond)(bx->x, bx->y, xa, ya, cax, cay, r + bx->hd + 1e-6))
           on_path = KN(idmp_box_seg)(bx->x, bx->y, bx->c, bx->s, bx->hl, bx->hw, xa, ya, cax, cay) <= r;
-        if (!on_path && KN(idmp_point_seg)(bx->x, bx->y, cbx, cby, xb, yb) <= r + bx->hd + 1e-6)
+        if (!on_path && !KN(idmp_beyond)(bx->x, bx->y, cbx, cby, xb, yb, r + bx->hd + 1e-6))
           on_path = KN(idmp_box_seg)(bx->x, bx->y, bx->c, bx->s, bx->hl, bx->hw, cbx, cby, xb, yb) <= r;
         double dbox = KN(idmp_box_box)(cx, cy, cc, cs, L / 2, Wd / 2, bx->x, bx->y, bx->c, bx->s, bx->hl, bx->hw, !on_path);
         if ((on_path || dbox == 0) && dbox < gap) {
