@@ -25,6 +25,13 @@ def _vectors(t: torch.Tensor) -> torch.Tensor:
     return t if t.stride(-1) == 1 else t.contiguous()
 
 
+def fits(obs) -> bool:
+    """Whether the kernel reads ``obs`` as laid out: ``(B, 3)`` ego and ``(B, A, 3)`` agent sizes, int64 agent
+    types, bool validity (else the caller runs the torch code)."""
+    return (obs.ego_size.shape[-1] == 3 and obs.agent_size.shape[-1] == 3 and obs.agent_type.dtype == torch.int64
+            and obs.agent_valid.dtype == torch.bool and obs.active.dtype == torch.bool)
+
+
 class Step:
     """One planner step's call: :meth:`progress`, then :meth:`plan`.  ``route`` is the planner's
     :class:`~nutruck.planning.idm.Route`, ``obs`` the observation (CPU, one float dtype), ``params`` the planner's
@@ -44,7 +51,7 @@ class Step:
                                                             obs.agent_size))
         eh, rear, ah, at, aval = obs.ego_heading, obs.rear_axle_to_center, obs.agent_heading, obs.agent_type, obs.agent_valid
         active = obs.active.contiguous()
-        if es.shape[-1] != 3 or asz.shape[-1] != 3 or at.dtype != torch.int64:
+        if not fits(obs):
             raise ValueError("the IDM planner's kernel takes (B, 3) ego and (B, A, 3) agent sizes and int64 agent types")
         self.keep = route_t + [exy, eh, ev, es, rear, axy, ah, av, asz, at, aval, active]
         self.s = torch.empty(B, dtype=torch.float64)

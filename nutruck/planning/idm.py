@@ -481,9 +481,9 @@ class IDMPlanner(TrajectoryPlanner):
             self.route = build_route(obs.batch, obs.ego_xy.to(**f64), obs.ego_heading.to(**f64), obs.ego_size.to(**f64),
                                      torch.linalg.norm(obs.ego_vel.to(**f64), dim=-1), p.target_velocity)
         route = self.route
-        if self.record is None and _kernels.takes("idm_planner", obs.ego_xy, obs.ego_heading, obs.ego_vel, obs.ego_size,
-                                                  obs.rear_axle_to_center, obs.agent_xy, obs.agent_heading, obs.agent_vel,
-                                                  obs.agent_size):
+        if _kernels.takes("idm_planner", obs.ego_xy, obs.ego_heading, obs.ego_vel, obs.ego_size, obs.rear_axle_to_center,
+                          obs.agent_xy, obs.agent_heading, obs.agent_vel, obs.agent_size, when=self.record is None
+                          and _idm_kernel.fits(obs)):
             step = _idm_kernel.Step(route, obs, p, self.horizon, DT, WINDOW_BACK, WINDOW_SPACING, BOX_WINDOW, BOX_AHEAD)
             s = step.progress()
             _, self._anchor, poses = step.plan(_red_connectors(obs, route, s, 0.5 * obs.ego_size[:, 1].to(**f64)))
