@@ -207,3 +207,23 @@ def test_ppo_in_the_environment_learns_to_drive_forward_on_an_empty_road(tmp_pat
     last = [float(r["mean_return"]) for r in rows[-2:] if r["mean_return"] not in ("", "nan")]
     assert first and last
     assert min(last) > 1.5 * max(first), (first, last)  # the mean episode return rises by half at least (3.7-4.1 -> 7.9-8.5)
+
+
+def test_a_resumed_training_run_continues_bit_for_bit(tmp_path):
+    """The environment's state_dict holds every running episode: a run stopped after 2 updates and resumed ends
+    with the same network as one that never stopped."""
+    from nutruck.learning.ppo import PPOConfig, train
+
+    torch.set_num_threads(1)
+    scenes = [straight_scenario("a", speed=6.0, num_steps=90), straight_scenario("b", speed=3.0, accel=0.5, num_steps=70)]
+    cfg = PPOConfig(total_timesteps=4 * 256, total_batch_size=256, minibatch_size=64, hidden=16, seed=2, checkpoint_interval=0)
+
+    def run(out, stop=None):
+        env = TruckEnv(scenes, num_envs=16, seed=5, min_steps=20)
+        return train(env, cfg, out, progress=False, stop_after_updates=stop)
+
+    whole = run(tmp_path / "whole")
+    run(tmp_path / "parted", stop=2)
+    parted = run(tmp_path / "parted")
+    for (name, a), b in zip(whole.state_dict().items(), parted.state_dict().values()):
+        assert torch.equal(a, b), name

@@ -128,7 +128,7 @@ class TruckEnv:
     # ----- windows -------------------------------------------------------------------------------------------
     def _windows(self, count: int):
         scene, start, steps = self.sampler.draw(count)
-        return scene.to(self.device), self.windows.take(scene, start, steps)
+        return scene.to(self.device), start.to(self.device), self.windows.take(scene, start, steps)
 
     def _paths(self, sim: Simulation, rows: torch.Tensor):
         return self.builder.paths(sim.expert["xy"][rows], sim.expert["valid"][rows], sim.batch.sim_start[rows], sim.steps[rows],
@@ -139,7 +139,13 @@ class TruckEnv:
         if seed is not None:
             self.sampler.generator.manual_seed(seed)
         B = self.num_envs
-        self.scene, batch = self._windows(B)
+        self.scene, self.start, batch = self._windows(B)
+        self._build(batch)
+        return self._observe()
+
+    def _build(self, batch) -> None:
+        """A new simulation of the slots' windows ``batch``, every slot at its first step."""
+        B = self.num_envs
         self.sim = Simulation(batch, self._given, None, self.challenge, "det", det_params=self._det_params, horizon=self.window_steps,
                               resettable=True)
         f = dict(dtype=self.sim.dtype, device=self.device)
@@ -150,7 +156,6 @@ class TruckEnv:
         self.prev_steer = torch.zeros(B, **f)
         self.episode_return = torch.zeros(B, **f)
         self.episode_length = torch.zeros(B, dtype=torch.long, device=self.device)
-        return self._observe()
 
     def _observe(self, obs=None, lane=None) -> dict[str, torch.Tensor]:
         sim = self.sim
@@ -199,10 +204,11 @@ class TruckEnv:
         return out, reward.float(), terminated, truncated, info
 
     def _restart(self, rows: torch.Tensor) -> None:
-        scene, windows = self._windows(rows.numel())
+        scene, start, windows = self._windows(rows.numel())
         sim = self.sim
         sim.reset_rows(rows, windows)
         self.scene[rows] = scene
+        self.start[rows] = start
         pts, ok, cum = self._paths(sim, rows)
         for dst, src in zip(self.path, (pts, ok, cum)):
             dst[rows] = src
@@ -213,12 +219,40 @@ class TruckEnv:
         self.episode_length[rows] = 0
 
     # ----- resume --------------------------------------------------------------------------------------------
+    resumes_episodes = True
+    """:meth:`load_state_dict` restores every running episode exactly (the trainer then continues bit for bit)."""
+
+    _ENV_STATE = ("scene", "start", "last_action", "prev_steer", "episode_return", "episode_length")
+    _REWARD_STATE = ("rc", "ttc_failed", "comfort_bad")
+
     def state_dict(self) -> dict:
-        """The sampler's state; after :meth:`load_state_dict` and :meth:`reset` the windows drawn continue."""
-        return {"sampler": self.sampler.generator.get_state()}
+        """The sampler's state and, after :meth:`reset`, every slot's episode: its window (scene, start, steps) and
+        the simulation's, the reward's and the environment's per-slot state (the windows' log samples are not
+        stored: :meth:`load_state_dict` cuts them from the pool again)."""
+        d = {"sampler": self.sampler.generator.get_state()}
+        if self.sim is not None:
+            sim = self.sim
+            d["sim"] = {name: getattr(sim, name).clone() for name in Simulation._ROW_STATE}
+            d["sim_meta"] = {"k": sim.k, "lockstep": sim._lockstep, "failure": list(sim.failure)}
+            d["reward"] = {name: getattr(self.reward, name).clone() for name in self._REWARD_STATE}
+            d["env"] = {name: getattr(self, name).clone() for name in self._ENV_STATE}
+        return d
 
     def load_state_dict(self, state: dict) -> None:
         self.sampler.generator.set_state(state["sampler"])
+        if "sim" not in state:
+            return
+        env, dev = state["env"], self.device
+        windows = self.windows.take(env["scene"].to(dev), env["start"].to(dev), state["sim"]["steps"].to(dev))
+        self._build(windows)  # the windows' samples, placement and replay, as they were built
+        sim = self.sim
+        for name, value in state["sim"].items():
+            getattr(sim, name).copy_(value.to(dev))
+        sim.k, sim._lockstep, sim.failure = state["sim_meta"]["k"], state["sim_meta"]["lockstep"], list(state["sim_meta"]["failure"])
+        for name, value in state["reward"].items():
+            setattr(self.reward, name, value.to(dev).clone())
+        for name, value in env.items():
+            setattr(self, name, value.to(dev).clone())
 
 
 def expanded(pattern: str, action: torch.Tensor, params: DETParams) -> torch.Tensor:
