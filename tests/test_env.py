@@ -227,3 +227,14 @@ def test_a_resumed_training_run_continues_bit_for_bit(tmp_path):
     parted = run(tmp_path / "parted")
     for (name, a), b in zip(whole.state_dict().items(), parted.state_dict().values()):
         assert torch.equal(a, b), name
+
+
+def test_a_non_finite_action_ends_only_its_own_episode():
+    env = TruckEnv([straight_scenario("s", num_steps=80)], num_envs=3, random_start=False, seed=0)
+    env.reset()
+    a = torch.zeros(3, 2)
+    a[1, 0] = float("nan")
+    obs, r, term, trunc, info = env.step(a)
+    assert term.tolist() == [False, True, False] and r[1].item() == 0.0
+    assert all(torch.isfinite(v.float()).all() for v in obs.values())
+    assert env.sim.t.tolist() == [1, 0, 1]  # the bad slot restarted, the others ran on

@@ -182,7 +182,8 @@ class TruckEnv:
         obs = sim.observe(agent_history=False)
         lane = current_lane(obs.batch, obs.ego_xy, obs.ego_heading)
         reward, terminated, parts = self.reward(sim, obs, lane, self.path)
-        terminated = terminated | bad
+        terminated = terminated | bad  # a non-finite action ends its episode, with no reward (its step drove a zero action)
+        reward = torch.where(bad, torch.zeros_like(reward), reward)
         truncated = (sim.t >= sim.steps) & ~terminated
         done = terminated | truncated
         self.episode_return += reward
