@@ -211,13 +211,19 @@ def test_rows_summary_and_rollouts(tmp_path, scenes):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("planner,controller", [("expert", CONTROLLER), ("idm", "ilqr")])
+@pytest.mark.parametrize("planner,controller", [("expert", CONTROLLER), ("idm", "ilqr"), ("pdm-closed", "ilqr"), ("carl", None)])
 def test_ray_two_workers_equal_one_process(tmp_path, scenes, planner, controller):
-    # the same rows from 2 Ray workers as from this process: the expert with pure pursuit, and nuPlan's IDM planner
-    # with the iLQR (each worker its own planner and controller state, the C kernels in each)
+    # the same rows from 2 Ray workers as from this process: the expert with pure pursuit, nuPlan's IDM planner and
+    # PDM-Closed with the iLQR, and a shipped CaRL policy (each worker its own planner and controller state, the C
+    # kernels in each)
     pytest.importorskip("ray")
-    one = run_benchmark(planner, controller, ["reactive"], scenes[:3], tmp_path / "one", batch_size=2, progress=False)
-    two = run_benchmark(planner, controller, ["reactive"], scenes[:3], tmp_path / "two", batch_size=2, workers=2, progress=False)
+    from nutruck.benchmark.runner import planner_options
+    from nutruck.report.paper import CHECKPOINTS
+
+    options = planner_options(planner, CHECKPOINTS / "carl-a2-fro.pt") if planner == "carl" else None
+    kw = dict(batch_size=2, progress=False, planner_options=options)
+    one = run_benchmark(planner, controller, ["reactive"], scenes[:3], tmp_path / "one", **kw)
+    two = run_benchmark(planner, controller, ["reactive"], scenes[:3], tmp_path / "two", workers=2, **kw)
     assert len(two.rows) == 3 and not two.rows["failed"].any()
     key = ["challenge", "scenario_id"]
     a = one.rows.sort_values(key).reset_index(drop=True).drop(columns=["batch_wall_s"])
