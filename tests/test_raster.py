@@ -39,6 +39,7 @@ from nutruck.scenario.schema import (
     ObjectType,
     Route,
     Scenario,
+    StopLine,
     TrafficLights,
     TrafficLightState,
 )
@@ -89,7 +90,8 @@ def scene(sid: str = "raster", turn: bool = False, car_x: float = 30.0) -> Scena
     ]
     tracks = make_tracks(T, objects)
     lights = TrafficLights(["c"], np.full((T, 1), TrafficLightState.RED, np.int8))
-    s = Scenario(id=sid, map=MapData(lanes=lanes, drivable_areas=[road], name="raster"), tracks=tracks, ego=ego,
+    stop = StopLine("stop-c", np.array([[28.0, -1.9], [30.0, -1.9], [30.0, 1.7], [28.0, 1.7]]), ("c",))  # before the red connector
+    s = Scenario(id=sid, map=MapData(lanes=lanes, drivable_areas=[road], stop_lines=[stop], name="raster"), tracks=tracks, ego=ego,
                  traffic_lights=lights, route=Route(["a", "c", "d"], ["rb-a", "rb-c", "rb-d"], derived=False), goal=None,
                  start_time_us=0, sim_start_index=START, sim_num_steps=T - START - 1, metadata=Metadata(source="test", scene_id=sid))
     return _turned(s) if turn else s
@@ -101,7 +103,8 @@ def _turned(s: Scenario) -> Scenario:
 
     lanes = {k: dataclasses.replace(v, centerline=pts(v.centerline), left_boundary=pts(v.left_boundary),
                                     right_boundary=pts(v.right_boundary), polygon=pts(v.polygon)) for k, v in s.map.lanes.items()}
-    m = dataclasses.replace(s.map, lanes=lanes, drivable_areas=[Area(a.id, pts(a.polygon)) for a in s.map.drivable_areas])
+    m = dataclasses.replace(s.map, lanes=lanes, drivable_areas=[Area(a.id, pts(a.polygon)) for a in s.map.drivable_areas],
+                            stop_lines=[dataclasses.replace(st, polygon=pts(st.polygon)) for st in s.map.stop_lines])
     e = s.ego
     ego = dataclasses.replace(e, x=-e.y, y=e.x.copy(), heading=e.heading + math.pi / 2, vx=-e.vy, vy=e.vx.copy())
     tr = s.tracks
@@ -212,7 +215,12 @@ def test_red_light_on_the_connector_and_speed_limits(image):
     assert speed[row_of(60.2), col] == 191
     assert speed[row_of(10.2), col_of(3.4)] == 255  # lane b: no limit in the map
     assert (speed[row_of(10.2)] > 0).sum() == 2
-    assert (image[CH["stop_lines"]] == 0).all()
+    stop = image[CH["stop_lines"]]  # the stop polygon from 28 to 30 m ahead across lane a
+    rows, cols = stop.nonzero(as_tuple=True)
+    # the map layers are rasterised at 0.5 m, so the edges land within a pixel (0.5 m) of the polygon's
+    assert abs(rows.min().item() - row_of(29.9)) <= 1 and abs(rows.max().item() - row_of(28.1)) <= 1
+    assert abs(cols.min().item() - col_of(1.6)) <= 1 and abs(cols.max().item() - col_of(-1.8)) <= 1
+    assert (stop[rows, cols] == 255).all() and stop.sum() == 255 * (rows.max() - rows.min() + 1) * (cols.max() - cols.min() + 1)
 
 
 def test_heading_90_degrees_gives_the_same_image(image):

@@ -15,7 +15,7 @@ from .._kernels import library, parallel, ptr
 
 
 def sample_static(u_row: torch.Tensor, u_col: torch.Tensor, v_row: torch.Tensor, v_col: torch.Tensor, u_max: torch.Tensor,
-                  v_max: torch.Tensor, width: torch.Tensor, offset: torch.Tensor, words: torch.Tensor, flag_planes: tuple[int, int, int],
+                  v_max: torch.Tensor, width: torch.Tensor, offset: torch.Tensor, words: torch.Tensor, flag_planes: tuple[int, int, int, int],
                   speed_plane: int, out: torch.Tensor) -> None:
     """Write the planes ``flag_planes`` and ``speed_plane`` of ``out`` ``(B, planes, S, S)`` uint8 (contiguous) from the
     world words ``words`` ``(N,)`` int16: ``u_row, u_col, v_row, v_col`` ``(B, S)`` float32, ``u_max, v_max`` ``(B,)``

@@ -17,7 +17,7 @@ index name                 value (CaRL numbers the channels from 1)
  1    route                255 inside the lanes and connectors of the route's roadblocks (``route_roadblocks``)
  2    lane boundaries      255 on the left and right boundaries of the lanes (not the connectors), about 1 px wide
  3    traffic lights       80 green, 170 yellow, 255 red on the centreline of every lane the log gives a light
- 4    stop lines           0: a :class:`~nutruck.scenario.batch.ScenarioBatch` holds no stop lines
+ 4    stop lines           255 inside the map's stop polygons (``ScenarioBatch.stop_polygons``), else 0
  5    speed limit          :func:`speed_value` of the lane's limit (30 m/s max) on its centreline, 255 where the map
                            has no limit (the connectors' lines drawn over the lanes', as CaRL does)
  6    vehicles             filled boxes of vehicles and bicycles, :func:`speed_value` of their speed (30 m/s max)
@@ -107,7 +107,7 @@ intermediates."""
 PREPARE_CHUNK_PIXELS = 1 << 25
 """World pixels rasterised together in :meth:`BEVRenderer.prepare` (its int32 winding canvas: 128 MB)."""
 
-_FLAG_BITS = ((DRIVABLE, 0), (ROUTE, 1), (BOUNDARY, 2))
+_FLAG_BITS = ((DRIVABLE, 0), (ROUTE, 1), (BOUNDARY, 2), (STOP, 3))
 """Channel and bit of the world rasters' flag byte."""
 
 
@@ -137,7 +137,7 @@ class MapRasters:
     offset: torch.Tensor
     """``(P,)`` long: index of the scenario's pixel (0, 0) in ``layers``."""
     layers: torch.Tensor
-    """``(N,)`` int16, one word per world pixel: bit 0 drivable, bit 1 route, bit 2 lane boundary, bits 8-15 the
+    """``(N,)`` int16, one word per world pixel: bit 0 drivable, bit 1 route, bit 2 lane boundary, bit 3 stop line, bits 8-15 the
     speed-limit value."""
     light_xy: torch.Tensor
     """``(P, M, 2)`` points along the centrelines of the lanes that have a light somewhere in the log, m."""
@@ -220,7 +220,9 @@ class BEVRenderer:
             pix, lane = grid.line_pixels(batch.lane_centerline[s:e], lane_pt[s:e])
             speed.scatter_reduce_(0, pix, speed_key[s:e].flatten()[lane].int(), "amax")
             out = layers[int(offset[s]) : int(offset[s]) + grid.n]
-            word = drivable.int() | (route.int() << 1) | (boundary.int() << 2) | ((speed & 255) << 8)
+            stop = grid.fill([(batch.stop_polygons[s:e], batch.stop_point_valid[s:e])]) if batch.stop_polygons is not None \
+                and batch.stop_polygons.shape[1] else torch.zeros(grid.n, dtype=torch.bool, device=dev)
+            word = drivable.int() | (route.int() << 1) | (boundary.int() << 2) | (stop.int() << 3) | ((speed & 255) << 8)
             out.copy_(torch.where(word >= 1 << 15, word - (1 << 16), word))  # bits 8-15 as a signed int16
 
         lit = (batch.lane_traffic_light != TrafficLightState.UNKNOWN).any(1) & lane_ok  # (P, L)
@@ -246,7 +248,7 @@ class BEVRenderer:
             out = torch.empty((B, *self.shape), dtype=torch.uint8, device=dev)
         elif out.shape != (B, *self.shape) or out.dtype != torch.uint8 or not out.is_contiguous():
             raise ValueError(f"out must be a contiguous uint8 tensor of shape {(B, *self.shape)}")
-        out[:, LIGHT : STOP + 1].zero_()  # the sparse channels; the static sampling writes all of 0-2 and 5
+        out[:, LIGHT].zero_()  # the sparse channels; the static sampling writes all of 0-2, 4 and 5
         out[:, VEHICLE:].zero_()
         if B == 0:
             return out

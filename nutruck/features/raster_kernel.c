@@ -2,7 +2,7 @@
    the same float32 sums, clamps and truncations as their torch code, so the two agree pixel for pixel (built with
    the exact flags of setup.py: no contraction into fused multiply-adds; the boxes take torch's cos and sin).  The
    sampling runs three loops per output pixel row: the world indices (the compiler vectorises it), the gather of
-   the world words, and their unpacking into the four planes (vectorised); about 2.7x faster than one loop doing
+   the world words, and their unpacking into the five planes (vectorised); about 2.7x faster than one loop doing
    all three per pixel (BENCHMARKS.md, "Raster observation"). */
 #include <math.h>
 
@@ -39,12 +39,14 @@ int64_t rk_sample(int64_t b0, int64_t b1, int64_t S, int64_t planes, const float
             uint8_t* f0 = o + flag_planes[0] * plane + r * S;
             uint8_t* f1 = o + flag_planes[1] * plane + r * S;
             uint8_t* f2 = o + flag_planes[2] * plane + r * S;
+            uint8_t* f3 = o + flag_planes[3] * plane + r * S;
             uint8_t* sp = o + speed_plane * plane + r * S;
             for (int64_t c = 0; c < S; c++) {
                 const uint16_t x = got[c];
                 f0[c] = (uint8_t)(0u - (x & 1u)); /* bit set: 255 */
                 f1[c] = (uint8_t)(0u - ((x >> 1) & 1u));
                 f2[c] = (uint8_t)(0u - ((x >> 2) & 1u));
+                f3[c] = (uint8_t)(0u - ((x >> 3) & 1u));
                 sp[c] = (uint8_t)(x >> 8);
             }
         }

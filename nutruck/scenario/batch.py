@@ -83,6 +83,10 @@ class ScenarioBatch:
     drivable_bounds: torch.Tensor | None = None
     intersection_bounds: torch.Tensor | None = None
     """``(B, G, 4)`` bounds of the intersection polygons."""
+    stop_polygons: torch.Tensor | None = None
+    """``(B, S, Q, 2)`` the map's stop lines (``MapData.stop_lines``: nuPlan's stop polygons), rings as the areas'."""
+    stop_point_valid: torch.Tensor | None = None
+    """``(B, S, Q)`` bool."""
     """``(B, G, 4)`` bounds of the drivable polygons."""
     # added for the engine (placing the simulated ego on the recorded pose)
     ego_rear_axle_to_center: torch.Tensor | None = None
@@ -376,6 +380,8 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
                 tl[b, : s.num_steps, index[lane_id]] = s.traffic_lights.states[:, j]
     dp, dv = _pad_polylines(_fit_all([[a.polygon - origin[b] for a in s.map.drivable_areas] for b, s in enumerate(scenarios)], 4 * max_points, ring=True))
     ip, iv = _pad_polylines(_fit_all([[a.polygon - origin[b] for a in s.map.intersections] for b, s in enumerate(scenarios)], 4 * max_points, ring=True))
+    sp, sv = _pad_polylines(_fit_all([[np.asarray(st.polygon, np.float64)[:, :2] - origin[b] for st in s.map.stop_lines if len(st.polygon) >= 3]
+                                      for b, s in enumerate(scenarios)], 4 * max_points, ring=True))
 
     def bounds(points, valid):
         v = valid[..., None]
@@ -416,7 +422,7 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
         goal=f(goal),
         lane_ids=[[l.id for l in x] for x in lane_lists],
         lane_roadblock=long(roadblock),
-        intersection_polygons=f(ip), intersection_point_valid=boolean(iv),
+        intersection_polygons=f(ip), intersection_point_valid=boolean(iv), stop_polygons=f(sp), stop_point_valid=boolean(sv),
         lane_bounds=f(lane_box), drivable_bounds=f(drivable_box), intersection_bounds=f(bounds(ip, iv)),
         lane_polygon=f(lp), lane_polygon_valid=boolean(lpv),
         ego_rear_axle_to_center=f([s.ego.rear_axle_to_center for s in scenarios]),
