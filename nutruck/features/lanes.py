@@ -12,7 +12,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from ..geometry import points_in_polygons_sparse, polygon_bounds, wrap_angle
+from ..geometry import points_in_polygons_sparse, polygon_bounds, project_on_paths, wrap_angle
 from ..scenario.batch import ScenarioBatch
 
 
@@ -44,23 +44,15 @@ class CurrentLane:
 
 
 def _segment_distance(p: torch.Tensor, line: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """For points ``p`` ``(M, 2)`` and polylines ``line`` ``(M, P, 2)`` (``valid`` ``(M, P)``): the distance to the
-    polyline, the signed lateral offset (left positive) and the direction of the nearest segment."""
-    n = int(valid.sum(1).max().item()) if valid.numel() else 0  # the valid points come first: drop the padding
+    """For points ``p`` ``(M, 2)`` and polylines ``line`` ``(M, P, 2)`` (``valid`` ``(M, P)``, the valid points first): the
+    distance to the polyline, the signed lateral offset (left positive) and the direction of the nearest segment
+    (:func:`nutruck.geometry.project_on_paths`, the padding turned into pieces of no length)."""
+    n = int(valid.sum(1).max().item()) if valid.numel() else 0  # drop the padding all lines share
     line, valid = line[:, : max(n, 2)], valid[:, : max(n, 2)]
-    a, b = line[:, :-1], line[:, 1:]
-    ok = valid[:, :-1] & valid[:, 1:]
-    d = b - a
-    t = (((p[:, None] - a) * d).sum(-1) / (d * d).sum(-1).clamp_min(1e-12)).clamp(0, 1)
-    foot = a + t[..., None] * d
-    dist = torch.linalg.norm(p[:, None] - foot, dim=-1)
-    dist = torch.where(ok, dist, torch.full_like(dist, float("inf")))
-    best = dist.argmin(-1)
-    m = torch.arange(p.shape[0], device=p.device)
-    db, rel = d[m, best], p - a[m, best]
-    cross = db[:, 0] * rel[:, 1] - db[:, 1] * rel[:, 0]
-    dist_b = dist[m, best]
-    return dist_b, torch.sign(cross) * dist_b, torch.atan2(db[:, 1], db[:, 0])
+    last = line.gather(1, (valid.sum(1) - 1).clamp_min(0)[:, None, None].expand(-1, 1, 2))
+    _, lat, direction = project_on_paths(p[:, None, None], torch.where(valid[..., None], line, last)[:, None])
+    lat, direction = lat[:, 0, 0], direction[:, 0, 0]
+    return lat.abs(), lat, direction
 
 
 def current_lane(batch: ScenarioBatch, xy: torch.Tensor, heading: torch.Tensor, bounds: torch.Tensor | None = None) -> CurrentLane:

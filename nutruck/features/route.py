@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import torch
 
+from ..geometry import project_on_paths
+
 
 def window_path(expert_xy: torch.Tensor, expert_valid: torch.Tensor, start: torch.Tensor, steps: torch.Tensor,
                 length: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -26,31 +28,24 @@ def window_path(expert_xy: torch.Tensor, expert_valid: torch.Tensor, start: torc
 
 
 def compact_path(xy: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The valid samples moved to the front (a gap in the record joins its ends), their cumulative arc length
-    ``(B, P)`` and the total length ``(B,)``."""
+    """The valid samples moved to the front (a gap in the record joins its ends) and the last one repeated over the
+    padding after them (pieces of no length, which the projections skip), their validity and their cumulative arc
+    length ``(B, P)``."""
     order = torch.sort((~valid).to(torch.int8), dim=1, stable=True).indices
     pts = xy.gather(1, order[..., None].expand(-1, -1, 2))
     ok = valid.gather(1, order)
-    seg = torch.linalg.norm(pts[:, 1:] - pts[:, :-1], dim=-1) * (ok[:, 1:] & ok[:, :-1])
+    last = pts.gather(1, (ok.sum(1) - 1).clamp_min(0)[:, None, None].expand(-1, 1, 2))
+    pts = torch.where(ok[..., None], pts, last)
+    seg = torch.linalg.norm(pts[:, 1:] - pts[:, :-1], dim=-1)
     cum = torch.cat([torch.zeros_like(seg[:, :1]), seg.cumsum(1)], 1)
-    return torch.where(ok[..., None], pts, pts[:, :1]), ok, cum
+    return pts, ok, cum
 
 
-def project(points: torch.Tensor, path: torch.Tensor, ok: torch.Tensor, cum: torch.Tensor) -> torch.Tensor:
+def project(points: torch.Tensor, path: torch.Tensor) -> torch.Tensor:
     """Arc length ``(B,)`` of the nearest point of the compact ``path`` ``(B, P, 2)`` to ``points`` ``(B, 2)``
-    (shapely's ``project``: the first nearest point where several are equally near)."""
-    a, b = path[:, :-1], path[:, 1:]
-    seg_ok = ok[:, :-1] & ok[:, 1:]
-    d = b - a
-    t = (((points[:, None] - a) * d).sum(-1) / (d * d).sum(-1).clamp_min(1e-12)).clamp(0, 1)
-    dist = torch.linalg.norm(points[:, None] - (a + t[..., None] * d), dim=-1)
-    dist = torch.where(seg_ok, dist, torch.full_like(dist, float("inf")))
-    if dist.shape[1] == 0:
-        return torch.zeros(points.shape[0], dtype=points.dtype, device=points.device)
-    best = dist.argmin(1, keepdim=True)
-    seg_len = cum[:, 1:] - cum[:, :-1]
-    arc = cum[:, :-1].gather(1, best) + t.gather(1, best) * seg_len.gather(1, best)
-    return torch.where(torch.isfinite(dist.gather(1, best)), arc, torch.zeros_like(arc))[:, 0]
+    (:func:`nutruck.geometry.project_on_paths`; 0 for a path of no length)."""
+    arc, lat, _ = project_on_paths(points[:, None, None], path[:, None])
+    return torch.where(torch.isfinite(lat), arc, torch.zeros_like(arc))[:, 0, 0]
 
 
 def points_at(path: torch.Tensor, ok: torch.Tensor, cum: torch.Tensor, arc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -120,7 +120,7 @@ def vector(obs: Observation, lane: CurrentLane, path: tuple[torch.Tensor, torch.
     """``(B, VECTOR_DIM)`` float32.  ``lane``: :func:`~.lanes.current_lane` of the ego; ``path``: the compact
     recorded path over the window (:func:`~.route.compact_path` of :func:`~.route.window_path`)."""
     pts, ok, cum = path
-    s0 = project(obs.ego_xy, pts, ok, cum)
+    s0 = project(obs.ego_xy, pts)
     total = cum.gather(1, (ok.sum(1, keepdim=True) - 1).clamp_min(0))[:, 0]
     arcs = s0[:, None] + PATH_SPACING * torch.arange(PATH_POINTS, device=pts.device, dtype=pts.dtype)
     ahead, on = points_at(pts, ok, cum, arcs)

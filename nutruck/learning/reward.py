@@ -147,7 +147,7 @@ def route_completion(xy: torch.Tensor, path) -> torch.Tensor:
     of no length)."""
     pts, ok, cum = path
     total = cum.gather(1, (ok.sum(1, keepdim=True) - 1).clamp_min(0))[:, 0]
-    s = project(xy, pts, ok, cum)
+    s = project(xy, pts)
     return torch.where(total > 1e-6, s / total.clamp_min(1e-6), torch.zeros_like(s)).clamp(0.0, 1.0)
 
 
