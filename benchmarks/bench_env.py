@@ -20,6 +20,7 @@ import torch
 from nutruck.learning.env import TruckEnv
 from nutruck.scenario.io import load_scenarios
 from nutruck.scenario.reassign import reassigned_scenarios
+from nutruck.vehicle.actions import scale_action
 
 
 def run(env: TruckEnv, steps: int, engine_only: bool, actions_kind: str = "random") -> tuple[float, float, float]:
@@ -38,8 +39,6 @@ def run(env: TruckEnv, steps: int, engine_only: bool, actions_kind: str = "rando
     for a in actions[3:]:
         if engine_only:
             p = env.sim.veh.params
-            from nutruck.vehicle.actions import scale_action
-
             env.sim.step(scale_action(env.pattern, a, p.torque_drive_max, p.torque_brake_max))
         else:
             _, _, term, trunc, _ = env.step(a)

@@ -16,11 +16,11 @@ gymnasium = pytest.importorskip("gymnasium")
 def test_vector_env_spaces_and_same_step_reset():
     env = TruckVectorEnv([straight_scenario("s", num_steps=45)], num_envs=3, random_start=False)
     obs, _ = env.reset(seed=0)
-    assert env.observation_space.contains(obs) or all(obs[k].shape == env.observation_space[k].shape for k in obs)
+    assert env.observation_space.contains(obs)
     assert env.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.SAME_STEP
     for i in range(25):  # window of 24 steps
         obs, r, term, trunc, info = env.step(np.zeros((3, 2), np.float32))
-        assert r.shape == (3,) and obs["vector"].shape == (3, env.env.obs_shapes["vector"][0])
+        assert r.shape == (3,) and env.observation_space.contains(obs)
         if (term | trunc).any():
             assert info["_final_obs"].any() and info["episode"]["l"][info["_episode"]].min() >= 1
             break

@@ -151,11 +151,14 @@ def route_completion(xy: torch.Tensor, path) -> torch.Tensor:
     return torch.where(total > 1e-6, s / total.clamp_min(1e-6), torch.zeros_like(s)).clamp(0.0, 1.0)
 
 
+def _is_agent(agent_type: torch.Tensor) -> torch.Tensor:
+    """``agent_type`` is one of nuPlan's moving agents (vehicle, pedestrian, bicycle), not a static object."""
+    return torch.isin(agent_type, torch.tensor([int(k) for k in AGENT_TYPES], device=agent_type.device))
+
+
 def _moving_collision(obs, corners: torch.Tensor, moving_speed: float) -> torch.Tensor:
     """``(B,)`` the ego's box overlaps a moving agent's (a vehicle, pedestrian or bicycle above ``moving_speed``)."""
-    agent = torch.zeros_like(obs.agent_valid)
-    for kind in AGENT_TYPES:
-        agent |= obs.agent_type == int(kind)
+    agent = _is_agent(obs.agent_type)
     speed = torch.linalg.norm(obs.agent_vel, dim=-1)
     reach = 0.5 * (torch.linalg.norm(obs.ego_size[:, :2], dim=-1)[:, None] + torch.linalg.norm(obs.agent_size[..., :2], dim=-1))
     near = torch.linalg.norm(obs.agent_xy - obs.ego_xy[:, None], dim=-1) <= reach
@@ -203,9 +206,7 @@ def _ttc_fails(obs, corners: torch.Tensor, c: RewardConfig) -> torch.Tensor:
     B = obs.batch_size
     speed = torch.linalg.norm(obs.ego_vel, dim=-1)
     ego_v = speed[:, None] * torch.stack([torch.cos(obs.ego_heading), torch.sin(obs.ego_heading)], -1)
-    agent = torch.zeros_like(obs.agent_valid)
-    for kind in AGENT_TYPES:
-        agent |= obs.agent_type == int(kind)
+    agent = _is_agent(obs.agent_type)
     a_speed = torch.where(agent, torch.linalg.norm(obs.agent_vel, dim=-1), torch.zeros_like(obs.agent_heading))
     a_v = a_speed[..., None] * torch.stack([torch.cos(obs.agent_heading), torch.sin(obs.agent_heading)], -1)
     horizon = c.ttc_step * c.ttc_horizon_steps

@@ -84,10 +84,6 @@ def savgol_rows(y: torch.Tensor, n: torch.Tensor, window: int, polyorder: int, d
     return torch.bmm(M.index_select(0, n.clamp(0, K)), y.unsqueeze(-1)).squeeze(-1)
 
 
-def _savgol_by_length(y, n, window, polyorder, deriv=0, delta=1.0):
-    return savgol(y, n, window, polyorder, deriv, delta)
-
-
 def _round(x: torch.Tensor, decimals: int) -> torch.Tensor:
     return torch.round(x, decimals=decimals)
 
@@ -132,17 +128,17 @@ def comfort_checks(accel: torch.Tensor, heading: torch.Tensor, yaw_rate: torch.T
     ``(B, K)``, ``valid`` ``(B, K)`` with the ``n`` ``(B,)`` valid samples first, ``dt`` s, ``rear_to_center``
     ``(B,)`` (nuPlan's lateral mode only).  The training reward (:mod:`nutruck.learning.reward`) runs it on the
     episode's recent samples, with ``per_row_filters`` (:func:`savgol_rows`: one product for rows of many lengths)."""
-    savgol = savgol_rows if per_row_filters else _savgol_by_length
+    filt = savgol_rows if per_row_filters else savgol
     dec = config.comfort_decimals
     sig = _signals(accel, yaw_rate, dt, rear_to_center, nuplan_lateral)
-    lon = _round(savgol(sig["lon"], n, config.accel_window, 2), dec)
-    lat = _round(savgol(sig["lat"], n, config.accel_window, 2), dec)
-    mag = _round(savgol(sig["mag"], n, config.accel_window, 2), dec)
-    jerk = _round(savgol(mag, n, config.jerk_window, 2, 1, dt), dec)
-    lon_jerk = _round(savgol(lon, n, config.jerk_window, 2, 1, dt), dec)
+    lon = _round(filt(sig["lon"], n, config.accel_window, 2), dec)
+    lat = _round(filt(sig["lat"], n, config.accel_window, 2), dec)
+    mag = _round(filt(sig["mag"], n, config.accel_window, 2), dec)
+    jerk = _round(filt(mag, n, config.jerk_window, 2, 1, dt), dec)
+    lon_jerk = _round(filt(lon, n, config.jerk_window, 2, 1, dt), dec)
     heading = phase_unwrap(heading)
-    yaw_rate = _round(savgol(heading, n, config.yaw_window, 2, 1, dt), dec)
-    yaw_acc = _round(savgol(heading, n, config.yaw_window, 3, 2, dt), dec)
+    yaw_rate = _round(filt(heading, n, config.yaw_window, 2, 1, dt), dec)
+    yaw_acc = _round(filt(heading, n, config.yaw_window, 3, 2, dt), dec)
     v = valid
 
     def within(x, lo, hi):

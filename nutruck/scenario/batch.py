@@ -462,22 +462,21 @@ def _pad_ints(rows: list[list[int]]) -> np.ndarray:
     return out
 
 
+def _pick_rows(v, idx: torch.Tensor):
+    """Rows ``idx`` of one ScenarioBatch field: a tensor on its first dimension, a list or an array by position."""
+    if isinstance(v, torch.Tensor):
+        return v.index_select(0, idx.to(v.device))
+    if isinstance(v, np.ndarray):
+        return v[idx.cpu().numpy()]
+    if isinstance(v, list):
+        return [v[i] for i in idx.tolist()]
+    return v
+
+
 def take_rows(batch: ScenarioBatch, idx: torch.Tensor) -> ScenarioBatch:
     """The scenarios ``idx`` (``(R,)`` long, repeats allowed) of ``batch`` as a batch of the same padding
     (every per-scenario tensor indexed on its first dimension, lists and the origin picked)."""
-    rows = idx.tolist()
-    kw = {}
-    for f in fields(batch):
-        v = getattr(batch, f.name)
-        if isinstance(v, torch.Tensor):
-            kw[f.name] = v.index_select(0, idx.to(v.device))
-        elif isinstance(v, np.ndarray):
-            kw[f.name] = v[np.asarray(rows, dtype=np.int64)]
-        elif isinstance(v, list):
-            kw[f.name] = [v[r] for r in rows]
-        else:
-            kw[f.name] = v
-    return ScenarioBatch(**kw)
+    return ScenarioBatch(**{f.name: _pick_rows(getattr(batch, f.name), idx) for f in fields(batch)})
 
 
 def assign_rows(dst: ScenarioBatch, rows: torch.Tensor, src: ScenarioBatch) -> None:
@@ -540,14 +539,8 @@ class WindowSource:
                 win = self.padded[f.name].unfold(dim, J, 1)  # (..., T', ..., J): the window starting at each sample
                 x = win[idx, :, start] if dim == 2 else win[idx, start]  # padded start - history + history = start
                 kw[f.name] = x.movedim(-1, dim).contiguous()
-            elif isinstance(v, torch.Tensor):
-                kw[f.name] = v.index_select(0, idx)
-            elif isinstance(v, np.ndarray):
-                kw[f.name] = v[idx.cpu().numpy()]
-            elif isinstance(v, list):
-                kw[f.name] = [v[i] for i in idx.tolist()]
             else:
-                kw[f.name] = v
+                kw[f.name] = _pick_rows(v, idx)
         kw.update(sim_start=torch.full((R,), self.history, dtype=torch.long, device=dev), sim_steps=steps.to(dev).long(),
                   num_steps=torch.full((R,), J, dtype=torch.long, device=dev))
         return ScenarioBatch(**kw)
