@@ -193,6 +193,19 @@ class PlanR1Inputs:
             raise ValueError("PlanR1Inputs.token: negative token index")
         return self
 
+    # saving ----------------------------------------------------------------------------------------------
+    def as_dict(self) -> dict[str, torch.Tensor]:
+        """The fields by name (what ``torch.save`` stores; :meth:`from_dict` reads it back)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, torch.Tensor]) -> "PlanR1Inputs":
+        """The batch saved by :meth:`as_dict`, validated."""
+        missing = [n for n in _SPEC if n not in d]
+        if missing:
+            raise ValueError(f"PlanR1Inputs.from_dict: missing {missing}")
+        return cls(**{n: d[n] for n in _SPEC}).validate()
+
     # moving, picking, joining ------------------------------------------------------------------------------
     def to(self, device: torch.device | str) -> "PlanR1Inputs":
         """The same batch on ``device``."""
