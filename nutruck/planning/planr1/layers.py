@@ -24,6 +24,7 @@ import math
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 SOFTMAX_EPS = 1e-16  # the original's softmax adds this to the denominator
 
@@ -118,24 +119,40 @@ class GraphAttention(nn.Module):
         return x + self.ffn(self.ffn_prenorm(x))
 
     # padded keys -------------------------------------------------------------------------------------------
-    def attend(self, x_dst_normed: torch.Tensor, k: torch.Tensor, v: torch.Tensor, edge: torch.Tensor | None,
+    def attend(self, x_dst_normed: torch.Tensor, k: torch.Tensor, v: torch.Tensor, edge_hat: torch.Tensor | None,
                mask: torch.Tensor) -> torch.Tensor:
         """Attention of each query over its K padded keys.
 
-        x_dst_normed: ``(..., D)``; k, v: ``(..., K, D)`` (broadcastable against ``edge``); edge: ``(..., K, D)``
-        edge embeddings (before the edge pre-norm) or None; mask: bool ``(..., K)``, the valid keys.
-        Returns the attention term ``(..., D)`` (zero for a query without valid keys)."""
+        x_dst_normed: ``(..., D)``; k, v: ``(..., K, D)`` (broadcastable against ``edge_hat``); edge_hat:
+        ``(..., K, D)`` the edge embeddings standardised (:func:`standardise`: the edge pre-norm without its
+        scale and shift, shared by every layer) or None; mask: bool ``(..., K)``, the valid keys.  Returns the
+        attention term ``(..., D)`` (zero for a query without valid keys).
+
+        The edge terms are computed in factored form, the same sums in another order: the query is carried
+        through the edge key projection once, ``q . W_ek (g * e + b) = (g * W_ek^T q) . e + ...``, and the
+        attention-weighted mean of the edges through the edge value projection once per query, so that an
+        edge costs two dot products of length D per head instead of two D x D projections."""
         h, d = self.num_heads, self.head_dim
-        if self.has_edge_attr:
-            ek, ev = self._edge_kv(edge)
-            k, v = k + ek, v + ev
-        q = self.q(x_dst_normed).unflatten(-1, (h, d)).unsqueeze(-3)             # (..., 1, H, d)
+        q = self.q(x_dst_normed).unflatten(-1, (h, d))                              # (..., H, d)
         k = k.unflatten(-1, (h, d))
         v = v.unflatten(-1, (h, d))
-        score = (q * k).sum(-1) / math.sqrt(d)                                   # (..., K, H)
-        weight = masked_softmax(score, mask.unsqueeze(-1), dim=-2)
+        score = torch.einsum("...hd,...khd->...kh", q, k)                           # (..., K, H)
+        if self.has_edge_attr:
+            gamma, beta = self.mha_prenorm_edge.weight, self.mha_prenorm_edge.bias
+            w_k = self.edge_k.weight.view(h, d, -1)
+            q_e = torch.einsum("...hd,hdc->...hc", q, w_k)                          # (..., H, D)
+            const = (q_e * beta).sum(-1) + (q * self.edge_k.bias.view(h, d)).sum(-1)
+            score = score + torch.matmul(q_e * gamma, edge_hat.transpose(-1, -2)).transpose(-1, -2)
+            score = score + const.unsqueeze(-2)
+        weight = masked_softmax(score / math.sqrt(d), mask.unsqueeze(-1), dim=-2)
         weight = self.attn_drop(weight)
-        return (v * weight.unsqueeze(-1)).sum(-3).flatten(-2)
+        out = torch.einsum("...kh,...khd->...hd", weight, v)
+        if self.has_edge_attr:
+            w_v = self.edge_v.weight.view(h, d, -1)
+            mean_e = torch.matmul(weight.transpose(-1, -2), edge_hat) * gamma        # (..., H, D)
+            shift = (torch.einsum("hdc,c->hd", w_v, beta) + self.edge_v.bias.view(h, d))
+            out = out + torch.einsum("...hc,hdc->...hd", mean_e, w_v) + weight.sum(-2).unsqueeze(-1) * shift
+        return out.flatten(-2)
 
     # an edge list ------------------------------------------------------------------------------------------
     def attend_edges(self, x_dst_normed: torch.Tensor, k: torch.Tensor, v: torch.Tensor, edge: torch.Tensor,
@@ -156,6 +173,11 @@ class GraphAttention(nn.Module):
         weight = self.attn_drop(weight)
         msg = (vj.unflatten(-1, (h, d)) * weight.unsqueeze(-1)).flatten(-2)
         return msg.new_zeros(num_dst, msg.shape[-1]).index_add_(0, dst, msg)
+
+
+def standardise(x: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
+    """Layer norm without scale and shift over the last axis (what :meth:`GraphAttention.attend` takes)."""
+    return F.layer_norm(x, x.shape[-1:], eps=eps)
 
 
 def masked_softmax(score: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:

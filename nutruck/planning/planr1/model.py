@@ -22,7 +22,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .inputs import AGENT_TYPES, POLYGON_TYPES, TRAFFIC_LIGHT_TYPES, PlanR1Inputs
-from .layers import GraphAttention, TwoLayerMLP, init_weights, length_angle, masked_mlp, to_local, wrap_angle
+from .layers import GraphAttention, TwoLayerMLP, init_weights, length_angle, masked_mlp, standardise, to_local, wrap_angle
 
 TEMPORAL_WINDOW = 7  # a token and its 6 predecessors (the original's `j - i <= 6`)
 G2G_RELATIONS = ("LEFT", "RIGHT", "INCOMING", "OUTGOING")
@@ -114,7 +114,7 @@ class MapEncoder(nn.Module):
         length, theta = length_angle(to_local(inputs.segment_position, pos_g, head_g))
         dpsi = wrap_angle(inputs.segment_heading - head_g)
         l2g_in = torch.stack([length, theta.cos(), theta.sin(), dpsi.cos(), dpsi.sin()], dim=-1)
-        l2g_edge = masked_mlp(self.l2g_emb_layer, l2g_in, seg_valid, d)
+        l2g_edge = standardise(masked_mlp(self.l2g_emb_layer, l2g_in, seg_valid, d))
         layer = self.l2g_attn_layer
         k, v = layer.keys_values(layer.norm_src(l_embs))
         g_n = layer.norm_dst(g_embs)
@@ -291,9 +291,9 @@ class Backbone(nn.Module):
 
     def _edge_embeddings(self, t_edges: Edges, m_edges: Edges, a_edges: Edges):
         d = self.cfg.hidden_dim
-        return (masked_mlp(self.k2k_t_emb_layer, t_edges.attr, t_edges.mask, d),
-                masked_mlp(self.g2k_emb_layer, m_edges.attr, m_edges.mask, d),
-                masked_mlp(self.k2k_a_emb_layer, a_edges.attr, a_edges.mask, d))
+        return (standardise(masked_mlp(self.k2k_t_emb_layer, t_edges.attr, t_edges.mask, d)),
+                standardise(masked_mlp(self.g2k_emb_layer, m_edges.attr, m_edges.mask, d)),
+                standardise(masked_mlp(self.k2k_a_emb_layer, a_edges.attr, a_edges.mask, d)))
 
     # every interval at once --------------------------------------------------------------------------------
     def forward(self, inputs: PlanR1Inputs, g_embs: torch.Tensor, cache: bool = False
