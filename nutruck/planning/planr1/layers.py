@@ -121,12 +121,12 @@ class GraphAttention(nn.Module):
     # padded keys -------------------------------------------------------------------------------------------
     def attend(self, x_dst_normed: torch.Tensor, k: torch.Tensor, v: torch.Tensor, edge_hat: torch.Tensor | None,
                mask: torch.Tensor) -> torch.Tensor:
-        """Attention of each query over its K padded keys.
+        """Attention of each query over its own K padded keys.
 
-        x_dst_normed: ``(..., D)``; k, v: ``(..., K, D)`` (broadcastable against ``edge_hat``); edge_hat:
-        ``(..., K, D)`` the edge embeddings standardised (:func:`standardise`: the edge pre-norm without its
-        scale and shift, shared by every layer) or None; mask: bool ``(..., K)``, the valid keys.  Returns the
-        attention term ``(..., D)`` (zero for a query without valid keys).
+        x_dst_normed: ``(..., D)``; k, v: ``(..., K, D)``; edge_hat: ``(..., K, D)`` the edge embeddings
+        standardised (:func:`standardise`: the edge pre-norm without its scale and shift, shared by every
+        layer) or None; mask: bool ``(..., K)``, the valid keys.  Returns the attention term ``(..., D)`` (zero
+        for a query without valid keys).
 
         The edge terms are computed in factored form, the same sums in another order: the query is carried
         through the edge key projection once, ``q . W_ek (g * e + b) = (g * W_ek^T q) . e + ...``, and the
@@ -134,25 +134,60 @@ class GraphAttention(nn.Module):
         edge costs two dot products of length D per head instead of two D x D projections."""
         h, d = self.num_heads, self.head_dim
         q = self.q(x_dst_normed).unflatten(-1, (h, d))                              # (..., H, d)
-        k = k.unflatten(-1, (h, d))
-        v = v.unflatten(-1, (h, d))
-        score = torch.einsum("...hd,...khd->...kh", q, k)                           # (..., K, H)
+        score = (q.unsqueeze(-3) * k.unflatten(-1, (h, d))).sum(-1)                 # (..., K, H)
         if self.has_edge_attr:
-            gamma, beta = self.mha_prenorm_edge.weight, self.mha_prenorm_edge.bias
-            w_k = self.edge_k.weight.view(h, d, -1)
-            q_e = torch.einsum("...hd,hdc->...hc", q, w_k)                          # (..., H, D)
-            const = (q_e * beta).sum(-1) + (q * self.edge_k.bias.view(h, d)).sum(-1)
-            score = score + torch.matmul(q_e * gamma, edge_hat.transpose(-1, -2)).transpose(-1, -2)
-            score = score + const.unsqueeze(-2)
-        weight = masked_softmax(score / math.sqrt(d), mask.unsqueeze(-1), dim=-2)
-        weight = self.attn_drop(weight)
-        out = torch.einsum("...kh,...khd->...hd", weight, v)
+            score = score + self._edge_score(q, edge_hat)
+        weight = self.attn_drop(masked_softmax(score / math.sqrt(d), mask.unsqueeze(-1), dim=-2))
+        out = (weight.unsqueeze(-1) * v.unflatten(-1, (h, d))).sum(-3)
         if self.has_edge_attr:
-            w_v = self.edge_v.weight.view(h, d, -1)
-            mean_e = torch.matmul(weight.transpose(-1, -2), edge_hat) * gamma        # (..., H, D)
-            shift = (torch.einsum("hdc,c->hd", w_v, beta) + self.edge_v.bias.view(h, d))
-            out = out + torch.einsum("...hc,hdc->...hd", mean_e, w_v) + weight.sum(-2).unsqueeze(-1) * shift
+            out = out + self._edge_value(weight, edge_hat)
         return out.flatten(-2)
+
+    def attend_shared(self, x_dst_normed: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                      edge_hat: torch.Tensor | None, mask: torch.Tensor, index: torch.Tensor | None = None
+                      ) -> torch.Tensor:
+        """Attention of queries over keys that all queries of a group share (the polygons of a scenario, the
+        agents of an interval), each query with edges to K of them.
+
+        x_dst_normed: ``(G, Q, D)``; k, v: ``(G, M, D)``; edge_hat: ``(G, Q, K, D)`` (as :meth:`attend`);
+        mask: bool ``(G, Q, K)``; index: int64 ``(G, Q, K)``, the key of each edge, distinct per query (None:
+        ``K = M``, key j is edge j).  Returns ``(G, Q, D)``.  The query-key products are one matrix product
+        per group and head."""
+        h, d = self.num_heads, self.head_dim
+        g, nq, m = x_dst_normed.shape[0], x_dst_normed.shape[1], k.shape[1]
+        q = self.q(x_dst_normed).unflatten(-1, (h, d))                              # (G, Q, H, d)
+        kh, vh = k.unflatten(-1, (h, d)), v.unflatten(-1, (h, d))
+        score = torch.einsum("gqhd,gmhd->gqmh", q, kh)                              # (G, Q, M, H)
+        pick = None if index is None else index.unsqueeze(-1).expand(-1, -1, -1, h)
+        if pick is not None:
+            score = torch.gather(score, 2, pick)                                    # (G, Q, K, H)
+        if self.has_edge_attr:
+            score = score + self._edge_score(q, edge_hat)
+        weight = self.attn_drop(masked_softmax(score / math.sqrt(d), mask.unsqueeze(-1), dim=-2))
+        full = weight if pick is None else weight.new_zeros(g, nq, m, h).scatter_(2, pick, weight)
+        out = torch.einsum("gqmh,gmhd->gqhd", full, vh)
+        if self.has_edge_attr:
+            out = out + self._edge_value(weight, edge_hat)
+        return out.flatten(-2)
+
+    def _edge_score(self, q: torch.Tensor, edge_hat: torch.Tensor) -> torch.Tensor:
+        """``q . (W_ek LN_edge(e) + b_ek)`` per head: q ``(..., H, d)``, edge_hat ``(..., K, D)`` ->
+        ``(..., K, H)``."""
+        h, d = self.num_heads, self.head_dim
+        gamma, beta = self.mha_prenorm_edge.weight, self.mha_prenorm_edge.bias
+        q_e = torch.einsum("...hd,hdc->...hc", q, self.edge_k.weight.view(h, d, -1))  # (..., H, D)
+        const = (q_e * beta).sum(-1) + (q * self.edge_k.bias.view(h, d)).sum(-1)      # (..., H)
+        return torch.matmul(q_e * gamma, edge_hat.transpose(-1, -2)).transpose(-1, -2) + const.unsqueeze(-2)
+
+    def _edge_value(self, weight: torch.Tensor, edge_hat: torch.Tensor) -> torch.Tensor:
+        """``sum_k w_k (W_ev LN_edge(e_k) + b_ev)`` per head: weight ``(..., K, H)``, edge_hat ``(..., K, D)``
+        -> ``(..., H, d)``."""
+        h, d = self.num_heads, self.head_dim
+        gamma, beta = self.mha_prenorm_edge.weight, self.mha_prenorm_edge.bias
+        w_v = self.edge_v.weight.view(h, d, -1)
+        mean_e = torch.matmul(weight.transpose(-1, -2), edge_hat) * gamma               # (..., H, D)
+        shift = torch.einsum("hdc,c->hd", w_v, beta) + self.edge_v.bias.view(h, d)
+        return torch.einsum("...hc,hdc->...hd", mean_e, w_v) + weight.sum(-2).unsqueeze(-1) * shift
 
     # an edge list ------------------------------------------------------------------------------------------
     def attend_edges(self, x_dst_normed: torch.Tensor, k: torch.Tensor, v: torch.Tensor, edge: torch.Tensor,

@@ -278,15 +278,17 @@ class Backbone(nn.Module):
         layer = self.k2k_t_attn_layers[i]
         x = layer.finish(xn, layer.attend(xn, t_kv[0], t_kv[1], t_edge, t_mask))
         layer = self.g2k_attn_layers[i]
-        b = x.shape[0]
-        bi = torch.arange(b, device=x.device).view(b, 1, 1, 1)
-        xn = layer.norm_dst(x)
-        x = layer.finish(xn, layer.attend(xn, map_kv[0][bi, m_edges.index], map_kv[1][bi, m_edges.index],
-                                          m_edge, m_edges.mask))
+        b, n, t, d = x.shape
+        xn = layer.norm_dst(x).reshape(b, n * t, d)
+        k_idx = m_edges.index.reshape(b, n * t, -1)
+        attn = layer.attend_shared(xn, map_kv[0], map_kv[1], m_edge.reshape(b, n * t, -1, d),
+                                   m_edges.mask.reshape(b, n * t, -1), k_idx)
+        x = layer.finish(xn, attn).reshape(b, n, t, d)
         layer = self.k2k_a_attn_layers[i]
-        xn = layer.norm_dst(x.transpose(1, 2))                                     # (B, T, N, D)
+        xn = layer.norm_dst(x.transpose(1, 2)).reshape(b * t, n, d)                 # (B T, N, D)
         k, v = layer.keys_values(xn)
-        x = layer.finish(xn, layer.attend(xn, k.unsqueeze(-3), v.unsqueeze(-3), a_edge, a_mask))
+        attn = layer.attend_shared(xn, k, v, a_edge.reshape(b * t, n, n, d), a_mask.reshape(b * t, n, n))
+        x = layer.finish(xn, attn).reshape(b, t, n, d)
         return x.transpose(1, 2)
 
     def _edge_embeddings(self, t_edges: Edges, m_edges: Edges, a_edges: Edges):
