@@ -40,14 +40,32 @@ def random_vocabulary(generator: torch.Generator, num_tokens: int) -> dict[str, 
     return {"Vehicle": one(13.0), "Pedestrian": one(1.5), "Bicycle": one(5.0)}
 
 
+def shipped_scenes(count: int, vocab: dict) -> PlanR1Inputs:
+    """The first ``count`` shipped scenes at their simulation start, through nuTruck's Plan-R1 features and
+    tokeniser (``nutruck.planning.planr1.encode``, the planr1-data branch), 4 intervals of history and 16 of
+    future."""
+    from nutruck.planning.planr1.encode import build_inputs
+    from nutruck.planning.planr1.tokens import MotionVocabulary
+
+    from nutruck.scenario.batch import collate
+    from nutruck.scenario.io import load_scenarios
+
+    batch = collate(load_scenarios()[:count])
+    inputs, _ = build_inputs(batch, batch.sim_start.clone(), MotionVocabulary.from_dict(vocab))
+    return inputs
+
+
 def cmd_inputs(args) -> None:
     g = torch.Generator().manual_seed(args.seed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     vocab = torch.load(args.vocab) if args.vocab else random_vocabulary(g, args.tokens)
     num_tokens = int(vocab["Vehicle"].shape[0])
-    x = random_batch(g, args.batch, num_agents=args.agents, num_lanes=args.lanes,
-                     num_other_polygons=args.other_polygons, num_tokens=num_tokens)
+    if args.scenes:
+        x = shipped_scenes(args.scenes, vocab)
+    else:
+        x = random_batch(g, args.batch, num_agents=args.agents, num_lanes=args.lanes,
+                         num_other_polygons=args.other_polygons, num_tokens=num_tokens)
     torch.save(x.as_dict(), out / "inputs.pt")
     torch.save({k: v.float() for k, v in vocab.items()}, out / "vocab.pt")
     print(f"inputs: B={x.batch_size} N={x.num_agents} T={x.num_intervals} M={x.num_polygons} S={x.num_segments}, "
@@ -106,6 +124,7 @@ def main() -> int:
     a.add_argument("--other-polygons", type=int, default=12)
     a.add_argument("--tokens", type=int, default=1024)
     a.add_argument("--vocab", default=None)
+    a.add_argument("--scenes", type=int, default=0, help="the first N shipped scenes instead of random ones")
     a.add_argument("--seed", type=int, default=0)
     c = sub.add_parser("compare")
     c.add_argument("--work", required=True)

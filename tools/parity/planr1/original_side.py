@@ -94,6 +94,30 @@ def unpad(flat: torch.Tensor, agent_valid: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def time_original(model, x: dict, bsz: int, args) -> None:
+    """Wall and CPU seconds of ``pred_inference`` (16 tokens from the history) and of one training step's
+    forward and backward (the original's ``training_step`` loss), as one JSON line."""
+    import json
+    import time
+
+    from torch_geometric.data import Batch
+
+    torch.set_num_threads(args.threads)
+    hist = Batch.from_data_list([to_heterodata(x, b, args.history) for b in range(bsz)])
+    full = Batch.from_data_list([to_heterodata(x, b, None) for b in range(bsz)])
+    out = {"batch": bsz}
+    with torch.no_grad():
+        w, c = time.perf_counter(), time.process_time()
+        model.pred_inference(hist)
+        out["rollout_wall_s"], out["rollout_cpu_s"] = time.perf_counter() - w, time.process_time() - c
+    model.train()
+    w, c = time.perf_counter(), time.process_time()
+    model.training_step(full).backward()
+    out["train_wall_s"], out["train_cpu_s"] = time.perf_counter() - w, time.process_time() - c
+    model.eval()
+    print(json.dumps(out))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repo", required=True, help="the original's source tree (git archive of Plan-R1)")
@@ -106,6 +130,9 @@ def main() -> None:
     ap.add_argument("--num-hops", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--history", type=int, default=4, help="intervals of history the inference starts from")
+    ap.add_argument("--time", action="store_true",
+                    help="only time the 16-token inference and a training step (forward + backward); one JSON line")
+    ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
 
     stub_torch_scatter()
@@ -141,6 +168,9 @@ def main() -> None:
           f"{sum(p.numel() for p in model.parameters()):,} parameters, reloads equal: {same}")
 
     bsz = x["agent_valid"].shape[0]
+    if args.time:
+        time_original(model, x, bsz, args)
+        return
     with torch.no_grad():
         data = Batch.from_data_list([to_heterodata(x, b, None) for b in range(bsz)])
         g = model.pred_map_encoder(data=data)
