@@ -73,8 +73,20 @@ def main() -> None:
     torch.manual_seed(0)
     net = PlanR1Network().eval()
     print(f"Plan-R1 network, {sum(p.numel() for p in net.parameters()):,} parameters, {args.threads} torch thread(s), "
-          f"load average {os.getloadavg()[0]:.1f}")
-    rows = []
+          f"load average {os.getloadavg()[0]:.1f}", flush=True)
+    print()
+    print("| what | B | nuTruck CPU s | nuTruck wall s | nuTruck no-cache CPU s | original CPU s | original wall s "
+          "| original / nuTruck (CPU) | scenario-rollouts/s (CPU) |")
+    print("|:--|--:|--:|--:|--:|--:|--:|--:|--:|", flush=True)
+
+    def row(what, b, t, rec, orig):
+        (wall, cpu) = t
+        rec_s = f"{rec[1]:.2f}" if rec else "-"
+        o_cpu, o_wall = (f"{orig[1]:.2f}", f"{orig[0]:.2f}") if orig else ("-", "-")
+        ratio = f"{orig[1] / cpu:.1f}x" if orig else (f"{rec[1] / cpu:.1f}x (no-cache)" if rec else "-")
+        per_s = f"{b / cpu:.1f}" if what.startswith("16") else "-"
+        print(f"| {what} | {b} | {cpu:.2f} | {wall:.2f} | {rec_s} | {o_cpu} | {o_wall} | {ratio} | {per_s} |", flush=True)
+
     for b in args.rollout_sizes:
         x = random_batch(torch.Generator().manual_seed(b), b)
         hist = x.intervals(0, 4)
@@ -84,7 +96,7 @@ def main() -> None:
             recompute = (timed(lambda: rollout(net, hist, vocab, use_cache=False))
                          if b <= args.recompute_max_batch else None)
         orig = original_times(args, x.as_dict(), vocab)
-        rows.append(("16-token rollout", b, cached, recompute, orig and (orig["rollout_wall_s"], orig["rollout_cpu_s"])))
+        row("16-token rollout", b, cached, recompute, orig and (orig["rollout_wall_s"], orig["rollout_cpu_s"]))
     for b in args.train_sizes:
         x = random_batch(torch.Generator().manual_seed(100 + b), b)
         net.train()
@@ -96,18 +108,7 @@ def main() -> None:
         t = timed(step)
         net.eval()
         orig = original_times(args, x.as_dict(), vocab)
-        rows.append(("training step (fwd + bwd)", b, t, None, orig and (orig["train_wall_s"], orig["train_cpu_s"])))
-
-    print()
-    print("| what | B | nuTruck CPU s | nuTruck wall s | nuTruck no-cache CPU s | original CPU s | original wall s "
-          "| original / nuTruck (CPU) | scenario-rollouts/s (CPU) |")
-    print("|:--|--:|--:|--:|--:|--:|--:|--:|--:|")
-    for what, b, (wall, cpu), rec, orig in rows:
-        rec_s = f"{rec[1]:.2f}" if rec else "-"
-        o_cpu, o_wall = (f"{orig[1]:.2f}", f"{orig[0]:.2f}") if orig else ("-", "-")
-        ratio = f"{orig[1] / cpu:.1f}x" if orig else (f"{rec[1] / cpu:.1f}x (no-cache)" if rec else "-")
-        per_s = f"{b / cpu:.1f}" if what.startswith("16") else "-"
-        print(f"| {what} | {b} | {cpu:.2f} | {wall:.2f} | {rec_s} | {o_cpu} | {o_wall} | {ratio} | {per_s} |")
+        row("training step (fwd + bwd)", b, t, None, orig and (orig["train_wall_s"], orig["train_cpu_s"]))
 
 
 if __name__ == "__main__":

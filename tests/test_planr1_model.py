@@ -85,11 +85,11 @@ def test_converter_maps_every_original_key():
 
 def test_kv_cache_equals_recompute():
     net, vocab = small_net(), small_vocab()
-    x = random_batch(torch.Generator().manual_seed(3), 3, num_agents=7, num_lanes=9, num_other_polygons=5,
+    x = random_batch(torch.Generator().manual_seed(3), 2, num_agents=7, num_lanes=9, num_other_polygons=5,
                      num_tokens=64)
-    with torch.no_grad():
-        fast = rollout(net, x.intervals(0, 4), vocab, return_logits=True)
-        slow = rollout(net, x.intervals(0, 4), vocab, use_cache=False, return_logits=True)
+    with torch.no_grad():  # 10 steps: past the 7-interval temporal window, so the cache's rolling is exercised
+        fast = rollout(net, x.intervals(0, 4), vocab, num_steps=10, return_logits=True)
+        slow = rollout(net, x.intervals(0, 4), vocab, num_steps=10, use_cache=False, return_logits=True)
     assert torch.equal(fast.token, slow.token)
     assert (fast.logits - slow.logits).abs().max() < 1e-5
     assert (fast.position - slow.position).abs().max() < 1e-5

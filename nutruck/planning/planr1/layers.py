@@ -172,21 +172,23 @@ class GraphAttention(nn.Module):
 
     def _edge_score(self, q: torch.Tensor, edge_hat: torch.Tensor) -> torch.Tensor:
         """``q . (W_ek LN_edge(e) + b_ek)`` per head: q ``(..., H, d)``, edge_hat ``(..., K, D)`` ->
-        ``(..., K, H)``."""
+        ``(..., K, H)``.  The norm's scale is folded into ``W_ek``, its shift into the bias."""
         h, d = self.num_heads, self.head_dim
         gamma, beta = self.mha_prenorm_edge.weight, self.mha_prenorm_edge.bias
-        q_e = torch.einsum("...hd,hdc->...hc", q, self.edge_k.weight.view(h, d, -1))  # (..., H, D)
-        const = (q_e * beta).sum(-1) + (q * self.edge_k.bias.view(h, d)).sum(-1)      # (..., H)
-        return torch.matmul(q_e * gamma, edge_hat.transpose(-1, -2)).transpose(-1, -2) + const.unsqueeze(-2)
+        w_k = self.edge_k.weight * gamma                                                # W_ek diag(g)
+        bias = (self.edge_k.weight @ beta + self.edge_k.bias).view(h, d)                # W_ek b + b_ek
+        q_e = torch.einsum("...hd,hdc->...hc", q, w_k.view(h, d, -1))                   # (..., H, D)
+        const = (q * bias).sum(-1)                                                      # (..., H)
+        return torch.matmul(q_e, edge_hat.transpose(-1, -2)).transpose(-1, -2) + const.unsqueeze(-2)
 
     def _edge_value(self, weight: torch.Tensor, edge_hat: torch.Tensor) -> torch.Tensor:
         """``sum_k w_k (W_ev LN_edge(e_k) + b_ev)`` per head: weight ``(..., K, H)``, edge_hat ``(..., K, D)``
         -> ``(..., H, d)``."""
         h, d = self.num_heads, self.head_dim
         gamma, beta = self.mha_prenorm_edge.weight, self.mha_prenorm_edge.bias
-        w_v = self.edge_v.weight.view(h, d, -1)
-        mean_e = torch.matmul(weight.transpose(-1, -2), edge_hat) * gamma               # (..., H, D)
-        shift = torch.einsum("hdc,c->hd", w_v, beta) + self.edge_v.bias.view(h, d)
+        w_v = (self.edge_v.weight * gamma).view(h, d, -1)
+        shift = (self.edge_v.weight @ beta + self.edge_v.bias).view(h, d)
+        mean_e = torch.matmul(weight.transpose(-1, -2), edge_hat)                       # (..., H, D)
         return torch.einsum("...hc,hdc->...hd", mean_e, w_v) + weight.sum(-2).unsqueeze(-1) * shift
 
     # an edge list ------------------------------------------------------------------------------------------

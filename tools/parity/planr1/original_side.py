@@ -102,7 +102,6 @@ def time_original(model, x: dict, bsz: int, args) -> None:
 
     from torch_geometric.data import Batch
 
-    torch.set_num_threads(args.threads)
     hist = Batch.from_data_list([to_heterodata(x, b, args.history) for b in range(bsz)])
     full = Batch.from_data_list([to_heterodata(x, b, None) for b in range(bsz)])
     out = {"batch": bsz}
@@ -135,6 +134,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
 
+    if args.time:
+        torch.set_num_threads(args.threads)
     stub_torch_scatter()
     repo = str(Path(args.repo).resolve())
     sys.path.insert(0, repo)
@@ -155,6 +156,10 @@ def main() -> None:
             if name.endswith("bias") or ".mha_prenorm" in name or "ffn_prenorm" in name or ".mlp.1." in name:
                 p.add_(0.1 * torch.randn_like(p))
     model.eval()
+    bsz = x["agent_valid"].shape[0]
+    if args.time:
+        time_original(model, x, bsz, args)
+        return
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     import pytorch_lightning as pl
@@ -167,10 +172,6 @@ def main() -> None:
     print(f"checkpoint: {len(ckpt['state_dict'])} tensors, "
           f"{sum(p.numel() for p in model.parameters()):,} parameters, reloads equal: {same}")
 
-    bsz = x["agent_valid"].shape[0]
-    if args.time:
-        time_original(model, x, bsz, args)
-        return
     with torch.no_grad():
         data = Batch.from_data_list([to_heterodata(x, b, None) for b in range(bsz)])
         g = model.pred_map_encoder(data=data)
