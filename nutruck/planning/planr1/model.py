@@ -213,7 +213,10 @@ def agent_edges(pos: torch.Tensor, head: torch.Tensor, valid: torch.Tensor, radi
 class BackboneCache:
     """What a rollout keeps between steps, per network: the agents' embeddings ``a_embs`` ``(B, N, D)``, the
     map's per-layer keys and values ``(B, M, D)``, and for the temporal blocks the keys and values of the last
-    ``TEMPORAL_WINDOW - 1`` intervals per layer ``(B, N, W, D)`` with their poses and validity ``(B, N, W)``."""
+    ``TEMPORAL_WINDOW - 1`` intervals per layer ``(B, N, W, D)`` with their poses and validity ``(B, N, W)``.
+
+    :meth:`Backbone.step` replaces these tensors and never writes into them, so a copy with its own
+    ``temporal_kv`` list (``dataclasses.replace(state, temporal_kv=list(state.temporal_kv))``) forks a rollout."""
 
     a_embs: torch.Tensor
     map_kv: list[tuple[torch.Tensor, torch.Tensor]]
