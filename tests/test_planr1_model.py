@@ -212,3 +212,20 @@ def test_inputs_are_validated():
     with pytest.raises(ValueError, match="dtype"):
         PlanR1Inputs.from_dict(d)
     assert x.take([0]).batch_size == 1 and x.intervals(0, 4).num_intervals == 4
+
+
+def test_ego_alone_and_no_map():
+    net, vocab = small_net(), small_vocab()
+    x = random_scene(torch.Generator().manual_seed(10), num_agents=1, num_lanes=3, num_other_polygons=1, num_tokens=64)
+    d = x.as_dict()
+    for k, v in d.items():  # the same scene without polygons
+        if k.startswith(("polygon_left", "polygon_right", "polygon_incoming", "polygon_outgoing")):
+            d[k] = v[:, :0, :0]
+        elif k.startswith(("polygon", "segment")):
+            d[k] = v[:, :0]
+    bare = PlanR1Inputs.from_dict(d)
+    with torch.no_grad():
+        for inputs in (x, bare):
+            assert torch.isfinite(net(inputs)).all()
+            out = rollout(net, inputs.intervals(0, 4), vocab, num_steps=3)
+            assert out.position.shape == (1, 1, 3, 2) and torch.isfinite(out.position).all()

@@ -218,7 +218,10 @@ def standardise(x: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
 
 
 def masked_softmax(score: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
-    """Softmax of ``score`` over ``dim`` restricted to ``mask`` (broadcastable); all-masked slices give zeros."""
+    """Softmax of ``score`` over ``dim`` restricted to ``mask`` (broadcastable); all-masked slices give zeros
+    (and an empty ``dim``, e.g. a batch without polygons, an empty result)."""
+    if score.shape[dim] == 0:
+        return score
     top = score.masked_fill(~mask, -math.inf).amax(dim=dim, keepdim=True)
     top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))
     e = torch.exp(score - top) * mask
