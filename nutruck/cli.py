@@ -395,7 +395,7 @@ def train_carl_cmd(
     out: Path = typer.Option(..., "--out", help="Run folder (checkpoints/, train.csv, evals.csv, policy.pt, TensorBoard logs); rerun to resume."),
     seed: int = typer.Option(1, "--seed", help="Seeds the network, the sampling and the scenario windows."),
     num_envs: int = typer.Option(256, "--num-envs", min=1, help="Scenario slots stepped together (must divide the PPO batch of 4096)."),
-    challenge: str = typer.Option("static", "--challenge", help="Training challenge: static | nonreactive."),
+    challenge: str = typer.Option("static", "--challenge", help="Training challenge: static | nonreactive | reactive."),
     paths: Optional[List[Path]] = typer.Option(None, "--data", help="Scenes to train on (default: data/)."),
     reassign_ego: int = typer.Option(1000, "--reassign-ego", min=0, help="Add up to N ego-reassigned scenarios per scene to the training pool."),
     eval_interval: int = typer.Option(10, "--eval-interval", min=0, help="Updates between evaluations on the kept shipped scenes (0: at the end only)."),
@@ -413,8 +413,8 @@ def train_carl_cmd(
         _fail(f"unknown pattern {pattern!r}; choose from {', '.join(PATTERNS)}")
     if obs not in ("vector", "raster"):
         _fail(f"unknown observation {obs!r}; choose vector or raster")
-    if challenge not in ("static", "nonreactive"):
-        _fail(f"training runs the static or nonreactive challenge, not {challenge!r}")
+    if challenge not in ("static", "nonreactive", "reactive"):
+        _fail(f"training runs the static, nonreactive or reactive challenge, not {challenge!r}")
     _check_device(device)
     import torch
 

@@ -30,8 +30,18 @@ def test_train_a_policy_plot_its_curve_and_benchmark_it(tmp_path):
 def test_bad_training_options_are_refused(tmp_path):
     run = CliRunner()
     for args, message in ((["--pattern", "a3"], "unknown pattern"), (["--obs", "lidar"], "unknown observation"),
-                          (["--challenge", "reactive"], "static or nonreactive")):
+                          (["--challenge", "interactive"], "static, nonreactive or reactive")):
         r = run.invoke(app, ["train", "carl", *args, "--out", str(tmp_path / "x")])
         assert r.exit_code != 0 and message in r.output, r.output
     r = run.invoke(app, ["benchmark", "--planner", "carl", "--challenge", "static", "--out", str(tmp_path / "b")])
     assert r.exit_code != 0 and "checkpoint" in r.output, r.output
+
+
+def test_train_in_the_reactive_challenge(tmp_path):
+    out = tmp_path / "reactive"
+    r = CliRunner().invoke(app, ["train", "carl", "--challenge", "reactive", "--steps", "4096", "--num-envs", "16", "--hidden", "16",
+                                 "--reassign-ego", "0", "--eval-interval", "0", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    rows = list(csv.DictReader(open(out / "train.csv")))
+    assert rows and int(rows[-1]["global_step"]) == 4096  # 256 steps of each of the 16 slots, with restarts
+    assert (out / "policy.pt").is_file()

@@ -141,7 +141,7 @@ def test_the_same_seed_draws_the_same_windows_and_observations():
 def test_bad_options_are_refused():
     s = straight_scenario("a")
     with pytest.raises(ValueError, match="challenges"):
-        TruckEnv([s], challenge="reactive")
+        TruckEnv([s], challenge="interactive")
     with pytest.raises(ValueError, match="pattern"):
         TruckEnv([s], pattern="A3")
     with pytest.raises(ValueError, match="observation"):

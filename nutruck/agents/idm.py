@@ -109,8 +109,9 @@ class IDMAgents:
         # compact the candidate vehicles to (B, V)
         V = int(vehicle.sum(1).max().item()) if A else 0
         self.V = V
+        self.mirror = None
         if V == 0:  # no vehicle to drive: only the open-loop objects remain
-            self.n = 0
+            self._set_empty()
             self._keep_open_loop_only()
             return
         order = torch.argsort((~vehicle).to(torch.int8), dim=1, stable=True)[:, :V]  # candidates first, in slot order
@@ -130,6 +131,7 @@ class IDMAgents:
         pb, pv = torch.nonzero(placed, as_tuple=True)
         self.n = pb.numel()
         if self.n == 0:
+            self._set_empty()
             self._keep_open_loop_only()
             return
         self._build_paths(pb[:, None], start_lane[pb, pv][:, None], start_arc[pb, pv][:, None], vmax,
@@ -160,6 +162,21 @@ class IDMAgents:
         for buf in (tr.xy, tr.heading, tr.vel, tr.size):
             w = buf[:, :, K:]
             w.masked_fill_(gone if w.dim() == 3 else gone[..., None], 0.0)
+
+    def _set_empty(self) -> None:
+        """The state of a run with no IDM agent (every per-agent tensor empty), so that :meth:`replace_rows` can add some."""
+        dev, dt_ = self.tracks.xy.device, self.tracks.xy.dtype
+        long_ = lambda *shape: torch.zeros(shape, dtype=torch.long, device=dev)  # noqa: E731
+        real = lambda *shape: torch.zeros(shape, dtype=dt_, device=dev)  # noqa: E731
+        self.n, self.M = 0, 2
+        self.b, self.slot, self.seq = long_(0), long_(0), long_(0, 1)
+        self.s, self.v, self.length, self.size = real(0), real(0), real(0), real(0, 3)
+        self.seg_end, self.seg_start = real(0, 1), real(0, 1)
+        self.path, self.path_heading, self.point_v0 = real(0, 2, 2), real(0, 2), real(0, 2)
+        self.alive = torch.zeros(0, dtype=torch.bool, device=dev)
+        self.ol_b, self.ol_slot = long_(0), long_(0)
+        self._set_pairs(long_(0), long_(0))
+        self._posed = (None, None, None)
 
     def _start_lanes(self, xy, heading, cand):
         """``(B, V)`` start lane index (-1: none) and the arc of the agent's projection on it."""
@@ -332,8 +349,7 @@ class IDMAgents:
         Objects: each scenario's ego, every agent, every open-loop slot valid at some sample of the window.
         Pairs: every agent with every object of its scenario but itself, grouped by agent (``Jmax`` at most
         per agent); the dense ``(n, Jmax)`` tables hold pair ``q`` at flat position ``pair_dense[q]``."""
-        dev, K = self.tracks.xy.device, self.K
-        B, A = self.B, self.A
+        dev, K, B = self.tracks.xy.device, self.K, self.B
         keep = torch.nonzero(self.alive).flatten()
         for name in ("b", "slot", "s", "v", "size", "seq", "seg_end", "seg_start", "length", "path", "path_heading", "point_v0"):
             setattr(self, name, getattr(self, name)[keep])
@@ -349,7 +365,12 @@ class IDMAgents:
         other = po != pa + B
         pa, po = pa[other], po[other]
         keep = self._may_lead(pa, po)
-        pa, po = pa[keep], po[keep]
+        self._set_pairs(pa[keep], po[keep])
+
+    def _set_pairs(self, pa: torch.Tensor, po: torch.Tensor) -> None:
+        """The (agent, object) pairs ``pa``, ``po`` ``(P,)`` (grouped by agent, objects in order) as the leader
+        search's tables, and the agents' and objects' rows of the flattened track buffers."""
+        n, dev, A = self.n, self.b.device, self.A
         count = torch.bincount(pa, minlength=n)
         first = torch.cumsum(count, 0) - count
         col = torch.arange(pa.numel(), device=dev) - first[pa]
@@ -359,9 +380,10 @@ class IDMAgents:
         obj_dense = torch.zeros(n * max(Jmax, 1), dtype=torch.long, device=dev)
         obj_dense[self.pair_dense] = po
         self.obj_dense = obj_dense.reshape(n, max(Jmax, 1))
-        # rows of the (B * A)-flattened buffers: the agents, then the open-loop objects
-        self.lin = ab * A + self.slot
-        self.obj_lin = torch.cat([self.lin, olb * A + ols])
+        # rows of the (B * A)-flattened buffers: the agents, then the open-loop objects; and their scenarios
+        self.lin = self.b * A + self.slot
+        self.obj_lin = torch.cat([self.lin, self.ol_b * A + self.ol_slot])
+        self.obj_b = torch.cat([self.b, self.ol_b])
 
     def _may_lead(self, pa, po, piece: int = 32):
         """``(P,)`` whether object ``po`` can ever be a coarse candidate of agent ``pa``: always for the ego and the
@@ -397,6 +419,65 @@ class IDMAgents:
             keep[ol[c : c + 8192]] = near
         return keep
 
+    # ----- per-slot episodes -----------------------------------------------------------------------------------
+    _AGENT_FIELDS = ("b", "slot", "s", "v", "size", "length", "alive")
+    _PATH_FIELDS = ("path", "path_heading", "point_v0")  # (n, M, ...): padded by repeating the last point
+    _LANE_FIELDS = ("seq", "seg_end", "seg_start")  # (n, G): padded with no lane (-1) ending at the path's length
+
+    def replace_rows(self, rows: torch.Tensor, fresh: "IDMAgents") -> None:
+        """Replace the agents of the scenarios ``rows`` (``(R,)`` long, distinct) by those of ``fresh``, the agents
+        built for ``R`` new windows (scenario ``i`` of ``fresh`` goes to row ``rows[i]``), the other scenarios'
+        agents untouched: what the engine's :meth:`~nutruck.sim.engine.Simulation.reset_rows` calls after copying
+        ``fresh``'s tracks into those rows.  Every agent keeps its own path, lanes and (agent, object) pairs, with the
+        objects renumbered; the flat list holds the kept agents in their order, then ``fresh``'s."""
+        dev, B = self.b.device, self.B
+        rows = rows.to(dev)
+        gone = torch.zeros(B, dtype=torch.bool, device=dev)
+        gone[rows] = True
+        keep = torch.nonzero(~gone[self.b]).flatten()
+        ol_keep = torch.nonzero(~gone[self.ol_b]).flatten()
+        n_old, nk, nf = self.n, keep.numel(), fresh.n
+        n_ol_old, n_olk = self.ol_b.numel(), ol_keep.numel()
+        n = nk + nf
+        # the object numbers (ego o < B, agent B + i, open-loop slot B + n + i) of the kept pairs and of fresh's pairs
+        amap = torch.full((n_old,), -1, dtype=torch.long, device=dev)
+        amap[keep] = torch.arange(nk, device=dev)
+        olmap = torch.full((n_ol_old,), -1, dtype=torch.long, device=dev)
+        olmap[ol_keep] = torch.arange(n_olk, device=dev)
+        R = fresh.B
+        pk = torch.nonzero(~gone[self.b[self.pair_agent]]).flatten()
+        po_old = self.pair_obj[pk]
+        po_old = torch.where(po_old < B, po_old, torch.where(po_old < B + n_old, B + amap[(po_old - B).clamp(0, max(n_old - 1, 0))],
+                                                             B + n + olmap[(po_old - B - n_old).clamp(0, max(n_ol_old - 1, 0))]))
+        po_new = fresh.pair_obj
+        po_new = torch.where(po_new < R, rows[po_new.clamp_max(R - 1)],
+                             torch.where(po_new < R + nf, B + nk + (po_new - R), B + n + n_olk + (po_new - R - nf)))
+        pa = torch.cat([amap[self.pair_agent[pk]], nk + fresh.pair_agent])
+        po = torch.cat([po_old, po_new])
+
+        def merged(name, pad=None, width=None):
+            old, new = getattr(self, name)[keep], getattr(fresh, name)
+            if name == "b":
+                new = rows[new]
+            if width is not None:
+                old, new = _pad_dim1(old, width, pad, self.length[keep]), _pad_dim1(new, width, pad, fresh.length)
+            return torch.cat([old, new])
+
+        M = max(self.M, fresh.M)
+        G = max(self.seq.shape[1], fresh.seq.shape[1])
+        out = {name: merged(name, "last", M) for name in self._PATH_FIELDS}
+        out["seq"] = merged("seq", "none", G)
+        out.update({name: merged(name, "length", G) for name in ("seg_end", "seg_start")})
+        out.update({name: merged(name) for name in self._AGENT_FIELDS})
+        for name, value in out.items():
+            setattr(self, name, value)
+        self.n, self.M = n, M
+        self.ol_b = torch.cat([self.ol_b[ol_keep], rows[fresh.ol_b]])
+        self.ol_slot = torch.cat([self.ol_slot[ol_keep], fresh.ol_slot])
+        self.open_loop[rows] = fresh.open_loop
+        self._set_pairs(pa, po)
+        self._posed = (None, None, None)  # the poses are recomputed from s at the next step
+
     # ----- geometry on the path ------------------------------------------------------------------------------
     def _index(self, s):
         i = (s / self.p.path_spacing).floor().long().clamp(0, self.M - 2)
@@ -410,22 +491,34 @@ class IDMAgents:
         return p0 + w[:, None] * (p1 - p0), self.path_heading.gather(1, i[:, None])[:, 0]
 
     def _write(self, j, xy, hd):
-        """Write the agents' poses into the tracks at buffer sample ``j``: the alive ones valid,
-        the removed ones invalid and zero (as the window was cleared at the build)."""
+        """Write the agents' poses into the tracks at buffer sample ``j`` (an int, or ``(B,)`` per scenario; and into
+        :attr:`mirror`, the engine's time-major copy, where set): the alive ones valid, the removed ones invalid and
+        zero (as the window was cleared at the build)."""
         a = self.alive
         m = a[:, None]
         vel = self.v[:, None] * torch.stack([torch.cos(hd), torch.sin(hd)], -1)
         zero = torch.zeros((), dtype=xy.dtype, device=xy.device)
         tr = self.tracks
-        for buf, val in ((tr.xy, torch.where(m, xy, zero)), (tr.heading, torch.where(a, hd, zero)),
-                         (tr.vel, torch.where(m, vel, zero)), (tr.size, torch.where(m, self.size, zero)), (tr.valid, a)):
-            _at(buf, j).index_copy_(0, self.lin, val)
+        values = {"xy": torch.where(m, xy, zero), "heading": torch.where(a, hd, zero), "vel": torch.where(m, vel, zero),
+                  "size": torch.where(m, self.size, zero), "valid": a}
+        for name, val in values.items():
+            buf, rows = _rows_at(getattr(tr, name), j, self.lin, self.b)
+            buf.index_copy_(0, rows, val)
+        if self.mirror is not None:  # (B, T, A, ...): row (b T + j) A + slot
+            T = tr.xy.shape[2]
+            jb = j if isinstance(j, int) else j[self.b]
+            rows = (self.b * T + jb) * self.A + self.slot
+            for name, val in values.items():
+                buf = self.mirror[name]
+                buf.view(-1, *buf.shape[3:]).index_copy_(0, rows, val)
 
     # ----- one step -------------------------------------------------------------------------------------------
-    def step(self, k: int, ego_xy: torch.Tensor, ego_heading: torch.Tensor, ego_vel: torch.Tensor, active: torch.Tensor) -> None:
+    def step(self, k: int | torch.Tensor, ego_xy: torch.Tensor, ego_heading: torch.Tensor, ego_vel: torch.Tensor,
+             active: torch.Tensor) -> None:
         """Move every IDM agent from sample ``k`` to ``k + 1``, from the objects and the ego at sample k
         (``ego_xy`` ``(B, 2)``, ``ego_heading`` ``(B,)``, ``ego_vel`` ``(B, 2)``); agents of scenarios not
-        ``active`` ``(B,)`` stand still."""
+        ``active`` ``(B,)`` stand still.  ``k``: the step of every scenario (lockstep), or ``(B,)`` each scenario's
+        own (per-slot episodes; a scenario past the buffer's end writes its last sample again)."""
         if self.n == 0:
             return
         p = self.p
@@ -450,14 +543,14 @@ class IDMAgents:
         self.v = torch.where(run, (v + acc * DT).clamp_min(0.0), v)
         nxy, nhd = self._pose(self.s)
         self._posed = (self.s, nxy, nhd)
-        self._write(j + 1, nxy, nhd)
+        self._write(j + 1 if isinstance(j, int) else (j + 1).clamp_max(self.tracks.xy.shape[2] - 1), nxy, nhd)
 
     def _objects(self, j, ego):
-        """The objects at buffer sample ``j``: centre ``(n_o, 2)``, heading, length, width, speed, valid ``(n_o,)``
+        """The objects at buffer sample ``j`` (an int, or ``(B,)`` per scenario): centre ``(n_o, 2)``, heading, length, width, speed, valid ``(n_o,)``
         (the ego ``(xy, heading, vel)`` first, then the agents with their footprint extended ``v T`` ahead)."""
         tr, B, n = self.tracks, self.B, self.n
         ego_xy, ego_heading, ego_vel = ego
-        get = lambda buf: _at(buf, j).index_select(0, self.obj_lin)  # noqa: E731  agents, then open-loop objects
+        get = lambda buf: _take(buf, j, self.obj_lin, self.obj_b)  # noqa: E731  agents, then open-loop objects
         xy, h, size, vel, valid = (get(x) for x in (tr.xy, tr.heading, tr.size, tr.vel, tr.valid))
         ext = torch.cat([self.v * self.p.headway_time, torch.zeros_like(h[n:])])
         xy = xy + (0.5 * ext)[:, None] * torch.stack([torch.cos(h), torch.sin(h)], -1)
@@ -610,6 +703,36 @@ def _at(buf: torch.Tensor, j: int) -> torch.Tensor:
     """Sample ``j`` of a ``(B, A, T, ...)`` buffer as a ``(B * A, ...)`` view: writes go to ``buf`` (``view``
     raises rather than copy where the buffer's layout does not allow it; the engine's buffers are dense)."""
     return buf.select(2, j).view(-1, *buf.shape[3:])
+
+
+def _pad_dim1(x: torch.Tensor, width: int, how: str, length: torch.Tensor | None) -> torch.Tensor:
+    """``x`` ``(n, w, ...)`` padded along dim 1 to ``width``: ``last`` repeats the last entry (a path past its end),
+    ``none`` fills -1 (no lane), ``length`` fills ``length`` ``(n,)`` (a lane of no length at the path's end)."""
+    extra = width - x.shape[1]
+    if extra <= 0:
+        return x
+    if how == "last":
+        fill = x[:, -1:].expand(x.shape[0], extra, *x.shape[2:])
+    elif how == "none":
+        fill = torch.full((x.shape[0], extra), -1, dtype=x.dtype, device=x.device)
+    else:
+        fill = length[:, None].expand(x.shape[0], extra)
+    return torch.cat([x, fill], 1)
+
+
+def _rows_at(buf: torch.Tensor, j: int | torch.Tensor, lin: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A ``(rows, ...)`` view of the ``(B, A, T, ...)`` buffer ``buf`` and the rows of the entries ``lin`` (``b A +
+    slot``, of scenarios ``b``) at sample ``j``: an int (the sample's ``(B * A, ...)`` view), or ``(B,)`` per scenario
+    (the whole buffer flattened, row ``lin T + j[b]``)."""
+    if isinstance(j, int):
+        return _at(buf, j), lin
+    return buf.view(-1, *buf.shape[3:]), lin * buf.shape[2] + j[b]
+
+
+def _take(buf: torch.Tensor, j: int | torch.Tensor, lin: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """The entries ``lin`` of ``buf`` at sample ``j`` (:func:`_rows_at`)."""
+    view, rows = _rows_at(buf, j, lin, b)
+    return view.index_select(0, rows)
 
 
 def _segments(line: torch.Tensor) -> torch.Tensor:

@@ -33,7 +33,7 @@ from ..vehicle.actions import ACTION_DIMS, expand_action, scale_action
 from ..vehicle.params import DETParams, load_params
 from .reward import CaRLReward, RewardConfig, route_completion
 
-ENV_CHALLENGES = ("static", "nonreactive")
+ENV_CHALLENGES = ("static", "nonreactive", "reactive")
 
 
 class _GivenAction(ActionPlanner):
@@ -89,7 +89,8 @@ class WindowSampler:
 class TruckEnv:
     """The batched environment (module docstring).  ``scenarios``: a list of
     :class:`~nutruck.scenario.schema.Scenario` (collated once into the pool); ``pattern``: ``A12``, ``A4``,
-    ``A2-FRO`` or ``A2-RWL``; ``obs``: ``vector`` or ``raster``; ``challenge``: ``static`` or ``nonreactive``."""
+    ``A2-FRO`` or ``A2-RWL``; ``obs``: ``vector`` or ``raster``; ``challenge``: ``static``, ``nonreactive`` or
+    ``reactive`` (the benchmark's IDM agents, rebuilt for each restarted slot's window)."""
 
     def __init__(self, scenarios, num_envs: int = 64, pattern: str = "A2-FRO", obs: str = "vector", challenge: str = "static",
                  seed: int = 0, device: str | torch.device = "cpu", window_steps: int = SIM_STEPS, min_steps: int = 30,
@@ -100,8 +101,7 @@ class TruckEnv:
         if obs not in OBS_KINDS:
             raise ValueError(f"unknown observation {obs!r}; expected one of {', '.join(OBS_KINDS)}")
         if challenge not in ENV_CHALLENGES:
-            raise ValueError(f"the training environment runs the challenges {', '.join(ENV_CHALLENGES)}; got {challenge!r} "
-                             "(reactive IDM agents with per-slot resets are not built yet)")
+            raise ValueError(f"the training environment runs the challenges {', '.join(ENV_CHALLENGES)}; got {challenge!r}")
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
         if not scenarios:
@@ -220,8 +220,11 @@ class TruckEnv:
         self.episode_length[rows] = 0
 
     # ----- resume --------------------------------------------------------------------------------------------
-    resumes_episodes = True
-    """:meth:`load_state_dict` restores every running episode exactly (the trainer then continues bit for bit)."""
+    @property
+    def resumes_episodes(self) -> bool:
+        """:meth:`load_state_dict` restores every running episode exactly (the trainer then continues bit for bit);
+        not in the reactive challenge, whose IDM agents' state is not saved (the episodes then restart)."""
+        return self.challenge != "reactive"
 
     _ENV_STATE = ("scene", "start", "last_action", "prev_steer", "episode_return", "episode_length")
     _REWARD_STATE = ("rc", "ttc_failed", "comfort_bad")
@@ -229,9 +232,9 @@ class TruckEnv:
     def state_dict(self) -> dict:
         """The sampler's state and, after :meth:`reset`, every slot's episode: its window (scene, start, steps) and
         the simulation's, the reward's and the environment's per-slot state (the windows' log samples are not
-        stored: :meth:`load_state_dict` cuts them from the pool again)."""
+        stored: :meth:`load_state_dict` cuts them from the pool again).  Reactive: the sampler's state only."""
         d = {"sampler": self.sampler.generator.get_state()}
-        if self.sim is not None:
+        if self.sim is not None and self.resumes_episodes:
             sim = self.sim
             d["sim"] = {name: getattr(sim, name).clone() for name in Simulation._ROW_STATE}
             d["sim_meta"] = {"k": sim.k, "lockstep": sim._lockstep, "failure": list(sim.failure)}

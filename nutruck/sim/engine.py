@@ -18,8 +18,9 @@ Everything is a tensor over the batch; the only Python loop is over planner step
 **Per-slot episodes** (``resettable=True``, what the training environment :mod:`nutruck.learning.env` runs):
 every scenario slot keeps its own step ``t[b]`` and :meth:`Simulation.reset_rows` starts new windows in some
 slots while the others run on.  The new windows' state is built by the same constructor (a simulation of
-just those rows), then copied into the slots; buffers are sized by ``horizon``.  Only action planners
-(no controller) and the static and non-reactive challenges run this way so far.
+just those rows), then copied into the slots (the reactive IDM agents: :meth:`IDMAgents.replace_rows
+<nutruck.agents.idm.IDMAgents.replace_rows>`); buffers are sized by ``horizon``.  Only action planners (no
+controller) run this way so far, in all three challenges.
 """
 
 from __future__ import annotations
@@ -72,10 +73,9 @@ class Simulation:
             raise TypeError(f"controller must be a Controller, got {type(controller).__name__}")
         if controller is not None and getattr(controller, "vehicle", None) not in (None, vehicle):
             raise ValueError(f"controller {type(controller).__name__} is for vehicle {controller.vehicle!r}, not {vehicle!r}")
-        if resettable and (challenge == "reactive" or not isinstance(planner, ActionPlanner)):
-            raise NotImplementedError("per-slot episodes (resettable=True) run action planners in the static and nonreactive "
-                                      "challenges; reactive IDM agents and trajectory planners with controllers keep one "
-                                      "clock per batch (nutruck.sim.engine)")
+        if resettable and not isinstance(planner, ActionPlanner):
+            raise NotImplementedError("per-slot episodes (resettable=True) run action planners; trajectory planners with "
+                                      "controllers keep one clock per batch (nutruck.sim.engine)")
         self.batch, self.planner, self.controller = batch, planner, controller
         self.resettable = resettable
         self.challenge, self.vehicle_name = challenge, vehicle
@@ -173,6 +173,8 @@ class Simulation:
             self.idm = IDMAgents(batch, self.tracks, N, self.ego_xy[:, self.K], self.ego_heading[:, self.K], self.ego_size)
         # per-slot episodes read one sample per slot each step: a time-major copy makes that a row copy
         self._tracks_tm = {name: getattr(self.tracks, name).movedim(2, 1).contiguous() for name in _TRACK_FIELDS} if resettable else None
+        if self.idm is not None and resettable:
+            self.idm.mirror = self._tracks_tm  # the IDM agents write each new sample into the time-major copy too
 
         if _reset_components:
             self.planner.reset(batch)
@@ -250,7 +252,8 @@ class Simulation:
         pool: :func:`nutruck.scenario.batch.take_rows`) at its ``sim_start``, step 0.
 
         The new state is what the constructor builds for ``windows`` alone (the same placement, initial
-        state and log replay), copied into the slots.  Needs ``resettable=True``."""
+        state and log replay; the IDM agents, their paths and pairs), copied into the slots.  Needs
+        ``resettable=True``."""
         if not self.resettable:
             raise RuntimeError("reset_rows needs a Simulation built with resettable=True")
         rows = rows.to(self.device)
@@ -269,6 +272,8 @@ class Simulation:
             getattr(self.tracks, name)[rows] = getattr(fresh.tracks, name)
         for name, value in self._tracks_tm.items():
             value[rows] = fresh._tracks_tm[name]
+        if self.idm is not None:  # the new windows' IDM agents (placed, with their paths and pairs) replace those rows'
+            self.idm.replace_rows(rows, fresh.idm)
         if self.plan is not None:
             self.plan[rows] = 0.0
         for i, r in enumerate(rows.tolist()):
@@ -420,8 +425,12 @@ class Simulation:
             self._write_ego(k + 1 if self._lockstep else (self.t + 1).clamp_max(N), self.state, acc, ok)
         self.sample_valid[self._at(1, N + 1)] = ok
         if self.idm is not None:
-            j = self.K + k
-            self.idm.step(k, self.ego_xy[:, j], self.ego_heading[:, j], self.ego_vel[:, j], self.active)
+            if self.resettable:  # each slot's agents at its own step (the same values as the slices until a reset)
+                j = (self._rows, self.K + self.t)
+                self.idm.step(self.t, self.ego_xy[j], self.ego_heading[j], self.ego_vel[j], self.active)
+            else:
+                j = self.K + k
+                self.idm.step(k, self.ego_xy[:, j], self.ego_heading[:, j], self.ego_vel[:, j], self.active)
         self.k += 1
         self.t += 1
 
