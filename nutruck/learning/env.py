@@ -25,8 +25,8 @@ import torch
 
 from ..datatypes.interfaces import ActionPlanner
 from ..features.builder import OBS_KINDS, ObservationBuilder
-from ..features.lanes import current_lane
-from ..scenario.batch import WindowSource, collate, take_rows
+from ..features.lanes import current_lane, current_lane_rows
+from ..scenario.batch import WindowSource, collate
 from ..scenario.schema import HISTORY_STEPS, SIM_STEPS
 from ..sim.engine import Simulation
 from ..vehicle.actions import ACTION_DIMS, expand_action, scale_action
@@ -198,7 +198,7 @@ class TruckEnv:
             self._restart(rows)
             obs = sim.observe(agent_history=False)
             if self.obs_kind == "vector":  # the current lane changes only in the restarted slots
-                lane.put(rows, current_lane(take_rows(sim.batch, rows), obs.ego_xy[rows], obs.ego_heading[rows]))
+                lane.put(rows, current_lane_rows(sim.batch, rows, obs.ego_xy[rows], obs.ego_heading[rows]))
             out = self._observe(obs, lane)
         else:
             out = self._observe(obs, lane)

@@ -84,7 +84,8 @@ class CaRLReward:
         self.rc = torch.maximum(self.rc, rc_now)
 
         corners = box_corners(obs.ego_xy, obs.ego_heading, obs.ego_size[:, 0], obs.ego_size[:, 1])  # (B, 4, 2)
-        collision = _moving_collision(obs, corners, c.moving_speed)
+        near = _Nearby(obs)
+        collision = _moving_collision(obs, corners, c.moving_speed, near)
         off_road = ~_in_drivable(batch, corners).all(-1)
         terminated = collision | off_road | sim.failed
 
@@ -101,7 +102,7 @@ class CaRLReward:
                              torch.ones_like(speed))
         route_f = _route_factor(obs, lane, sim)
         comfort_f = self._comfort(sim)
-        self.ttc_failed |= _ttc_fails(obs, corners, c)
+        self.ttc_failed |= _ttc_fails(obs, corners, c, near)
         ttc_f = torch.where(self.ttc_failed, torch.full_like(speed, c.ttc_fail), torch.ones_like(speed))
         soft = lane_f * fast_f * route_f * comfort_f * ttc_f
         out = {"route_completion": self.rc.clone(), "d_rc": d_rc, "collision": collision, "off_road": off_road,
@@ -152,17 +153,31 @@ def route_completion(xy: torch.Tensor, path) -> torch.Tensor:
 
 
 def _is_agent(agent_type: torch.Tensor) -> torch.Tensor:
-    """``agent_type`` is one of nuPlan's moving agents (vehicle, pedestrian, bicycle), not a static object."""
-    return torch.isin(agent_type, torch.tensor([int(k) for k in AGENT_TYPES], device=agent_type.device))
+    """``agent_type`` is one of nuPlan's moving agents (vehicle, pedestrian, bicycle), not a static object (one
+    comparison per type: cheaper than ``torch.isin`` on a ``(B, A)`` table)."""
+    kinds = [int(k) for k in AGENT_TYPES]
+    out = agent_type == kinds[0]
+    for k in kinds[1:]:
+        out |= agent_type == k
+    return out
 
 
-def _moving_collision(obs, corners: torch.Tensor, moving_speed: float) -> torch.Tensor:
+class _Nearby:
+    """What the collision and the TTC tests share, computed once a step, ``(B, A)`` each: whether each object is a
+    moving agent's type, its speed (m/s), the sum of the ego's and its half diagonals (m) and its distance from the
+    ego's centre (m)."""
+
+    def __init__(self, obs):
+        self.agent = _is_agent(obs.agent_type)
+        self.speed = torch.linalg.norm(obs.agent_vel, dim=-1)
+        self.reach = 0.5 * (torch.linalg.norm(obs.ego_size[:, :2], dim=-1)[:, None] + torch.linalg.norm(obs.agent_size[..., :2], dim=-1))
+        self.dist = torch.linalg.norm(obs.agent_xy - obs.ego_xy[:, None], dim=-1)
+
+
+def _moving_collision(obs, corners: torch.Tensor, moving_speed: float, near: _Nearby | None = None) -> torch.Tensor:
     """``(B,)`` the ego's box overlaps a moving agent's (a vehicle, pedestrian or bicycle above ``moving_speed``)."""
-    agent = _is_agent(obs.agent_type)
-    speed = torch.linalg.norm(obs.agent_vel, dim=-1)
-    reach = 0.5 * (torch.linalg.norm(obs.ego_size[:, :2], dim=-1)[:, None] + torch.linalg.norm(obs.agent_size[..., :2], dim=-1))
-    near = torch.linalg.norm(obs.agent_xy - obs.ego_xy[:, None], dim=-1) <= reach
-    cand = obs.agent_valid & agent & (speed > moving_speed) & near
+    near = near or _Nearby(obs)
+    cand = obs.agent_valid & near.agent & (near.speed > moving_speed) & (near.dist <= near.reach)
     bi, ai = cand.nonzero(as_tuple=True)
     hit = torch.zeros(obs.batch_size, dtype=torch.bool, device=corners.device)
     if bi.numel():
@@ -199,21 +214,19 @@ def _route_factor(obs, lane: CurrentLane, sim) -> torch.Tensor:
     return torch.where(~ego_on & expert_on, torch.zeros_like(obs.ego_heading), torch.ones_like(obs.ego_heading))
 
 
-def _ttc_fails(obs, corners: torch.Tensor, c: RewardConfig) -> torch.Tensor:
+def _ttc_fails(obs, corners: torch.Tensor, c: RewardConfig, near: _Nearby | None = None) -> torch.Tensor:
     """``(B,)`` the ego and an object, both moved at constant velocity (the ego along its heading at its speed,
     agents along their box heading at their speed, static objects not at all), overlap at one of the
     ``ttc_horizon_steps`` steps of ``ttc_step`` seconds."""
     B = obs.batch_size
+    near = near or _Nearby(obs)
     speed = torch.linalg.norm(obs.ego_vel, dim=-1)
     ego_v = speed[:, None] * torch.stack([torch.cos(obs.ego_heading), torch.sin(obs.ego_heading)], -1)
-    agent = _is_agent(obs.agent_type)
-    a_speed = torch.where(agent, torch.linalg.norm(obs.agent_vel, dim=-1), torch.zeros_like(obs.agent_heading))
+    a_speed = torch.where(near.agent, near.speed, torch.zeros_like(obs.agent_heading))
     a_v = a_speed[..., None] * torch.stack([torch.cos(obs.agent_heading), torch.sin(obs.agent_heading)], -1)
     horizon = c.ttc_step * c.ttc_horizon_steps
-    reach = 0.5 * (torch.linalg.norm(obs.ego_size[:, :2], dim=-1)[:, None] + torch.linalg.norm(obs.agent_size[..., :2], dim=-1))
-    reach = reach + horizon * (speed[:, None] + a_speed)
-    near = torch.linalg.norm(obs.agent_xy - obs.ego_xy[:, None], dim=-1) <= reach
-    cand = obs.agent_valid & near & (speed > c.ttc_stopped_speed)[:, None]
+    reach = near.reach + horizon * (speed[:, None] + a_speed)
+    cand = obs.agent_valid & (near.dist <= reach) & (speed > c.ttc_stopped_speed)[:, None]
     bi, ai = cand.nonzero(as_tuple=True)
     fail = torch.zeros(B, dtype=torch.bool, device=corners.device)
     if bi.numel():

@@ -58,7 +58,7 @@ class Simulation:
 
     def __init__(self, batch: ScenarioBatch, planner, controller=None, challenge: str = "nonreactive", vehicle: str = "det",
                  det_params=None, car_params=None, fast: bool = True, horizon: int | None = None, resettable: bool = False,
-                 _reset_components: bool = True):
+                 _reset_components: bool = True, _for_rows: bool = False):
         if challenge not in CHALLENGES:
             raise ValueError(f"unknown challenge {challenge!r}; expected one of {', '.join(CHALLENGES)}")
         if not isinstance(planner, (TrajectoryPlanner, ActionPlanner)):
@@ -172,7 +172,13 @@ class Simulation:
         elif challenge == "reactive":
             self.idm = IDMAgents(batch, self.tracks, N, self.ego_xy[:, self.K], self.ego_heading[:, self.K], self.ego_size)
         # per-slot episodes read one sample per slot each step: a time-major copy makes that a row copy
-        self._tracks_tm = {name: getattr(self.tracks, name).movedim(2, 1).contiguous() for name in _TRACK_FIELDS} if resettable else None
+        # (a simulation built only to be copied into another's slots, _for_rows, has none: reset_rows writes the slots'
+        # copy from its tracks directly)
+        self._tracks_tm = ({name: getattr(self.tracks, name).movedim(2, 1).contiguous() for name in _TRACK_FIELDS}
+                           if resettable and not _for_rows else None)
+        # the track fields that are views of the batch's (the windowed replay): reset_rows's assign_rows writes them
+        self._track_views = {name for name in (*_TRACK_FIELDS, "type")
+                             if _same_memory(getattr(self.tracks, name), getattr(batch, f"agent_{name}"))}
         if self.idm is not None and resettable:
             self.idm.mirror = self._tracks_tm  # the IDM agents write each new sample into the time-major copy too
 
@@ -263,15 +269,17 @@ class Simulation:
             raise ValueError(f"{rows.numel()} rows to reset but {windows.batch_size} windows")
         fresh = Simulation(windows, self.planner, None, self.challenge, self.vehicle_name, fast=self.veh.model.fast
                            if isinstance(self.veh, DETVehicle) else True, horizon=self.N, resettable=True,
-                           _reset_components=False, det_params=getattr(self.veh, "params", None) if self.vehicle_name == "det" else None)
+                           _reset_components=False, _for_rows=True,
+                           det_params=getattr(self.veh, "params", None) if self.vehicle_name == "det" else None)
         for name in self._ROW_STATE:
             getattr(self, name)[rows] = getattr(fresh, name)
         for key, value in self.expert.items():
             value[rows] = fresh.expert[key]
         for name in (*_TRACK_FIELDS, "type"):
-            getattr(self.tracks, name)[rows] = getattr(fresh.tracks, name)
+            if name not in self._track_views:  # (the views of the batch's fields get their rows from assign_rows below)
+                getattr(self.tracks, name)[rows] = getattr(fresh.tracks, name)
         for name, value in self._tracks_tm.items():
-            value[rows] = fresh._tracks_tm[name]
+            value[rows] = getattr(fresh.tracks, name).movedim(2, 1)  # (R, A, J, ...) -> the slots' (R, J, A, ...)
         if self.idm is not None:  # the new windows' IDM agents (placed, with their paths and pairs) replace those rows'
             self.idm.replace_rows(rows, fresh.idm)
         if self.plan is not None:
@@ -541,6 +549,11 @@ class Simulation:
             ltr=self.ltr, wheel_load=self.wheel_load, substep_valid=self.substep_valid,
             failed=self.failed.clone(), failure=list(self.failure),
         )
+
+
+def _same_memory(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """``a`` is a view of ``b``'s memory (e.g. a slice of it)."""
+    return a.untyped_storage().data_ptr() == b.untyped_storage().data_ptr()
 
 
 def _all_finite(*tensors: torch.Tensor) -> bool:
