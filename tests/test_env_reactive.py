@@ -121,3 +121,18 @@ def test_the_reactive_environment_drives_as_the_lockstep_benchmark(scenes):
     torch.testing.assert_close(got_agents[:, :A][want_valid], hist.agent_xy[:, :, 1 : n + 1][want_valid], rtol=0, atol=1e-5)
     idm_moving = want_valid[:, :, -1] & (hist.agent_vel[:, :, n].norm(dim=-1) > 1.0) & (batch.agent_type == int(ObjectType.VEHICLE))
     assert int(idm_moving.sum()) >= 3
+
+
+def test_the_reactive_observation_after_restarts_is_built_afresh(scenes):
+    env = TruckEnv(scenes, num_envs=12, challenge="reactive", seed=1)
+    env.reset()
+    g = torch.Generator().manual_seed(1)
+    restarts = 0
+    for k in range(25):
+        obs, r, term, trunc, _ = env.step(torch.rand(12, 2, generator=g) * 1.2 - 0.2)  # random steering: many restarts
+        restarts += int((term | trunc).sum())
+        assert torch.isfinite(r).all()
+        fresh = env._observe()  # every slot gathered and computed anew
+        for name in obs:  # (the restarted rows' current lane is computed on those rows alone: its angles within an ulp)
+            torch.testing.assert_close(obs[name], fresh[name], rtol=0, atol=1e-6)
+    assert restarts >= 3 and not env.resumes_episodes

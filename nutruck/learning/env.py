@@ -196,7 +196,7 @@ class TruckEnv:
         if bool(done.any()):
             rows = done.nonzero().flatten()
             self._restart(rows)
-            obs = sim.observe(agent_history=False)
+            obs = sim.refresh_observation(obs, rows)  # the restarted slots' first observation (the others' unchanged)
             if self.obs_kind == "vector":  # the current lane changes only in the restarted slots
                 lane.put(rows, current_lane_rows(sim.batch, rows, obs.ego_xy[rows], obs.ego_heading[rows]))
             out = self._observe(obs, lane)

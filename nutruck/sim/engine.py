@@ -26,6 +26,7 @@ controller) run this way so far, in all three challenges.
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 
 import torch
 
@@ -100,6 +101,7 @@ class Simulation:
         self._lockstep = True
         self._rows = torch.arange(B, device=self.device)
         self._window_k, self._window = -1, None  # (k < steps) of step _window_k
+        self._slot_obs = None  # the last observe's Observation where gathered per slot without history
         f = dict(dtype=self.dtype, device=self.device)
         self._ego_size = torch.tensor([self.veh.length, self.veh.width, self.veh.height], **f).expand(B, 3)
         self._rear_axle_to_center = torch.full((B,), self.veh.rear_axle_to_center, **f)
@@ -295,8 +297,11 @@ class Simulation:
         """The observation of the current step.  ``agent_history=False`` (per-slot episodes only) leaves the agents'
         history out: ``agent_history_*`` then hold the current sample alone (``K' = 1``), which saves copying
         every track's last 2 s each step where the caller does not use them (the training environment)."""
+        self._slot_obs = None
         if not self._lockstep:
-            return self._observe_slots(agent_history)
+            obs = self._observe_slots(agent_history)
+            self._slot_obs = obs if not agent_history else None  # what refresh_observation may update in place
+            return obs
         k, K, j, tr = self.k, self.K, self.K + self.k, self.tracks
         batch = self.batch
         log_index = batch.sim_start + k
@@ -325,15 +330,34 @@ class Simulation:
             ego_wheel_load=self.wheel_load[:, k * self.S - 1] if k > 0 else self.wheel_load.new_zeros(self.B, 6),
         )
 
-    def _observe_slots(self, agent_history: bool = True) -> Observation:
-        """:meth:`observe` with each slot at its own step ``t[b]`` (gathers instead of slices)."""
-        K, tr, batch, b = self.K, self.tracks, self.batch, self._rows
-        j = self.K + self.t  # (B,)
+    def refresh_observation(self, obs: Observation, rows: torch.Tensor) -> Observation:
+        """The observation of the current step after :meth:`reset_rows` restarted the slots ``rows`` ``(R,)``, given
+        ``obs``, the last :meth:`observe` ``(agent_history=False)`` before the restart: where ``obs`` was gathered per
+        slot (not in lockstep, whose fields are views of the buffers), it is brought up to date in place, each field
+        that the observation gathers per slot getting those rows anew (the fields that are the simulation's own
+        buffers, the batch and the expert, already hold them), without gathering the other slots again; else a new
+        :meth:`observe`.  The same values either way."""
+        if obs is not self._slot_obs or self._lockstep:
+            return self.observe(agent_history=False)
+        sub = self._observe_slots(False, rows.to(self.device))
+        for f in fields(obs):
+            old, new = getattr(obs, f.name), getattr(sub, f.name)
+            if isinstance(old, torch.Tensor) and new is not old:
+                old[rows] = new
+        return obs
+
+    def _observe_slots(self, agent_history: bool = True, rows: torch.Tensor | None = None) -> Observation:
+        """:meth:`observe` with each slot at its own step ``t[b]`` (gathers instead of slices); ``rows``: only those
+        slots' gathered fields (``(R, ...)``; the simulation's buffers whole), for :meth:`refresh_observation`."""
+        K, tr, batch = self.K, self.tracks, self.batch
+        b, t = (self._rows, self.t) if rows is None else (rows, self.t[rows])
+        j = self.K + t  # (B,)
         h = j[:, None] + torch.arange(-K, 1, device=self.device)  # (B, K + 1) the history's buffer samples
         tm = self._tracks_tm  # (B, J, A, ...) each
 
-        def now(name):  # (B, A, ...) at each slot's sample j
-            return tm[name][b, j]
+        def now(name):  # (B, A, ...) at each slot's sample j: rows b J + j of the (B J, A, ...) view (one index_select)
+            x = tm[name]
+            return x.flatten(0, 1).index_select(0, b * x.shape[1] + j)
 
         current = {name: now(name) for name in _TRACK_FIELDS}
 
@@ -342,15 +366,15 @@ class Simulation:
                 return current[name].unsqueeze(2)
             return tm[name][b[:, None], h].movedim(1, 2)
 
-        log_index = batch.sim_start + self.t
+        log_index = (batch.sim_start if rows is None else batch.sim_start[rows]) + t
         T = batch.lane_traffic_light.shape[1]
-        tl = self._tl_rows.index_select(0, log_index.clamp_max(T - 1) + self._tl_base)
-        last = (self.t * self.S - 1).clamp(0, max(self.N * self.S - 1, 0))  # the previous interval's last substep
+        tl = self._tl_rows.index_select(0, log_index.clamp_max(T - 1) + self._tl_base[b])
+        last = (t * self.S - 1).clamp(0, max(self.N * self.S - 1, 0))  # the previous interval's last substep
         return Observation(
             step=self.k,
-            time_s=self.t.to(self.dtype) * DT,
+            time_s=t.to(self.dtype) * DT,
             log_index=log_index,
-            active=self.active,
+            active=self.active if rows is None else self.active[rows],
             ego_xy=self.ego_xy[b, j], ego_heading=self.ego_heading[b, j], ego_vel=self.ego_vel[b, j],
             ego_accel=self.ego_accel[b, j], ego_yaw_rate=self.ego_yaw_rate[b, j],
             ego_size=self.ego_size, rear_axle_to_center=self.rear_axle_to_center,
@@ -365,8 +389,8 @@ class Simulation:
             traffic_light=tl, batch=batch,
             expert_xy=self.expert["xy"], expert_heading=self.expert["heading"], expert_vel=self.expert["vel"],
             expert_valid=self.expert["valid"],
-            ego_ltr=torch.where(self.t > 0, self.ltr[b, last], 0.0),
-            ego_wheel_load=torch.where((self.t > 0)[:, None], self.wheel_load[b, last], 0.0),
+            ego_ltr=torch.where(t > 0, self.ltr[b, last], 0.0),
+            ego_wheel_load=torch.where((t > 0)[:, None], self.wheel_load[b, last], 0.0),
         )
 
     @property
