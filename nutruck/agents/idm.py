@@ -31,6 +31,9 @@ other agents, and the open-loop objects whose logged boxes ever come near its pa
 sequence of batched tensor ops on those (no Python loop over agents or scenarios, no host sync).  On CPU
 the leader search runs agent by agent (and the placement's lane boxes) in the C kernels of
 :mod:`._idm_kernels` (the same numbers; the torch code is the reference and the fallback).
+
+Per-slot episodes (the training environment): :meth:`IDMAgents.step` takes each scenario's own step, and
+:meth:`IDMAgents.replace_rows` swaps in the agents built for new windows in some scenarios, the others untouched.
 """
 
 from __future__ import annotations
