@@ -18,13 +18,15 @@ Everything is a tensor over the batch; the only Python loop is over planner step
 **Per-slot episodes** (``resettable=True``, what the training environment :mod:`nutruck.learning.env` runs):
 every scenario slot keeps its own step ``t[b]`` and :meth:`Simulation.reset_rows` starts new windows in some
 slots while the others run on.  The new windows' state is built by the same constructor (a simulation of
-just those rows), then copied into the slots; buffers are sized by ``horizon``.  Only action planners
-(no controller) and the static and non-reactive challenges run this way so far.
+just those rows), then copied into the slots (the reactive IDM agents: :meth:`IDMAgents.replace_rows
+<nutruck.agents.idm.IDMAgents.replace_rows>`); buffers are sized by ``horizon``.  Only action planners (no
+controller) run this way so far, in all three challenges.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 
 import torch
 
@@ -57,7 +59,7 @@ class Simulation:
 
     def __init__(self, batch: ScenarioBatch, planner, controller=None, challenge: str = "nonreactive", vehicle: str = "det",
                  det_params=None, car_params=None, fast: bool = True, horizon: int | None = None, resettable: bool = False,
-                 _reset_components: bool = True):
+                 _reset_components: bool = True, _for_rows: bool = False):
         if challenge not in CHALLENGES:
             raise ValueError(f"unknown challenge {challenge!r}; expected one of {', '.join(CHALLENGES)}")
         if not isinstance(planner, (TrajectoryPlanner, ActionPlanner)):
@@ -72,10 +74,9 @@ class Simulation:
             raise TypeError(f"controller must be a Controller, got {type(controller).__name__}")
         if controller is not None and getattr(controller, "vehicle", None) not in (None, vehicle):
             raise ValueError(f"controller {type(controller).__name__} is for vehicle {controller.vehicle!r}, not {vehicle!r}")
-        if resettable and (challenge == "reactive" or not isinstance(planner, ActionPlanner)):
-            raise NotImplementedError("per-slot episodes (resettable=True) run action planners in the static and nonreactive "
-                                      "challenges; reactive IDM agents and trajectory planners with controllers keep one "
-                                      "clock per batch (nutruck.sim.engine)")
+        if resettable and not isinstance(planner, ActionPlanner):
+            raise NotImplementedError("per-slot episodes (resettable=True) run action planners; trajectory planners with "
+                                      "controllers keep one clock per batch (nutruck.sim.engine)")
         self.batch, self.planner, self.controller = batch, planner, controller
         self.resettable = resettable
         self.challenge, self.vehicle_name = challenge, vehicle
@@ -100,6 +101,7 @@ class Simulation:
         self._lockstep = True
         self._rows = torch.arange(B, device=self.device)
         self._window_k, self._window = -1, None  # (k < steps) of step _window_k
+        self._slot_obs = None  # the last observe's Observation where gathered per slot without history
         f = dict(dtype=self.dtype, device=self.device)
         self._ego_size = torch.tensor([self.veh.length, self.veh.width, self.veh.height], **f).expand(B, 3)
         self._rear_axle_to_center = torch.full((B,), self.veh.rear_axle_to_center, **f)
@@ -172,7 +174,15 @@ class Simulation:
         elif challenge == "reactive":
             self.idm = IDMAgents(batch, self.tracks, N, self.ego_xy[:, self.K], self.ego_heading[:, self.K], self.ego_size)
         # per-slot episodes read one sample per slot each step: a time-major copy makes that a row copy
-        self._tracks_tm = {name: getattr(self.tracks, name).movedim(2, 1).contiguous() for name in _TRACK_FIELDS} if resettable else None
+        # (a simulation built only to be copied into another's slots, _for_rows, has none: reset_rows writes the slots'
+        # copy from its tracks directly)
+        self._tracks_tm = ({name: getattr(self.tracks, name).movedim(2, 1).contiguous() for name in _TRACK_FIELDS}
+                           if resettable and not _for_rows else None)
+        # the track fields that are views of the batch's (the windowed replay): reset_rows's assign_rows writes them
+        self._track_views = {name for name in (*_TRACK_FIELDS, "type")
+                             if _same_memory(getattr(self.tracks, name), getattr(batch, f"agent_{name}"))}
+        if self.idm is not None and resettable:
+            self.idm.mirror = self._tracks_tm  # the IDM agents write each new sample into the time-major copy too
 
         if _reset_components:
             self.planner.reset(batch)
@@ -250,7 +260,8 @@ class Simulation:
         pool: :func:`nutruck.scenario.batch.take_rows`) at its ``sim_start``, step 0.
 
         The new state is what the constructor builds for ``windows`` alone (the same placement, initial
-        state and log replay), copied into the slots.  Needs ``resettable=True``."""
+        state and log replay; the IDM agents, their paths and pairs), copied into the slots.  Needs
+        ``resettable=True``."""
         if not self.resettable:
             raise RuntimeError("reset_rows needs a Simulation built with resettable=True")
         rows = rows.to(self.device)
@@ -260,15 +271,19 @@ class Simulation:
             raise ValueError(f"{rows.numel()} rows to reset but {windows.batch_size} windows")
         fresh = Simulation(windows, self.planner, None, self.challenge, self.vehicle_name, fast=self.veh.model.fast
                            if isinstance(self.veh, DETVehicle) else True, horizon=self.N, resettable=True,
-                           _reset_components=False, det_params=getattr(self.veh, "params", None) if self.vehicle_name == "det" else None)
+                           _reset_components=False, _for_rows=True,
+                           det_params=getattr(self.veh, "params", None) if self.vehicle_name == "det" else None)
         for name in self._ROW_STATE:
             getattr(self, name)[rows] = getattr(fresh, name)
         for key, value in self.expert.items():
             value[rows] = fresh.expert[key]
         for name in (*_TRACK_FIELDS, "type"):
-            getattr(self.tracks, name)[rows] = getattr(fresh.tracks, name)
+            if name not in self._track_views:  # (the views of the batch's fields get their rows from assign_rows below)
+                getattr(self.tracks, name)[rows] = getattr(fresh.tracks, name)
         for name, value in self._tracks_tm.items():
-            value[rows] = fresh._tracks_tm[name]
+            value[rows] = getattr(fresh.tracks, name).movedim(2, 1)  # (R, A, J, ...) -> the slots' (R, J, A, ...)
+        if self.idm is not None:  # the new windows' IDM agents (placed, with their paths and pairs) replace those rows'
+            self.idm.replace_rows(rows, fresh.idm)
         if self.plan is not None:
             self.plan[rows] = 0.0
         for i, r in enumerate(rows.tolist()):
@@ -282,8 +297,11 @@ class Simulation:
         """The observation of the current step.  ``agent_history=False`` (per-slot episodes only) leaves the agents'
         history out: ``agent_history_*`` then hold the current sample alone (``K' = 1``), which saves copying
         every track's last 2 s each step where the caller does not use them (the training environment)."""
+        self._slot_obs = None
         if not self._lockstep:
-            return self._observe_slots(agent_history)
+            obs = self._observe_slots(agent_history)
+            self._slot_obs = obs if not agent_history else None  # what refresh_observation may update in place
+            return obs
         k, K, j, tr = self.k, self.K, self.K + self.k, self.tracks
         batch = self.batch
         log_index = batch.sim_start + k
@@ -312,15 +330,34 @@ class Simulation:
             ego_wheel_load=self.wheel_load[:, k * self.S - 1] if k > 0 else self.wheel_load.new_zeros(self.B, 6),
         )
 
-    def _observe_slots(self, agent_history: bool = True) -> Observation:
-        """:meth:`observe` with each slot at its own step ``t[b]`` (gathers instead of slices)."""
-        K, tr, batch, b = self.K, self.tracks, self.batch, self._rows
-        j = self.K + self.t  # (B,)
+    def refresh_observation(self, obs: Observation, rows: torch.Tensor) -> Observation:
+        """The observation of the current step after :meth:`reset_rows` restarted the slots ``rows`` ``(R,)``, given
+        ``obs``, the last :meth:`observe` ``(agent_history=False)`` before the restart: where ``obs`` was gathered per
+        slot (not in lockstep, whose fields are views of the buffers), it is brought up to date in place, each field
+        that the observation gathers per slot getting those rows anew (the fields that are the simulation's own
+        buffers, the batch and the expert, already hold them), without gathering the other slots again; else a new
+        :meth:`observe`.  The same values either way."""
+        if obs is not self._slot_obs or self._lockstep:
+            return self.observe(agent_history=False)
+        sub = self._observe_slots(False, rows.to(self.device))
+        for f in fields(obs):
+            old, new = getattr(obs, f.name), getattr(sub, f.name)
+            if isinstance(old, torch.Tensor) and new is not old:
+                old[rows] = new
+        return obs
+
+    def _observe_slots(self, agent_history: bool = True, rows: torch.Tensor | None = None) -> Observation:
+        """:meth:`observe` with each slot at its own step ``t[b]`` (gathers instead of slices); ``rows``: only those
+        slots' gathered fields (``(R, ...)``; the simulation's buffers whole), for :meth:`refresh_observation`."""
+        K, tr, batch = self.K, self.tracks, self.batch
+        b, t = (self._rows, self.t) if rows is None else (rows, self.t[rows])
+        j = self.K + t  # (B,)
         h = j[:, None] + torch.arange(-K, 1, device=self.device)  # (B, K + 1) the history's buffer samples
         tm = self._tracks_tm  # (B, J, A, ...) each
 
-        def now(name):  # (B, A, ...) at each slot's sample j
-            return tm[name][b, j]
+        def now(name):  # (B, A, ...) at each slot's sample j: rows b J + j of the (B J, A, ...) view (one index_select)
+            x = tm[name]
+            return x.flatten(0, 1).index_select(0, b * x.shape[1] + j)
 
         current = {name: now(name) for name in _TRACK_FIELDS}
 
@@ -329,15 +366,15 @@ class Simulation:
                 return current[name].unsqueeze(2)
             return tm[name][b[:, None], h].movedim(1, 2)
 
-        log_index = batch.sim_start + self.t
+        log_index = (batch.sim_start if rows is None else batch.sim_start[rows]) + t
         T = batch.lane_traffic_light.shape[1]
-        tl = self._tl_rows.index_select(0, log_index.clamp_max(T - 1) + self._tl_base)
-        last = (self.t * self.S - 1).clamp(0, max(self.N * self.S - 1, 0))  # the previous interval's last substep
+        tl = self._tl_rows.index_select(0, log_index.clamp_max(T - 1) + self._tl_base[b])
+        last = (t * self.S - 1).clamp(0, max(self.N * self.S - 1, 0))  # the previous interval's last substep
         return Observation(
             step=self.k,
-            time_s=self.t.to(self.dtype) * DT,
+            time_s=t.to(self.dtype) * DT,
             log_index=log_index,
-            active=self.active,
+            active=self.active if rows is None else self.active[rows],
             ego_xy=self.ego_xy[b, j], ego_heading=self.ego_heading[b, j], ego_vel=self.ego_vel[b, j],
             ego_accel=self.ego_accel[b, j], ego_yaw_rate=self.ego_yaw_rate[b, j],
             ego_size=self.ego_size, rear_axle_to_center=self.rear_axle_to_center,
@@ -352,8 +389,8 @@ class Simulation:
             traffic_light=tl, batch=batch,
             expert_xy=self.expert["xy"], expert_heading=self.expert["heading"], expert_vel=self.expert["vel"],
             expert_valid=self.expert["valid"],
-            ego_ltr=torch.where(self.t > 0, self.ltr[b, last], 0.0),
-            ego_wheel_load=torch.where((self.t > 0)[:, None], self.wheel_load[b, last], 0.0),
+            ego_ltr=torch.where(t > 0, self.ltr[b, last], 0.0),
+            ego_wheel_load=torch.where((t > 0)[:, None], self.wheel_load[b, last], 0.0),
         )
 
     @property
@@ -420,8 +457,12 @@ class Simulation:
             self._write_ego(k + 1 if self._lockstep else (self.t + 1).clamp_max(N), self.state, acc, ok)
         self.sample_valid[self._at(1, N + 1)] = ok
         if self.idm is not None:
-            j = self.K + k
-            self.idm.step(k, self.ego_xy[:, j], self.ego_heading[:, j], self.ego_vel[:, j], self.active)
+            if self.resettable:  # each slot's agents at its own step (the same values as the slices until a reset)
+                j = (self._rows, self.K + self.t)
+                self.idm.step(self.t, self.ego_xy[j], self.ego_heading[j], self.ego_vel[j], self.active)
+            else:
+                j = self.K + k
+                self.idm.step(k, self.ego_xy[:, j], self.ego_heading[:, j], self.ego_vel[:, j], self.active)
         self.k += 1
         self.t += 1
 
@@ -532,6 +573,11 @@ class Simulation:
             ltr=self.ltr, wheel_load=self.wheel_load, substep_valid=self.substep_valid,
             failed=self.failed.clone(), failure=list(self.failure),
         )
+
+
+def _same_memory(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """``a`` is a view of ``b``'s memory (e.g. a slice of it)."""
+    return a.untyped_storage().data_ptr() == b.untyped_storage().data_ptr()
 
 
 def _all_finite(*tensors: torch.Tensor) -> bool:
