@@ -71,3 +71,29 @@ def pairs(ego_c: torch.Tensor, ego_xy: torch.Tensor, obj_c: torch.Tensor, obj_xy
     fn = variant("pdm_pairs", dt)
     parallel(lambda lo, hi: fn(args, lo, hi), B, _MIN_ROWS_PER_THREAD)
     return first
+
+
+def leaders(path: torch.Tensor, prog: torch.Tensor, center: torch.Tensor, ego_c: torch.Tensor, ego_r: torch.Tensor,
+            inside: torch.Tensor, s: torch.Tensor, sample: int, obj_xy: torch.Tensor, obj_c: torch.Tensor,
+            obj_r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The leading object of each proposal row (:meth:`.proposals.Unroll.leaders`, objects only): rows on paths
+    ``path`` ``(B, n)`` at progress ``prog`` ``(B, n)``, ego box centres ``center`` ``(B, n, 2)`` and corners
+    ``ego_c`` ``(B, n, 4, 2)``, half diagonal ``ego_r`` ``(B,)``; the corridor test ``inside`` (bool) and the
+    centres' progress ``s`` ``(B, K, O, S)``, read at ``sample``; the forecast ``obj_xy`` ``(B, O, S, 2)``,
+    ``obj_c`` ``(B, O, S, 4, 2)``, half diagonals ``obj_r`` ``(B, O)``.  Returns the least box distance ``(B, n)``
+    (inf without a candidate) and the first object with it (long, 0 without)."""
+    B, n = prog.shape
+    K, O, S = inside.shape[1], inside.shape[2], inside.shape[3]
+    dt = prog.dtype
+    path = path.to(torch.long).contiguous()
+    prog, center, ego_c, ego_r, s, obj_xy, obj_c, obj_r = (
+        t.contiguous() for t in (prog, center, ego_c, ego_r, s, obj_xy, obj_c, obj_r))
+    in8 = inside.contiguous().view(torch.uint8)
+    dmin = torch.empty(B, n, dtype=dt)
+    arg = torch.empty(B, n, dtype=torch.long)
+    args = struct(ctype("pdm_leaders_args", dt), K=K, n=n, O=O, S=S, sample=sample, path=ptr(path), prog=ptr(prog),
+                  center=ptr(center), ego_c=ptr(ego_c), ego_r=ptr(ego_r), inside=ptr(in8), s=ptr(s), obj_xy=ptr(obj_xy),
+                  obj_c=ptr(obj_c), obj_r=ptr(obj_r), dmin=ptr(dmin), arg=ptr(arg))
+    fn = variant("pdm_leaders", dt)
+    parallel(lambda lo, hi: fn(args, lo, hi), B, _MIN_ROWS_PER_THREAD)
+    return dmin, arg

@@ -206,4 +206,65 @@ void KN(pdm_pairs)(const KN(pdm_pairs_args) *a, int64_t b0, int64_t b1) {
   free(obox);
 }
 
+/* geometry.point_segment_distance: |p - (a + t d)|, d = b - a, t = clamp((p - a).d / max(d.d, 1e-18), 0, 1) */
+static inline REAL KN(pdm_point_segment)(REAL px, REAL py, REAL ax, REAL ay, REAL bx, REAL by) {
+  const REAL dx = bx - ax, dy = by - ay;
+  REAL dd = dx * dx + dy * dy;
+  dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
+  REAL t = ((px - ax) * dx + (py - ay) * dy) / dd;
+  t = t < 0 ? 0 : (t > 1 ? 1 : t);
+  return KN(bk_norm2)(px - (ax + t * dx), py - (ay + t * dy));
+}
+
+/* geometry.polygons_distance of two boxes (every corner of each against every edge of the other, the ring closed
+   by torch.roll), 0 where they overlap */
+static inline REAL KN(pdm_box_distance)(const REAL *a, const REAL *b) {
+  if (KN(bk_overlap)(a, b)) return 0;
+  REAL m = INFINITY;
+  for (int i = 0; i < 4; i++)
+    for (int j = 0; j < 4; j++) {
+      const int k = (j + 1) & 3;
+      const REAL dab = KN(pdm_point_segment)(a[2 * i], a[2 * i + 1], b[2 * j], b[2 * j + 1], b[2 * k], b[2 * k + 1]);
+      const REAL dba = KN(pdm_point_segment)(b[2 * i], b[2 * i + 1], a[2 * j], a[2 * j + 1], a[2 * k], a[2 * k + 1]);
+      m = dab < m ? dab : m;
+      m = dba < m ? dba : m;
+    }
+  return m;
+}
+
+void KN(pdm_leaders)(const KN(pdm_leaders_args) *a, int64_t b0, int64_t b1) {
+  const long K = a->K, n = a->n, O = a->O, S = a->S, s0 = a->sample;
+  REAL *dc = (REAL *)malloc(sizeof(REAL) * (size_t)(O + 1));
+  uint8_t *cand = (uint8_t *)malloc((size_t)(O + 1));
+  for (long b = b0; b < b1; b++)
+    for (long r = 0; r < n; r++) {
+      const long br = b * n + r, k = a->path[br];
+      const REAL prog = a->prog[br], cx = a->center[2 * br], cy = a->center[2 * br + 1];
+      /* the candidates: in the corridor at this sample, the centre's progress ahead; the least centre distance */
+      REAL upper = INFINITY;
+      for (long o = 0; o < O; o++) {
+        const long e = ((b * K + k) * O + o) * S + s0;
+        cand[o] = a->inside[e] && a->s[e] > prog;
+        if (!cand[o]) continue;
+        const REAL *oc = a->obj_xy + ((b * O + o) * S + s0) * 2;
+        dc[o] = KN(bk_norm2)(cx - oc[0], cy - oc[1]);
+        upper = dc[o] < upper ? dc[o] : upper;
+      }
+      /* the box distance of those that can beat the nearest centre (a lower bound: centre distance less both half
+         diagonals); the first least one */
+      const REAL bound = upper * (REAL)(1 + 1e-9) + (REAL)1e-6;
+      REAL best = INFINITY;
+      long arg = 0;
+      for (long o = 0; o < O; o++) {
+        if (!cand[o] || !(dc[o] - (a->ego_r[b] + a->obj_r[b * O + o]) <= bound)) continue;
+        const REAL d = KN(pdm_box_distance)(a->ego_c + br * 8, a->obj_c + ((b * O + o) * S + s0) * 8);
+        if (d < best) { best = d; arg = o; }
+      }
+      a->dmin[br] = best;
+      a->arg[br] = arg;
+    }
+  free(dc);
+  free(cand);
+}
+
 #endif /* REAL */

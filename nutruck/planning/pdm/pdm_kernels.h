@@ -36,3 +36,24 @@ typedef struct {
 } KN(pdm_pairs_args);
 
 void KN(pdm_pairs)(const KN(pdm_pairs_args) *args, int64_t b0, int64_t b1);
+
+/* the leading-agent search of proposals.Unroll.leaders for its objects (not the red lights): for each row r of
+   scenario b in [b0, b1), on path path[b, r] at progress prog[b, r], the objects in that path's corridor at the
+   occupancy sample (inside, s of proposals.Unroll._box_corridor_all) whose centre lies ahead; of those within the
+   bound of the nearest centre, the least ego-box to object-box distance (geometry.polygons_distance, 0 where
+   boxes_overlap) and the first object with it (dmin inf and arg 0 without) */
+typedef struct {
+  int64_t K, n, O, S, sample;
+  const int64_t *path;            /* (B, n) */
+  const REAL *prog;               /* (B, n) */
+  const REAL *center, *ego_c;     /* (B, n, 2), (B, n, 4, 2) the ego box of each row */
+  const REAL *ego_r;              /* (B,) */
+  const uint8_t *inside;          /* (B, K, O, S) */
+  const REAL *s;                  /* (B, K, O, S) */
+  const REAL *obj_xy, *obj_c;     /* (B, O, S, 2), (B, O, S, 4, 2) */
+  const REAL *obj_r;              /* (B, O) */
+  REAL *dmin;                     /* (B, n) out */
+  int64_t *arg;                   /* (B, n) out */
+} KN(pdm_leaders_args);
+
+void KN(pdm_leaders)(const KN(pdm_leaders_args) *args, int64_t b0, int64_t b1);

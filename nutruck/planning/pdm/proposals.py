@@ -179,7 +179,16 @@ class Unroll:
         inf = torch.full_like(prog, torch.inf)
         best, best_v = inf.clone(), torch.zeros_like(prog)
         O = fc.valid.shape[1]
-        if O:
+        if O and _kernels.takes("pdm_leaders", prog, center, ego_c, fc.center, fc.corners, norm2="fused"):
+            if not hasattr(self, "_corr"):
+                self._corr = self._box_corridor_all()
+            dmin, arg = _pdm_kernels.leaders(kk, prog, center, ego_c, self.ego_r, *self._corr, sample, fc.center, fc.corners,
+                                             fc.radius)
+            vel = fc.speed.gather(1, arg) * torch.cos(fc.heading.gather(1, arg) - pose[..., 2])
+            vel = torch.where(fc.is_agent.gather(1, arg), vel, torch.zeros_like(vel))
+            better = dmin < best
+            best, best_v = torch.where(better, dmin, best), torch.where(better, vel, best_v)
+        elif O:
             inside, s = self._box_corridor(sample)  # (B, K, O)
             bi = bidx.expand_as(kk)
             cand = inside[bi, kk] & (s[bi, kk] > prog[..., None])  # (B, n, O)
@@ -228,17 +237,28 @@ class Unroll:
         ], -1)
         self.lead[bidx, rows, t] = lead
 
-    def idm(self, t: int, rows: torch.Tensor) -> None:
+    def idm(self, t: int, rows: torch.Tensor | None) -> None:
+        """One IDM step to ``t`` for the proposals ``rows`` ``(B, n)`` (None: all N, path by path)."""
         p = self.p
-        bidx = torch.arange(self.B, device=rows.device)[:, None]
-        x, v = self.progress[bidx, rows, t - 1], self.speed[bidx, rows, t - 1]
-        xl, vl, lr = self.lead[bidx, rows, t].unbind(-1)
-        v0 = self.target.gather(1, rows)
+        if rows is None:
+            x, v = self.progress[:, :, t - 1], self.speed[:, :, t - 1]
+            xl, vl, lr = self.lead[:, :, t].unbind(-1)
+            v0 = self.target
+        else:
+            bidx = torch.arange(self.B, device=rows.device)[:, None]
+            x, v = self.progress[bidx, rows, t - 1], self.speed[bidx, rows, t - 1]
+            xl, vl, lr = self.lead[bidx, rows, t].unbind(-1)
+            v0 = self.target.gather(1, rows)
         a_max, b_max, g0, T = p.accel_max, p.decel_max, p.min_gap_to_lead_agent, p.headway_time
         s_star = g0 + v * T + v * (v - vl) / (2 * (a_max * b_max) ** 0.5)
         s_alpha = torch.clamp_min(xl - x - lr, g0)
         acc = a_max * (1 - (v / v0) ** p.acceleration_exponent - (s_star / s_alpha) ** 2)
         acc = acc.clamp(-b_max, a_max)
+        if rows is None:  # proposal n on path n // num_policies: the (B, N) rows are (B, K, num_policies)
+            self.progress[:, :, t] = x + 0.1 * v
+            self.speed[:, :, t] = v + 0.1 * acc
+            self.poses[:, :, t] = self.paths.interpolate(self.progress[:, :, t].view(self.B, self.K, self.Np)).view(self.B, -1, 3)
+            return
         self.progress[bidx, rows, t] = x + 0.1 * v
         self.speed[bidx, rows, t] = v + 0.1 * acc
         kk = self.path_of[rows]
@@ -250,6 +270,8 @@ class Unroll:
         self.poses[bidx, rows, t] = pose.gather(1, kk[:, None, :, None].expand(B, 1, rows.shape[1], 3))[:, 0]
 
     def run(self, t_from: int, t_to: int, rows: torch.Tensor) -> None:
+        """Steps ``t_from`` .. ``t_to`` of the proposals ``rows`` ``(B, n)``."""
+        every = rows.shape[1] == self.K * self.Np and bool((rows == torch.arange(rows.shape[1], device=rows.device)).all())
         for t in range(t_from, t_to + 1):
             self.leaders(t, rows)
-            self.idm(t, rows)
+            self.idm(t, None if every else rows)
