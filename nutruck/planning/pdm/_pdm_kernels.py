@@ -97,3 +97,29 @@ def leaders(path: torch.Tensor, prog: torch.Tensor, center: torch.Tensor, ego_c:
     fn = variant("pdm_leaders", dt)
     parallel(lambda lo, hi: fn(args, lo, hi), B, _MIN_ROWS_PER_THREAD)
     return dmin, arg
+
+
+def simulate(poses: torch.Tensor, state0: torch.Tensor, lqr, bicycle, wrap_heading: bool, v_prof: torch.Tensor | None = None,
+             k_prof: torch.Tensor | None = None, minv: torch.Tensor | None = None) -> torch.Tensor:
+    """States ``(R, M + 1, 6)`` of :func:`.simulation.simulate`: rear-axle ``poses`` ``(R, M + 1, 3)``, ``state0``
+    ``(R, 6)``; ``lqr`` the :class:`~nutruck.control.lqr.LQRParams`, ``bicycle`` the
+    :class:`~nutruck.vehicle.params.BicycleParams`.  The profiles ``v_prof``, ``k_prof`` ``(R, M)`` fitted by
+    :func:`~nutruck.control.lqr.fit_profiles`, or fitted in C (to rounding) with ``minv`` ``(M, M)``, the speed fit's
+    inverse."""
+    R, M1, _ = poses.shape
+    dt = poses.dtype
+    poses, state0 = poses.contiguous(), state0.contiguous()
+    v_prof, k_prof, minv = (t.contiguous() if t is not None else None for t in (v_prof, k_prof, minv))
+    if (minv is None) == (v_prof is None or k_prof is None):
+        raise ValueError("pdm simulate: pass either the fitted profiles or minv")
+    states = torch.empty(R, M1, 6, dtype=dt)
+    args = struct(ctype("pdm_simulate_args", dt), M=M1 - 1, H=lqr.tracking_horizon, wrap=int(wrap_heading), poses=ptr(poses),
+                  v_prof=ptr(v_prof), k_prof=ptr(k_prof), minv=ptr(minv), cr_pen=lqr.curvature_rate_penalty,
+                  init_pen=lqr.initial_curvature_penalty, state0=ptr(state0), states=ptr(states), dt=lqr.discretization_time,
+                  q_lon=lqr.q_longitudinal, r_lon=lqr.r_longitudinal, q_lat=list(lqr.q_lateral), r_lat=lqr.r_lateral,
+                  stop_v=lqr.stopping_velocity, stop_gain=lqr.stopping_proportional_gain, wheelbase=lqr.wheelbase,
+                  bdt=lqr.discretization_time, tau_accel=bicycle.accel_time_constant, tau_steer=bicycle.steering_time_constant,
+                  bike_wheelbase=bicycle.wheelbase, max_steer=bicycle.max_steering_angle)
+    fn = variant("pdm_simulate", dt)
+    parallel(lambda lo, hi: fn(args, lo, hi), R, 64)
+    return states

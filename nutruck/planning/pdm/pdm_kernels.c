@@ -267,4 +267,176 @@ void KN(pdm_leaders)(const KN(pdm_leaders_args) *a, int64_t b0, int64_t b1) {
   free(cand);
 }
 
+/* geometry.wrap_angle: torch.remainder(a + pi, 2 pi) - pi (fmod, moved to the divisor's sign) */
+static inline REAL KN(pdm_wrap)(REAL a) {
+  const REAL two_pi = (REAL)(2 * M_PI);
+  REAL m = MATH(fmod)(a + (REAL)M_PI, two_pi);
+  if (m != 0 && (m < 0)) m += two_pi;
+  return m - (REAL)M_PI;
+}
+
+/* control.lqr.fit_profiles for one proposal: poses (M + 1, 3) -> v (M), kappa (M).  The speed fit through the
+   shared inverse minv (M, M); the curvature fit's normal equations in closed form (A = diag(v) times a fixed
+   lower-triangular pattern, so A'A and A'y are suffix sums) solved by Cholesky; w: 3 M + M * M scratch */
+static void KN(pdm_fit)(const REAL *pose, long M, REAL dt, const REAL *minv, REAL cr_pen, REAL init_pen, REAL *v,
+                        REAL *kappa, REAL *w) {
+  REAL *proj = w, *dpsi = w + M, *x = w + 2 * M, *G = w + 3 * M;
+  for (long i = 0; i < M; i++) {
+    const REAL *p0 = pose + 3 * i, *p1 = p0 + 3;
+    proj[i] = MATH(cos)(p0[2]) * (p1[0] - p0[0]) + MATH(sin)(p0[2]) * (p1[1] - p0[1]);
+    dpsi[i] = KN(pdm_wrap)(p1[2] - p0[2]);
+  }
+  /* A'y of the speed fit: column 0 every displacement (dt), column j >= 1 those k >= j (dt^2) */
+  REAL tail = 0;
+  for (long j = M - 1; j >= 0; j--) {
+    tail += proj[j];
+    x[j] = j ? tail * dt * dt : tail * dt;
+  }
+  for (long i = 0; i < M; i++) {
+    REAL acc = 0;
+    for (long j = 0; j < M; j++) acc += minv[i * M + j] * x[j];
+    proj[i] = acc; /* the solution: v0, then the accelerations */
+  }
+  v[0] = proj[0];
+  REAL cum = 0;
+  for (long k = 1; k < M; k++) {
+    cum += proj[k] * dt;
+    v[k] = proj[0] + cum;
+  }
+  /* the curvature fit: rows i, column 0 = v_i dt, columns 1..i = v_i dt^2 (i >= 1) */
+  REAL s00 = 0, r0 = 0, s0k = 0, skk = 0, rk = 0;
+  for (long i = M - 1; i >= 0; i--) {
+    const REAL c0 = v[i] * dt, c1 = i ? v[i] * dt * dt : 0;
+    s00 += c0 * c0;
+    r0 += c0 * dpsi[i];
+    if (i == 0) break;
+    s0k += c0 * c1;
+    skk += c1 * c1;
+    rk += c1 * dpsi[i];
+    G[i] = s0k;          /* G[0][i] */
+    G[i * M + i] = skk;  /* G[i][i] before the penalty; G[j][k] = G[max][max] */
+    x[i] = rk;
+  }
+  G[0] = s00 + init_pen;
+  x[0] = r0;
+  for (long j = 1; j < M; j++) {
+    G[j * M] = G[j];
+    for (long k = 1; k < j; k++) G[j * M + k] = G[k * M + j] = G[j * M + j];
+  }
+  for (long j = 1; j < M; j++) G[j * M + j] += cr_pen;
+  /* Cholesky, lower triangle in place, then the two triangular solves */
+  for (long j = 0; j < M; j++) {
+    REAL d = G[j * M + j];
+    for (long k = 0; k < j; k++) d -= G[j * M + k] * G[j * M + k];
+    d = MATH(sqrt)(d);
+    G[j * M + j] = d;
+    for (long i = j + 1; i < M; i++) {
+      REAL e = G[i * M + j];
+      for (long k = 0; k < j; k++) e -= G[i * M + k] * G[j * M + k];
+      G[i * M + j] = e / d;
+    }
+  }
+  for (long i = 0; i < M; i++) {
+    REAL e = x[i];
+    for (long k = 0; k < i; k++) e -= G[i * M + k] * x[k];
+    x[i] = e / G[i * M + i];
+  }
+  for (long i = M - 1; i >= 0; i--) {
+    REAL e = x[i];
+    for (long k = i + 1; k < M; k++) e -= G[k * M + i] * x[k];
+    x[i] = e / G[i * M + i];
+  }
+  kappa[0] = x[0];
+  cum = 0;
+  for (long k = 1; k < M; k++) {
+    cum += x[k] * dt;
+    kappa[k] = x[0] + cum;
+  }
+}
+
+void KN(pdm_simulate)(const KN(pdm_simulate_args) *a, int64_t r0, int64_t r1) {
+  const long M = a->M, H = a->H, M1 = M + 1;
+  const REAL dt = a->dt, Bl = (REAL)H * dt;
+  const REAL lon = -(Bl * a->q_lon / (Bl * a->q_lon * Bl + a->r_lon));
+  const REAL c_acc = a->bdt / (a->bdt + a->tau_accel), c_steer = a->bdt / (a->bdt + a->tau_steer);
+  const REAL q0 = a->q_lat[0], q1 = a->q_lat[1], q2 = a->q_lat[2];
+  const REAL b_delta = (REAL)H * dt;
+  REAL *w = (REAL *)malloc(sizeof(REAL) * 8 * (size_t)(H + 1));
+  REAL *vs = w, *ak = w + (H + 1), *bk = w + 2 * (H + 1), *ck = w + 3 * (H + 1), *kap = w + 4 * (H + 1);
+  REAL *fit = a->minv ? (REAL *)malloc(sizeof(REAL) * (size_t)(5 * M + M * M)) : NULL;
+  for (long r = r0; r < r1; r++) {
+    const REAL *pose = a->poses + r * M1 * 3, *vp = a->v_prof + r * M, *kp = a->k_prof + r * M;
+    if (fit) {
+      KN(pdm_fit)(pose, M, dt, a->minv, a->cr_pen, a->init_pen, fit, fit + M, fit + 2 * M);
+      vp = fit;
+      kp = fit + M;
+    }
+    REAL *out = a->states + r * M1 * 6;
+    REAL st[6];
+    for (int j = 0; j < 6; j++) st[j] = out[j] = a->state0[r * 6 + j];
+    for (long i = 0; i < M; i++) {
+      /* control.lqr.lqr_feedback */
+      const long ref_idx = i + H < M - 1 ? i + H : M - 1;
+      const REAL v_ref = vp[ref_idx];
+      for (long k = 0; k < H; k++) kap[k] = kp[i + k < ref_idx ? i + k : ref_idx];
+      const REAL *ref = pose + i * 3;
+      const REAL dx = st[0] - ref[0], dy = st[1] - ref[1];
+      const REAL e_lat = -dx * MATH(sin)(ref[2]) + dy * MATH(cos)(ref[2]);
+      const REAL e_psi = KN(pdm_wrap)(st[2] - ref[2]);
+      const REAL v0 = st[3], delta = st[4];
+      const int stop = v_ref <= a->stop_v && v0 <= a->stop_v;
+      REAL accel = lon * (v0 - v_ref);
+      REAL sa = 0, sab = 0, sac = 0, sb = 0, sc = 0, sap = 0, sbk = 0, cb = 0, cc = 0, cp = 0;
+      for (long k = 0; k < H; k++) {
+        vs[k] = v0 + accel * dt * (REAL)k;
+        ak[k] = vs[k] * dt;
+        bk[k] = vs[k] * dt / a->wheelbase;
+        ck[k] = -vs[k] * kap[k] * dt;
+        const REAL kdt = dt * (REAL)k;
+        /* exclusive cumulative sums (cumsum - x, as torch) */
+        cb += bk[k];
+        cc += ck[k];
+        const REAL bkdt = bk[k] * kdt;
+        cp += bkdt;
+        const REAL Bk = cb - bk[k], Ck = cc - ck[k], Pk = cp - bkdt;
+        sa += ak[k];
+        sab += ak[k] * Bk;
+        sac += ak[k] * Ck;
+        sb += bk[k];
+        sc += ck[k];
+        sap += ak[k] * Pk;
+        sbk += bkdt;
+      }
+      const REAL err_lat = e_lat + e_psi * sa + delta * sab + sac;
+      const REAL err_psi = KN(pdm_wrap)(e_psi + delta * sb + sc);
+      const REAL err_delta = KN(pdm_wrap)(delta);
+      const REAL b_lat = sap, b_psi = sbk;
+      const REAL gain = q0 * b_lat * b_lat + q1 * b_psi * b_psi + q2 * b_delta * b_delta + a->r_lat;
+      REAL rate = -(q0 * b_lat * err_lat + q1 * b_psi * err_psi + q2 * b_delta * err_delta) / gain;
+      if (stop) {
+        accel = -a->stop_gain * (v0 - v_ref);
+        rate = 0;
+      }
+      /* vehicle.bicycle.KinematicBicycle.step */
+      const REAL bdt = a->bdt;
+      const REAL x = st[0], y = st[1], psi = st[2], v = st[3], d = st[4], acc = st[5];
+      const REAL a_new = acc + c_acc * (accel - acc);
+      const REAL d_ideal = d + bdt * rate;
+      const REAL d_lag = d + c_steer * (d_ideal - d);
+      const REAL rt = (d_lag - d) / bdt;
+      st[0] = x + v * MATH(cos)(psi) * bdt;
+      st[1] = y + v * MATH(sin)(psi) * bdt;
+      st[2] = psi + v * MATH(tan)(d) / a->bike_wheelbase * bdt;
+      if (a->wrap) st[2] = KN(pdm_wrap)(st[2]);
+      st[3] = v + a_new * bdt;
+      REAL dn = d + rt * bdt;
+      st[4] = dn < -a->max_steer ? -a->max_steer : (dn > a->max_steer ? a->max_steer : dn);
+      st[5] = a_new;
+      for (int j = 0; j < 6; j++) out[(i + 1) * 6 + j] = st[j];
+    }
+  }
+  free(w);
+  free(fit);
+}
+
 #endif /* REAL */

@@ -57,3 +57,21 @@ typedef struct {
 } KN(pdm_leaders_args);
 
 void KN(pdm_leaders)(const KN(pdm_leaders_args) *args, int64_t b0, int64_t b1);
+
+/* the proposals' simulation (simulation.simulate after its profile fit): for rows [r0, r1) of the flat proposals,
+   M steps of control.lqr.lqr_feedback (tracking horizon H, the profiles fitted once per proposal) and
+   vehicle.bicycle.KinematicBicycle.step from state0; the transcendental functions are libm's (torch's own differ
+   in the last bit now and then), the rest in torch's order */
+typedef struct {
+  int64_t M, H, wrap;
+  const REAL *poses;              /* (R, M + 1, 3) rear-axle poses */
+  const REAL *v_prof, *k_prof;    /* (R, M) the fitted profiles, or (minv set) fitted here */
+  const REAL *minv;               /* (M, M) the speed fit's inverse (control.lqr._velocity_system), or NULL */
+  REAL cr_pen, init_pen;          /* the curvature fit's penalties */
+  const REAL *state0;             /* (R, 6) */
+  REAL *states;                   /* (R, M + 1, 6) out */
+  REAL dt, q_lon, r_lon, q_lat[3], r_lat, stop_v, stop_gain, wheelbase;  /* LQRParams */
+  REAL bdt, tau_accel, tau_steer, bike_wheelbase, max_steer;             /* the bicycle, its step */
+} KN(pdm_simulate_args);
+
+void KN(pdm_simulate)(const KN(pdm_simulate_args) *args, int64_t r0, int64_t r1);

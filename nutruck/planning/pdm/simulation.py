@@ -14,19 +14,26 @@ from __future__ import annotations
 
 import torch
 
-from ...control.lqr import LQRParams, fit_profiles, lqr_feedback
+from ... import _kernels
+from ...control.lqr import LQRParams, _velocity_system, fit_profiles, lqr_feedback
 from ...vehicle.bicycle import KinematicBicycle
+from . import _pdm_kernels
 
 
-def simulate(poses: torch.Tensor, state0: torch.Tensor, model: KinematicBicycle, lqr: LQRParams) -> torch.Tensor:
+def simulate(poses: torch.Tensor, state0: torch.Tensor, model: KinematicBicycle, lqr: LQRParams, fast: bool = True) -> torch.Tensor:
     """States ``(B, N, M + 1, 6)`` (rear axle ``x, y, heading, v, steer, accel``) tracking rear-axle ``poses``
-    ``(B, N, M + 1, 3)`` at 0.1 s from ``state0`` ``(B, 6)``."""
+    ``(B, N, M + 1, 3)`` at 0.1 s from ``state0`` ``(B, 6)``.  On the CPU (``fast``) a C kernel runs the fit and the
+    steps (:mod:`._pdm_kernels`: libm's cos / sin / tan, the curvature fit's normal equations in closed form and
+    by Cholesky, so equal to the torch code to rounding)."""
     B, N, M1, _ = poses.shape
     M = M1 - 1
     flat = poses.reshape(B * N, M1, 3)
-    v_prof, k_prof = fit_profiles(flat, lqr)  # (BN, M)
     H = lqr.tracking_horizon
     state = state0[:, None].expand(B, N, 6).reshape(B * N, 6)
+    if M > 1 and _kernels.takes("pdm_simulate", flat, state, when=fast):
+        minv = _velocity_system(M, lqr.discretization_time, lqr.jerk_penalty, str(poses.device))
+        return _pdm_kernels.simulate(flat, state, lqr, model.params, model.wrap_heading, minv=minv).view(B, N, M1, 6)
+    v_prof, k_prof = fit_profiles(flat, lqr)  # (BN, M)
     out = [state]
     dt = lqr.discretization_time
     for i in range(M):
