@@ -98,3 +98,81 @@ def test_ego_areas_on_the_lanes_near_equal_every_lane(last):
     for r, g in zip(ref, got):
         assert bool(r.any()) and bool((~r).any())  # not vacuous
         assert torch.equal(r, g)
+
+
+def test_leaders_kernel_equals_torch(last, monkeypatch):
+    """The leading-object search in C (pdm_leaders) against the torch code: the same leaders, bit for bit, for all
+    15 proposals at every search step of the unroll, and for one proposal per scenario (the chosen one's tail)."""
+    un = last[0]["unroll"]
+    B, N = un.B, un.K * un.Np
+    M = un.p.proposal_poses
+
+    def unroll(rows, t0, t1):
+        un.lead.zero_()
+        un.run(t0, t1, rows)
+        return un.lead.clone(), un.poses.clone()
+
+    for rows, t0, t1 in ((torch.arange(N)[None].expand(B, N), 1, M), (last[0]["best"][:, None], M + 1, un.p.trajectory_poses)):
+        (ref_l, ref_p), (got_l, got_p) = _both(monkeypatch, lambda: unroll(rows, t0, t1), "pdm_leaders")
+        has = ref_l[..., 2] == 0  # an object ahead (rear length 0), not the free road
+        assert int(has.sum()) > 100 and bool((~has).any())  # not vacuous
+        assert torch.equal(ref_l, got_l) and torch.equal(ref_p, got_p)
+
+
+def _simulate_inputs(seed: int, B: int = 24, N: int = 15, M1: int = 41):
+    g = torch.Generator().manual_seed(seed)
+    f64 = dict(dtype=torch.float64)
+    steps = torch.rand(B, N, M1, 3, generator=g, **f64) * torch.tensor([1.5, 0.3, 0.08], **f64)
+    steps[..., 2] -= 0.04
+    poses = torch.cumsum(steps, 2)
+    poses[..., 2] = poses[..., 2] + 3.0  # headings across the +-pi seam
+    speed_steer_accel = torch.rand(B, 3, generator=g, **f64) * torch.tensor([8.0, 0.4, 2.0], **f64) - torch.tensor([0, 0.2, 1.0], **f64)
+    state0 = torch.cat([poses[:, 0, 0, :3], speed_steer_accel], -1)
+    poses[:3] = poses[:3, :, :1]  # standing proposals (every pose the same), from rest and from a roll
+    state0[:2, 3:] = 0
+    poses[3, :, :, :2] = poses[3, :, :1, :2] + torch.linspace(0, 1e-3, M1, **f64)[:, None]  # creeping: a near-singular fit
+    return poses, state0
+
+
+@pytest.mark.parametrize("vehicle", ["car", "det"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_simulate_kernel_equals_torch(vehicle, seed):
+    """The proposals' simulation in C (pdm_simulate: profile fit, LQR and bicycle steps) against the torch code, on
+    random proposals with standing, creeping and seam-crossing ones: equal to rounding (libm's transcendental
+    functions, the curvature fit by Cholesky on its normal equations in closed form)."""
+    from nutruck.control.config import controller_params
+    from nutruck.control.lqr import LQRParams
+    from nutruck.planning.pdm.simulation import simulate as sim
+    from nutruck.vehicle.bicycle import KinematicBicycle
+    from nutruck.vehicle.params import BicycleParams
+
+    lqr = controller_params("lqr", LQRParams)
+    model = KinematicBicycle(BicycleParams() if vehicle == "car" else BicycleParams.for_det())
+    poses, state0 = _simulate_inputs(seed)
+    ref = sim(poses, state0, model, lqr, fast=False)
+    before = _kernels.taken()["pdm_simulate"]
+    got = sim(poses, state0, model, lqr)
+    assert _kernels.taken()["pdm_simulate"] > before
+    assert got.shape == ref.shape and bool(torch.isfinite(ref).all())
+    assert float((got - ref).abs().max()) < 1e-9
+    assert bool((got[:2, :, :, 3].abs() < 1e-12).all())  # standing from rest stays put
+
+
+def test_simulate_kernel_profiles_equal_torch_loop():
+    """With the torch fit's profiles passed in, the C steps alone equal the torch loop to rounding."""
+    from nutruck.control.config import controller_params
+    from nutruck.control.lqr import LQRParams, fit_profiles
+    from nutruck.planning.pdm import _pdm_kernels
+    from nutruck.planning.pdm.simulation import simulate as sim
+    from nutruck.vehicle.bicycle import KinematicBicycle
+
+    lqr = controller_params("lqr", LQRParams)
+    model = KinematicBicycle()
+    poses, state0 = _simulate_inputs(2)
+    B, N, M1, _ = poses.shape
+    flat = poses.reshape(B * N, M1, 3)
+    v, k = fit_profiles(flat, lqr)
+    state = state0[:, None].expand(B, N, 6).reshape(B * N, 6)
+    got = _pdm_kernels.simulate(flat, state, lqr, model.params, True, v_prof=v, k_prof=k).view(B, N, M1, 6)
+    ref = sim(poses, state0, model, lqr, fast=False)
+    assert float((got - ref).abs().max()) < 1e-11
