@@ -176,3 +176,18 @@ def test_simulate_kernel_profiles_equal_torch_loop():
     got = _pdm_kernels.simulate(flat, state, lqr, model.params, True, v_prof=v, k_prof=k).view(B, N, M1, 6)
     ref = sim(poses, state0, model, lqr, fast=False)
     assert float((got - ref).abs().max()) < 1e-11
+
+
+def test_areas_kernel_equals_torch(last, monkeypatch):
+    """The ego areas' reduction in C (pdm_areas) against the torch code, on the last plan's simulated states."""
+    pl, batch = last
+    states = pl["states"]
+    B, N, T1, _ = states.shape
+    h = states[..., 2]
+    center = states[..., :2] + 1.4 * unit(h)
+    corners = box_corners(center, h, torch.full((B, N, T1), 5.2, dtype=h.dtype), torch.full((B, N, T1), 2.3, dtype=h.dtype))
+    route = batch.lane_on_route & batch.lane_valid
+    ref, got = _both(monkeypatch, lambda: scorer.ego_areas(center, corners, batch, route), "pdm_areas")
+    for r, g in zip(ref, got):
+        assert bool(r.any()) and bool((~r).any())  # not vacuous
+        assert torch.equal(r, g)

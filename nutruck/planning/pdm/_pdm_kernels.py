@@ -123,3 +123,17 @@ def simulate(poses: torch.Tensor, state0: torch.Tensor, lqr, bicycle, wrap_headi
     fn = variant("pdm_simulate", dt)
     parallel(lambda lo, hi: fn(args, lo, hi), R, 64)
     return states
+
+
+def areas(inside: torch.Tensor, ok: torch.Tensor, route: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """MULTIPLE_LANES, NON_DRIVABLE, ONCOMING ``(B, n)`` of :func:`.scorer.ego_areas` from ``inside`` ``(B, n, 5, L)``
+    bool (the 4 corners and the centre of each state in the L lanes), ``ok`` ``(B, L)`` the lanes that exist and
+    ``route`` ``(B, L)`` the route lanes."""
+    B, n, _, L = inside.shape
+    in8, ok8, rt8 = (t.contiguous().view(torch.uint8) for t in (inside, ok, route))
+    out = [torch.empty(B, n, dtype=torch.bool) for _ in range(3)]
+    args = struct(ctype("pdm_areas_args", torch.float64), T=n, L=L, inside=ptr(in8), ok=ptr(ok8), route=ptr(rt8),
+                  multiple=ptr(out[0]), nondrivable=ptr(out[1]), oncoming=ptr(out[2]))
+    fn = variant("pdm_areas", torch.float64)
+    parallel(lambda lo, hi: fn(args, lo, hi), B * n, 4096)
+    return tuple(out)

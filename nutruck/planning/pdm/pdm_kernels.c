@@ -439,4 +439,27 @@ void KN(pdm_simulate)(const KN(pdm_simulate_args) *a, int64_t r0, int64_t r1) {
   free(fit);
 }
 
+void KN(pdm_areas)(const KN(pdm_areas_args) *a, int64_t r0, int64_t r1) {
+  const long T = a->T, L = a->L;
+  for (long r = r0; r < r1; r++) {
+    const long b = r / T;
+    const uint8_t *in = a->inside + r * 5 * L, *ok = a->ok + b * L, *route = a->route + b * L;
+    int lanes = 0, all4 = 0, onroute = 0, held[4] = {0, 0, 0, 0};
+    for (long l = 0; l < L; l++) {
+      if (!ok[l]) continue;
+      const int c0 = in[l] != 0, c1 = in[L + l] != 0, c2 = in[2 * L + l] != 0, c3 = in[3 * L + l] != 0;
+      lanes += c0 | c1 | c2 | c3;
+      all4 |= c0 & c1 & c2 & c3;
+      held[0] |= c0;
+      held[1] |= c1;
+      held[2] |= c2;
+      held[3] |= c3;
+      onroute |= in[4 * L + l] && route[l];
+    }
+    a->multiple[r] = lanes > 1 && !all4;
+    a->nondrivable[r] = !(held[0] && held[1] && held[2] && held[3]);
+    a->oncoming[r] = !onroute;
+  }
+}
+
 #endif /* REAL */

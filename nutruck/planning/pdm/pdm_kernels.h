@@ -75,3 +75,15 @@ typedef struct {
 } KN(pdm_simulate_args);
 
 void KN(pdm_simulate)(const KN(pdm_simulate_args) *args, int64_t r0, int64_t r1);
+
+/* the scorer's ego areas from the point-in-lane tests (scorer.ego_areas): inside (R, 5, L) of the 4 corners and
+   the centre of each state r = b T + t in the L lanes near scenario b, ok (B, L) the lanes that exist, route (B, L)
+   the route lanes among them; rows [r0, r1) of MULTIPLE_LANES, NON_DRIVABLE, ONCOMING (R,) */
+typedef struct {
+  int64_t T, L;                   /* states per scenario (N x T1), lanes */
+  const uint8_t *inside, *ok, *route;
+  uint8_t *multiple, *nondrivable, *oncoming;
+  const REAL *unused;             /* keeps the REAL variants apart */
+} KN(pdm_areas_args);
+
+void KN(pdm_areas)(const KN(pdm_areas_args) *args, int64_t r0, int64_t r1);

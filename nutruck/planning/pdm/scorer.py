@@ -163,7 +163,8 @@ def comfort(states: torch.Tensor, dt: float = 0.1) -> torch.Tensor:
 def ego_areas(center: torch.Tensor, corners: torch.Tensor, batch, route_lanes: torch.Tensor):
     """MULTIPLE_LANES, NON_DRIVABLE, ONCOMING ``(B, N, T)`` from ``center`` ``(B, N, T, 2)`` and ``corners``
     ``(B, N, T, 4, 2)`` in the lane polygons.  Only the lanes whose bounding box meets the box of the scenario's
-    points are tested (the others hold none of them)."""
+    points are tested (the others hold none of them).  On the CPU a C kernel reduces the point-in-lane tests
+    (:mod:`._pdm_kernels`)."""
     B, N, T = center.shape[:3]
     poly = batch.lane_polygon
     pts = torch.cat([corners, center[..., None, :]], -2).reshape(B, N * T * 5, 2).to(poly.dtype)
@@ -176,12 +177,15 @@ def ego_areas(center: torch.Tensor, corners: torch.Tensor, batch, route_lanes: t
     poly = poly.gather(1, lane[..., None, None].expand(-1, -1, Q, 2))
     pv = batch.lane_polygon_valid.gather(1, lane[..., None].expand(-1, -1, Q)) & ok[..., None]
     inside = points_in_polygons_sparse(pts, poly, pv, batch.lane_bounds.gather(1, lane[..., None].expand(-1, -1, 4)))
+    route = route_lanes.gather(1, lane)
+    if _kernels.takes("pdm_areas", inside, ok, route, floats=False):
+        return tuple(x.view(B, N, T) for x in _pdm_kernels.areas(inside.view(B, N * T, 5, -1), ok, route))
     inside = (inside & ok[:, None]).view(B, N, T, 5, -1)
     c0, c1, c2, c3, ce = inside.unbind(-2)  # (B, N, T, Lc) each: the corners, the centre
     # corners in more than one lane and no lane holding all four; a corner in no lane
     multiple = ((c0 | c1 | c2 | c3).sum(-1) > 1) & ~(c0 & c1 & c2 & c3).any(-1)
     nondrivable = ~inside[..., :4, :].any(-1).all(-1)
-    oncoming = ~(ce & route_lanes.gather(1, lane)[:, None, None]).any(-1)
+    oncoming = ~(ce & route[:, None, None]).any(-1)
     return multiple, nondrivable, oncoming
 
 
