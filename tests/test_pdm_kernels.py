@@ -191,3 +191,19 @@ def test_areas_kernel_equals_torch(last, monkeypatch):
     for r, g in zip(ref, got):
         assert bool(r.any()) and bool((~r).any())  # not vacuous
         assert torch.equal(r, g)
+
+
+def test_project_kernel_equals_torch(last, monkeypatch):
+    """The path projection in C (pdm_project) against route.project_polyline, bit for bit: the proposals' ends on
+    the centreline and random points (near, far, beyond the ends) on every path."""
+    un = last[0]["unroll"]
+    paths = un.paths
+    B, K = paths.length.shape
+    g = torch.Generator().manual_seed(0)
+    pick = paths.xyh[..., :2].gather(2, torch.randint(0, paths.xyh.shape[2], (B, K, 12, 1), generator=g).expand(B, K, 12, 2))
+    pts = pick + torch.randn(B, K, 12, 2, generator=g, dtype=pick.dtype) * torch.tensor([0.5, 5.0, 60.0]).repeat(4)[None, None, :, None]
+    ends = un.poses[:, :, [0, -1], :2].reshape(B, 1, -1, 2)
+    for args in ((pts,), (ends, 0), (pts[:, 2:3], 2)):
+        ref, got = _both(monkeypatch, lambda: paths.project(*args), "pdm_project")
+        for key in ("arc", "lateral", "heading"):
+            assert torch.equal(ref[key], got[key]), key

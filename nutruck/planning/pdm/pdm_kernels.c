@@ -462,4 +462,47 @@ void KN(pdm_areas)(const KN(pdm_areas_args) *a, int64_t r0, int64_t r1) {
   }
 }
 
+void KN(pdm_project)(const KN(pdm_project_args) *a, int64_t b0, int64_t b1) {
+  const long K = a->K, Kp = a->Kp, P = a->P, M = a->M;
+  for (long b = b0; b < b1; b++)
+    for (long kp = 0; kp < Kp; kp++) {
+      const long bk = b * K + a->k0 + kp, bq = b * Kp + kp;
+      const REAL *xyh = a->xyh + bk * P * 3, *cum = a->cum + bk * P;
+      const uint8_t *v = a->valid + bk * P;
+      for (long m = 0; m < M; m++) {
+        const REAL qx = a->points[(bq * M + m) * 2], qy = a->points[(bq * M + m) * 2 + 1];
+        /* route.project_polyline: the first nearest valid segment (torch's argmin), all-invalid -> segment 0 */
+        REAL best = INFINITY, bt = 0;
+        long kk = -1;
+        for (long p = 0; p < P - 1; p++) {
+          const REAL ax = xyh[3 * p], ay = xyh[3 * p + 1];
+          const REAL dx = xyh[3 * p + 3] - ax, dy = xyh[3 * p + 4] - ay;
+          REAL dd = dx * dx + dy * dy;
+          dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
+          const REAL rx = qx - ax, ry = qy - ay;
+          REAL t = (rx * dx + ry * dy) / dd;
+          t = t < 0 ? 0 : (t > 1 ? 1 : t);
+          const REAL ex = rx - t * dx, ey = ry - t * dy;
+          REAL d2 = ex * ex + ey * ey;
+          if (!(v[p] && v[p + 1])) d2 = INFINITY;
+          if (kk < 0 || d2 < best) { best = d2; bt = t; kk = p; }
+        }
+        const long o = bq * M + m;
+        if (kk < 0) { /* a single vertex: no segment */
+          a->arc[o] = a->dist2[o] = a->side[o] = NAN;
+          a->sdx[o] = a->sdy[o] = NAN;
+          continue;
+        }
+        const REAL ax = xyh[3 * kk], ay = xyh[3 * kk + 1];
+        const REAL dx = xyh[3 * kk + 3] - ax, dy = xyh[3 * kk + 4] - ay;
+        const REAL rx = qx - ax, ry = qy - ay;
+        a->arc[o] = cum[kk] + bt * (cum[kk + 1] - cum[kk]);
+        a->dist2[o] = best;
+        a->side[o] = dx * ry - dy * rx;
+        a->sdx[o] = dx;
+        a->sdy[o] = dy;
+      }
+    }
+}
+
 #endif /* REAL */

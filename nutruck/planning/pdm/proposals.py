@@ -50,6 +50,7 @@ class Unroll:
         self.path_of = torch.arange(N, device=rear.device) // self.Np
         self.ego_length, self.ego_width, self.r = ego_length, ego_width, rear_to_center
         self.ego_r = torch.hypot(ego_length, ego_width) / 2
+        self.obj_r = fc.radius  # (B, O)
         x0 = paths.project(rear[:, None, None, :2].expand(B, K, 1, 2))["arc"][..., 0]  # (B, K)
         self.x0 = x0
         self.progress = torch.zeros(B, N, T + 1, **f64)
@@ -113,7 +114,7 @@ class Unroll:
         big = torch.full_like(xy[..., 0], torch.inf)
         lo = torch.stack([torch.where(valid, xy[..., 0], big).amin(-1), torch.where(valid, xy[..., 1], big).amin(-1)], -1)
         hi = torch.stack([torch.where(valid, xy[..., 0], -big).amax(-1), torch.where(valid, xy[..., 1], -big).amax(-1)], -1)
-        grow = self.half[..., None] + fc.radius[:, None]  # (B, 1, O)
+        grow = self.half[..., None] + self.obj_r[:, None]  # (B, 1, O)
         # objects that stay put (static, or at zero speed): their sample 0 stands for every sample
         still = (fc.center[:, :, -1] == fc.center[:, :, 0]).all(-1)  # (B, O)
         if _kernels.takes("pdm_corridor", xy, cum, lo, hi, grow, fc.center):
@@ -163,17 +164,24 @@ class Unroll:
         return self.paths.project(cen[:, None].expand(B, K, R, 2))["arc"]
 
     # --- the unroll ---------------------------------------------------------------------------------------
-    def leaders(self, t: int, rows: torch.Tensor) -> None:
-        """The leading agents at ``t`` for the proposals ``rows`` ``(B, n)`` (indices into N)."""
+    def leaders(self, t: int, rows: torch.Tensor, every: bool = False) -> None:
+        """The leading agents at ``t`` for the proposals ``rows`` ``(B, n)`` (indices into N; ``every``: they are
+        all N in order)."""
         p, fc = self.p, self.fc
         bidx = torch.arange(self.B, device=rows.device)[:, None]
         if t % p.leading_agent_update_rate != 0:
-            self.lead[bidx, rows, t] = self.lead[bidx, rows, t - 1]
+            if every:
+                self.lead[:, :, t] = self.lead[:, :, t - 1]
+            else:
+                self.lead[bidx, rows, t] = self.lead[bidx, rows, t - 1]
             return
         sample = fc.sample(t)
         kk = self.path_of[rows]  # (B, n)
-        prog = self.progress[bidx, rows, t - 1]  # (B, n)
-        pose = self.poses[bidx, rows, t - 1]  # (B, n, 3)
+        if every:
+            prog, pose = self.progress[:, :, t - 1], self.poses[:, :, t - 1]
+        else:
+            prog = self.progress[bidx, rows, t - 1]  # (B, n)
+            pose = self.poses[bidx, rows, t - 1]  # (B, n, 3)
         center = pose[..., :2] + self.r[:, None, None] * unit(pose[..., 2])
         ego_c = box_corners(center, pose[..., 2], self.ego_length[:, None].expand_as(prog), self.ego_width[:, None].expand_as(prog))
         inf = torch.full_like(prog, torch.inf)
@@ -183,7 +191,7 @@ class Unroll:
             if not hasattr(self, "_corr"):
                 self._corr = self._box_corridor_all()
             dmin, arg = _pdm_kernels.leaders(kk, prog, center, ego_c, self.ego_r, *self._corr, sample, fc.center, fc.corners,
-                                             fc.radius)
+                                             self.obj_r)
             vel = fc.speed.gather(1, arg) * torch.cos(fc.heading.gather(1, arg) - pose[..., 2])
             vel = torch.where(fc.is_agent.gather(1, arg), vel, torch.zeros_like(vel))
             better = dmin < best
@@ -199,7 +207,7 @@ class Unroll:
                 dc = torch.linalg.norm(center[b, n] - fc.center[b, o, sample], dim=-1)
                 upper = torch.full(cand.shape[:2], torch.inf, dtype=dc.dtype, device=dc.device)
                 upper = upper.view(-1).scatter_reduce(0, b * cand.shape[1] + n, dc, "amin").view(cand.shape[:2])
-                near = dc - (self.ego_r[b] + fc.radius[b, o]) <= upper[b, n] * (1 + 1e-9) + 1e-6
+                near = dc - (self.ego_r[b] + self.obj_r[b, o]) <= upper[b, n] * (1 + 1e-9) + 1e-6
                 b, n, o = b[near], n[near], o[near]
                 oc = fc.corners[b, o, sample]
                 ec = ego_c[b, n]
@@ -235,7 +243,10 @@ class Unroll:
             torch.where(has, best_v, torch.zeros_like(best_v)),
             torch.where(has, torch.zeros_like(prog), (self.ego_length / 2)[:, None].expand_as(prog)),
         ], -1)
-        self.lead[bidx, rows, t] = lead
+        if every:
+            self.lead[:, :, t] = lead
+        else:
+            self.lead[bidx, rows, t] = lead
 
     def idm(self, t: int, rows: torch.Tensor | None) -> None:
         """One IDM step to ``t`` for the proposals ``rows`` ``(B, n)`` (None: all N, path by path)."""
@@ -273,5 +284,5 @@ class Unroll:
         """Steps ``t_from`` .. ``t_to`` of the proposals ``rows`` ``(B, n)``."""
         every = rows.shape[1] == self.K * self.Np and bool((rows == torch.arange(rows.shape[1], device=rows.device)).all())
         for t in range(t_from, t_to + 1):
-            self.leaders(t, rows)
+            self.leaders(t, rows, every)
             self.idm(t, None if every else rows)

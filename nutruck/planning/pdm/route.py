@@ -31,6 +31,9 @@ import numpy as np
 import shapely
 import torch
 
+from ... import _kernels
+from . import _pdm_kernels
+
 
 def _wrap(a):
     return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
@@ -315,6 +318,13 @@ class Paths:
         """Projection of ``points`` ``(B, K, M, 2)`` on each path (shapely ``project``: the nearest point's arc
         length): ``arc``, ``lateral`` (signed, left positive), ``heading`` of the nearest segment, ``(B, K, M)``;
         with ``path``, ``points`` ``(B, 1, M, 2)`` on that path only (``(B, 1, M)``)."""
+        fits = points.shape[1] == (1 if path is not None else self.cum.shape[1])
+        if fits and points.shape[-2] and self.cum.shape[-1] > 1 and _kernels.takes("pdm_project", self.xyh, points):
+            B, Kp, M = points.shape[:3]
+            arc, d2, side, sdx, sdy = _pdm_kernels.project(self.xyh, self.cum, self.valid, points.expand(B, Kp, M, 2),
+                                                           0 if path is None else path)
+            dist = d2.sqrt()
+            return {"arc": arc, "lateral": torch.where(side >= 0, dist, -dist), "heading": torch.atan2(sdy, sdx)}
         if path is not None:
             k = slice(path, path + 1)
             return project_polyline(self.xyh[:, k, :, :2], self.cum[:, k], self.valid[:, k], points)
