@@ -5,8 +5,10 @@ scenario-steps per second, against the expert + iLQR baseline in the same run.
     .venv/bin/python benchmarks/bench_pdm.py --batch 256 --max-steps 20 --profile
     .venv/bin/python benchmarks/bench_pdm.py --batch 256 --max-steps 10 --stages     # CPU time per PDM stage
 
-The shipped scenes are repeated to fill B scenarios.  ``--max-steps N`` cuts every window to its first N planner
-steps (the same steps for both planners; throughput is per step, PDM's first-plan route search included).  A
+The shipped scenes are repeated to fill B scenarios; both planners first run untimed on 16 scenarios for 2 steps
+(imports and first-call costs: the metrics' first call alone took 1 to 3 CPU s, charged to the expert row before).
+``--max-steps N`` cuts every window to its first N planner steps (the same steps for both planners; throughput is
+per step, PDM's first-plan route search included).  A
 scenario-step is one 0.1 s planner step of one scenario inside its window.  Times are this process's CPU time
 (one thread: the compute time, steadier than wall time on a shared machine) and wall time; the planner's own
 time is measured around its ``plan`` calls, so "where the time goes" splits PDM from the rest of the loop, and
@@ -106,6 +108,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--profile", action="store_true", help="cProfile the PDM run and print the top functions")
     ap.add_argument("--stages", action="store_true", help="CPU time of PDM-Closed's stages (inclusive) in the PDM run")
+    ap.add_argument("--no-warmup", action="store_true", help="time the first runs too (imports, first-call costs)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     spent = time_stages() if args.stages else None
@@ -121,6 +124,13 @@ def main() -> None:
     steps = int(batch.sim_steps.sum())
     print(f"B = {args.batch} ({len(scenes)} shipped scenes repeated), {steps} scenario-steps, challenge {args.challenge}, "
           f"iLQR + DET + metrics, {args.threads} thread(s)")
+    if not args.no_warmup:  # imports, the metrics' and kernels' first-call costs: not the loop's
+        warm = collate([scenes[i % len(scenes)] for i in range(min(args.batch, len(scenes)))])
+        warm.sim_steps.clamp_(max=2)
+        for name in ("expert", "pdm-closed"):
+            run(warm, name, args.challenge)
+        if spent is not None:
+            spent.update({k: 0.0 for k in spent})
     rows = {}
     for name in ("expert", "pdm-closed"):
         if name == "pdm-closed" and args.profile:
