@@ -207,3 +207,26 @@ def test_project_kernel_equals_torch(last, monkeypatch):
         ref, got = _both(monkeypatch, lambda: paths.project(*args), "pdm_project")
         for key in ("arc", "lateral", "heading"):
             assert torch.equal(ref[key], got[key]), key
+
+
+def test_red_lights_holding_the_path_by_bounding_box_equal_every_vertex(monkeypatch):
+    """The red lights' test of the path vertices (proposals.Unroll._red_holds_path) on the vertices in each polygon's
+    bounding box equals the test of every vertex, at every plan of a closed loop where red lights are on the route."""
+    from nutruck.planning.pdm.proposals import Unroll
+
+    seen = {"red": 0, "held": 0}
+    orig = Unroll._red_holds_path
+
+    def both(self, dense=False):
+        got, ref = orig(self), orig(self, dense=True)
+        assert torch.equal(got, ref)
+        seen["red"] += int(self.fc.red_valid.sum())
+        seen["held"] += int(got.sum())
+        return got
+
+    monkeypatch.setattr(Unroll, "_red_holds_path", both)
+    scenes = load_scenarios()
+    for s in scenes:
+        s.sim_num_steps = min(s.sim_num_steps, 25)
+    simulate(collate(scenes), PLANNERS["pdm-closed"](), build_controller("ilqr"), challenge="reactive", vehicle="det")
+    assert seen["red"] > 0 and seen["held"] > 0  # not vacuous

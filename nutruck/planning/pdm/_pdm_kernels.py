@@ -1,14 +1,19 @@
-"""The C kernels of PDM-Closed's corridor test and box pairs on CPU (``nutruck/planning/pdm/pdm_kernels.c``).
+"""PDM-Closed's C kernels on CPU (``nutruck/planning/pdm/pdm_kernels.c``).
 
-They walk the dense tensors directly and are faithful transcriptions, bit for bit, of the torch code they replace:
-the candidate filter and :func:`.route.project_polyline` of :meth:`.proposals.Unroll._box_corridor_all` (whose
-``atan2`` / ``cos`` / ``sin`` stay in torch, on the kernel's list) and :func:`.scorer._pairs` followed by the first
-overlapping slot per (scenario, proposal, object) (the ``scatter_reduce`` "amin" of the scorer).  Only exact IEEE
-operations run in C, in torch's order (``torch.linalg.norm`` of a 2-vector in its fused form: the callers ask
-:func:`nutruck._kernels.takes` with ``norm2="fused"``).  Far entries are dropped by conservative bounds first
-(the chunks of 8 path segments' bounding boxes, the centres' bounding boxes over the slots), with margins far
-above rounding, so they only drop what the exact tests reject.  The callers use these wrappers where
-:func:`nutruck._kernels.takes` lets the kernels take the call, and run their torch code otherwise.
+They walk the dense tensors directly.  Faithful transcriptions, bit for bit, of the torch code they replace: the
+candidate filter and :func:`.route.project_polyline` of :meth:`.proposals.Unroll._box_corridor_all` (whose
+``atan2`` / ``cos`` / ``sin`` stay in torch, on the kernel's list; its lateral offset takes libm's square root,
+which torch's ``sqrt`` matches but for the last bit now and then: the offset only meets a threshold there), the
+leading-object search of :meth:`.proposals.Unroll.leaders`, :meth:`.route.Paths.project` (square root and
+``atan2`` in torch), :func:`.scorer._pairs` followed by the first overlapping slot per (scenario, proposal,
+object) (the ``scatter_reduce`` "amin" of the scorer) and the reduction of :func:`.scorer.ego_areas`.  Only exact
+IEEE operations run in them, in torch's order (``torch.linalg.norm`` of a 2-vector in its fused form: the callers
+ask :func:`nutruck._kernels.takes` with ``norm2="fused"``).  Far entries are dropped by conservative bounds first
+(the chunks of 8 path segments' bounding boxes, the centres' bounding boxes over the slots, the centre-distance
+bound of the leading-object search), with margins far above rounding, so they only drop what the exact tests
+reject.  Equal to rounding only: :func:`simulate` (the proposals' LQR fit and steps, libm's cos / sin / tan and the
+curvature fit by Cholesky).  The callers use these wrappers where :func:`nutruck._kernels.takes` lets the kernels
+take the call, and run their torch code otherwise.
 """
 
 from __future__ import annotations

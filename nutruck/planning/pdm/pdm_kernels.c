@@ -1,9 +1,12 @@
-/* PDM-Closed's corridor test and box pairs on CPU (wrappers: nutruck/planning/pdm/_pdm_kernels.py), walking the dense
- * tensors directly.  Faithful transcriptions, bit for bit, of the torch code they replace: the candidate filter and
+/* PDM-Closed's costly stages on CPU (wrappers: nutruck/planning/pdm/_pdm_kernels.py), walking the dense tensors
+ * directly.  Faithful transcriptions, bit for bit, of the torch code they replace: the candidate filter and
  * route.project_polyline of proposals.Unroll._box_corridor_all (the transcendental rest of its test stays in torch),
- * and scorer._pairs with the first overlapping slot per (b, n, o) (circle pre-check, then the separating-axis test of
- * nutruck/box_sat.h).  Only exact IEEE operations, in torch's order.  Far entries are dropped early by conservative
- * bounds with margins far above rounding, so they only drop what the exact tests reject.
+ * the leading-object search of proposals.Unroll.leaders, route.Paths.project (its square root in torch),
+ * scorer._pairs with the first overlapping slot per (b, n, o) (circle pre-check, then the separating-axis test of
+ * nutruck/box_sat.h) and the reduction of scorer.ego_areas.  Only exact IEEE operations, in torch's order.  Far
+ * entries are dropped early by conservative bounds with margins far above rounding, so they only drop what the exact
+ * tests reject.  pdm_simulate (the proposals' LQR fit and steps) is equal to its torch code to rounding only: libm's
+ * cos / sin / tan, the curvature fit by Cholesky.
  *
  * Exact IEEE flags (setup.py).  Written once for REAL; the end of the first part compiles it for float and double by
  * including this file again with REAL defined. */

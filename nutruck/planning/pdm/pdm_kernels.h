@@ -1,4 +1,4 @@
-/* nutruck/planning/pdm/pdm_kernels.c: PDM-Closed's two costliest searches on CPU, for one REAL (see
+/* nutruck/planning/pdm/pdm_kernels.c: PDM-Closed's costly stages on CPU, for one REAL (see
    nutruck/kernels.h); wrappers in nutruck/planning/pdm/_pdm_kernels.py. */
 
 /* the corridor test of the leading-agent search (proposals.Unroll._box_corridor_all), pass 1: every (b, k, o, s) of

@@ -81,13 +81,34 @@ class Unroll:
         s, d = pr["arc"].view(B, K, R, Q), pr["lateral"].view(B, K, R, Q)
         s0, s1, half = self.s0[..., None, None], self.s1[..., None, None], self.half[..., None, None]
         vert = (d.abs() <= half) & (s >= s0 - half) & (s <= s1 + half) & fc.red_point_valid[:, None]
-        # path vertices of the interval inside the polygon
+        return (vert.any(-1) | self._red_holds_path()) & fc.red_valid[:, None]
+
+    def _red_holds_path(self, dense: bool = False) -> torch.Tensor:
+        """``(B, K, R)`` whether a path vertex of the corridor's interval lies in the red light's polygon.  Only
+        the vertices in a polygon's bounding box (grown by 1 mm) are tested: outside it the even-odd test's
+        crossings pair up (its rule, not a reading of it), so the result is that of testing every vertex
+        (``dense``, the reference)."""
+        fc = self.fc
+        B, K = self.B, self.K
+        R = fc.red_valid.shape[1]
         cum = self.paths.cum
         pv = self.paths.valid & (cum >= self.s0[..., None]) & (cum <= self.s1[..., None])  # (B, K, P)
         P = cum.shape[-1]
-        inside = points_in_polygons(self.paths.xyh[..., :2].reshape(B, K * P, 2), fc.red_polygon, fc.red_point_valid)  # (B, K P, R)
-        inside = (inside.view(B, K, P, R) & pv[..., None]).any(2)
-        return (vert.any(-1) | inside) & fc.red_valid[:, None]
+        xy = self.paths.xyh[..., :2]
+        if dense:
+            inside = points_in_polygons(xy.reshape(B, K * P, 2), fc.red_polygon, fc.red_point_valid)  # (B, K P, R)
+            return (inside.view(B, K, P, R) & pv[..., None]).any(2)
+        poly, ok = fc.red_polygon, fc.red_point_valid  # (B, R, Q, 2), (B, R, Q)
+        inf = torch.full_like(poly, torch.inf)
+        lo = torch.where(ok[..., None], poly, inf).amin(2) - 1e-3  # (B, R, 2)
+        hi = torch.where(ok[..., None], poly, -inf).amax(2) + 1e-3
+        box = ((xy[..., None, :] >= lo[:, None, None]) & (xy[..., None, :] <= hi[:, None, None])).all(-1)  # (B, K, P, R)
+        b, k, i, r = (box & pv[..., None] & fc.red_valid[:, None, None]).nonzero(as_tuple=True)
+        out = torch.zeros(B, K, R, dtype=torch.bool, device=xy.device)
+        if b.numel():
+            hit = points_in_polygons(xy[b, k, i][:, None], poly[b, r][:, None], ok[b, r][:, None])[:, 0, 0]
+            out[b[hit], k[hit], r[hit]] = True
+        return out
 
     def _box_corridor(self, sample: int) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, K, O)`` objects at ``sample`` meeting each path's corridor, and their centres' progress."""
