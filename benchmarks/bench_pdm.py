@@ -51,6 +51,7 @@ class Timed(TrajectoryPlanner):
 STAGES = (  # (module, attribute, label) of PDM-Closed's stages, timed by --stages
     ("planner", "PDMClosedPlanner._init", "route and centreline (first plan)"),
     ("planner", "build_forecast", "forecast"),
+    ("proposals", "Unroll._red_corridor", "red lights' corridor (once per plan)"),
     ("proposals", "Unroll.leaders", "leading-agent search"),
     ("proposals", "Unroll._box_corridor_all", "  of which the corridor test"),
     ("proposals", "Unroll.idm", "IDM steps and path interpolation"),
