@@ -98,3 +98,135 @@ def test_ego_areas_on_the_lanes_near_equal_every_lane(last):
     for r, g in zip(ref, got):
         assert bool(r.any()) and bool((~r).any())  # not vacuous
         assert torch.equal(r, g)
+
+
+def test_leaders_kernel_equals_torch(last, monkeypatch):
+    """The leading-object search in C (pdm_leaders) against the torch code: the same leaders, bit for bit, for all
+    15 proposals at every search step of the unroll, and for one proposal per scenario (the chosen one's tail)."""
+    un = last[0]["unroll"]
+    B, N = un.B, un.K * un.Np
+    M = un.p.proposal_poses
+
+    def unroll(rows, t0, t1):
+        un.lead.zero_()
+        un.run(t0, t1, rows)
+        return un.lead.clone(), un.poses.clone()
+
+    for rows, t0, t1 in ((torch.arange(N)[None].expand(B, N), 1, M), (last[0]["best"][:, None], M + 1, un.p.trajectory_poses)):
+        (ref_l, ref_p), (got_l, got_p) = _both(monkeypatch, lambda: unroll(rows, t0, t1), "pdm_leaders")
+        has = ref_l[..., 2] == 0  # an object ahead (rear length 0), not the free road
+        assert int(has.sum()) > 100 and bool((~has).any())  # not vacuous
+        assert torch.equal(ref_l, got_l) and torch.equal(ref_p, got_p)
+
+
+def _simulate_inputs(seed: int, B: int = 24, N: int = 15, M1: int = 41):
+    g = torch.Generator().manual_seed(seed)
+    f64 = dict(dtype=torch.float64)
+    steps = torch.rand(B, N, M1, 3, generator=g, **f64) * torch.tensor([1.5, 0.3, 0.08], **f64)
+    steps[..., 2] -= 0.04
+    poses = torch.cumsum(steps, 2)
+    poses[..., 2] = poses[..., 2] + 3.0  # headings across the +-pi seam
+    speed_steer_accel = torch.rand(B, 3, generator=g, **f64) * torch.tensor([8.0, 0.4, 2.0], **f64) - torch.tensor([0, 0.2, 1.0], **f64)
+    state0 = torch.cat([poses[:, 0, 0, :3], speed_steer_accel], -1)
+    poses[:3] = poses[:3, :, :1]  # standing proposals (every pose the same), from rest and from a roll
+    state0[:2, 3:] = 0
+    poses[3, :, :, :2] = poses[3, :, :1, :2] + torch.linspace(0, 1e-3, M1, **f64)[:, None]  # creeping: a near-singular fit
+    return poses, state0
+
+
+@pytest.mark.parametrize("vehicle", ["car", "det"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_simulate_kernel_equals_torch(vehicle, seed):
+    """The proposals' simulation in C (pdm_simulate: profile fit, LQR and bicycle steps) against the torch code, on
+    random proposals with standing, creeping and seam-crossing ones: equal to rounding (libm's transcendental
+    functions, the curvature fit by Cholesky on its normal equations in closed form)."""
+    from nutruck.control.config import controller_params
+    from nutruck.control.lqr import LQRParams
+    from nutruck.planning.pdm.simulation import simulate as sim
+    from nutruck.vehicle.bicycle import KinematicBicycle
+    from nutruck.vehicle.params import BicycleParams
+
+    lqr = controller_params("lqr", LQRParams)
+    model = KinematicBicycle(BicycleParams() if vehicle == "car" else BicycleParams.for_det())
+    poses, state0 = _simulate_inputs(seed)
+    ref = sim(poses, state0, model, lqr, fast=False)
+    before = _kernels.taken()["pdm_simulate"]
+    got = sim(poses, state0, model, lqr)
+    assert _kernels.taken()["pdm_simulate"] > before
+    assert got.shape == ref.shape and bool(torch.isfinite(ref).all())
+    assert float((got - ref).abs().max()) < 1e-9
+    assert bool((got[:2, :, :, 3].abs() < 1e-12).all())  # standing from rest stays put
+
+
+def test_simulate_kernel_profiles_equal_torch_loop():
+    """With the torch fit's profiles passed in, the C steps alone equal the torch loop to rounding."""
+    from nutruck.control.config import controller_params
+    from nutruck.control.lqr import LQRParams, fit_profiles
+    from nutruck.planning.pdm import _pdm_kernels
+    from nutruck.planning.pdm.simulation import simulate as sim
+    from nutruck.vehicle.bicycle import KinematicBicycle
+
+    lqr = controller_params("lqr", LQRParams)
+    model = KinematicBicycle()
+    poses, state0 = _simulate_inputs(2)
+    B, N, M1, _ = poses.shape
+    flat = poses.reshape(B * N, M1, 3)
+    v, k = fit_profiles(flat, lqr)
+    state = state0[:, None].expand(B, N, 6).reshape(B * N, 6)
+    got = _pdm_kernels.simulate(flat, state, lqr, model.params, True, v_prof=v, k_prof=k).view(B, N, M1, 6)
+    ref = sim(poses, state0, model, lqr, fast=False)
+    assert float((got - ref).abs().max()) < 1e-11
+
+
+def test_areas_kernel_equals_torch(last, monkeypatch):
+    """The ego areas' reduction in C (pdm_areas) against the torch code, on the last plan's simulated states."""
+    pl, batch = last
+    states = pl["states"]
+    B, N, T1, _ = states.shape
+    h = states[..., 2]
+    center = states[..., :2] + 1.4 * unit(h)
+    corners = box_corners(center, h, torch.full((B, N, T1), 5.2, dtype=h.dtype), torch.full((B, N, T1), 2.3, dtype=h.dtype))
+    route = batch.lane_on_route & batch.lane_valid
+    ref, got = _both(monkeypatch, lambda: scorer.ego_areas(center, corners, batch, route), "pdm_areas")
+    for r, g in zip(ref, got):
+        assert bool(r.any()) and bool((~r).any())  # not vacuous
+        assert torch.equal(r, g)
+
+
+def test_project_kernel_equals_torch(last, monkeypatch):
+    """The path projection in C (pdm_project) against route.project_polyline, bit for bit: the proposals' ends on
+    the centreline and random points (near, far, beyond the ends) on every path."""
+    un = last[0]["unroll"]
+    paths = un.paths
+    B, K = paths.length.shape
+    g = torch.Generator().manual_seed(0)
+    pick = paths.xyh[..., :2].gather(2, torch.randint(0, paths.xyh.shape[2], (B, K, 12, 1), generator=g).expand(B, K, 12, 2))
+    pts = pick + torch.randn(B, K, 12, 2, generator=g, dtype=pick.dtype) * torch.tensor([0.5, 5.0, 60.0]).repeat(4)[None, None, :, None]
+    ends = un.poses[:, :, [0, -1], :2].reshape(B, 1, -1, 2)
+    for args in ((pts,), (ends, 0), (pts[:, 2:3], 2)):
+        ref, got = _both(monkeypatch, lambda: paths.project(*args), "pdm_project")
+        for key in ("arc", "lateral", "heading"):
+            assert torch.equal(ref[key], got[key]), key
+
+
+def test_red_lights_holding_the_path_by_bounding_box_equal_every_vertex(monkeypatch):
+    """The red lights' test of the path vertices (proposals.Unroll._red_holds_path) on the vertices in each polygon's
+    bounding box equals the test of every vertex, at every plan of a closed loop where red lights are on the route."""
+    from nutruck.planning.pdm.proposals import Unroll
+
+    seen = {"red": 0, "held": 0}
+    orig = Unroll._red_holds_path
+
+    def both(self, dense=False):
+        got, ref = orig(self), orig(self, dense=True)
+        assert torch.equal(got, ref)
+        seen["red"] += int(self.fc.red_valid.sum())
+        seen["held"] += int(got.sum())
+        return got
+
+    monkeypatch.setattr(Unroll, "_red_holds_path", both)
+    scenes = load_scenarios()
+    for s in scenes:
+        s.sim_num_steps = min(s.sim_num_steps, 25)
+    simulate(collate(scenes), PLANNERS["pdm-closed"](), build_controller("ilqr"), challenge="reactive", vehicle="det")
+    assert seen["red"] > 0 and seen["held"] > 0  # not vacuous

@@ -1,14 +1,19 @@
-"""The C kernels of PDM-Closed's corridor test and box pairs on CPU (``nutruck/planning/pdm/pdm_kernels.c``).
+"""PDM-Closed's C kernels on CPU (``nutruck/planning/pdm/pdm_kernels.c``).
 
-They walk the dense tensors directly and are faithful transcriptions, bit for bit, of the torch code they replace:
-the candidate filter and :func:`.route.project_polyline` of :meth:`.proposals.Unroll._box_corridor_all` (whose
-``atan2`` / ``cos`` / ``sin`` stay in torch, on the kernel's list) and :func:`.scorer._pairs` followed by the first
-overlapping slot per (scenario, proposal, object) (the ``scatter_reduce`` "amin" of the scorer).  Only exact IEEE
-operations run in C, in torch's order (``torch.linalg.norm`` of a 2-vector in its fused form: the callers ask
-:func:`nutruck._kernels.takes` with ``norm2="fused"``).  Far entries are dropped by conservative bounds first
-(the chunks of 8 path segments' bounding boxes, the centres' bounding boxes over the slots), with margins far
-above rounding, so they only drop what the exact tests reject.  The callers use these wrappers where
-:func:`nutruck._kernels.takes` lets the kernels take the call, and run their torch code otherwise.
+They walk the dense tensors directly.  Faithful transcriptions, bit for bit, of the torch code they replace: the
+candidate filter and :func:`.route.project_polyline` of :meth:`.proposals.Unroll._box_corridor_all` (whose
+``atan2`` / ``cos`` / ``sin`` stay in torch, on the kernel's list; its lateral offset takes libm's square root,
+which torch's ``sqrt`` matches but for the last bit now and then: the offset only meets a threshold there), the
+leading-object search of :meth:`.proposals.Unroll.leaders`, :meth:`.route.Paths.project` (square root and
+``atan2`` in torch), :func:`.scorer._pairs` followed by the first overlapping slot per (scenario, proposal,
+object) (the ``scatter_reduce`` "amin" of the scorer) and the reduction of :func:`.scorer.ego_areas`.  Only exact
+IEEE operations run in them, in torch's order (``torch.linalg.norm`` of a 2-vector in its fused form: the callers
+ask :func:`nutruck._kernels.takes` with ``norm2="fused"``).  Far entries are dropped by conservative bounds first
+(the chunks of 8 path segments' bounding boxes, the centres' bounding boxes over the slots, the centre-distance
+bound of the leading-object search), with margins far above rounding, so they only drop what the exact tests
+reject.  Equal to rounding only: :func:`simulate` (the proposals' LQR fit and steps, libm's cos / sin / tan and the
+curvature fit by Cholesky).  The callers use these wrappers where :func:`nutruck._kernels.takes` lets the kernels
+take the call, and run their torch code otherwise.
 """
 
 from __future__ import annotations
@@ -71,3 +76,86 @@ def pairs(ego_c: torch.Tensor, ego_xy: torch.Tensor, obj_c: torch.Tensor, obj_xy
     fn = variant("pdm_pairs", dt)
     parallel(lambda lo, hi: fn(args, lo, hi), B, _MIN_ROWS_PER_THREAD)
     return first
+
+
+def leaders(path: torch.Tensor, prog: torch.Tensor, center: torch.Tensor, ego_c: torch.Tensor, ego_r: torch.Tensor,
+            inside: torch.Tensor, s: torch.Tensor, sample: int, obj_xy: torch.Tensor, obj_c: torch.Tensor,
+            obj_r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The leading object of each proposal row (:meth:`.proposals.Unroll.leaders`, objects only): rows on paths
+    ``path`` ``(B, n)`` at progress ``prog`` ``(B, n)``, ego box centres ``center`` ``(B, n, 2)`` and corners
+    ``ego_c`` ``(B, n, 4, 2)``, half diagonal ``ego_r`` ``(B,)``; the corridor test ``inside`` (bool) and the
+    centres' progress ``s`` ``(B, K, O, S)``, read at ``sample``; the forecast ``obj_xy`` ``(B, O, S, 2)``,
+    ``obj_c`` ``(B, O, S, 4, 2)``, half diagonals ``obj_r`` ``(B, O)``.  Returns the least box distance ``(B, n)``
+    (inf without a candidate) and the first object with it (long, 0 without)."""
+    B, n = prog.shape
+    K, O, S = inside.shape[1], inside.shape[2], inside.shape[3]
+    dt = prog.dtype
+    path = path.to(torch.long).contiguous()
+    prog, center, ego_c, ego_r, s, obj_xy, obj_c, obj_r = (
+        t.contiguous() for t in (prog, center, ego_c, ego_r, s, obj_xy, obj_c, obj_r))
+    in8 = inside.contiguous().view(torch.uint8)
+    dmin = torch.empty(B, n, dtype=dt)
+    arg = torch.empty(B, n, dtype=torch.long)
+    args = struct(ctype("pdm_leaders_args", dt), K=K, n=n, O=O, S=S, sample=sample, path=ptr(path), prog=ptr(prog),
+                  center=ptr(center), ego_c=ptr(ego_c), ego_r=ptr(ego_r), inside=ptr(in8), s=ptr(s), obj_xy=ptr(obj_xy),
+                  obj_c=ptr(obj_c), obj_r=ptr(obj_r), dmin=ptr(dmin), arg=ptr(arg))
+    fn = variant("pdm_leaders", dt)
+    parallel(lambda lo, hi: fn(args, lo, hi), B, _MIN_ROWS_PER_THREAD)
+    return dmin, arg
+
+
+def simulate(poses: torch.Tensor, state0: torch.Tensor, lqr, bicycle, wrap_heading: bool, v_prof: torch.Tensor | None = None,
+             k_prof: torch.Tensor | None = None, minv: torch.Tensor | None = None) -> torch.Tensor:
+    """States ``(R, M + 1, 6)`` of :func:`.simulation.simulate`: rear-axle ``poses`` ``(R, M + 1, 3)``, ``state0``
+    ``(R, 6)``; ``lqr`` the :class:`~nutruck.control.lqr.LQRParams`, ``bicycle`` the
+    :class:`~nutruck.vehicle.params.BicycleParams`.  The profiles ``v_prof``, ``k_prof`` ``(R, M)`` fitted by
+    :func:`~nutruck.control.lqr.fit_profiles`, or fitted in C (to rounding) with ``minv`` ``(M, M)``, the speed fit's
+    inverse."""
+    R, M1, _ = poses.shape
+    dt = poses.dtype
+    poses, state0 = poses.contiguous(), state0.contiguous()
+    v_prof, k_prof, minv = (t.contiguous() if t is not None else None for t in (v_prof, k_prof, minv))
+    if (minv is None) == (v_prof is None or k_prof is None):
+        raise ValueError("pdm simulate: pass either the fitted profiles or minv")
+    states = torch.empty(R, M1, 6, dtype=dt)
+    args = struct(ctype("pdm_simulate_args", dt), M=M1 - 1, H=lqr.tracking_horizon, wrap=int(wrap_heading), poses=ptr(poses),
+                  v_prof=ptr(v_prof), k_prof=ptr(k_prof), minv=ptr(minv), cr_pen=lqr.curvature_rate_penalty,
+                  init_pen=lqr.initial_curvature_penalty, state0=ptr(state0), states=ptr(states), dt=lqr.discretization_time,
+                  q_lon=lqr.q_longitudinal, r_lon=lqr.r_longitudinal, q_lat=list(lqr.q_lateral), r_lat=lqr.r_lateral,
+                  stop_v=lqr.stopping_velocity, stop_gain=lqr.stopping_proportional_gain, wheelbase=lqr.wheelbase,
+                  bdt=lqr.discretization_time, tau_accel=bicycle.accel_time_constant, tau_steer=bicycle.steering_time_constant,
+                  bike_wheelbase=bicycle.wheelbase, max_steer=bicycle.max_steering_angle)
+    fn = variant("pdm_simulate", dt)
+    parallel(lambda lo, hi: fn(args, lo, hi), R, 64)
+    return states
+
+
+def areas(inside: torch.Tensor, ok: torch.Tensor, route: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """MULTIPLE_LANES, NON_DRIVABLE, ONCOMING ``(B, n)`` of :func:`.scorer.ego_areas` from ``inside`` ``(B, n, 5, L)``
+    bool (the 4 corners and the centre of each state in the L lanes), ``ok`` ``(B, L)`` the lanes that exist and
+    ``route`` ``(B, L)`` the route lanes."""
+    B, n, _, L = inside.shape
+    in8, ok8, rt8 = (t.contiguous().view(torch.uint8) for t in (inside, ok, route))
+    out = [torch.empty(B, n, dtype=torch.bool) for _ in range(3)]
+    args = struct(ctype("pdm_areas_args", torch.float64), T=n, L=L, inside=ptr(in8), ok=ptr(ok8), route=ptr(rt8),
+                  multiple=ptr(out[0]), nondrivable=ptr(out[1]), oncoming=ptr(out[2]))
+    fn = variant("pdm_areas", torch.float64)
+    parallel(lambda lo, hi: fn(args, lo, hi), B * n, 4096)
+    return tuple(out)
+
+
+def project(xyh: torch.Tensor, cum: torch.Tensor, valid: torch.Tensor, points: torch.Tensor, k0: int) -> tuple[torch.Tensor, ...]:
+    """:meth:`.route.Paths.project` of ``points`` ``(B, Kp, M, 2)`` on the paths ``k0 .. k0 + Kp - 1`` of ``xyh``
+    ``(B, K, P, 3)``, ``cum``, ``valid`` ``(B, K, P)``: ``arc``, the squared distance, the side (the lateral's sign)
+    and the nearest segment's ``dx``, ``dy`` ``(B, Kp, M)``."""
+    B, K, P = cum.shape
+    Kp, M = points.shape[1], points.shape[2]
+    dt = xyh.dtype
+    xyh, cum, points = xyh.contiguous(), cum.contiguous(), points.contiguous()
+    v8 = valid.contiguous().view(torch.uint8)
+    out = [torch.empty(B, Kp, M, dtype=dt) for _ in range(5)]
+    args = struct(ctype("pdm_project_args", dt), K=K, k0=k0, Kp=Kp, P=P, M=M, xyh=ptr(xyh), cum=ptr(cum), valid=ptr(v8),
+                  points=ptr(points), arc=ptr(out[0]), dist2=ptr(out[1]), side=ptr(out[2]), sdx=ptr(out[3]), sdy=ptr(out[4]))
+    fn = variant("pdm_project", dt)
+    parallel(lambda lo, hi: fn(args, lo, hi), B, _MIN_ROWS_PER_THREAD)
+    return tuple(out)

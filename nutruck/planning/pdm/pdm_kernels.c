@@ -1,9 +1,12 @@
-/* PDM-Closed's corridor test and box pairs on CPU (wrappers: nutruck/planning/pdm/_pdm_kernels.py), walking the dense
- * tensors directly.  Faithful transcriptions, bit for bit, of the torch code they replace: the candidate filter and
+/* PDM-Closed's costly stages on CPU (wrappers: nutruck/planning/pdm/_pdm_kernels.py), walking the dense tensors
+ * directly.  Faithful transcriptions, bit for bit, of the torch code they replace: the candidate filter and
  * route.project_polyline of proposals.Unroll._box_corridor_all (the transcendental rest of its test stays in torch),
- * and scorer._pairs with the first overlapping slot per (b, n, o) (circle pre-check, then the separating-axis test of
- * nutruck/box_sat.h).  Only exact IEEE operations, in torch's order.  Far entries are dropped early by conservative
- * bounds with margins far above rounding, so they only drop what the exact tests reject.
+ * the leading-object search of proposals.Unroll.leaders, route.Paths.project (its square root in torch),
+ * scorer._pairs with the first overlapping slot per (b, n, o) (circle pre-check, then the separating-axis test of
+ * nutruck/box_sat.h) and the reduction of scorer.ego_areas.  Only exact IEEE operations, in torch's order.  Far
+ * entries are dropped early by conservative bounds with margins far above rounding, so they only drop what the exact
+ * tests reject.  pdm_simulate (the proposals' LQR fit and steps) is equal to its torch code to rounding only: libm's
+ * cos / sin / tan, the curvature fit by Cholesky.
  *
  * Exact IEEE flags (setup.py).  Written once for REAL; the end of the first part compiles it for float and double by
  * including this file again with REAL defined. */
@@ -204,6 +207,305 @@ void KN(pdm_pairs)(const KN(pdm_pairs_args) *a, int64_t b0, int64_t b1) {
     }
   }
   free(obox);
+}
+
+/* geometry.point_segment_distance: |p - (a + t d)|, d = b - a, t = clamp((p - a).d / max(d.d, 1e-18), 0, 1) */
+static inline REAL KN(pdm_point_segment)(REAL px, REAL py, REAL ax, REAL ay, REAL bx, REAL by) {
+  const REAL dx = bx - ax, dy = by - ay;
+  REAL dd = dx * dx + dy * dy;
+  dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
+  REAL t = ((px - ax) * dx + (py - ay) * dy) / dd;
+  t = t < 0 ? 0 : (t > 1 ? 1 : t);
+  return KN(bk_norm2)(px - (ax + t * dx), py - (ay + t * dy));
+}
+
+/* geometry.polygons_distance of two boxes (every corner of each against every edge of the other, the ring closed
+   by torch.roll), 0 where they overlap */
+static inline REAL KN(pdm_box_distance)(const REAL *a, const REAL *b) {
+  if (KN(bk_overlap)(a, b)) return 0;
+  REAL m = INFINITY;
+  for (int i = 0; i < 4; i++)
+    for (int j = 0; j < 4; j++) {
+      const int k = (j + 1) & 3;
+      const REAL dab = KN(pdm_point_segment)(a[2 * i], a[2 * i + 1], b[2 * j], b[2 * j + 1], b[2 * k], b[2 * k + 1]);
+      const REAL dba = KN(pdm_point_segment)(b[2 * i], b[2 * i + 1], a[2 * j], a[2 * j + 1], a[2 * k], a[2 * k + 1]);
+      m = dab < m ? dab : m;
+      m = dba < m ? dba : m;
+    }
+  return m;
+}
+
+void KN(pdm_leaders)(const KN(pdm_leaders_args) *a, int64_t b0, int64_t b1) {
+  const long K = a->K, n = a->n, O = a->O, S = a->S, s0 = a->sample;
+  REAL *dc = (REAL *)malloc(sizeof(REAL) * (size_t)(O + 1));
+  uint8_t *cand = (uint8_t *)malloc((size_t)(O + 1));
+  for (long b = b0; b < b1; b++)
+    for (long r = 0; r < n; r++) {
+      const long br = b * n + r, k = a->path[br];
+      const REAL prog = a->prog[br], cx = a->center[2 * br], cy = a->center[2 * br + 1];
+      /* the candidates: in the corridor at this sample, the centre's progress ahead; the least centre distance */
+      REAL upper = INFINITY;
+      for (long o = 0; o < O; o++) {
+        const long e = ((b * K + k) * O + o) * S + s0;
+        cand[o] = a->inside[e] && a->s[e] > prog;
+        if (!cand[o]) continue;
+        const REAL *oc = a->obj_xy + ((b * O + o) * S + s0) * 2;
+        dc[o] = KN(bk_norm2)(cx - oc[0], cy - oc[1]);
+        upper = dc[o] < upper ? dc[o] : upper;
+      }
+      /* the box distance of those that can beat the nearest centre (a lower bound: centre distance less both half
+         diagonals); the first least one */
+      const REAL bound = upper * (REAL)(1 + 1e-9) + (REAL)1e-6;
+      REAL best = INFINITY;
+      long arg = 0;
+      for (long o = 0; o < O; o++) {
+        if (!cand[o] || !(dc[o] - (a->ego_r[b] + a->obj_r[b * O + o]) <= bound)) continue;
+        const REAL d = KN(pdm_box_distance)(a->ego_c + br * 8, a->obj_c + ((b * O + o) * S + s0) * 8);
+        if (d < best) { best = d; arg = o; }
+      }
+      a->dmin[br] = best;
+      a->arg[br] = arg;
+    }
+  free(dc);
+  free(cand);
+}
+
+/* geometry.wrap_angle: torch.remainder(a + pi, 2 pi) - pi (fmod, moved to the divisor's sign) */
+static inline REAL KN(pdm_wrap)(REAL a) {
+  const REAL two_pi = (REAL)(2 * M_PI);
+  REAL m = MATH(fmod)(a + (REAL)M_PI, two_pi);
+  if (m != 0 && (m < 0)) m += two_pi;
+  return m - (REAL)M_PI;
+}
+
+/* control.lqr.fit_profiles for one proposal: poses (M + 1, 3) -> v (M), kappa (M).  The speed fit through the
+   shared inverse minv (M, M); the curvature fit's normal equations in closed form (A = diag(v) times a fixed
+   lower-triangular pattern, so A'A and A'y are suffix sums) solved by Cholesky; w: 3 M + M * M scratch */
+static void KN(pdm_fit)(const REAL *pose, long M, REAL dt, const REAL *minv, REAL cr_pen, REAL init_pen, REAL *v,
+                        REAL *kappa, REAL *w) {
+  REAL *proj = w, *dpsi = w + M, *x = w + 2 * M, *G = w + 3 * M;
+  for (long i = 0; i < M; i++) {
+    const REAL *p0 = pose + 3 * i, *p1 = p0 + 3;
+    proj[i] = MATH(cos)(p0[2]) * (p1[0] - p0[0]) + MATH(sin)(p0[2]) * (p1[1] - p0[1]);
+    dpsi[i] = KN(pdm_wrap)(p1[2] - p0[2]);
+  }
+  /* A'y of the speed fit: column 0 every displacement (dt), column j >= 1 those k >= j (dt^2) */
+  REAL tail = 0;
+  for (long j = M - 1; j >= 0; j--) {
+    tail += proj[j];
+    x[j] = j ? tail * dt * dt : tail * dt;
+  }
+  for (long i = 0; i < M; i++) {
+    REAL acc = 0;
+    for (long j = 0; j < M; j++) acc += minv[i * M + j] * x[j];
+    proj[i] = acc; /* the solution: v0, then the accelerations */
+  }
+  v[0] = proj[0];
+  REAL cum = 0;
+  for (long k = 1; k < M; k++) {
+    cum += proj[k] * dt;
+    v[k] = proj[0] + cum;
+  }
+  /* the curvature fit: rows i, column 0 = v_i dt, columns 1..i = v_i dt^2 (i >= 1) */
+  REAL s00 = 0, r0 = 0, s0k = 0, skk = 0, rk = 0;
+  for (long i = M - 1; i >= 0; i--) {
+    const REAL c0 = v[i] * dt, c1 = i ? v[i] * dt * dt : 0;
+    s00 += c0 * c0;
+    r0 += c0 * dpsi[i];
+    if (i == 0) break;
+    s0k += c0 * c1;
+    skk += c1 * c1;
+    rk += c1 * dpsi[i];
+    G[i] = s0k;          /* G[0][i] */
+    G[i * M + i] = skk;  /* G[i][i] before the penalty; G[j][k] = G[max][max] */
+    x[i] = rk;
+  }
+  G[0] = s00 + init_pen;
+  x[0] = r0;
+  for (long j = 1; j < M; j++) {
+    G[j * M] = G[j];
+    for (long k = 1; k < j; k++) G[j * M + k] = G[k * M + j] = G[j * M + j];
+  }
+  for (long j = 1; j < M; j++) G[j * M + j] += cr_pen;
+  /* Cholesky, lower triangle in place, then the two triangular solves */
+  for (long j = 0; j < M; j++) {
+    REAL d = G[j * M + j];
+    for (long k = 0; k < j; k++) d -= G[j * M + k] * G[j * M + k];
+    d = MATH(sqrt)(d);
+    G[j * M + j] = d;
+    for (long i = j + 1; i < M; i++) {
+      REAL e = G[i * M + j];
+      for (long k = 0; k < j; k++) e -= G[i * M + k] * G[j * M + k];
+      G[i * M + j] = e / d;
+    }
+  }
+  for (long i = 0; i < M; i++) {
+    REAL e = x[i];
+    for (long k = 0; k < i; k++) e -= G[i * M + k] * x[k];
+    x[i] = e / G[i * M + i];
+  }
+  for (long i = M - 1; i >= 0; i--) {
+    REAL e = x[i];
+    for (long k = i + 1; k < M; k++) e -= G[k * M + i] * x[k];
+    x[i] = e / G[i * M + i];
+  }
+  kappa[0] = x[0];
+  cum = 0;
+  for (long k = 1; k < M; k++) {
+    cum += x[k] * dt;
+    kappa[k] = x[0] + cum;
+  }
+}
+
+void KN(pdm_simulate)(const KN(pdm_simulate_args) *a, int64_t r0, int64_t r1) {
+  const long M = a->M, H = a->H, M1 = M + 1;
+  const REAL dt = a->dt, Bl = (REAL)H * dt;
+  const REAL lon = -(Bl * a->q_lon / (Bl * a->q_lon * Bl + a->r_lon));
+  const REAL c_acc = a->bdt / (a->bdt + a->tau_accel), c_steer = a->bdt / (a->bdt + a->tau_steer);
+  const REAL q0 = a->q_lat[0], q1 = a->q_lat[1], q2 = a->q_lat[2];
+  const REAL b_delta = (REAL)H * dt;
+  REAL *w = (REAL *)malloc(sizeof(REAL) * 8 * (size_t)(H + 1));
+  REAL *vs = w, *ak = w + (H + 1), *bk = w + 2 * (H + 1), *ck = w + 3 * (H + 1), *kap = w + 4 * (H + 1);
+  REAL *fit = a->minv ? (REAL *)malloc(sizeof(REAL) * (size_t)(5 * M + M * M)) : NULL;
+  for (long r = r0; r < r1; r++) {
+    const REAL *pose = a->poses + r * M1 * 3, *vp = a->v_prof + r * M, *kp = a->k_prof + r * M;
+    if (fit) {
+      KN(pdm_fit)(pose, M, dt, a->minv, a->cr_pen, a->init_pen, fit, fit + M, fit + 2 * M);
+      vp = fit;
+      kp = fit + M;
+    }
+    REAL *out = a->states + r * M1 * 6;
+    REAL st[6];
+    for (int j = 0; j < 6; j++) st[j] = out[j] = a->state0[r * 6 + j];
+    for (long i = 0; i < M; i++) {
+      /* control.lqr.lqr_feedback */
+      const long ref_idx = i + H < M - 1 ? i + H : M - 1;
+      const REAL v_ref = vp[ref_idx];
+      for (long k = 0; k < H; k++) kap[k] = kp[i + k < ref_idx ? i + k : ref_idx];
+      const REAL *ref = pose + i * 3;
+      const REAL dx = st[0] - ref[0], dy = st[1] - ref[1];
+      const REAL e_lat = -dx * MATH(sin)(ref[2]) + dy * MATH(cos)(ref[2]);
+      const REAL e_psi = KN(pdm_wrap)(st[2] - ref[2]);
+      const REAL v0 = st[3], delta = st[4];
+      const int stop = v_ref <= a->stop_v && v0 <= a->stop_v;
+      REAL accel = lon * (v0 - v_ref);
+      REAL sa = 0, sab = 0, sac = 0, sb = 0, sc = 0, sap = 0, sbk = 0, cb = 0, cc = 0, cp = 0;
+      for (long k = 0; k < H; k++) {
+        vs[k] = v0 + accel * dt * (REAL)k;
+        ak[k] = vs[k] * dt;
+        bk[k] = vs[k] * dt / a->wheelbase;
+        ck[k] = -vs[k] * kap[k] * dt;
+        const REAL kdt = dt * (REAL)k;
+        /* exclusive cumulative sums (cumsum - x, as torch) */
+        cb += bk[k];
+        cc += ck[k];
+        const REAL bkdt = bk[k] * kdt;
+        cp += bkdt;
+        const REAL Bk = cb - bk[k], Ck = cc - ck[k], Pk = cp - bkdt;
+        sa += ak[k];
+        sab += ak[k] * Bk;
+        sac += ak[k] * Ck;
+        sb += bk[k];
+        sc += ck[k];
+        sap += ak[k] * Pk;
+        sbk += bkdt;
+      }
+      const REAL err_lat = e_lat + e_psi * sa + delta * sab + sac;
+      const REAL err_psi = KN(pdm_wrap)(e_psi + delta * sb + sc);
+      const REAL err_delta = KN(pdm_wrap)(delta);
+      const REAL b_lat = sap, b_psi = sbk;
+      const REAL gain = q0 * b_lat * b_lat + q1 * b_psi * b_psi + q2 * b_delta * b_delta + a->r_lat;
+      REAL rate = -(q0 * b_lat * err_lat + q1 * b_psi * err_psi + q2 * b_delta * err_delta) / gain;
+      if (stop) {
+        accel = -a->stop_gain * (v0 - v_ref);
+        rate = 0;
+      }
+      /* vehicle.bicycle.KinematicBicycle.step */
+      const REAL bdt = a->bdt;
+      const REAL x = st[0], y = st[1], psi = st[2], v = st[3], d = st[4], acc = st[5];
+      const REAL a_new = acc + c_acc * (accel - acc);
+      const REAL d_ideal = d + bdt * rate;
+      const REAL d_lag = d + c_steer * (d_ideal - d);
+      const REAL rt = (d_lag - d) / bdt;
+      st[0] = x + v * MATH(cos)(psi) * bdt;
+      st[1] = y + v * MATH(sin)(psi) * bdt;
+      st[2] = psi + v * MATH(tan)(d) / a->bike_wheelbase * bdt;
+      if (a->wrap) st[2] = KN(pdm_wrap)(st[2]);
+      st[3] = v + a_new * bdt;
+      REAL dn = d + rt * bdt;
+      st[4] = dn < -a->max_steer ? -a->max_steer : (dn > a->max_steer ? a->max_steer : dn);
+      st[5] = a_new;
+      for (int j = 0; j < 6; j++) out[(i + 1) * 6 + j] = st[j];
+    }
+  }
+  free(w);
+  free(fit);
+}
+
+void KN(pdm_areas)(const KN(pdm_areas_args) *a, int64_t r0, int64_t r1) {
+  const long T = a->T, L = a->L;
+  for (long r = r0; r < r1; r++) {
+    const long b = r / T;
+    const uint8_t *in = a->inside + r * 5 * L, *ok = a->ok + b * L, *route = a->route + b * L;
+    int lanes = 0, all4 = 0, onroute = 0, held[4] = {0, 0, 0, 0};
+    for (long l = 0; l < L; l++) {
+      if (!ok[l]) continue;
+      const int c0 = in[l] != 0, c1 = in[L + l] != 0, c2 = in[2 * L + l] != 0, c3 = in[3 * L + l] != 0;
+      lanes += c0 | c1 | c2 | c3;
+      all4 |= c0 & c1 & c2 & c3;
+      held[0] |= c0;
+      held[1] |= c1;
+      held[2] |= c2;
+      held[3] |= c3;
+      onroute |= in[4 * L + l] && route[l];
+    }
+    a->multiple[r] = lanes > 1 && !all4;
+    a->nondrivable[r] = !(held[0] && held[1] && held[2] && held[3]);
+    a->oncoming[r] = !onroute;
+  }
+}
+
+void KN(pdm_project)(const KN(pdm_project_args) *a, int64_t b0, int64_t b1) {
+  const long K = a->K, Kp = a->Kp, P = a->P, M = a->M;
+  for (long b = b0; b < b1; b++)
+    for (long kp = 0; kp < Kp; kp++) {
+      const long bk = b * K + a->k0 + kp, bq = b * Kp + kp;
+      const REAL *xyh = a->xyh + bk * P * 3, *cum = a->cum + bk * P;
+      const uint8_t *v = a->valid + bk * P;
+      for (long m = 0; m < M; m++) {
+        const REAL qx = a->points[(bq * M + m) * 2], qy = a->points[(bq * M + m) * 2 + 1];
+        /* route.project_polyline: the first nearest valid segment (torch's argmin), all-invalid -> segment 0 */
+        REAL best = INFINITY, bt = 0;
+        long kk = -1;
+        for (long p = 0; p < P - 1; p++) {
+          const REAL ax = xyh[3 * p], ay = xyh[3 * p + 1];
+          const REAL dx = xyh[3 * p + 3] - ax, dy = xyh[3 * p + 4] - ay;
+          REAL dd = dx * dx + dy * dy;
+          dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
+          const REAL rx = qx - ax, ry = qy - ay;
+          REAL t = (rx * dx + ry * dy) / dd;
+          t = t < 0 ? 0 : (t > 1 ? 1 : t);
+          const REAL ex = rx - t * dx, ey = ry - t * dy;
+          REAL d2 = ex * ex + ey * ey;
+          if (!(v[p] && v[p + 1])) d2 = INFINITY;
+          if (kk < 0 || d2 < best) { best = d2; bt = t; kk = p; }
+        }
+        const long o = bq * M + m;
+        if (kk < 0) { /* a single vertex: no segment */
+          a->arc[o] = a->dist2[o] = a->side[o] = NAN;
+          a->sdx[o] = a->sdy[o] = NAN;
+          continue;
+        }
+        const REAL ax = xyh[3 * kk], ay = xyh[3 * kk + 1];
+        const REAL dx = xyh[3 * kk + 3] - ax, dy = xyh[3 * kk + 4] - ay;
+        const REAL rx = qx - ax, ry = qy - ay;
+        a->arc[o] = cum[kk] + bt * (cum[kk + 1] - cum[kk]);
+        a->dist2[o] = best;
+        a->side[o] = dx * ry - dy * rx;
+        a->sdx[o] = dx;
+        a->sdy[o] = dy;
+      }
+    }
 }
 
 #endif /* REAL */

@@ -1,4 +1,4 @@
-/* nutruck/planning/pdm/pdm_kernels.c: PDM-Closed's two costliest searches on CPU, for one REAL (see
+/* nutruck/planning/pdm/pdm_kernels.c: PDM-Closed's costly stages on CPU, for one REAL (see
    nutruck/kernels.h); wrappers in nutruck/planning/pdm/_pdm_kernels.py. */
 
 /* the corridor test of the leading-agent search (proposals.Unroll._box_corridor_all), pass 1: every (b, k, o, s) of
@@ -36,3 +36,67 @@ typedef struct {
 } KN(pdm_pairs_args);
 
 void KN(pdm_pairs)(const KN(pdm_pairs_args) *args, int64_t b0, int64_t b1);
+
+/* the leading-agent search of proposals.Unroll.leaders for its objects (not the red lights): for each row r of
+   scenario b in [b0, b1), on path path[b, r] at progress prog[b, r], the objects in that path's corridor at the
+   occupancy sample (inside, s of proposals.Unroll._box_corridor_all) whose centre lies ahead; of those within the
+   bound of the nearest centre, the least ego-box to object-box distance (geometry.polygons_distance, 0 where
+   boxes_overlap) and the first object with it (dmin inf and arg 0 without) */
+typedef struct {
+  int64_t K, n, O, S, sample;
+  const int64_t *path;            /* (B, n) */
+  const REAL *prog;               /* (B, n) */
+  const REAL *center, *ego_c;     /* (B, n, 2), (B, n, 4, 2) the ego box of each row */
+  const REAL *ego_r;              /* (B,) */
+  const uint8_t *inside;          /* (B, K, O, S) */
+  const REAL *s;                  /* (B, K, O, S) */
+  const REAL *obj_xy, *obj_c;     /* (B, O, S, 2), (B, O, S, 4, 2) */
+  const REAL *obj_r;              /* (B, O) */
+  REAL *dmin;                     /* (B, n) out */
+  int64_t *arg;                   /* (B, n) out */
+} KN(pdm_leaders_args);
+
+void KN(pdm_leaders)(const KN(pdm_leaders_args) *args, int64_t b0, int64_t b1);
+
+/* the proposals' simulation (simulation.simulate after its profile fit): for rows [r0, r1) of the flat proposals,
+   M steps of control.lqr.lqr_feedback (tracking horizon H, the profiles fitted once per proposal) and
+   vehicle.bicycle.KinematicBicycle.step from state0; the transcendental functions are libm's (torch's own differ
+   in the last bit now and then), the rest in torch's order */
+typedef struct {
+  int64_t M, H, wrap;
+  const REAL *poses;              /* (R, M + 1, 3) rear-axle poses */
+  const REAL *v_prof, *k_prof;    /* (R, M) the fitted profiles, or (minv set) fitted here */
+  const REAL *minv;               /* (M, M) the speed fit's inverse (control.lqr._velocity_system), or NULL */
+  REAL cr_pen, init_pen;          /* the curvature fit's penalties */
+  const REAL *state0;             /* (R, 6) */
+  REAL *states;                   /* (R, M + 1, 6) out */
+  REAL dt, q_lon, r_lon, q_lat[3], r_lat, stop_v, stop_gain, wheelbase;  /* LQRParams */
+  REAL bdt, tau_accel, tau_steer, bike_wheelbase, max_steer;             /* the bicycle, its step */
+} KN(pdm_simulate_args);
+
+void KN(pdm_simulate)(const KN(pdm_simulate_args) *args, int64_t r0, int64_t r1);
+
+/* the scorer's ego areas from the point-in-lane tests (scorer.ego_areas): inside (R, 5, L) of the 4 corners and
+   the centre of each state r = b T + t in the L lanes near scenario b, ok (B, L) the lanes that exist, route (B, L)
+   the route lanes among them; rows [r0, r1) of MULTIPLE_LANES, NON_DRIVABLE, ONCOMING (R,) */
+typedef struct {
+  int64_t T, L;                   /* states per scenario (N x T1), lanes */
+  const uint8_t *inside, *ok, *route;
+  uint8_t *multiple, *nondrivable, *oncoming;
+  const REAL *unused;             /* keeps the REAL variants apart */
+} KN(pdm_areas_args);
+
+void KN(pdm_areas)(const KN(pdm_areas_args) *args, int64_t r0, int64_t r1);
+
+/* route.Paths.project (route.project_polyline) on paths k0 .. k0 + Kp - 1 of xyh (B, K, P, 3), cum, valid (B, K, P):
+   points (B, Kp, M, 2) of rows [b0, b1) -> arc, the squared distance, the side (its sign: the lateral's) and the
+   nearest segment's dx, dy (B, Kp, M); the square root is left to torch (torch.sqrt is not libm's) */
+typedef struct {
+  int64_t K, k0, Kp, P, M;
+  const REAL *xyh, *cum;
+  const uint8_t *valid;
+  const REAL *points;
+  REAL *arc, *dist2, *side, *sdx, *sdy;
+} KN(pdm_project_args);
+
+void KN(pdm_project)(const KN(pdm_project_args) *args, int64_t b0, int64_t b1);

@@ -50,6 +50,7 @@ class Unroll:
         self.path_of = torch.arange(N, device=rear.device) // self.Np
         self.ego_length, self.ego_width, self.r = ego_length, ego_width, rear_to_center
         self.ego_r = torch.hypot(ego_length, ego_width) / 2
+        self.obj_r = fc.radius  # (B, O)
         x0 = paths.project(rear[:, None, None, :2].expand(B, K, 1, 2))["arc"][..., 0]  # (B, K)
         self.x0 = x0
         self.progress = torch.zeros(B, N, T + 1, **f64)
@@ -80,13 +81,34 @@ class Unroll:
         s, d = pr["arc"].view(B, K, R, Q), pr["lateral"].view(B, K, R, Q)
         s0, s1, half = self.s0[..., None, None], self.s1[..., None, None], self.half[..., None, None]
         vert = (d.abs() <= half) & (s >= s0 - half) & (s <= s1 + half) & fc.red_point_valid[:, None]
-        # path vertices of the interval inside the polygon
+        return (vert.any(-1) | self._red_holds_path()) & fc.red_valid[:, None]
+
+    def _red_holds_path(self, dense: bool = False) -> torch.Tensor:
+        """``(B, K, R)`` whether a path vertex of the corridor's interval lies in the red light's polygon.  Only
+        the vertices in a polygon's bounding box (grown by 1 mm) are tested: outside it the even-odd test's
+        crossings pair up (its rule, not a reading of it), so the result is that of testing every vertex
+        (``dense``, the reference)."""
+        fc = self.fc
+        B, K = self.B, self.K
+        R = fc.red_valid.shape[1]
         cum = self.paths.cum
         pv = self.paths.valid & (cum >= self.s0[..., None]) & (cum <= self.s1[..., None])  # (B, K, P)
         P = cum.shape[-1]
-        inside = points_in_polygons(self.paths.xyh[..., :2].reshape(B, K * P, 2), fc.red_polygon, fc.red_point_valid)  # (B, K P, R)
-        inside = (inside.view(B, K, P, R) & pv[..., None]).any(2)
-        return (vert.any(-1) | inside) & fc.red_valid[:, None]
+        xy = self.paths.xyh[..., :2]
+        if dense:
+            inside = points_in_polygons(xy.reshape(B, K * P, 2), fc.red_polygon, fc.red_point_valid)  # (B, K P, R)
+            return (inside.view(B, K, P, R) & pv[..., None]).any(2)
+        poly, ok = fc.red_polygon, fc.red_point_valid  # (B, R, Q, 2), (B, R, Q)
+        inf = torch.full_like(poly, torch.inf)
+        lo = torch.where(ok[..., None], poly, inf).amin(2) - 1e-3  # (B, R, 2)
+        hi = torch.where(ok[..., None], poly, -inf).amax(2) + 1e-3
+        box = ((xy[..., None, :] >= lo[:, None, None]) & (xy[..., None, :] <= hi[:, None, None])).all(-1)  # (B, K, P, R)
+        b, k, i, r = (box & pv[..., None] & fc.red_valid[:, None, None]).nonzero(as_tuple=True)
+        out = torch.zeros(B, K, R, dtype=torch.bool, device=xy.device)
+        if b.numel():
+            hit = points_in_polygons(xy[b, k, i][:, None], poly[b, r][:, None], ok[b, r][:, None])[:, 0, 0]
+            out[b[hit], k[hit], r[hit]] = True
+        return out
 
     def _box_corridor(self, sample: int) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, K, O)`` objects at ``sample`` meeting each path's corridor, and their centres' progress."""
@@ -113,7 +135,7 @@ class Unroll:
         big = torch.full_like(xy[..., 0], torch.inf)
         lo = torch.stack([torch.where(valid, xy[..., 0], big).amin(-1), torch.where(valid, xy[..., 1], big).amin(-1)], -1)
         hi = torch.stack([torch.where(valid, xy[..., 0], -big).amax(-1), torch.where(valid, xy[..., 1], -big).amax(-1)], -1)
-        grow = self.half[..., None] + fc.radius[:, None]  # (B, 1, O)
+        grow = self.half[..., None] + self.obj_r[:, None]  # (B, 1, O)
         # objects that stay put (static, or at zero speed): their sample 0 stands for every sample
         still = (fc.center[:, :, -1] == fc.center[:, :, 0]).all(-1)  # (B, O)
         if _kernels.takes("pdm_corridor", xy, cum, lo, hi, grow, fc.center):
@@ -163,23 +185,39 @@ class Unroll:
         return self.paths.project(cen[:, None].expand(B, K, R, 2))["arc"]
 
     # --- the unroll ---------------------------------------------------------------------------------------
-    def leaders(self, t: int, rows: torch.Tensor) -> None:
-        """The leading agents at ``t`` for the proposals ``rows`` ``(B, n)`` (indices into N)."""
+    def leaders(self, t: int, rows: torch.Tensor, every: bool = False) -> None:
+        """The leading agents at ``t`` for the proposals ``rows`` ``(B, n)`` (indices into N; ``every``: they are
+        all N in order)."""
         p, fc = self.p, self.fc
         bidx = torch.arange(self.B, device=rows.device)[:, None]
         if t % p.leading_agent_update_rate != 0:
-            self.lead[bidx, rows, t] = self.lead[bidx, rows, t - 1]
+            if every:
+                self.lead[:, :, t] = self.lead[:, :, t - 1]
+            else:
+                self.lead[bidx, rows, t] = self.lead[bidx, rows, t - 1]
             return
         sample = fc.sample(t)
         kk = self.path_of[rows]  # (B, n)
-        prog = self.progress[bidx, rows, t - 1]  # (B, n)
-        pose = self.poses[bidx, rows, t - 1]  # (B, n, 3)
+        if every:
+            prog, pose = self.progress[:, :, t - 1], self.poses[:, :, t - 1]
+        else:
+            prog = self.progress[bidx, rows, t - 1]  # (B, n)
+            pose = self.poses[bidx, rows, t - 1]  # (B, n, 3)
         center = pose[..., :2] + self.r[:, None, None] * unit(pose[..., 2])
         ego_c = box_corners(center, pose[..., 2], self.ego_length[:, None].expand_as(prog), self.ego_width[:, None].expand_as(prog))
         inf = torch.full_like(prog, torch.inf)
         best, best_v = inf.clone(), torch.zeros_like(prog)
         O = fc.valid.shape[1]
-        if O:
+        if O and _kernels.takes("pdm_leaders", prog, center, ego_c, fc.center, fc.corners, norm2="fused"):
+            if not hasattr(self, "_corr"):
+                self._corr = self._box_corridor_all()
+            dmin, arg = _pdm_kernels.leaders(kk, prog, center, ego_c, self.ego_r, *self._corr, sample, fc.center, fc.corners,
+                                             self.obj_r)
+            vel = fc.speed.gather(1, arg) * torch.cos(fc.heading.gather(1, arg) - pose[..., 2])
+            vel = torch.where(fc.is_agent.gather(1, arg), vel, torch.zeros_like(vel))
+            better = dmin < best
+            best, best_v = torch.where(better, dmin, best), torch.where(better, vel, best_v)
+        elif O:
             inside, s = self._box_corridor(sample)  # (B, K, O)
             bi = bidx.expand_as(kk)
             cand = inside[bi, kk] & (s[bi, kk] > prog[..., None])  # (B, n, O)
@@ -190,7 +228,7 @@ class Unroll:
                 dc = torch.linalg.norm(center[b, n] - fc.center[b, o, sample], dim=-1)
                 upper = torch.full(cand.shape[:2], torch.inf, dtype=dc.dtype, device=dc.device)
                 upper = upper.view(-1).scatter_reduce(0, b * cand.shape[1] + n, dc, "amin").view(cand.shape[:2])
-                near = dc - (self.ego_r[b] + fc.radius[b, o]) <= upper[b, n] * (1 + 1e-9) + 1e-6
+                near = dc - (self.ego_r[b] + self.obj_r[b, o]) <= upper[b, n] * (1 + 1e-9) + 1e-6
                 b, n, o = b[near], n[near], o[near]
                 oc = fc.corners[b, o, sample]
                 ec = ego_c[b, n]
@@ -226,19 +264,33 @@ class Unroll:
             torch.where(has, best_v, torch.zeros_like(best_v)),
             torch.where(has, torch.zeros_like(prog), (self.ego_length / 2)[:, None].expand_as(prog)),
         ], -1)
-        self.lead[bidx, rows, t] = lead
+        if every:
+            self.lead[:, :, t] = lead
+        else:
+            self.lead[bidx, rows, t] = lead
 
-    def idm(self, t: int, rows: torch.Tensor) -> None:
+    def idm(self, t: int, rows: torch.Tensor | None) -> None:
+        """One IDM step to ``t`` for the proposals ``rows`` ``(B, n)`` (None: all N, path by path)."""
         p = self.p
-        bidx = torch.arange(self.B, device=rows.device)[:, None]
-        x, v = self.progress[bidx, rows, t - 1], self.speed[bidx, rows, t - 1]
-        xl, vl, lr = self.lead[bidx, rows, t].unbind(-1)
-        v0 = self.target.gather(1, rows)
+        if rows is None:
+            x, v = self.progress[:, :, t - 1], self.speed[:, :, t - 1]
+            xl, vl, lr = self.lead[:, :, t].unbind(-1)
+            v0 = self.target
+        else:
+            bidx = torch.arange(self.B, device=rows.device)[:, None]
+            x, v = self.progress[bidx, rows, t - 1], self.speed[bidx, rows, t - 1]
+            xl, vl, lr = self.lead[bidx, rows, t].unbind(-1)
+            v0 = self.target.gather(1, rows)
         a_max, b_max, g0, T = p.accel_max, p.decel_max, p.min_gap_to_lead_agent, p.headway_time
         s_star = g0 + v * T + v * (v - vl) / (2 * (a_max * b_max) ** 0.5)
         s_alpha = torch.clamp_min(xl - x - lr, g0)
         acc = a_max * (1 - (v / v0) ** p.acceleration_exponent - (s_star / s_alpha) ** 2)
         acc = acc.clamp(-b_max, a_max)
+        if rows is None:  # proposal n on path n // num_policies: the (B, N) rows are (B, K, num_policies)
+            self.progress[:, :, t] = x + 0.1 * v
+            self.speed[:, :, t] = v + 0.1 * acc
+            self.poses[:, :, t] = self.paths.interpolate(self.progress[:, :, t].view(self.B, self.K, self.Np)).view(self.B, -1, 3)
+            return
         self.progress[bidx, rows, t] = x + 0.1 * v
         self.speed[bidx, rows, t] = v + 0.1 * acc
         kk = self.path_of[rows]
@@ -250,6 +302,8 @@ class Unroll:
         self.poses[bidx, rows, t] = pose.gather(1, kk[:, None, :, None].expand(B, 1, rows.shape[1], 3))[:, 0]
 
     def run(self, t_from: int, t_to: int, rows: torch.Tensor) -> None:
+        """Steps ``t_from`` .. ``t_to`` of the proposals ``rows`` ``(B, n)``."""
+        every = rows.shape[1] == self.K * self.Np and bool((rows == torch.arange(rows.shape[1], device=rows.device)).all())
         for t in range(t_from, t_to + 1):
-            self.leaders(t, rows)
-            self.idm(t, rows)
+            self.leaders(t, rows, every)
+            self.idm(t, None if every else rows)
