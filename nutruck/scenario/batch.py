@@ -95,6 +95,13 @@ class ScenarioBatch:
     route_roadblocks: torch.Tensor | None = None
     """``(B, R)`` long: the route's roadblocks in order (``Route.roadblock_ids``), as ``lane_roadblock`` indices;
     ids not on the (cropped) map are left out; -1 for padding."""
+    crosswalk_polygons: torch.Tensor | None = None
+    """``(B, C, Q, 2)`` the map's crosswalks (``MapData.crosswalks``), rings as the areas'."""
+    crosswalk_point_valid: torch.Tensor | None = None
+    """``(B, C, Q)`` bool."""
+    lane_neighbors: torch.Tensor | None = None
+    """``(B, L, 2)`` long: the lane's first left and first right neighbour (``Lane.left_neighbors[0]``,
+    ``right_neighbors[0]``) as lane indices, -1 where none is on the (cropped) map."""
     lane_centerline_source: list[list[np.ndarray]] | None = None
     """``[B][L] (n, 2)`` float64 the lane centrelines as the map holds them (every vertex, before
     :func:`fit_polyline`), in the batch's frame: nuPlan's IDM planner follows the map's own vertices (its headings
@@ -363,6 +370,7 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
     on_route = np.zeros((B, L), bool)
     S = max((len(l.successors) for x in lane_lists for l in x), default=0)
     succ = np.full((B, L, max(S, 1)), -1, np.int64)
+    neighbors = np.full((B, L, 2), -1, np.int64)
     tl = np.full((B, T, L), TrafficLightState.UNKNOWN, np.int8)
     for b, (s, lanes) in enumerate(zip(scenarios, lane_lists)):
         index = {l.id: i for i, l in enumerate(lanes)}
@@ -375,11 +383,16 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
             on_route[b, i] = l.id in route
             js = [index[x] for x in l.successors if x in index]
             succ[b, i, : len(js)] = js
+            for k, side in enumerate((l.left_neighbors, l.right_neighbors)):
+                if side and side[0] in index:
+                    neighbors[b, i, k] = index[side[0]]
         for j, lane_id in enumerate(s.traffic_lights.lane_ids):
             if lane_id in index:
                 tl[b, : s.num_steps, index[lane_id]] = s.traffic_lights.states[:, j]
     dp, dv = _pad_polylines(_fit_all([[a.polygon - origin[b] for a in s.map.drivable_areas] for b, s in enumerate(scenarios)], 4 * max_points, ring=True))
     ip, iv = _pad_polylines(_fit_all([[a.polygon - origin[b] for a in s.map.intersections] for b, s in enumerate(scenarios)], 4 * max_points, ring=True))
+    cp, cv = _pad_polylines(_fit_all([[a.polygon - origin[b] for a in s.map.crosswalks if len(a.polygon) >= 3] for b, s in enumerate(scenarios)],
+                                     4 * max_points, ring=True))
     sp, sv = _pad_polylines(_fit_all([[np.asarray(st.polygon, np.float64)[:, :2] - origin[b] for st in s.map.stop_lines if len(st.polygon) >= 3]
                                       for b, s in enumerate(scenarios)], 4 * max_points, ring=True))
 
@@ -427,6 +440,7 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
         lane_polygon=f(lp), lane_polygon_valid=boolean(lpv),
         ego_rear_axle_to_center=f([s.ego.rear_axle_to_center for s in scenarios]),
         route_roadblocks=long(_pad_ints(route_rb)),
+        crosswalk_polygons=f(cp), crosswalk_point_valid=boolean(cv), lane_neighbors=long(neighbors),
         lane_centerline_source=centre,
     )
 

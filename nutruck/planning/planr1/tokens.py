@@ -77,6 +77,21 @@ def corner_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.linalg.vector_norm(a[..., :, None, :, :] - b[..., None, :, :, :], dim=-1).mean(-1)
 
 
+def pose_corner_distance(a: torch.Tensor, b: torch.Tensor, box: tuple[float, float, float, float] = TOKEN_BOX) -> torch.Tensor:
+    """``(M, K)`` mean distance between the corners of ``box`` at the poses ``a`` ``(M, 3)`` and ``b`` ``(K, 3)``
+    (the same value as :func:`corner_distance` of :func:`box_corners`, without the ``(M, K, 4, 2)`` temporary:
+    corner ``o`` differs by ``dp + (R(a) - R(b)) o``)."""
+    dpx = a[:, None, 0] - b[None, :, 0]
+    dpy = a[:, None, 1] - b[None, :, 1]
+    dc = torch.cos(a[:, 2])[:, None] - torch.cos(b[:, 2])[None]
+    ds = torch.sin(a[:, 2])[:, None] - torch.sin(b[:, 2])[None]
+    f, r, left, right = box
+    total = torch.zeros_like(dpx)
+    for ox, oy in ((f, left), (f, -right), (-r, -right), (-r, left)):
+        total += torch.sqrt((dpx + dc * ox - ds * oy) ** 2 + (dpy + ds * ox + dc * oy) ** 2)
+    return total / 4
+
+
 @dataclass
 class MotionVocabulary:
     """One token table per agent type: ``table`` ``(3, K, 3)`` float32 ``(dx, dy, dpsi)`` in the frame of the
@@ -87,11 +102,6 @@ class MotionVocabulary:
     @property
     def num_tokens(self) -> int:
         return self.table.shape[1]
-
-    @property
-    def corners(self) -> torch.Tensor:
-        """``(3, K, 4, 2)`` the :data:`TOKEN_BOX` corners of every token's end pose."""
-        return box_corners(self.table)
 
     def to(self, device: torch.device | str) -> "MotionVocabulary":
         return MotionVocabulary(self.table.to(device))
@@ -128,12 +138,11 @@ class MotionVocabulary:
         flat = motion.reshape(-1, 3)
         types = agent_type.expand(motion.shape[:-1]).reshape(-1).clamp(0, 2)
         out = torch.zeros(flat.shape[0], dtype=torch.long, device=motion.device)
-        corners = self.corners.to(motion.device)
-        pc = box_corners(flat)
+        table = self.table.to(device=motion.device, dtype=motion.dtype)
         for k in range(3):  # one pass per agent type, every agent of the type at once
             idx = (types == k).nonzero().squeeze(1)
-            for chunk in idx.split(4096):  # bounds the (M, K, 4, 2) temporary
-                out[chunk] = corner_distance(pc[chunk], corners[k]).argmin(-1)
+            for chunk in idx.split(8192):  # bounds the (M, K) temporaries
+                out[chunk] = pose_corner_distance(flat[chunk], table[k]).argmin(-1)
         return out.reshape(motion.shape[:-1])
 
 

@@ -76,16 +76,13 @@ def track_motions(scenarios: list[Scenario], interval: int = INTERVAL_STEPS) -> 
 def _cover(contour: torch.Tensor, eps: float, order: torch.Tensor, limit: int) -> list[int]:
     """Indices of the k-disk centres that cover ``contour`` ``(M, 4, 2)`` to within ``eps`` visiting the samples in
     ``order``; stops once more than ``limit`` are needed."""
-    covered = torch.zeros(len(contour), dtype=torch.bool)
     todo = order
     centres: list[int] = []
     while len(todo) and len(centres) <= limit:
         c = int(todo[0])
         centres.append(c)
-        d = torch.linalg.vector_norm(contour - contour[c], dim=-1).mean(-1)
-        covered |= d < eps
-        covered[c] = True
-        todo = todo[~covered[todo]]
+        d = torch.linalg.vector_norm(contour[todo] - contour[c], dim=-1).mean(-1)
+        todo = todo[1:][d[1:] >= eps]
     return centres
 
 
@@ -98,7 +95,7 @@ def _nearest_distance(contour: torch.Tensor, centres: torch.Tensor) -> torch.Ten
     return out
 
 
-def k_disks(motion: torch.Tensor, size: int, seed: int = 0, iterations: int = 30) -> tuple[torch.Tensor, float]:
+def k_disks(motion: torch.Tensor, size: int, seed: int = 0, iterations: int = 14) -> tuple[torch.Tensor, float]:
     """``size`` token motions ``(size, 3)`` float32 chosen from ``motion`` ``(M, 3)`` (module doc, steps 2-4) and
     the k-disk radius used (m)."""
     first = np.unique(motion.to(torch.float32).numpy(), axis=0, return_index=True)[1]
