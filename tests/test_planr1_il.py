@@ -1,12 +1,11 @@
 """Plan-R1 stage 1: windows, the split by scene, the original's schedule and parameter groups, the loop (losses
 fall on a tiny scene set, resume is exact) and the validation metrics."""
 
-import dataclasses
 
 import numpy as np
 import torch
-
 from engine_scenarios import straight_scenario
+
 from nutruck.learning.planr1_il import (
     ILConfig,
     evaluate,
