@@ -139,3 +139,33 @@ def test_round_trip_on_the_shipped_scenes():
     assert m.sum() > 10000
     msg = f"position mean {perr.mean():.4f} max {perr.max():.3f} m, heading mean {herr.mean():.4f} max {herr.max():.3f} rad"
     assert perr.mean() < 0.07 and herr.mean() < 0.02 and perr.max() < 2.0, msg
+
+
+def test_k_disks_covers_and_is_deterministic():
+    from nutruck.planning.planr1.tokens import box_corners, corner_distance
+    from nutruck.planning.planr1.vocabulary import k_disks
+
+    g = torch.Generator().manual_seed(0)
+    motion = torch.cat([torch.rand(300, 1, generator=g) * 10, torch.randn(300, 1, generator=g) * 0.2,
+                        torch.randn(300, 1, generator=g) * 0.05], 1).double()
+    table, eps = k_disks(motion, 32, seed=1)
+    assert table.shape == (32, 3) and len(torch.unique(table, dim=0)) == 32
+    d = corner_distance(box_corners(motion.float()), box_corners(table)).min(1).values
+    assert d.max() <= eps + 1e-5  # every sample within the k-disk radius of a token
+    again, _ = k_disks(motion, 32, seed=1)
+    other, _ = k_disks(motion, 32, seed=2)
+    assert torch.equal(table, again) and not torch.equal(table, other)
+    few, eps0 = k_disks(motion[:5], 8, seed=0)  # fewer distinct samples than tokens: all of them, repeated
+    assert eps0 == 0.0 and len(torch.unique(few, dim=0)) == 5 and torch.equal(few[5:], few[:3])
+
+
+def test_build_vocabulary_counts_each_track_once():
+    from engine_scenarios import straight_scenario
+    from nutruck.planning.planr1.vocabulary import build_vocabulary, track_motions
+
+    s = straight_scenario(speed=8.0, num_steps=41, objects=[dict(x=20.0 + 0.8 * torch.arange(41).numpy(), vx=8.0)])
+    m = track_motions([s, s.replace(id=s.id + "@t0")])  # a reassigned copy adds nothing
+    assert [len(x) for x in m] == [2 * 36, 0, 0]
+    vocab, report = build_vocabulary([s], size=4, mirror=False)
+    assert vocab.table.shape == (3, 4, 3) and report.samples == [72, 0, 0] and report.distinct[0] == 1
+    assert torch.allclose(vocab.table[0, 0], torch.tensor([4.0, 0.0, 0.0]), atol=1e-5)
