@@ -161,6 +161,7 @@ def test_k_disks_covers_and_is_deterministic():
 
 def test_build_vocabulary_counts_each_track_once():
     from engine_scenarios import straight_scenario
+
     from nutruck.planning.planr1.vocabulary import build_vocabulary, track_motions
 
     s = straight_scenario(speed=8.0, num_steps=41, objects=[dict(x=20.0 + 0.8 * torch.arange(41).numpy(), vx=8.0)])

@@ -21,11 +21,12 @@ intervals (the anchoring is sequential); shapes: ``N...`` leading dims, ``T`` sa
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+
+from .layers import to_global, to_local, wrap_angle
 
 AGENT_TYPE_NAMES = ("Vehicle", "Pedestrian", "Bicycle")
 """The vocabulary file's keys, in the order of :class:`~nutruck.scenario.schema.ObjectType` 0, 1, 2."""
@@ -39,24 +40,6 @@ TOKEN_BOX = (1.0, 1.0, 1.0, 1.0)
 
 DT = 0.1
 """s between samples."""
-
-
-def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
-    """``angle`` into ``[-pi, pi)`` (the original's formula, so that ties break the same way)."""
-    return -math.pi + (angle + math.pi) % (2 * math.pi)
-
-
-def to_local(point: torch.Tensor, origin: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
-    """``point`` ``(..., 2)`` in the frame at ``origin`` ``(..., 2)`` with ``heading`` ``(...)``."""
-    d = point - origin
-    c, s = torch.cos(heading), torch.sin(heading)
-    return torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
-
-
-def to_global(point: torch.Tensor, origin: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
-    """Inverse of :func:`to_local`."""
-    c, s = torch.cos(heading), torch.sin(heading)
-    return torch.stack([c * point[..., 0] - s * point[..., 1], s * point[..., 0] + c * point[..., 1]], -1) + origin
 
 
 def box_corners(pose: torch.Tensor, box: tuple[float, float, float, float] = TOKEN_BOX) -> torch.Tensor:
