@@ -29,19 +29,8 @@ def timed(fn, repeat: int = 1):
     return (time.process_time() - c) / repeat, (time.perf_counter() - w) / repeat
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--sizes", type=int, nargs="+", default=[16, 64])
-    ap.add_argument("--hidden", type=int, default=128)
-    ap.add_argument("--layers", type=int, default=6)
-    ap.add_argument("--heads", type=int, default=8)
-    ap.add_argument("--vocab", default="checkpoints/planr1-tokens-1024.pt")
-    a = ap.parse_args()
-    torch.set_num_threads(a.threads)
-    vocab = MotionVocabulary.load(a.vocab)
-    scenes = load_scenarios()
-    b = collate(scenes)
+def time_features(b, vocab: MotionVocabulary) -> None:
+    """Map polygons, tokenisation and one step's features + tokens on the batch ``b``."""
     index = b.sim_start.clone()
     cpu, wall = timed(lambda: features.map_polygons(b))
     print(f"map polygons: {b.batch_size / cpu:.1f} scenarios/s CPU ({b.batch_size / wall:.1f} wall), once per batch")
@@ -52,6 +41,24 @@ def main() -> None:
     print(f"tokenise: {n / cpu:,.0f} agent-intervals/s CPU ({n / wall:,.0f} wall), B={b.batch_size}, {int(ag.valid.sum())} agents, 20 intervals")
     cpu, wall = timed(lambda: build_inputs(b, index, vocab, polys), 3)
     print(f"features + tokens per step: {b.batch_size / cpu:.1f} windows/s CPU ({b.batch_size / wall:.1f} wall)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[16, 64])
+    ap.add_argument("--hidden", type=int, default=128)
+    ap.add_argument("--layers", type=int, default=6)
+    ap.add_argument("--heads", type=int, default=8)
+    ap.add_argument("--vocab", default="checkpoints/planr1-tokens-1024.pt")
+    ap.add_argument("--repeats", type=int, default=2, help="timed training steps per size (after one untimed)")
+    ap.add_argument("--no-features", action="store_true", help="time only the training step")
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    vocab = MotionVocabulary.load(a.vocab)
+    scenes = load_scenarios()
+    if not a.no_features:
+        time_features(collate(scenes), vocab)
     w = make_windows(scenes, vocab, stride=10)
     cfg = PlanR1Config(hidden_dim=a.hidden, num_attn_layers=a.layers, num_heads=a.heads)
     model = PlanR1Network(cfg)
@@ -67,7 +74,7 @@ def main() -> None:
             loss.backward()
             opt.step()
 
-        cpu, wall = timed(step, 2)
+        cpu, wall = timed(step, a.repeats)
         print(f"train step B={B}: {B / cpu:.2f} windows/s CPU ({B / wall:.2f} wall), {cpu:.2f} s CPU per step")
 
 
