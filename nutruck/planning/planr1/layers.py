@@ -24,6 +24,7 @@ import math
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 SOFTMAX_EPS = 1e-16  # the original's softmax adds this to the denominator
 
@@ -118,24 +119,77 @@ class GraphAttention(nn.Module):
         return x + self.ffn(self.ffn_prenorm(x))
 
     # padded keys -------------------------------------------------------------------------------------------
-    def attend(self, x_dst_normed: torch.Tensor, k: torch.Tensor, v: torch.Tensor, edge: torch.Tensor | None,
+    def attend(self, x_dst_normed: torch.Tensor, k: torch.Tensor, v: torch.Tensor, edge_hat: torch.Tensor | None,
                mask: torch.Tensor) -> torch.Tensor:
-        """Attention of each query over its K padded keys.
+        """Attention of each query over its own K padded keys.
 
-        x_dst_normed: ``(..., D)``; k, v: ``(..., K, D)`` (broadcastable against ``edge``); edge: ``(..., K, D)``
-        edge embeddings (before the edge pre-norm) or None; mask: bool ``(..., K)``, the valid keys.
-        Returns the attention term ``(..., D)`` (zero for a query without valid keys)."""
+        x_dst_normed: ``(..., D)``; k, v: ``(..., K, D)``; edge_hat: ``(..., K, D)`` the edge embeddings
+        standardised (:func:`standardise`: the edge pre-norm without its scale and shift, shared by every
+        layer) or None; mask: bool ``(..., K)``, the valid keys.  Returns the attention term ``(..., D)`` (zero
+        for a query without valid keys).
+
+        The edge terms are computed in factored form, the same sums in another order: the query is carried
+        through the edge key projection once, ``q . W_ek (g * e + b) = (g * W_ek^T q) . e + ...``, and the
+        attention-weighted mean of the edges through the edge value projection once per query, so that an
+        edge costs two dot products of length D per head instead of two D x D projections."""
         h, d = self.num_heads, self.head_dim
+        q = self.q(x_dst_normed).unflatten(-1, (h, d))                              # (..., H, d)
+        score = (q.unsqueeze(-3) * k.unflatten(-1, (h, d))).sum(-1)                 # (..., K, H)
         if self.has_edge_attr:
-            ek, ev = self._edge_kv(edge)
-            k, v = k + ek, v + ev
-        q = self.q(x_dst_normed).unflatten(-1, (h, d)).unsqueeze(-3)             # (..., 1, H, d)
-        k = k.unflatten(-1, (h, d))
-        v = v.unflatten(-1, (h, d))
-        score = (q * k).sum(-1) / math.sqrt(d)                                   # (..., K, H)
-        weight = masked_softmax(score, mask.unsqueeze(-1), dim=-2)
-        weight = self.attn_drop(weight)
-        return (v * weight.unsqueeze(-1)).sum(-3).flatten(-2)
+            score = score + self._edge_score(q, edge_hat)
+        weight = self.attn_drop(masked_softmax(score / math.sqrt(d), mask.unsqueeze(-1), dim=-2))
+        out = (weight.unsqueeze(-1) * v.unflatten(-1, (h, d))).sum(-3)
+        if self.has_edge_attr:
+            out = out + self._edge_value(weight, edge_hat)
+        return out.flatten(-2)
+
+    def attend_shared(self, x_dst_normed: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                      edge_hat: torch.Tensor | None, mask: torch.Tensor, index: torch.Tensor | None = None
+                      ) -> torch.Tensor:
+        """Attention of queries over keys that all queries of a group share (the polygons of a scenario, the
+        agents of an interval), each query with edges to K of them.
+
+        x_dst_normed: ``(G, Q, D)``; k, v: ``(G, M, D)``; edge_hat: ``(G, Q, K, D)`` (as :meth:`attend`);
+        mask: bool ``(G, Q, K)``; index: int64 ``(G, Q, K)``, the key of each edge, distinct per query (None:
+        ``K = M``, key j is edge j).  Returns ``(G, Q, D)``.  The query-key products are one matrix product
+        per group and head."""
+        h, d = self.num_heads, self.head_dim
+        g, nq, m = x_dst_normed.shape[0], x_dst_normed.shape[1], k.shape[1]
+        q = self.q(x_dst_normed).unflatten(-1, (h, d))                              # (G, Q, H, d)
+        kh, vh = k.unflatten(-1, (h, d)), v.unflatten(-1, (h, d))
+        score = torch.einsum("gqhd,gmhd->gqmh", q, kh)                              # (G, Q, M, H)
+        pick = None if index is None else index.unsqueeze(-1).expand(-1, -1, -1, h)
+        if pick is not None:
+            score = torch.gather(score, 2, pick)                                    # (G, Q, K, H)
+        if self.has_edge_attr:
+            score = score + self._edge_score(q, edge_hat)
+        weight = self.attn_drop(masked_softmax(score / math.sqrt(d), mask.unsqueeze(-1), dim=-2))
+        full = weight if pick is None else weight.new_zeros(g, nq, m, h).scatter_(2, pick, weight)
+        out = torch.einsum("gqmh,gmhd->gqhd", full, vh)
+        if self.has_edge_attr:
+            out = out + self._edge_value(weight, edge_hat)
+        return out.flatten(-2)
+
+    def _edge_score(self, q: torch.Tensor, edge_hat: torch.Tensor) -> torch.Tensor:
+        """``q . (W_ek LN_edge(e) + b_ek)`` per head: q ``(..., H, d)``, edge_hat ``(..., K, D)`` ->
+        ``(..., K, H)``.  The norm's scale is folded into ``W_ek``, its shift into the bias."""
+        h, d = self.num_heads, self.head_dim
+        gamma, beta = self.mha_prenorm_edge.weight, self.mha_prenorm_edge.bias
+        w_k = self.edge_k.weight * gamma                                                # W_ek diag(g)
+        bias = (self.edge_k.weight @ beta + self.edge_k.bias).view(h, d)                # W_ek b + b_ek
+        q_e = torch.einsum("...hd,hdc->...hc", q, w_k.view(h, d, -1))                   # (..., H, D)
+        const = (q * bias).sum(-1)                                                      # (..., H)
+        return torch.matmul(q_e, edge_hat.transpose(-1, -2)).transpose(-1, -2) + const.unsqueeze(-2)
+
+    def _edge_value(self, weight: torch.Tensor, edge_hat: torch.Tensor) -> torch.Tensor:
+        """``sum_k w_k (W_ev LN_edge(e_k) + b_ev)`` per head: weight ``(..., K, H)``, edge_hat ``(..., K, D)``
+        -> ``(..., H, d)``."""
+        h, d = self.num_heads, self.head_dim
+        gamma, beta = self.mha_prenorm_edge.weight, self.mha_prenorm_edge.bias
+        w_v = (self.edge_v.weight * gamma).view(h, d, -1)
+        shift = (self.edge_v.weight @ beta + self.edge_v.bias).view(h, d)
+        mean_e = torch.matmul(weight.transpose(-1, -2), edge_hat)                       # (..., H, D)
+        return torch.einsum("...hc,hdc->...hd", mean_e, w_v) + weight.sum(-2).unsqueeze(-1) * shift
 
     # an edge list ------------------------------------------------------------------------------------------
     def attend_edges(self, x_dst_normed: torch.Tensor, k: torch.Tensor, v: torch.Tensor, edge: torch.Tensor,
@@ -156,6 +210,11 @@ class GraphAttention(nn.Module):
         weight = self.attn_drop(weight)
         msg = (vj.unflatten(-1, (h, d)) * weight.unsqueeze(-1)).flatten(-2)
         return msg.new_zeros(num_dst, msg.shape[-1]).index_add_(0, dst, msg)
+
+
+def standardise(x: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
+    """Layer norm without scale and shift over the last axis (what :meth:`GraphAttention.attend` takes)."""
+    return F.layer_norm(x, x.shape[-1:], eps=eps)
 
 
 def masked_softmax(score: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:

@@ -22,7 +22,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .inputs import AGENT_TYPES, POLYGON_TYPES, TRAFFIC_LIGHT_TYPES, PlanR1Inputs
-from .layers import GraphAttention, TwoLayerMLP, init_weights, length_angle, masked_mlp, to_local, wrap_angle
+from .layers import GraphAttention, TwoLayerMLP, init_weights, length_angle, masked_mlp, standardise, to_local, wrap_angle
 
 TEMPORAL_WINDOW = 7  # a token and its 6 predecessors (the original's `j - i <= 6`)
 G2G_RELATIONS = ("LEFT", "RIGHT", "INCOMING", "OUTGOING")
@@ -114,7 +114,7 @@ class MapEncoder(nn.Module):
         length, theta = length_angle(to_local(inputs.segment_position, pos_g, head_g))
         dpsi = wrap_angle(inputs.segment_heading - head_g)
         l2g_in = torch.stack([length, theta.cos(), theta.sin(), dpsi.cos(), dpsi.sin()], dim=-1)
-        l2g_edge = masked_mlp(self.l2g_emb_layer, l2g_in, seg_valid, d)
+        l2g_edge = standardise(masked_mlp(self.l2g_emb_layer, l2g_in, seg_valid, d))
         layer = self.l2g_attn_layer
         k, v = layer.keys_values(layer.norm_src(l_embs))
         g_n = layer.norm_dst(g_embs)
@@ -213,7 +213,10 @@ def agent_edges(pos: torch.Tensor, head: torch.Tensor, valid: torch.Tensor, radi
 class BackboneCache:
     """What a rollout keeps between steps, per network: the agents' embeddings ``a_embs`` ``(B, N, D)``, the
     map's per-layer keys and values ``(B, M, D)``, and for the temporal blocks the keys and values of the last
-    ``TEMPORAL_WINDOW - 1`` intervals per layer ``(B, N, W, D)`` with their poses and validity ``(B, N, W)``."""
+    ``TEMPORAL_WINDOW - 1`` intervals per layer ``(B, N, W, D)`` with their poses and validity ``(B, N, W)``.
+
+    :meth:`Backbone.step` replaces these tensors and never writes into them, so a copy with its own
+    ``temporal_kv`` list (``dataclasses.replace(state, temporal_kv=list(state.temporal_kv))``) forks a rollout."""
 
     a_embs: torch.Tensor
     map_kv: list[tuple[torch.Tensor, torch.Tensor]]
@@ -278,22 +281,24 @@ class Backbone(nn.Module):
         layer = self.k2k_t_attn_layers[i]
         x = layer.finish(xn, layer.attend(xn, t_kv[0], t_kv[1], t_edge, t_mask))
         layer = self.g2k_attn_layers[i]
-        b = x.shape[0]
-        bi = torch.arange(b, device=x.device).view(b, 1, 1, 1)
-        xn = layer.norm_dst(x)
-        x = layer.finish(xn, layer.attend(xn, map_kv[0][bi, m_edges.index], map_kv[1][bi, m_edges.index],
-                                          m_edge, m_edges.mask))
+        b, n, t, d = x.shape
+        xn = layer.norm_dst(x).reshape(b, n * t, d)
+        k_idx = m_edges.index.reshape(b, n * t, -1)
+        attn = layer.attend_shared(xn, map_kv[0], map_kv[1], m_edge.reshape(b, n * t, -1, d),
+                                   m_edges.mask.reshape(b, n * t, -1), k_idx)
+        x = layer.finish(xn, attn).reshape(b, n, t, d)
         layer = self.k2k_a_attn_layers[i]
-        xn = layer.norm_dst(x.transpose(1, 2))                                     # (B, T, N, D)
+        xn = layer.norm_dst(x.transpose(1, 2)).reshape(b * t, n, d)                 # (B T, N, D)
         k, v = layer.keys_values(xn)
-        x = layer.finish(xn, layer.attend(xn, k.unsqueeze(-3), v.unsqueeze(-3), a_edge, a_mask))
+        attn = layer.attend_shared(xn, k, v, a_edge.reshape(b * t, n, n, d), a_mask.reshape(b * t, n, n))
+        x = layer.finish(xn, attn).reshape(b, t, n, d)
         return x.transpose(1, 2)
 
     def _edge_embeddings(self, t_edges: Edges, m_edges: Edges, a_edges: Edges):
         d = self.cfg.hidden_dim
-        return (masked_mlp(self.k2k_t_emb_layer, t_edges.attr, t_edges.mask, d),
-                masked_mlp(self.g2k_emb_layer, m_edges.attr, m_edges.mask, d),
-                masked_mlp(self.k2k_a_emb_layer, a_edges.attr, a_edges.mask, d))
+        return (standardise(masked_mlp(self.k2k_t_emb_layer, t_edges.attr, t_edges.mask, d)),
+                standardise(masked_mlp(self.g2k_emb_layer, m_edges.attr, m_edges.mask, d)),
+                standardise(masked_mlp(self.k2k_a_emb_layer, a_edges.attr, a_edges.mask, d)))
 
     # every interval at once --------------------------------------------------------------------------------
     def forward(self, inputs: PlanR1Inputs, g_embs: torch.Tensor, cache: bool = False
