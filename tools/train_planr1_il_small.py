@@ -35,13 +35,15 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=1024)
+    ap.add_argument("--eval-every", type=int, default=1)
     ap.add_argument("--vocab", type=Path, default=ROOT / "checkpoints" / "planr1-tokens-1024.pt")
     a = ap.parse_args()
     torch.set_num_threads(1)
     t0, c0 = time.perf_counter(), time.process_time()
     scenes = load_scenarios()
     scenarios = scenes + [r for s in scenes for r in reassigned_scenarios(s)]
-    cfg = ILConfig(epochs=a.epochs, batch_size=a.batch, lr=a.lr, warmup_epochs=1, seed=a.seed, time_budget_s=a.minutes * 60)
+    cfg = ILConfig(epochs=a.epochs, batch_size=a.batch, lr=a.lr, warmup_epochs=1, seed=a.seed,
+                   time_budget_s=a.minutes * 60, eval_every=a.eval_every)
     mcfg = PlanR1Config(hidden_dim=a.hidden, num_attn_layers=a.layers, num_heads=a.heads)
     _, ev = train_planr1_il(scenarios, MotionVocabulary.load(a.vocab), a.out, cfg, mcfg, progress=False)
     took = {"wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(time.process_time() - c0, 1)}

@@ -331,6 +331,9 @@ def train_planr1_il(scenarios: list[Scenario], vocab: MotionVocabulary, out_dir:
             bar.stop()
         if tb is not None:
             tb.close()
+    if val_w is not None and not last_eval and epoch > 0:  # stopped before any evaluation: evaluate what was trained
+        last_eval = evaluate(model, val_w, vocab_dev)
+        (out / "eval.json").write_text(json.dumps({"epoch": epoch, **last_eval}, indent=2) + "\n")
     save_model(out / "model.pt", model, vocab, {"il": dataclasses.asdict(config), "epoch": epoch, "eval": last_eval})
     return model, last_eval
 
