@@ -1,7 +1,7 @@
 """Trajectory planners: they return box-centre poses over at least 8 s (see :mod:`nutruck.datatypes.interfaces`).
 
 ``PLANNERS`` maps the names the command line accepts to planner classes (constructed without arguments, except
-the learned ``carl``, which takes its ``checkpoint``).  ``carl`` is an action planner (it drives the wheels through
+the learned ``carl`` and ``planr1``, which take their ``checkpoint``).  ``carl`` is an action planner (it drives the wheels through
 an action pattern, no controller).
 """
 
@@ -10,6 +10,7 @@ from .constant_velocity import ConstantVelocityPlanner
 from .expert import ExpertPlanner, LogFuturePlanner
 from .idm import IDMPlanner
 from .pdm import PDMClosedPlanner
+from .planr1.planner import PlanR1Planner
 
 PLANNERS = {
     "expert": ExpertPlanner,
@@ -18,6 +19,7 @@ PLANNERS = {
     "idm": IDMPlanner,
     "pdm-closed": PDMClosedPlanner,
     "carl": CaRLPlanner,
+    "planr1": PlanR1Planner,
 }
 
-__all__ = ["PLANNERS", "CaRLPlanner", "ConstantVelocityPlanner", "ExpertPlanner", "IDMPlanner", "LogFuturePlanner", "PDMClosedPlanner"]
+__all__ = ["PLANNERS", "CaRLPlanner", "ConstantVelocityPlanner", "ExpertPlanner", "IDMPlanner", "LogFuturePlanner", "PDMClosedPlanner", "PlanR1Planner"]

@@ -1,0 +1,561 @@
+"""Plan-R1's stage 2 in the closed loop: group-relative RL fine-tuning of ``plan`` in nuTruck's simulation.
+
+The original (``model/PlanR1.py``: ``rollout``, ``reward_fn``, ``compute_ae_process_supervision``) fine-tunes on a
+self-play token rollout over a static map; here the ego drives the DET through a controller in the batched
+engine (:class:`nutruck.sim.engine.Simulation`), the other agents as the challenge gives them (the log replayed
+by default), and the reward is computed from the **simulated** states.
+
+One update (:func:`rl_update`):
+
+1. **rollout**: ``G`` copies (:attr:`RLConfig.group_size`, 4) of every scenario window in one lockstep simulation
+   (``B = scenes x G``, group-major rows: row ``g * S + s`` is copy ``g`` of scene ``s``, the original's layout).
+   The ego decides every 0.5 s (:class:`GroupSampler`): the executed 0.5 s of every agent (the ego's simulated
+   motion, the agents' simulated ones) is tokenised (anchored, as the data) and appended to the episode's token
+   sequence through each network's key/value cache; the ego's next token is sampled from ``plan`` with top-k 50;
+   the controller tracks that token followed by the argmax continuation to 8 s (the ego from ``plan``, the agents
+   from ``pred``), decoded and interpolated as :class:`nutruck.planning.planr1.planner.PlanR1Planner` does.  The
+   agent set and the map polygons are those of the window's first step (as the original keeps its scene's).
+2. **reward** per 0.5 s interval (:func:`planr1_reward`, the original's terms on the simulated rear-axle poses at
+   the interval ends, ``plan.yaml``'s weights): ``on_road x no obstacle collision x no agent collision x
+   (2 comfort + 5 TTC + 2 speed limit + 1 progress) / 10``; the steps after the first collision or off-road step
+   are masked (the original's shifted cumulative product); with :attr:`RLConfig.rollover` also the NRS factor
+   from the truck's LTR over the interval.
+3. **advantage** (:func:`process_advantages`): the group mean over the valid (sample, step) removed, divided by
+   the fixed 0.1, undiscounted reward-to-go.
+4. **gradient**: one teacher-forced causal forward of ``plan`` (with grad) and ``pred`` (without) over the
+   executed token sequence gives the log-probabilities of the sampled tokens at every decision (equal to the
+   ones at decision time: the cache holds the same causal computation); loss ``-mean(exp(logp - logp.detach())
+   A) + beta k3-KL(plan || pred)`` over the valid decisions; AdamW.
+
+Differences from the original, by necessity or on purpose (``docs/planr1_closed_loop.md``): the rollout runs in
+eval mode (no dropout; the original samples with ``plan`` in train mode), so that the teacher-forced forward
+reproduces the decision-time probabilities; the collisions are nuTruck's box-overlap tests (the original tests
+the corners of each box inside the other, which misses crossing boxes) against every simulated object, not the
+60 of the token sequence; the drivable area is nuTruck's (lanes, drivable areas, intersections).
+
+The original's self-play token rollout on a static map is not offered here (not done yet).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+import torch
+from torch.nn import functional as F
+
+from ..control import build_controller
+from ..datatypes.interfaces import MIN_HORIZON, Observation, TrajectoryPlanner
+from ..features import planr1 as features
+from ..geometry import box_corners, boxes_overlap, unit
+from ..planning.planr1.convert import load_checkpoint, save_checkpoint
+from ..planning.planr1.inputs import PlanR1Inputs
+from ..planning.planr1.model import BackboneCache, PlanR1
+from ..planning.planr1.planner import TOKEN_SECONDS, interpolate_plan, observed_inputs
+from ..planning.planr1.rollout import sample_top_k_top_p, transition
+from ..planning.planr1.tokens import INTERVAL_STEPS, MotionVocabulary, tokenize, wrap_angle
+from ..scenario.batch import ScenarioBatch, collate, take_rows
+from ..scenario.schema import AGENT_TYPES, Scenario
+from ..sim.engine import Simulation
+from .reward import _in_drivable
+
+STATIC_TYPES = features.STATIC_TYPES
+
+
+@dataclass(frozen=True)
+class RLConfig:
+    """Stage 2's settings: the original's ``config/train/plan.yaml`` where it has them."""
+
+    group_size: int = 4            # num_samples
+    top_k: int = 50                # rollout_top_k
+    beta: float = 0.1              # the k3-KL weight
+    scaling_factor: float = 0.1    # the advantage's fixed scale
+    lr: float = 4e-6
+    weight_decay: float = 1e-4
+    decisions: int = 16            # 0.5 s decisions per window (8 s)
+    comfort_weight: float = 2.0
+    ttc_weight: float = 5.0
+    speed_limit_weight: float = 2.0
+    progress_weight: float = 1.0
+    # the terms' constants (rewards/*.py)
+    min_lon_accel: float = -4.05   # m/s^2
+    max_lon_accel: float = 2.40
+    max_abs_lat_accel: float = 4.89
+    max_abs_yaw_accel: float = 1.93  # rad/s^2
+    max_abs_yaw_rate: float = 0.95   # rad/s
+    ttc_time: float = 0.95           # s: least_min_ttc
+    max_overspeed: float = 2.23      # m/s
+    progress_threshold: float = 2.0  # m
+    rollover: bool = False
+    """Multiply the reward by NRS's no-rollover factor ``1 - clip((max |LTR| - s_safe) / (s_max - s_safe), 0, 1)``
+    over the interval (off: the paper's Plan-R1)."""
+    s_safe: float = 0.5
+    s_max: float = 0.9
+    max_agents: int = features.MAX_AGENTS_SIM
+    controller: str = "ilqr"
+    challenge: str = "nonreactive"
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the rollout's ego policy
+# ---------------------------------------------------------------------------------------------------------
+def _fork(state: BackboneCache) -> BackboneCache:
+    """A copy of a cache that :meth:`Backbone.step` may advance without touching the original (its tensors are
+    replaced, never written, by a step)."""
+    return replace(state, temporal_kv=list(state.temporal_kv))
+
+
+class GroupSampler(TrajectoryPlanner):
+    """The ego policy of an RL rollout: a new token every ``INTERVAL_STEPS`` steps (0.5 s), sampled from
+    ``plan`` with top-k; in between the last plan shifted.  Keeps the episode's token sequence and, per
+    decision, the sampled token and its decision-time log-probabilities under ``plan`` and ``pred``."""
+
+    def __init__(self, model: PlanR1, vocab: MotionVocabulary, top_k: int = 50, max_agents: int = features.MAX_AGENTS_SIM,
+                 generator: torch.Generator | None = None, decisions: int = 16):
+        self.model, self.vocab, self.top_k, self.max_agents = model, vocab, top_k, max_agents
+        self.generator, self.decisions = generator, decisions
+        self.horizon = MIN_HORIZON
+
+    def reset(self, batch: ScenarioBatch) -> None:
+        self.polys = features.map_polygons(batch.to("cpu")).to(batch.ego_xy.device)
+        self.inputs: PlanR1Inputs | None = None
+        self.sequence: dict[str, list[torch.Tensor]] = {}
+        self.sampled: list[torch.Tensor] = []
+        self.logp_plan: list[torch.Tensor] = []
+        self.logp_pred: list[torch.Tensor] = []
+        self._plan: torch.Tensor | None = None
+
+    # the executed interval -------------------------------------------------------------------------------
+    def _current(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every row's pose now in the scene frame ``(B, N, 2)``, ``(B, N)`` and whether it is seen: the ego's
+        rear axle, each agent's simulated box centre (its track slot)."""
+        a = self.agents
+        rear = obs.ego_xy - obs.rear_axle_to_center[:, None] * unit(obs.ego_heading)
+        slot = a.track.clamp(min=0)
+        xy = obs.agent_xy.gather(1, slot[..., None].expand(*slot.shape, 2))
+        head = obs.agent_heading.gather(1, slot)
+        seen = obs.agent_valid.gather(1, slot) & (a.track >= 0)
+        xy = torch.cat([rear[:, None], xy[:, 1:]], 1) - a.center[:, None]
+        head = torch.cat([obs.ego_heading[:, None], head[:, 1:]], 1)
+        seen = torch.cat([obs.active[:, None], seen[:, 1:]], 1)
+        return xy.float(), head.float(), seen
+
+    def _append(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Tokenise the last 0.5 s (anchored on the reconstructed pose, :func:`tokenize` on its two ends) and
+        append it to the sequence; returns the new interval's token, pose and validity."""
+        xy, head, seen = self._current(obs)
+        s = self.sequence
+        B, N = seen.shape
+        pos = torch.zeros(B, N, INTERVAL_STEPS + 1, 2, device=xy.device)
+        hd = torch.zeros(B, N, INTERVAL_STEPS + 1, device=xy.device)
+        vis = torch.zeros(B, N, INTERVAL_STEPS + 1, dtype=torch.bool, device=xy.device)
+        pos[:, :, 0], hd[:, :, 0], vis[:, :, 0] = s["position"][-1], s["heading"][-1], s["pose_valid"][-1]
+        pos[:, :, -1], hd[:, :, -1], vis[:, :, -1] = xy, head, seen
+        tok = tokenize(self.vocab, pos, hd, vis, self.inputs.agent_type)
+        valid = tok.valid[..., 0] & self.inputs.agent_valid
+        new = dict(token=tok.token[..., 0] * self.inputs.agent_valid, token_valid=tok.token_valid[..., 0] & valid,
+                   position=tok.position[..., 0, :], heading=tok.heading[..., 0], pose_valid=valid)
+        for k, v in new.items():
+            s[k].append(v)
+        return new["token"], new["position"], new["heading"], new["pose_valid"]
+
+    # one decision ----------------------------------------------------------------------------------------
+    def plan(self, obs: Observation) -> torch.Tensor:
+        k = obs.step % INTERVAL_STEPS
+        if k and self._plan is not None:
+            return self._plan[:, k : k + self.horizon]
+        nets = (self.model.pred, self.model.plan)
+        if self.inputs is None:
+            self.inputs, self.agents = observed_inputs(obs, self.polys, self.vocab, self.max_agents)
+            inp = self.inputs
+            self.sequence = {k: [getattr(inp, k)[:, :, t] for t in range(inp.num_intervals)]
+                             for k in ("token", "token_valid", "position", "heading", "pose_valid")}
+            self.states, logits = [], []
+            for net in nets:
+                feat, state = net.backbone(inp, net.map_encoder(inp), cache=True)
+                self.states.append(state)
+                logits.append(net.decoder_head(feat[:, :, -1]))
+        else:
+            token, pos, head, valid = self._append(obs)
+            logits = [net.decoder_head(net.backbone.step(st, self.inputs, token, pos, head, valid))
+                      for net, st in zip(nets, self.states)]
+        ego = sample_top_k_top_p(logits[1][:, 0], self.top_k, generator=self.generator)
+        self.sampled.append(ego)
+        self.logp_plan.append(F.log_softmax(logits[1][:, 0], -1).gather(1, ego[:, None])[:, 0])
+        self.logp_pred.append(F.log_softmax(logits[0][:, 0], -1).gather(1, ego[:, None])[:, 0])
+        self._plan = self._continuation(obs, nets, logits, ego)
+        return self._plan[:, : self.horizon]
+
+    def _continuation(self, obs: Observation, nets, logits: list[torch.Tensor], ego: torch.Tensor) -> torch.Tensor:
+        """The plan of this decision: the sampled ego token, then the argmax continuation to 8 s (the ego from
+        ``plan``, the agents from ``pred``) on forked caches; ``(B, H + 4, 3)`` box-centre poses."""
+        inp, table = self.inputs, self.vocab.table
+        states = [_fork(s) for s in self.states]
+        pos, head, valid = self.sequence["position"][-1], self.sequence["heading"][-1], self.sequence["pose_valid"][-1]
+        out_xy, out_h = [], []
+        token = logits[0].argmax(-1)
+        token[:, 0] = ego
+        for step in range(self.decisions):
+            pos, head = transition(pos, head, token, inp.agent_type, table)
+            out_xy.append(pos[:, 0])
+            out_h.append(head[:, 0])
+            if step + 1 < self.decisions:
+                lg = [net.decoder_head(net.backbone.step(st, inp, token, pos, head, valid)) for net, st in zip(nets, states)]
+                token = lg[0].argmax(-1)
+                token[:, 0] = lg[1][:, 0].argmax(-1)
+        f = dict(dtype=obs.ego_xy.dtype, device=obs.ego_xy.device)
+        xy = torch.stack(out_xy, 1).to(**f) + self.agents.center.to(**f)[:, None]
+        rac = obs.rear_axle_to_center
+        now = obs.ego_xy - rac[:, None] * unit(obs.ego_heading)
+        return interpolate_plan(now, obs.ego_heading, xy, torch.stack(out_h, 1).to(**f), rac, self.horizon + INTERVAL_STEPS - 1)
+
+    # after the rollout -----------------------------------------------------------------------------------
+    def executed_inputs(self) -> PlanR1Inputs:
+        """The episode's token sequence up to the last decision's interval: ``T = 4 + D - 1`` intervals."""
+        d = len(self.sampled)
+        cut = self.inputs.num_intervals + d - 1
+        seq = {k: torch.stack(v[:cut], 2) for k, v in self.sequence.items()}
+        return replace(self.inputs, **seq)
+
+
+def teacher_forced_logps(model: PlanR1, inputs: PlanR1Inputs, sampled: torch.Tensor, history: int
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Log-probabilities ``(B, D)`` of the ego's sampled tokens ``sampled`` ``(B, D)`` under ``plan`` (with grad)
+    and ``pred`` (without), from one causal forward over the executed sequence ``inputs``: decision ``d`` reads
+    the logits of interval ``history - 1 + d``."""
+    d = sampled.shape[1]
+    sl = slice(history - 1, history - 1 + d)
+    plan = F.log_softmax(model.plan(inputs)[:, 0, sl], -1).gather(-1, sampled[..., None])[..., 0]
+    with torch.no_grad():
+        pred = F.log_softmax(model.pred(inputs)[:, 0, sl], -1).gather(-1, sampled[..., None])[..., 0]
+    return plan, pred
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the reward
+# ---------------------------------------------------------------------------------------------------------
+def _type_in(agent_type: torch.Tensor, values) -> torch.Tensor:
+    return torch.isin(agent_type, torch.tensor([int(v) for v in values], device=agent_type.device))
+
+
+def _any_overlap(ego: torch.Tensor, others: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+    """``(B, D)`` the ego's box ``(B, D, 4, 2)`` overlaps one of ``others`` ``(B, A, D, 4, 2)`` where ``ok``
+    ``(B, A, D)``."""
+    hit = boxes_overlap(ego[:, None], others) & ok
+    return hit.any(1)
+
+
+def _nearest_lane(pos: torch.Tensor, yaw: torch.Tensor, inputs: PlanR1Inputs, on_route: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per pose ``(B, D, 2)`` (scene frame) the lane segment the original's speed-limit term picks (nearest by
+    distance + 5 x heading difference; ``on_route`` False) or its progress term picks (route lanes only, by
+    ``10 |lateral| + |longitudinal|`` with segments the pose is past the start of pushed back by 1000):
+    returns the segment's flat index into ``(M * S)`` and whether one exists ``(B, D)``."""
+    B, M, S = inputs.segment_valid.shape
+    ok = inputs.segment_valid & inputs.polygon_valid[..., None] & (inputs.polygon_type == 0)[..., None]
+    if on_route:
+        ok = ok & inputs.polygon_on_route[..., None]
+    sp = inputs.segment_position.reshape(B, 1, M * S, 2)
+    sh = inputs.segment_heading.reshape(B, 1, M * S)
+    ok = ok.reshape(B, 1, M * S)
+    d = pos[:, :, None] - sp
+    if on_route:
+        c, s = torch.cos(sh), torch.sin(sh)
+        lon, lat = c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
+        score = lat.abs() * 10 + lon.abs() + 1000.0 * (lon > 0)
+    else:
+        score = torch.linalg.vector_norm(d, dim=-1) + 5 * wrap_angle(yaw[:, :, None] - sh).abs()
+    score = torch.where(ok, score, torch.inf)
+    best = score.argmin(-1)
+    return best, torch.isfinite(score.gather(-1, best[..., None])[..., 0])
+
+
+def _route_progress(pos: torch.Tensor, pos_pre: torch.Tensor, yaw: torch.Tensor, inputs: PlanR1Inputs) -> torch.Tensor:
+    """``(B,)`` the original's progress: per step the longitudinal advance in the frame of the route segment
+    picked for the step's end, summed over the steps."""
+    B, M, S = inputs.segment_valid.shape
+    best, ok = _nearest_lane(pos, yaw, inputs, on_route=True)
+    sp = inputs.segment_position.reshape(B, M * S, 2).gather(1, best.reshape(B, -1, 1).expand(-1, -1, 2)).view_as(pos)
+    sh = inputs.segment_heading.reshape(B, M * S).gather(1, best.reshape(B, -1)).view_as(best)
+    u = torch.stack([torch.cos(sh), torch.sin(sh)], -1)
+    adv = ((pos - sp) * u).sum(-1) - ((pos_pre - sp) * u).sum(-1)
+    return torch.where(ok, adv, 0.0).sum(-1)
+
+
+def planr1_reward(sim: Simulation, sampler: GroupSampler, config: RLConfig) -> dict[str, torch.Tensor]:
+    """The original's reward per 0.5 s interval from the simulated run: ``(B, D)`` ``reward``, ``done`` (a
+    collision or off-road at the interval's end), ``valid`` (the original's mask: up to and including the first
+    done step, and only intervals the simulation ran) and every term."""
+    c = config
+    D = len(sampler.sampled)
+    K, B = sim.K, sim.B
+    f = dict(dtype=torch.float32, device=sim.device)
+    samples = torch.arange(-1, D + 1, device=sim.device) * INTERVAL_STEPS           # interval ends -0.5 s .. D * 0.5 s
+    idx = (K + samples).clamp(max=sim.ego_xy.shape[1] - 1)
+    xy, h = sim.ego_xy[:, idx].to(**f), sim.ego_heading[:, idx].to(**f)
+    rac = sim.rear_axle_to_center.to(**f)
+    length, width = sim.ego_size[:, 0].to(**f), sim.ego_size[:, 1].to(**f)
+    rear = xy - rac[:, None, None] * unit(h)                                          # (B, D + 2, 2)
+    sample_ok = torch.zeros(B, D + 2, dtype=torch.bool, device=sim.device)
+    ran = samples[1:] <= sim.steps[:, None]
+    sample_ok[:, 1:] = sim.sample_valid[:, samples[1:].clamp(max=sim.N)] & ran
+    step_ok = sample_ok[:, 2:] & ~sim.failed[:, None]                                   # (B, D) the interval's end
+    # boxes at the interval ends
+    ego_box = box_corners(xy[:, 2:], h[:, 2:], length[:, None], width[:, None])          # (B, D, 4, 2)
+    tr = sim.tracks
+    aj = K + samples[2:]
+    a_xy, a_h = tr.xy[:, :, aj].to(**f), tr.heading[:, :, aj].to(**f)
+    a_size, a_ok = tr.size[:, :, aj].to(**f), tr.valid[:, :, aj]
+    a_box = box_corners(a_xy, a_h, a_size[..., 0], a_size[..., 1])                       # (B, A, D, 4, 2)
+    moving = _type_in(tr.type, AGENT_TYPES)[..., None] & a_ok
+    static = _type_in(tr.type, STATIC_TYPES)[..., None] & a_ok
+    agent_hit = _any_overlap(ego_box, a_box, moving)
+    obstacle_hit = _any_overlap(ego_box, a_box, static)
+    on_road = _in_drivable(sim.batch, ego_box.reshape(B, D * 4, 2).to(sim.dtype)).view(B, D, 4).all(-1)
+    # comfort on 0.5 s differences of the rear axle (the original's finite differences)
+    vel = rear.diff(dim=1) / TOKEN_SECONDS                                              # (B, D + 1, 2)
+    acc = vel.diff(dim=1) / TOKEN_SECONDS                                               # (B, D, 2)
+    yaw_rate = wrap_angle(h.diff(dim=1)) / TOKEN_SECONDS
+    yaw_acc = yaw_rate.diff(dim=1) / TOKEN_SECONDS
+    hd = h[:, 2:]
+    lon = torch.cos(hd) * acc[..., 0] + torch.sin(hd) * acc[..., 1]
+    lat = -torch.sin(hd) * acc[..., 0] + torch.cos(hd) * acc[..., 1]
+    comfort = ((lon > c.min_lon_accel) & (lon < c.max_lon_accel) & (lat.abs() < c.max_abs_lat_accel)
+               & (yaw_acc.abs() < c.max_abs_yaw_accel) & (yaw_rate[:, 1:].abs() < c.max_abs_yaw_rate)).float()
+    # TTC: every box moved 0.95 s ahead at its last 0.5 s velocity (rear axle for the ego, box centre for agents)
+    ego_v = vel[:, 1:]
+    ego_ttc = box_corners(xy[:, 2:] + ego_v * c.ttc_time, hd, length[:, None], width[:, None])
+    prev = K + samples[1:-1]
+    a_prev, a_prev_ok = tr.xy[:, :, prev].to(**f), tr.valid[:, :, prev]
+    a_v = torch.where(a_prev_ok[..., None], (a_xy - a_prev) / TOKEN_SECONDS, 0.0)
+    a_ttc = box_corners(a_xy + a_v * c.ttc_time, a_h, a_size[..., 0], a_size[..., 1])
+    ttc = (~_any_overlap(ego_ttc, a_ttc, moving)).float()
+    # speed limit and progress: per window, on the token sequence's lanes (scene frame)
+    inp = sampler.inputs
+    centre = sampler.agents.center.to(**f)
+    pos = rear[:, 2:] - centre[:, None]
+    speed = torch.linalg.vector_norm(vel[:, 1:], dim=-1)
+    best, has = _nearest_lane(pos, hd, inp, on_route=False)
+    lane = best // inp.num_segments
+    limit = inp.polygon_speed_limit.gather(1, lane)
+    limit_ok = inp.polygon_speed_limit_valid.gather(1, lane) & has
+    over = (speed - limit).clamp(min=0) * limit_ok * TOKEN_SECONDS * step_ok
+    n = step_ok.sum(-1).clamp(min=1)
+    speed_limit = (1 - over.sum(-1) / (c.max_overspeed * n * TOKEN_SECONDS)).clamp(min=0)
+    progress = _route_progress(pos, rear[:, 1:-1] - centre[:, None], hd, inp)
+    ex = sim.expert
+    j = (sim.batch.sim_start[:, None] + samples[None, 1:]).clamp(max=ex["xy"].shape[1] - 1)
+    exy, eh = ex["xy"].gather(1, j[..., None].expand(-1, -1, 2)).to(**f), ex["heading"].gather(1, j).to(**f)
+    erear = exy - rac[:, None, None] * unit(eh) - centre[:, None]
+    expert_progress = _route_progress(erear[:, 1:], erear[:, :-1], eh[:, 1:], inp)
+    t = c.progress_threshold
+    progress_r = (progress.clamp(min=t) / expert_progress.clamp(min=t)).clamp(max=1.0)
+    weights = c.comfort_weight + c.ttc_weight + c.speed_limit_weight + c.progress_weight
+    reward = on_road.float() * (~obstacle_hit).float() * (~agent_hit).float() * (
+        c.comfort_weight * comfort + c.ttc_weight * ttc + c.speed_limit_weight * speed_limit[:, None]
+        + c.progress_weight * progress_r[:, None]) / weights
+    out = dict(comfort=comfort, ttc=ttc, speed_limit=speed_limit, progress=progress_r, on_road=on_road.float(),
+               agent_collision=agent_hit.float(), obstacle_collision=obstacle_hit.float())
+    if c.rollover:
+        S = sim.S
+        ltr = sim.ltr.view(B, sim.N, S)[:, : D * INTERVAL_STEPS].reshape(B, D, INTERVAL_STEPS * S).abs().amax(-1).to(**f)
+        nrs = 1 - ((ltr - c.s_safe) / (c.s_max - c.s_safe)).clamp(0, 1)
+        reward = reward * nrs
+        out["nrs"] = nrs
+    done = agent_hit | obstacle_hit | ~on_road
+    valid = (~done).float().cumprod(1).bool()
+    valid = torch.cat([torch.ones(B, 1, dtype=torch.bool, device=sim.device), valid[:, :-1]], 1) & step_ok
+    return dict(reward=reward, done=done, valid=valid, **out)
+
+
+def process_advantages(reward: torch.Tensor, valid: torch.Tensor, group_size: int, scaling_factor: float) -> torch.Tensor:
+    """The original's ``compute_ae_process_supervision``: rows group-major ``(G * S, D)``; per scene the mean of
+    the reward over its valid (sample, step) removed, divided by ``scaling_factor``, zero where not valid, then
+    the undiscounted reward-to-go along the valid steps."""
+    B, D = reward.shape
+    r = (reward * valid).view(group_size, -1, D)
+    v = valid.view(group_size, -1, D)
+    mean = r.sum((0, 2)) / v.sum((0, 2)).clamp(min=1)
+    norm = ((r - mean[None, :, None]) / scaling_factor).reshape(B, D)
+    norm = torch.where(valid, norm, 0.0)
+    adv = torch.zeros_like(norm)
+    nxt = torch.zeros(B, device=reward.device, dtype=reward.dtype)
+    for t in reversed(range(D)):
+        keep = valid[:, t + 1].to(norm.dtype) if t + 1 < D else torch.zeros_like(nxt)
+        nxt = norm[:, t] + nxt * keep
+        adv[:, t] = nxt
+    return adv
+
+
+def rl_loss(logp_plan: torch.Tensor, logp_pred: torch.Tensor, advantages: torch.Tensor, valid: torch.Tensor,
+            beta: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(loss, policy loss, kl)``: REINFORCE ``-mean(exp(logp - logp.detach()) A)`` and the k3 estimate of
+    KL(plan || pred), ``exp(q - p) - (q - p) - 1`` with ``q`` pred's and ``p`` plan's log-probability, both over
+    the valid decisions."""
+    m = valid.to(logp_plan.dtype)
+    n = m.sum().clamp(min=1)
+    ratio = (logp_plan - logp_plan.detach()).exp()
+    policy = -(ratio * advantages * m).sum() / n
+    diff = logp_pred - logp_plan
+    kl = ((diff.exp() - diff - 1) * m).sum() / n
+    return policy + beta * kl, policy, kl
+
+
+# ---------------------------------------------------------------------------------------------------------
+# one update, and the training loop
+# ---------------------------------------------------------------------------------------------------------
+def group_batch(scenes: ScenarioBatch, group_size: int, decisions: int) -> ScenarioBatch:
+    """``G`` copies of every scene, group-major (row ``g * S + s``), each window cut to ``decisions`` x 0.5 s."""
+    S = scenes.batch_size
+    rows = torch.arange(S).repeat(group_size)
+    b = take_rows(scenes, rows)
+    return replace(b, sim_steps=b.sim_steps.clamp(max=decisions * INTERVAL_STEPS))
+
+
+@dataclass
+class Rollout:
+    """What one closed-loop group rollout leaves for the gradient."""
+
+    sim: Simulation
+    sampler: GroupSampler
+    reward: dict[str, torch.Tensor]
+    advantages: torch.Tensor
+    seconds: float
+    scenario_steps: int
+
+
+def closed_loop_rollout(model: PlanR1, vocab: MotionVocabulary, scenes: ScenarioBatch, config: RLConfig,
+                        generator: torch.Generator | None = None) -> Rollout:
+    """The group rollout of ``scenes`` (one row per scene; :func:`group_batch` copies them) in the simulation,
+    its rewards and advantages (no gradient)."""
+    batch = group_batch(scenes, config.group_size, config.decisions)
+    sampler = GroupSampler(model, vocab, config.top_k, config.max_agents, generator, config.decisions)
+    t0 = time.perf_counter()
+    model.eval()
+    with torch.no_grad():
+        sim = Simulation(batch, sampler, build_controller(config.controller), challenge=config.challenge)
+        while not sim.done:
+            sim.step()
+        reward = planr1_reward(sim, sampler, config)
+    adv = process_advantages(reward["reward"], reward["valid"], config.group_size, config.scaling_factor)
+    steps = int(sim.steps.clamp(max=sim.N).sum())
+    return Rollout(sim, sampler, reward, adv, time.perf_counter() - t0, steps)
+
+
+def rl_update(model: PlanR1, vocab: MotionVocabulary, scenes: ScenarioBatch, optimizer: torch.optim.Optimizer,
+              config: RLConfig, generator: torch.Generator | None = None) -> dict[str, float]:
+    """One update: the rollout, the teacher-forced log-probabilities, the loss and an optimizer step; returns
+    the logged numbers (losses, rewards, times)."""
+    ro = closed_loop_rollout(model, vocab, scenes, config, generator)
+    t0 = time.perf_counter()
+    s = ro.sampler
+    sampled = torch.stack(s.sampled, 1)
+    valid = ro.reward["valid"]
+    plan_lp, pred_lp = teacher_forced_logps(model, s.executed_inputs(), sampled, s.inputs.num_intervals)
+    loss, policy, kl = rl_loss(plan_lp, pred_lp, ro.advantages, valid, config.beta)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    r = ro.reward["reward"]
+    m = valid.float()
+    return dict(loss=float(loss), policy_loss=float(policy), kl=float(kl),
+                reward=float((r * m).sum() / m.sum().clamp(min=1)), reward_all=float(r.mean()),
+                valid_fraction=float(m.mean()), rollout_s=ro.seconds, update_s=time.perf_counter() - t0,
+                scenario_steps=ro.scenario_steps)
+
+
+def make_optimizer(model: PlanR1, config: RLConfig) -> torch.optim.Optimizer:
+    """AdamW on ``plan`` (``pred`` frozen), weight decay on the linear layers' weights only (the original's
+    ``configure_optimizers``)."""
+    decay, no_decay = [], []
+    for module in model.plan.modules():
+        for name, p in module.named_parameters(recurse=False):
+            (decay if name == "weight" and isinstance(module, torch.nn.Linear) else no_decay).append(p)
+    for p in model.pred.parameters():
+        p.requires_grad_(False)
+    return torch.optim.AdamW([{"params": decay, "weight_decay": config.weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=config.lr)
+
+
+def train_planr1_rl(scenarios: list[Scenario], model: PlanR1 | str | Path, vocab: MotionVocabulary | None = None,
+                    out_dir: str | Path = "runs/planr1_rl", updates: int = 100, scenes_per_update: int = 4,
+                    config: RLConfig = RLConfig(), seed: int = 0, resume: bool = True, checkpoint_every: int = 10,
+                    tensorboard: bool = True, init_plan_from_pred: bool = True, device: str = "cpu",
+                    progress: Callable[[str], None] | None = print) -> PlanR1:
+    """Stage 2: ``updates`` closed-loop RL updates of ``plan`` on windows of ``scenarios`` (``scenes_per_update``
+    scenes x ``config.group_size`` copies each).  ``model``: a :class:`PlanR1` or a checkpoint path (stage 1's;
+    its vocabulary is used when ``vocab`` is None).  ``init_plan_from_pred``: copy ``pred`` into ``plan`` first
+    (the original's ``on_train_start``; not on resume).
+
+    Writes ``out_dir/last.pt`` (model, optimizer, step, RNG states: :func:`train_planr1_rl` with ``resume`` picks
+    up from it), ``out_dir/update_XXXXX.pt`` every ``checkpoint_every`` updates, ``out_dir/log.jsonl`` (one line
+    per update) and, with ``tensorboard``, TensorBoard scalars in ``out_dir/tb``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if not isinstance(model, PlanR1):
+        model, blob = load_checkpoint(model, device)
+        if vocab is None and "vocabulary" in blob:
+            vocab = MotionVocabulary.from_dict(blob["vocabulary"])
+    if vocab is None:
+        raise ValueError("train_planr1_rl needs the vocabulary (the checkpoint holds none)")
+    model = model.to(device)
+    vocab = vocab.to(device)
+    last = out / "last.pt"
+    start = 0
+    gen = torch.Generator(device="cpu").manual_seed(seed)
+    optimizer = make_optimizer(model, config)
+    if resume and last.is_file():
+        model2, blob = load_checkpoint(last, device)
+        model.load_state_dict(model2.state_dict())
+        optimizer = make_optimizer(model, config)
+        optimizer.load_state_dict(blob["optimizer"])
+        start = int(blob["update"])
+        gen.set_state(blob["generator"])
+        torch.set_rng_state(blob["torch_rng"])
+    elif init_plan_from_pred:
+        model.init_plan_from_pred()
+        torch.manual_seed(seed)
+    writer = None
+    if tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out / "tb"))
+    pool = collate(scenarios, device=device)
+    n = pool.batch_size
+    log = (out / "log.jsonl").open("a")
+    for update in range(start, updates):
+        rows = torch.randperm(n, generator=gen)[: min(scenes_per_update, n)]
+        scenes = take_rows(pool, rows.to(pool.num_steps.device))
+        t0 = time.perf_counter()
+        c0 = time.process_time()
+        stats = rl_update(model, vocab, scenes, optimizer, config, gen)
+        stats.update(update=update + 1, wall_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0,
+                     scenario_steps_per_s=stats["scenario_steps"] / max(stats["rollout_s"], 1e-9))
+        log.write(json.dumps(stats) + "\n")
+        log.flush()
+        if writer is not None:
+            for k, v in stats.items():
+                if k != "update":
+                    writer.add_scalar(f"rl/{k}", v, update + 1)
+        if progress is not None:
+            progress(f"update {update + 1}/{updates}  loss {stats['loss']:+.4f}  policy {stats['policy_loss']:+.4f}  "
+                     f"kl {stats['kl']:.5f}  reward {stats['reward']:.3f}  {stats['scenario_steps_per_s']:.1f} scenario-steps/s  "
+                     f"update {stats['wall_s']:.1f} s")
+        done = update + 1
+        extra = dict(update=done, optimizer=optimizer.state_dict(), generator=gen.get_state(), torch_rng=torch.get_rng_state(),
+                     rl_config=asdict(config), seed=seed)
+        save_checkpoint(model, last, vocabulary=vocab.as_dict(), extra=extra)
+        if done % checkpoint_every == 0 or done == updates:
+            save_checkpoint(model, out / f"update_{done:05d}.pt", vocabulary=vocab.as_dict(), extra=dict(update=done, rl_config=asdict(config)))
+    log.close()
+    if writer is not None:
+        writer.close()
+    return model
+
+
+__all__ = ["GroupSampler", "RLConfig", "closed_loop_rollout", "group_batch", "make_optimizer", "planr1_reward",
+           "process_advantages", "rl_loss", "rl_update", "teacher_forced_logps", "train_planr1_rl"]
+
+

@@ -1,0 +1,107 @@
+"""Plan-R1's closed-loop RL stage: the teacher-forced log-probabilities are the decision-time ones, the advantage is
+the original's, and one update moves the probabilities of high-advantage tokens up."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from engine_scenarios import straight_scenario
+from planr1_fixtures import grid_vocabulary, small_model
+
+from nutruck.learning.planr1_rl import RLConfig, closed_loop_rollout, make_optimizer, process_advantages, rl_loss, teacher_forced_logps, train_planr1_rl
+from nutruck.scenario.batch import collate
+
+DECISIONS = 4  # 2 s windows keep the test short
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def scenes():
+    car = dict(x=30.0 + 6.0 * (np.arange(120) - 20) * 0.1, vx=6.0)
+    return [straight_scenario("a", speed=6.0, num_steps=120, objects=[car]), straight_scenario("b", speed=3.0, num_steps=120)]
+
+
+def config(**kw) -> RLConfig:
+    return RLConfig(decisions=DECISIONS, group_size=2, max_agents=8, **kw)
+
+
+def test_teacher_forced_logps_equal_the_decision_time_ones():
+    vocab = grid_vocabulary()
+    model = small_model(vocab, seed=1)
+    with torch.no_grad():  # plan and pred differ, so that the test tells them apart
+        for p in model.plan.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    ro = closed_loop_rollout(model, vocab, collate(scenes()), config(), torch.Generator().manual_seed(0))
+    s = ro.sampler
+    assert len(s.sampled) == DECISIONS
+    sampled = torch.stack(s.sampled, 1)
+    inputs = s.executed_inputs()
+    assert inputs.num_intervals == 4 + DECISIONS - 1
+    assert inputs.token_valid[:, 0].all()  # the ego's executed motion is tokenised every interval
+    with torch.no_grad():
+        plan, pred = teacher_forced_logps(model, inputs, sampled, s.inputs.num_intervals)
+    torch.testing.assert_close(plan, torch.stack(s.logp_plan, 1), rtol=0, atol=1e-5)
+    torch.testing.assert_close(pred, torch.stack(s.logp_pred, 1), rtol=0, atol=1e-5)
+    assert (plan - pred).abs().max() > 1e-3
+    r = ro.reward
+    assert r["reward"].shape == (4, DECISIONS) and torch.isfinite(r["reward"]).all()
+    assert ((r["reward"] >= 0) & (r["reward"] <= 1)).all() and r["valid"][:, 0].all()
+
+
+def test_process_advantages_are_the_originals():
+    # two copies of one scene, three steps; copy 1 collides at step 1 (its step 2 masked)
+    reward = torch.tensor([[1.0, 0.5, 0.5], [0.5, 0.0, 0.9]])
+    valid = torch.tensor([[True, True, True], [True, True, False]])
+    adv = process_advantages(reward, valid, group_size=2, scaling_factor=0.1)
+    mean = (1.0 + 0.5 + 0.5 + 0.5 + 0.0) / 5
+    norm = (reward - mean) / 0.1
+    want = torch.tensor([[norm[0].sum(), norm[0, 1:].sum(), norm[0, 2]], [norm[1, :2].sum(), norm[1, 1], 0.0]])
+    torch.testing.assert_close(adv, want)
+
+
+def test_an_update_raises_the_probability_of_high_advantage_tokens():
+    vocab = grid_vocabulary()
+    model = small_model(vocab, seed=2)
+    cfg = config(lr=1e-3)
+    ro = closed_loop_rollout(model, vocab, collate(scenes()), cfg, torch.Generator().manual_seed(3))
+    s = ro.sampler
+    sampled, inputs, valid = torch.stack(s.sampled, 1), s.executed_inputs(), ro.reward["valid"]
+    assert ro.advantages[valid].abs().max() > 0  # the copies differ, or the test says nothing
+    opt = make_optimizer(model, cfg)
+    plan, pred = teacher_forced_logps(model, inputs, sampled, s.inputs.num_intervals)
+    loss, _, kl = rl_loss(plan, pred, ro.advantages, valid, cfg.beta)
+    assert float(kl) < 1e-6  # plan starts as pred
+    opt.zero_grad()
+    loss.backward()
+    assert all(p.grad is None for p in model.pred.parameters())
+    opt.step()
+    with torch.no_grad():
+        after, _ = teacher_forced_logps(model, inputs, sampled, s.inputs.num_intervals)
+    change = (after - plan.detach())[valid]
+    a = ro.advantages[valid]
+    # the surrogate objective mean(A logp) went up, and so did the tokens with the largest advantages
+    assert float((a * change).sum()) > 0
+    top = a > a.median()
+    assert float(change[top].mean()) > float(change[~top].mean())
+
+
+def test_the_training_loop_writes_checkpoints_and_resumes(tmp_path):
+    vocab = grid_vocabulary()
+    model = small_model(vocab, seed=4)
+    out = tmp_path / "rl"
+    lines = []
+    train_planr1_rl(scenes(), model, vocab, out, updates=1, scenes_per_update=2, config=config(), seed=0,
+                    tensorboard=True, progress=lines.append)
+    assert (out / "last.pt").is_file() and (out / "update_00001.pt").is_file() and list((out / "tb").iterdir())
+    assert "reward" in lines[0] and "scenario-steps/s" in lines[0]
+    train_planr1_rl(scenes(), small_model(vocab, seed=4), vocab, out, updates=2, scenes_per_update=2, config=config(),
+                    seed=0, tensorboard=False, progress=lines.append)
+    assert len(lines) == 2 and lines[1].startswith("update 2/2")
+    assert len((out / "log.jsonl").read_text().splitlines()) == 2
