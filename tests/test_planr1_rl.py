@@ -77,7 +77,7 @@ def test_an_update_raises_the_probability_of_high_advantage_tokens():
     opt = make_optimizer(model, cfg)
     plan, pred = teacher_forced_logps(model, inputs, sampled, s.inputs.num_intervals)
     loss, _, kl = rl_loss(plan, pred, ro.advantages, valid, cfg.beta)
-    assert float(kl) < 1e-6  # plan starts as pred
+    assert float(kl.detach()) < 1e-6  # plan starts as pred
     opt.zero_grad()
     loss.backward()
     assert all(p.grad is None for p in model.pred.parameters())

@@ -460,7 +460,7 @@ def rl_update(model: PlanR1, vocab: MotionVocabulary, scenes: ScenarioBatch, opt
     optimizer.step()
     r = ro.reward["reward"]
     m = valid.float()
-    return dict(loss=float(loss), policy_loss=float(policy), kl=float(kl),
+    return dict(loss=float(loss.detach()), policy_loss=float(policy.detach()), kl=float(kl.detach()),
                 reward=float((r * m).sum() / m.sum().clamp(min=1)), reward_all=float(r.mean()),
                 valid_fraction=float(m.mean()), rollout_s=ro.seconds, update_s=time.perf_counter() - t0,
                 scenario_steps=ro.scenario_steps)
