@@ -16,7 +16,7 @@ from nutruck.datatypes.interfaces import MIN_HORIZON
 from nutruck.features import planr1 as F
 from nutruck.planning import PLANNERS, ExpertPlanner
 from nutruck.planning.planr1.convert import save_checkpoint
-from nutruck.planning.planr1.planner import interpolate_plan, observed_agents
+from nutruck.planning.planr1.planner import PlanR1Planner, interpolate_plan, observed_agents
 from nutruck.scenario.batch import collate
 from nutruck.sim.engine import Simulation
 
@@ -99,3 +99,18 @@ def test_a_random_small_model_runs_closed_loop_with_the_ilqr(tmp_path, replan_ev
                            planner_options={**options, "replan_every": 5, "max_agents": 8})
     rows = result.rows
     assert len(rows) == 2 and not rows["failed"].any(), rows.get("failure")
+
+
+def test_a_stage1_model_file_loads_as_the_pair(tmp_path):
+    from nutruck.learning.planr1_il import save_model
+
+    vocab = grid_vocabulary()
+    model = small_model(vocab, seed=3)
+    save_model(tmp_path / "model.pt", model.pred, vocab, {})
+    loaded = PLANNERS["planr1"](checkpoint=str(tmp_path / "model.pt"), max_agents=8)
+    ref = PlanR1Planner.from_model(model, vocab, max_agents=8)
+    batch = collate(shipped_scenes())
+    sim = Simulation(batch, ref, build_controller("ilqr"), challenge="nonreactive")
+    loaded.reset(batch)
+    obs = sim.observe()
+    torch.testing.assert_close(loaded.plan(obs), ref.plan(obs))

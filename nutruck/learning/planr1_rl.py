@@ -51,10 +51,10 @@ from ..control import build_controller
 from ..datatypes.interfaces import MIN_HORIZON, Observation, TrajectoryPlanner
 from ..features import planr1 as features
 from ..geometry import box_corners, boxes_overlap, unit
-from ..planning.planr1.convert import load_checkpoint, save_checkpoint
+from ..planning.planr1.convert import save_checkpoint
 from ..planning.planr1.inputs import PlanR1Inputs
 from ..planning.planr1.model import BackboneCache, PlanR1
-from ..planning.planr1.planner import TOKEN_SECONDS, interpolate_plan, observed_inputs
+from ..planning.planr1.planner import TOKEN_SECONDS, interpolate_plan, load_planr1, observed_inputs
 from ..planning.planr1.rollout import sample_top_k_top_p, transition
 from ..planning.planr1.tokens import INTERVAL_STEPS, MotionVocabulary, tokenize, wrap_angle
 from ..scenario.batch import ScenarioBatch, collate, take_rows
@@ -485,7 +485,8 @@ def train_planr1_rl(scenarios: list[Scenario], model: PlanR1 | str | Path, vocab
                     tensorboard: bool = True, init_plan_from_pred: bool = True, device: str = "cpu",
                     progress: Callable[[str], None] | None = print) -> PlanR1:
     """Stage 2: ``updates`` closed-loop RL updates of ``plan`` on windows of ``scenarios`` (``scenes_per_update``
-    scenes x ``config.group_size`` copies each).  ``model``: a :class:`PlanR1` or a checkpoint path (stage 1's;
+    scenes x ``config.group_size`` copies each).  ``model``: a :class:`PlanR1` or a file
+    (:func:`~nutruck.planning.planr1.planner.load_planr1`: stage 1's model, nuTruck's or the original's checkpoint;
     its vocabulary is used when ``vocab`` is None).  ``init_plan_from_pred``: copy ``pred`` into ``plan`` first
     (the original's ``on_train_start``; not on resume).
 
@@ -495,7 +496,7 @@ def train_planr1_rl(scenarios: list[Scenario], model: PlanR1 | str | Path, vocab
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if not isinstance(model, PlanR1):
-        model, blob = load_checkpoint(model, device)
+        model, blob = load_planr1(model, device)
         if vocab is None and "vocabulary" in blob:
             vocab = MotionVocabulary.from_dict(blob["vocabulary"])
     if vocab is None:
@@ -507,7 +508,7 @@ def train_planr1_rl(scenarios: list[Scenario], model: PlanR1 | str | Path, vocab
     gen = torch.Generator(device="cpu").manual_seed(seed)
     optimizer = make_optimizer(model, config)
     if resume and last.is_file():
-        model2, blob = load_checkpoint(last, device)
+        model2, blob = load_planr1(last, device)
         model.load_state_dict(model2.state_dict())
         optimizer = make_optimizer(model, config)
         optimizer.load_state_dict(blob["optimizer"])

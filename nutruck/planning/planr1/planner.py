@@ -34,7 +34,7 @@ from ...scenario.batch import ScenarioBatch
 from .convert import load_checkpoint
 from .encode import pack, tokenize_agents
 from .inputs import PlanR1Inputs
-from .model import PlanR1
+from .model import PlanR1, PlanR1Config
 from .rollout import rollout
 from .tokens import MotionVocabulary, wrap_angle
 
@@ -97,9 +97,27 @@ def interpolate_plan(now_xy: torch.Tensor, now_heading: torch.Tensor, xy: torch.
     return torch.cat([centre, wrap_angle(hh)[..., None]], -1)
 
 
+def load_planr1(path: str | Path, device: str | torch.device = "cpu") -> tuple[PlanR1, dict]:
+    """A :class:`PlanR1` pair from any of the three files: nuTruck's checkpoint (:func:`.convert.save_checkpoint`),
+    the original's Lightning checkpoint, or stage 1's single network (``nutruck.learning.planr1_il.save_model``:
+    ``config``, ``state_dict`` of ``pred``, ``vocabulary``), whose ``plan`` starts as a copy of ``pred``.  Returns
+    the model (eval mode) and the file's dict (its ``vocabulary`` where it holds one)."""
+    try:
+        return load_checkpoint(path, device)
+    except ValueError:
+        blob = torch.load(path, map_location=device, weights_only=False)
+        if not (isinstance(blob, dict) and {"config", "state_dict"} <= set(blob)):
+            raise
+    model = PlanR1(PlanR1Config(**blob["config"]))
+    model.pred.load_state_dict(blob["state_dict"])
+    model.init_plan_from_pred()
+    return model.to(device).eval(), blob
+
+
 class PlanR1Planner(TrajectoryPlanner):
     """``PlanR1Planner(checkpoint)``: a checkpoint of :func:`.convert.save_checkpoint` (nuTruck's, with its
-    vocabulary) or the original's Lightning checkpoint with ``vocabulary`` (its ``tokens_1024.pt``).
+    vocabulary), stage 1's model file, or the original's Lightning checkpoint with ``vocabulary`` (its
+    ``tokens_1024.pt``); see :func:`load_planr1`.
 
     Options: ``replan_every`` (steps between plans, 1 as nuPlan's simulation), ``mode`` (``plan``: the ego from
     the ``plan`` network, the original's default; ``pred``: from ``pred``), ``max_agents`` (60, the original's
@@ -115,7 +133,7 @@ class PlanR1Planner(TrajectoryPlanner):
         if not path.is_file():
             raise ValueError(f"{path}: no such checkpoint file")
         try:
-            model, blob = load_checkpoint(path, device or "cpu")
+            model, blob = load_planr1(path, device or "cpu")
         except (OSError, RuntimeError, KeyError, EOFError, ValueError) as e:
             raise ValueError(f"{path}: cannot read the Plan-R1 checkpoint ({e})") from e
         if vocabulary is not None:
@@ -176,4 +194,4 @@ class PlanR1Planner(TrajectoryPlanner):
         return plan[:, : self.horizon]
 
 
-__all__ = ["PlanR1Planner", "interpolate_plan", "observed_agents", "observed_inputs"]
+__all__ = ["PlanR1Planner", "interpolate_plan", "load_planr1", "observed_agents", "observed_inputs"]
