@@ -3,13 +3,26 @@ the original's, and one update moves the probabilities of high-advantage tokens 
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
 from engine_scenarios import straight_scenario
 from planr1_fixtures import grid_vocabulary, small_model
 
-from nutruck.learning.planr1_rl import RLConfig, closed_loop_rollout, make_optimizer, process_advantages, rl_loss, teacher_forced_logps, train_planr1_rl
+from nutruck.learning.planr1_rl import (
+    RLConfig,
+    closed_loop_rollout,
+    make_optimizer,
+    process_advantages,
+    rl_loss,
+    rl_update,
+    teacher_forced_logps,
+    train_planr1_rl,
+)
+from nutruck.planning.planr1.model import PlanR1, PlanR1Config
+from nutruck.planning.planr1.tokens import MotionVocabulary
 from nutruck.scenario.batch import collate
 
 DECISIONS = 4  # 2 s windows keep the test short
@@ -29,7 +42,7 @@ def scenes():
 
 
 def config(**kw) -> RLConfig:
-    return RLConfig(decisions=DECISIONS, group_size=2, max_agents=8, **kw)
+    return RLConfig(**{"decisions": DECISIONS, "group_size": 2, "max_agents": 8, **kw})
 
 
 def test_teacher_forced_logps_equal_the_decision_time_ones():
@@ -105,3 +118,34 @@ def test_the_training_loop_writes_checkpoints_and_resumes(tmp_path):
                     seed=0, tensorboard=False, progress=lines.append)
     assert len(lines) == 2 and lines[1].startswith("update 2/2")
     assert len((out / "log.jsonl").read_text().splitlines()) == 2
+
+
+def test_a_few_updates_raise_the_mean_reward_on_a_trivial_road():
+    """Two tokens, 'stop' and 'drive on at 8 m/s', on an empty straight road the expert drives at 8 m/s: stopping
+    loses the progress term and brakes beyond the comfort bounds, so RL must make 'drive on' likelier."""
+    t = torch.tensor([[0.0, 0.0, 0.0], [4.0, 0.0, 0.0]])
+    vocab = MotionVocabulary(torch.stack([t, t, t]))
+    torch.manual_seed(5)
+    model = PlanR1(PlanR1Config(num_tokens=2, hidden_dim=16, num_attn_layers=1, num_heads=2))
+    model.init_plan_from_pred()
+    cfg = config(lr=3e-2, top_k=2, group_size=4)
+    road = collate([straight_scenario("s", speed=8.0, num_steps=120)])
+    gen = torch.Generator().manual_seed(0)
+    opt = make_optimizer(model, cfg)
+
+    def p_drive() -> float:
+        """The probability of 'drive on' at the decisions of a greedy rollout."""
+        ro = closed_loop_rollout(model, vocab, road, replace(cfg, top_k=1), gen)
+        p = torch.stack(ro.sampler.logp_plan, 1).exp()
+        return float(torch.where(torch.stack(ro.sampler.sampled, 1) == 1, p, 1 - p).mean())
+
+    before = p_drive()
+
+    first = [rl_update(model, vocab, road, opt, cfg, gen)["reward"] for _ in range(2)]
+    for _ in range(4):
+        rl_update(model, vocab, road, opt, cfg, gen)
+    last = [rl_update(model, vocab, road, opt, cfg, gen)["reward"] for _ in range(2)]
+    after = p_drive()
+    # deterministic (seeded); measured: rewards 0.92 -> 0.99, P(drive on) 0.19 -> 0.82
+    assert sum(last) / 2 > sum(first) / 2 + 0.03, (first, last)
+    assert after > before + 0.3, (before, after)

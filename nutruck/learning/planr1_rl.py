@@ -135,9 +135,12 @@ class GroupSampler(TrajectoryPlanner):
         a = self.agents
         rear = obs.ego_xy - obs.rear_axle_to_center[:, None] * unit(obs.ego_heading)
         slot = a.track.clamp(min=0)
-        xy = obs.agent_xy.gather(1, slot[..., None].expand(*slot.shape, 2))
-        head = obs.agent_heading.gather(1, slot)
-        seen = obs.agent_valid.gather(1, slot) & (a.track >= 0)
+        if obs.agent_xy.shape[1]:
+            xy = obs.agent_xy.gather(1, slot[..., None].expand(*slot.shape, 2))
+            head = obs.agent_heading.gather(1, slot)
+            seen = obs.agent_valid.gather(1, slot) & (a.track >= 0)
+        else:  # a batch without track slots: the ego alone
+            xy, head, seen = rear[:, None].expand(-1, slot.shape[1], 2), obs.ego_heading[:, None].expand_as(slot), slot < 0
         xy = torch.cat([rear[:, None], xy[:, 1:]], 1) - a.center[:, None]
         head = torch.cat([obs.ego_heading[:, None], head[:, 1:]], 1)
         seen = torch.cat([obs.active[:, None], seen[:, 1:]], 1)
