@@ -34,9 +34,10 @@ from ...scenario.batch import ScenarioBatch
 from .convert import load_checkpoint
 from .encode import pack, tokenize_agents
 from .inputs import PlanR1Inputs
+from .layers import wrap_angle
 from .model import PlanR1, PlanR1Config
 from .rollout import rollout
-from .tokens import MotionVocabulary, wrap_angle
+from .tokens import MotionVocabulary
 
 TOKEN_SECONDS = 0.5
 """s per motion token."""
