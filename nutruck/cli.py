@@ -387,6 +387,15 @@ app.add_typer(train_app, name="train")
 PATTERNS = {"a12": "A12", "a4": "A4", "a2-fro": "A2-FRO", "a2-rwl": "A2-RWL"}
 
 
+def _training_pool(base, reassign_ego: int):
+    """The scenes ``base`` and up to ``reassign_ego`` ego-reassigned scenarios of each."""
+    if not reassign_ego:
+        return base
+    from .scenario.reassign import reassigned_scenarios
+
+    return base + [r for s in base for r in reassigned_scenarios(s, max_per_scene=reassign_ego)]
+
+
 @train_app.command("carl")
 def train_carl_cmd(
     pattern: str = typer.Option("a2-fro", "--pattern", help="Action pattern: a12 | a4 | a2-fro | a2-rwl."),
@@ -421,12 +430,7 @@ def train_carl_cmd(
     torch.set_num_threads(threads)
     try:
         base, _ = _benchmark_scenarios(paths, None, 0)
-        if reassign_ego:
-            from .scenario.reassign import reassigned_scenarios
-
-            train_pool = base + [r for s in base for r in reassigned_scenarios(s, max_per_scene=reassign_ego)]
-        else:
-            train_pool = base
+        train_pool = _training_pool(base, reassign_ego)
         eval_set = feasible_scenarios(base)[0]
         console.print(f"training pool: {len(train_pool)} scenarios; evaluation: the {len(eval_set)} scenes the filter keeps (static)")
         train_carl(train_pool, eval_set, out, pattern=PATTERNS[pattern.lower()], obs=obs, challenge=challenge, steps=steps,
@@ -435,6 +439,99 @@ def train_carl_cmd(
     except (ScenarioError, ValueError) as e:
         _fail(str(e))
     console.print(f"wrote {out / 'policy.pt'} (use: nutruck benchmark --planner carl --checkpoint {out / 'policy.pt'} ...)")
+
+
+DEFAULT_VOCABULARY = Path(__file__).resolve().parents[1] / "checkpoints" / "planr1-tokens-1024.pt"
+
+
+@train_app.command("planr1")
+def train_planr1_cmd(
+    stage: str = typer.Option(..., "--stage", help="il: imitation (stage 1, trains pred) | rl: closed-loop RL fine-tuning (stage 2, trains plan)."),
+    out: Path = typer.Option(..., "--out", help="Run folder (checkpoints, TensorBoard logs, train.csv / log.jsonl); rerun to resume."),
+    model: Optional[Path] = typer.Option(None, "--model", help="rl: the stage-1 model.pt, or a nuTruck / original Plan-R1 checkpoint."),
+    vocab: Path = typer.Option(DEFAULT_VOCABULARY, "--vocab", help="Motion-token vocabulary (the original's file format)."),
+    paths: Optional[List[Path]] = typer.Option(None, "--data", help="Scenes to train on (default: data/)."),
+    reassign_ego: int = typer.Option(1000, "--reassign-ego", min=0, help="Add up to N ego-reassigned scenarios per scene."),
+    seed: int = typer.Option(1024, "--seed", help="Seeds the network, the sampling and the windows."),
+    epochs: int = typer.Option(32, "--epochs", min=1, help="il: epochs (the original's 32)."),
+    batch_size: int = typer.Option(8, "--batch-size", min=1, help="il: windows per step."),
+    minutes: Optional[float] = typer.Option(None, "--minutes", help="il: stop (after a checkpoint) after this much training time; rerun resumes."),
+    hidden: int = typer.Option(128, "--hidden", min=8, help="il: hidden width (128: the original's)."),
+    layers: int = typer.Option(6, "--layers", min=1, help="il: attention layers (6: the original's)."),
+    heads: int = typer.Option(8, "--heads", min=1, help="il: attention heads (8: the original's)."),
+    updates: int = typer.Option(100, "--updates", min=1, help="rl: RL updates."),
+    scenes_per_update: int = typer.Option(4, "--scenes-per-update", min=1, help="rl: scenario windows per update (each run in a group of 4 copies)."),
+    controller: str = typer.Option("ilqr", "--controller", help="rl: the tracking controller in the loop (ilqr | ilqr-s | pure-pursuit)."),
+    challenge: str = typer.Option("nonreactive", "--challenge", help="rl: static | nonreactive | reactive."),
+    rollover: bool = typer.Option(False, "--rollover", help="rl: multiply the reward by a no-rollover factor from the truck's LTR (off: the paper's)."),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Learning rate (il: 3e-4, rl: 4e-6, the original's)."),
+    device: str = typer.Option("cpu", "--device", help="Torch device."),
+    threads: int = typer.Option(1, "--threads", min=1, help="Torch threads."),
+) -> None:
+    """Train Plan-R1 (docs/planr1.md): stage 1 by imitation of every recorded track, stage 2 by group-relative RL in the closed loop with the DET."""
+    from .scenario.schema import ScenarioError
+
+    if stage not in ("il", "rl"):
+        _fail(f"unknown stage {stage!r}; choose il or rl")
+    if stage == "rl" and model is None:
+        _fail("--stage rl needs --model (the stage-1 model.pt or a Plan-R1 checkpoint)")
+    if challenge not in ("static", "nonreactive", "reactive"):
+        _fail(f"unknown challenge {challenge!r}; choose static, nonreactive or reactive")
+    if not vocab.is_file():
+        _fail(f"no vocabulary file {vocab}")
+    _check_device(device)
+    import torch
+
+    from .planning.planr1.tokens import MotionVocabulary
+
+    torch.set_num_threads(threads)
+    try:
+        pool = _training_pool(_benchmark_scenarios(paths, None, 0)[0], reassign_ego)
+        console.print(f"training pool: {len(pool)} scenarios")
+        vocabulary = MotionVocabulary.load(vocab)
+        if stage == "il":
+            from .learning.planr1_il import ILConfig, train_planr1_il
+            from .planning.planr1.model import PlanR1Config
+
+            cfg = ILConfig(epochs=epochs, batch_size=batch_size, seed=seed, time_budget_s=None if minutes is None else minutes * 60,
+                           **({} if lr is None else {"lr": lr}))
+            _, ev = train_planr1_il(pool, vocabulary, out, cfg, PlanR1Config(num_tokens=vocabulary.num_tokens, hidden_dim=hidden, num_attn_layers=layers, num_heads=heads),
+                                    device=device)
+            if ev:
+                console.print("held out: " + ", ".join(f"{k} {v:.3f}" for k, v in ev.items()))
+            console.print(f"wrote {out / 'model.pt'} (next: nutruck train planr1 --stage rl --model {out / 'model.pt'} --out DIR)")
+        else:
+            from .learning.planr1_rl import RLConfig, train_planr1_rl
+
+            cfg = RLConfig(controller=controller, challenge=challenge, rollover=rollover, **({} if lr is None else {"lr": lr}))
+            train_planr1_rl(pool, model, vocabulary, out, updates=updates, scenes_per_update=scenes_per_update, config=cfg,
+                            seed=seed, device=device)
+            console.print(f"wrote {out / 'last.pt'} (use: nutruck benchmark --planner planr1 --checkpoint {out / 'last.pt'} --controller ilqr ...)")
+    except (ScenarioError, ValueError) as e:
+        _fail(str(e))
+
+
+@train_app.command("planr1-vocab")
+def train_planr1_vocab_cmd(
+    out: Path = typer.Option(..., "--out", help="The vocabulary file (the original's format: {Vehicle, Pedestrian, Bicycle} -> (size, 3))."),
+    size: int = typer.Option(1024, "--size", min=2, help="Tokens per agent type (the original's 1024)."),
+    paths: Optional[List[Path]] = typer.Option(None, "--data", help="Scenes whose tracks make the vocabulary (default: data/)."),
+    reassign_ego: int = typer.Option(1000, "--reassign-ego", min=0, help="Add up to N ego-reassigned scenarios per scene (each track counts once)."),
+    seed: int = typer.Option(0, "--seed", help="Seeds the k-disks clustering."),
+) -> None:
+    """Build Plan-R1's motion-token vocabulary from the recorded tracks by k-disks clustering (docs/planr1.md, "Motion tokens")."""
+    from .planning.planr1.vocabulary import build_vocabulary
+    from .scenario.schema import ScenarioError
+
+    try:
+        vocabulary, report = build_vocabulary(_training_pool(_benchmark_scenarios(paths, None, 0)[0], reassign_ego), size=size, seed=seed)
+    except (ScenarioError, ValueError) as e:
+        _fail(str(e))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    vocabulary.save(out)
+    for name, n, eps, worst, mean in zip(("vehicle", "pedestrian", "bicycle"), report.samples, report.eps, report.max_error, report.mean_error):
+        console.print(f"{name}: {n} motions, k-disk radius {eps:.3f} m, nearest token within {worst:.3f} m (mean {mean:.3f} m)")
+    console.print(f"wrote {out}")
 
 
 @app.command("train-curves")

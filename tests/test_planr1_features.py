@@ -36,10 +36,13 @@ def vocab():
 def test_hand_made_scene():
     b = collate([scene()], crop_radius=None)
     inp, agents = build_inputs(b, b.sim_start.clone(), vocab())
-    L, W, r = TRUCK_BOX
+    L, W, rb = TRUCK_BOX
+    # the truck's box centre stands on the recorded rear axle (the engine's placement): the frame's origin, the
+    # truck's rear axle, lies r = rb + the recorded rear-axle offset behind the recorded box centre
+    r = rb + float(b.ego_rear_axle_to_center[0])
     # agents: the ego (rear axle at the centre), the car 20 m + r ahead of it
     assert inp.agent_valid[0].tolist() == [True, True]
-    assert torch.allclose(inp.agent_box[0, 0], torch.tensor([L / 2 + r, L / 2 - r, W / 2, W / 2]))
+    assert torch.allclose(inp.agent_box[0, 0], torch.tensor([L / 2 + rb, L / 2 - rb, W / 2, W / 2]))
     assert torch.allclose(inp.agent_box[0, 1], torch.tensor([2.25, 2.25, 1.0, 1.0]))
     assert inp.agent_identity[0].tolist() == [0, 1] and inp.agent_type[0].tolist() == [0, 0]
     # tokens: 4 m every 0.5 s, every interval of the 2 s history and the 8 s future
@@ -96,7 +99,7 @@ def test_simulation_step_history_only_and_static_objects():
     assert inp.token.shape[2] == 4 and inp.agent_valid[0].sum() == 2  # the cone is not an agent
     st = inp.polygon_valid[0] & (inp.polygon_type[0] == F.STATIC_OBJECT)
     assert st.sum() == 1
-    r = TRUCK_BOX[2]
+    r = TRUCK_BOX[2] + float(b.ego_rear_axle_to_center[0])
     corners = inp.segment_position[0][st][0][:4]
     assert inp.segment_valid[0][st][0].sum() == 4
     assert torch.allclose(corners, torch.tensor([[30.25 + r, -0.75], [29.75 + r, -0.75], [29.75 + r, -1.25], [30.25 + r, -1.25]]), atol=1e-4)

@@ -243,6 +243,8 @@ def train_planr1_il(scenarios: list[Scenario], vocab: MotionVocabulary, out_dir:
     """Train ``pred`` of Plan-R1 by imitation on ``scenarios`` (the shipped scenes and their ego-reassigned
     scenarios); resumes ``out_dir`` when it holds ``latest.pt``; ``stop_after_epochs``: return after that many epochs
     of this call (the run resumes later).  Returns the network and its last validation."""
+    if model_config.num_tokens != vocab.num_tokens:
+        raise ValueError(f"the network has {model_config.num_tokens} tokens, the vocabulary {vocab.num_tokens}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     device = torch.device(device)
@@ -308,7 +310,7 @@ def train_planr1_il(scenarios: list[Scenario], vocab: MotionVocabulary, out_dir:
                 if tb is not None:
                     tb.add_scalar("train/loss", float(loss.detach()), step)
                 if bar is not None:
-                    bar.update(task, completed=n_done, info=f"{rate:.1f} windows/s  loss {float(loss):.3f}")
+                    bar.update(task, completed=n_done, info=f"{rate:.1f} windows/s  loss {float(loss.detach()):.3f}")
             wall += time.perf_counter() - t_epoch
             row = {"epoch": epoch + 1, "global_step": step, "lr": opt.param_groups[0]["lr"], "train_loss": loss_sum / max(n_done, 1),
                    "windows_per_s": n_done / max(time.perf_counter() - t_epoch, 1e-9), "wall_s": wall}

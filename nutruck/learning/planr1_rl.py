@@ -56,8 +56,8 @@ from ..planning.planr1.inputs import PlanR1Inputs
 from ..planning.planr1.layers import wrap_angle
 from ..planning.planr1.model import BackboneCache, PlanR1
 from ..planning.planr1.planner import TOKEN_SECONDS, interpolate_plan, load_planr1, observed_inputs
-from ..planning.planr1.rollout import sample_top_k_top_p, transition
-from ..planning.planr1.tokens import INTERVAL_STEPS, MotionVocabulary, tokenize
+from ..planning.planr1.rollout import sample_top_k_top_p
+from ..planning.planr1.tokens import INTERVAL_STEPS, MotionVocabulary, tokenize, transition
 from ..scenario.batch import ScenarioBatch, collate, take_rows
 from ..scenario.schema import AGENT_TYPES, Scenario
 from ..sim.engine import Simulation

@@ -8,8 +8,11 @@ step (``future = 0``) gives the 4 history intervals a rollout starts from.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import torch
 
+from ...datatypes.placement import log_offset, place_on_log
 from ...features import planr1 as features
 from ...scenario.batch import ScenarioBatch
 from ...vehicle.params import DETParams
@@ -46,13 +49,20 @@ def pack(agents: features.AgentSamples, tok: Tokenized, polys: features.Polygons
 
 def build_inputs(batch: ScenarioBatch, index: torch.Tensor, vocab: MotionVocabulary, polys: features.MapPolygons | None = None,
                  ego_box: tuple[float, float, float] = TRUCK_BOX, max_agents: int = features.MAX_AGENTS,
-                 future: int = features.FUTURE_STEPS, simulation: bool = False) -> tuple[PlanR1Inputs, features.AgentSamples]:
+                 future: int = features.FUTURE_STEPS, simulation: bool = False,
+                 placement: str | None = "det") -> tuple[PlanR1Inputs, features.AgentSamples]:
     """Plan-R1's inputs for every scenario of ``batch`` at log index ``index`` ``(B,)`` long, and the agent
     samples they come from (their recorded poses at 10 Hz: the targets of open-loop metrics).  ``polys``:
     :func:`~nutruck.features.planr1.map_polygons` of the batch (built here when None; pass it to reuse it over
     steps); ``ego_box``: length, width, rear axle to centre (m) of the ego; ``simulation``: the original's
-    simulation query (a 120 m square) instead of the training one."""
+    simulation query (a 120 m square) instead of the training one; ``placement``: the recorded ego is first moved
+    where the engine places the simulated ego on it (:mod:`nutruck.datatypes.placement`: ``"det"``, the truck's box
+    centre on the recorded rear axle; ``"car"``, the rear axles together, ``ego_box``'s last entry being the car's),
+    so that training sees the ego box where the closed loop puts it; ``None`` keeps the recorded box centre."""
     polys = features.map_polygons(batch) if polys is None else polys
+    if placement is not None:
+        placed = place_on_log(batch, log_offset(batch, placement, ego_box[2]))
+        batch = replace(batch, ego_xy=placed["xy"], ego_heading=placed["heading"], ego_vel=placed["vel"])
     agents = features.agents_at(batch, index, *ego_box, max_agents=max_agents, future=future)
     tok = tokenize_agents(vocab, agents)
     return pack(agents, tok, features.select_polygons(batch, polys, index, agents, simulation=simulation)).validate(), agents

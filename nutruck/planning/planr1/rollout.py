@@ -18,8 +18,8 @@ from typing import Mapping
 import torch
 
 from .inputs import AGENT_TYPES, PlanR1Inputs
-from .layers import to_global, wrap_angle
 from .model import PlanR1Network
+from .tokens import transition
 
 
 def vocabulary_table(vocabulary: Mapping[str, torch.Tensor] | torch.Tensor, device=None) -> torch.Tensor:
@@ -34,22 +34,13 @@ def vocabulary_table(vocabulary: Mapping[str, torch.Tensor] | torch.Tensor, devi
     return table.to(device=device, dtype=torch.float32)
 
 
-def transition(position: torch.Tensor, heading: torch.Tensor, token: torch.Tensor, agent_type: torch.Tensor,
-               table: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The pose after one token, as the original's ``transition``: the token's (dx, dy) placed in the frame of
-    the current pose, its dpsi added to the heading (wrapped).
-
-    position ``(..., 2)`` m, heading ``(...)`` rad, token int64 ``(...)``, agent_type int64 ``(...)``,
-    table ``(3, V, 3)`` (:func:`vocabulary_table`).  Returns the next position and heading."""
-    motion = table[agent_type, token]                                         # (..., 3)
-    return to_global(motion[..., :2], position, heading), wrap_angle(motion[..., 2] + heading)
-
-
 def sample_top_k_top_p(logits: torch.Tensor, top_k: int = 0, top_p: float = 0.0,
                        generator: torch.Generator | None = None) -> torch.Tensor:
     """One token per row of ``logits`` ``(..., V)`` as the original's ``sample_with_top_k_top_p``: keep the
     ``top_k`` largest logits (ties kept) and the smallest set of probability mass ``top_p``, then sample.
-    ``top_k == 1`` is the argmax (what the original's sampler returns there, without drawing)."""
+    ``top_k == 1`` is the argmax (what the original's sampler returns there, without drawing); a ``top_k`` over the
+    vocabulary's size keeps every token."""
+    top_k = min(top_k, logits.shape[-1])
     if top_k == 1 and top_p <= 0.0:
         return logits.argmax(dim=-1)
     shape, v = logits.shape[:-1], logits.shape[-1]

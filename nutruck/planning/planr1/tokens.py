@@ -201,17 +201,27 @@ def tokenize(vocab: MotionVocabulary, position: torch.Tensor, heading: torch.Ten
                      torch.stack(out_valid, -1))
 
 
+def transition(position: torch.Tensor, heading: torch.Tensor, token: torch.Tensor, agent_type: torch.Tensor,
+               table: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pose after one token, as the original's ``transition``: the token's (dx, dy) placed in the frame of
+    the current pose, its dpsi added to the heading (wrapped).
+
+    position ``(..., 2)`` m, heading ``(...)`` rad, token int64 ``(...)``, agent_type int64 ``(...)``,
+    table ``(3, V, 3)`` (:func:`vocabulary_table`).  Returns the next position and heading."""
+    motion = table[agent_type, token]                                         # (..., 3)
+    return to_global(motion[..., :2], position, heading), wrap_angle(motion[..., 2] + heading)
+
+
 def decode(vocab: MotionVocabulary, token: torch.Tensor, agent_type: torch.Tensor, start_position: torch.Tensor,
            start_heading: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The poses a token sequence ``token`` ``(N..., I)`` leads to from ``start_position`` ``(N..., 2)`` and
     ``start_heading`` ``(N...)``: ``position`` ``(N..., I, 2)`` and ``heading`` ``(N..., I)`` at the end of every
     interval (the original's ``transition``, composed over the sequence)."""
-    motion = vocab.lookup(token, agent_type[..., None])
+    types = agent_type.clamp(0, 2)
     pos, head = start_position, start_heading
     out_pos, out_head = [], []
     for i in range(token.shape[-1]):
-        pos = to_global(motion[..., i, :2], pos, head)
-        head = wrap_angle(motion[..., i, 2] + head)
+        pos, head = transition(pos, head, token[..., i], types, vocab.table)
         out_pos.append(pos)
         out_head.append(head)
     return torch.stack(out_pos, -2), torch.stack(out_head, -1)

@@ -46,7 +46,6 @@ def shipped_scenes(count: int, vocab: dict) -> PlanR1Inputs:
     future."""
     from nutruck.planning.planr1.encode import build_inputs
     from nutruck.planning.planr1.tokens import MotionVocabulary
-
     from nutruck.scenario.batch import collate
     from nutruck.scenario.io import load_scenarios
 
