@@ -1,6 +1,7 @@
 """Stage-1 (imitation) training of a small Plan-R1 on the shipped scenes and their ego-reassigned scenarios, one
 torch thread, bounded wall time; copies ``model.pt`` to ``checkpoints/planr1-il-small.pt`` only when the model's
-held-out ADE (all agents) beats constant velocity.  Until ``nutruck train planr1 --stage il`` is wired:
+held-out ADE (all agents) beats constant velocity (``nutruck train planr1 --stage il`` runs the same training
+without the copy rule):
 
     nice .venv/bin/python tools/train_planr1_il_small.py --out runs/planr1-il-small [--minutes 20 --hidden 32 --layers 2]
 """
