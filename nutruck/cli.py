@@ -495,8 +495,8 @@ def train_planr1_cmd(
 
             cfg = ILConfig(epochs=epochs, batch_size=batch_size, seed=seed, time_budget_s=None if minutes is None else minutes * 60,
                            **({} if lr is None else {"lr": lr}))
-            _, ev = train_planr1_il(pool, vocabulary, out, cfg, PlanR1Config(num_tokens=vocabulary.num_tokens, hidden_dim=hidden, num_attn_layers=layers, num_heads=heads),
-                                    device=device)
+            net = PlanR1Config(num_tokens=vocabulary.num_tokens, hidden_dim=hidden, num_attn_layers=layers, num_heads=heads)
+            _, ev = train_planr1_il(pool, vocabulary, out, cfg, net, device=device)
             if ev:
                 console.print("held out: " + ", ".join(f"{k} {v:.3f}" for k, v in ev.items()))
             console.print(f"wrote {out / 'model.pt'} (next: nutruck train planr1 --stage rl --model {out / 'model.pt'} --out DIR)")

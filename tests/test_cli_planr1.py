@@ -32,13 +32,13 @@ def test_vocabulary_imitation_rl_and_benchmark(tmp_path):
 
     rl = tmp_path / "rl"
     r = run.invoke(app, ["train", "planr1", "--stage", "rl", "--model", str(il / "model.pt"), "--vocab", str(vocab), "--data", SCENE,
-                         "--reassign-ego", "0", "--updates", "1", "--scenes-per-update", "1", "--controller", "pure-pursuit",
+                         "--reassign-ego", "0", "--updates", "1", "--scenes-per-update", "1", "--controller", "pure-pursuit", "--challenge", "static",
                          "--out", str(rl)])
     assert r.exit_code == 0, r.output
     assert (rl / "last.pt").is_file() and (rl / "log.jsonl").read_text().strip()
 
     r = run.invoke(app, ["benchmark", "--planner", "planr1", "--checkpoint", str(rl / "last.pt"), "--controller", "pure-pursuit",
-                         "--challenge", "nonreactive", "--scenarios", "scenarionet:scene-0061", "--no-filter",
+                         "--challenge", "static", "--scenarios", "scenarionet:scene-0061", "--no-filter",
                          "--out", str(tmp_path / "bench")])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "bench" / "results.parquet").is_file()

@@ -10,7 +10,7 @@ import torch
 from engine_scenarios import straight_scenario, turn_scenario
 
 from nutruck.control import LQRController, LQRParams, controller_params
-from nutruck.control.lqr import _velocity_system, fit_profiles
+from nutruck.control.lqr import fit_profiles, velocity_system
 from nutruck.metrics.tracking import tracking_errors
 from nutruck.planning import ExpertPlanner
 from nutruck.scenario.batch import collate
@@ -73,7 +73,7 @@ def test_the_speed_fits_normal_matrix_in_closed_form():
         band[i, i + 1] = 1.0
     R = np.block([np.zeros((len(band), 1)), band])
     want = np.linalg.inv(A.T @ A + 1e-4 * R.T @ R)
-    np.testing.assert_allclose(_velocity_system(M, dt, 1e-4, "cpu").numpy(), want, rtol=1e-9)
+    np.testing.assert_allclose(velocity_system(M, dt, 1e-4, "cpu").numpy(), want, rtol=1e-9)
 
 
 def test_profiles_of_a_circle_at_constant_speed():

@@ -64,7 +64,7 @@ def _banded(n: int, dtype, device) -> torch.Tensor:
 
 
 @lru_cache(maxsize=16)
-def _velocity_system(M: int, dt: float, jerk_penalty: float, device: str) -> torch.Tensor:
+def velocity_system(M: int, dt: float, jerk_penalty: float, device: str) -> torch.Tensor:
     """``(M, M)`` the inverse of ``A'A + jerk R'R`` of the speed fit for M displacements (A'A in closed form:
     ``A'A[i, j] = (M - max(i, j)) dt^(2 + [i > 0] + [j > 0])`` since every row pair holds ``cos h, sin h``)."""
     f = dict(dtype=torch.float64, device=device)
@@ -90,7 +90,7 @@ def fit_profiles(poses: torch.Tensor, p: LQRParams) -> tuple[torch.Tensor, torch
     # A'y: column 0 takes every displacement (dt), column j >= 1 the displacements k >= j (dt^2)
     tail = proj.flip(-1).cumsum(-1).flip(-1)  # sum_{k >= j}
     Aty = torch.cat([tail[:, :1] * dt, tail[:, 1:] * dt * dt], -1)
-    x = (_velocity_system(M, dt, p.jerk_penalty, str(poses.device)) @ Aty[..., None])[..., 0]
+    x = (velocity_system(M, dt, p.jerk_penalty, str(poses.device)) @ Aty[..., None])[..., 0]
     v0, acc = x[:, 0], x[:, 1:]
     v = torch.cat([v0[:, None], v0[:, None] + torch.cumsum(acc * dt, -1)], -1)  # (B, M)
     # curvature: A = lower-triangular ones, column 0 = v dt, rows >= 1 scaled by v dt^2 from column 1

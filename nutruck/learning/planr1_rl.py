@@ -61,7 +61,7 @@ from ..planning.planr1.tokens import INTERVAL_STEPS, MotionVocabulary, tokenize,
 from ..scenario.batch import ScenarioBatch, collate, take_rows
 from ..scenario.schema import AGENT_TYPES, Scenario
 from ..sim.engine import Simulation
-from .reward import _in_drivable
+from .reward import in_drivable
 
 STATIC_TYPES = features.STATIC_TYPES
 
@@ -317,7 +317,7 @@ def planr1_reward(sim: Simulation, sampler: GroupSampler, config: RLConfig) -> d
     static = _type_in(tr.type, STATIC_TYPES)[..., None] & a_ok
     agent_hit = _any_overlap(ego_box, a_box, moving)
     obstacle_hit = _any_overlap(ego_box, a_box, static)
-    on_road = _in_drivable(sim.batch, ego_box.reshape(B, D * 4, 2).to(sim.dtype)).view(B, D, 4).all(-1)
+    on_road = in_drivable(sim.batch, ego_box.reshape(B, D * 4, 2).to(sim.dtype)).view(B, D, 4).all(-1)
     # comfort on 0.5 s differences of the rear axle (the original's finite differences)
     vel = rear.diff(dim=1) / TOKEN_SECONDS                                              # (B, D + 1, 2)
     acc = vel.diff(dim=1) / TOKEN_SECONDS                                               # (B, D, 2)

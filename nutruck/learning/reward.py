@@ -86,7 +86,7 @@ class CaRLReward:
         corners = box_corners(obs.ego_xy, obs.ego_heading, obs.ego_size[:, 0], obs.ego_size[:, 1])  # (B, 4, 2)
         near = _Nearby(obs)
         collision = _moving_collision(obs, corners, c.moving_speed, near)
-        off_road = ~_in_drivable(batch, corners).all(-1)
+        off_road = ~in_drivable(batch, corners).all(-1)
         terminated = collision | off_road | sim.failed
 
         # soft factors
@@ -186,7 +186,7 @@ def _moving_collision(obs, corners: torch.Tensor, moving_speed: float, near: _Ne
     return hit
 
 
-def _in_drivable(batch, corners: torch.Tensor) -> torch.Tensor:
+def in_drivable(batch, corners: torch.Tensor) -> torch.Tensor:
     """``(B, 4)`` each corner lies in a lane polygon, a drivable-area polygon or an intersection."""
     dtype = corners.dtype
     inside = points_in_polygons_sparse(corners, batch.lane_polygon.to(dtype), batch.lane_polygon_valid, bounds=batch.lane_bounds).any(-1)

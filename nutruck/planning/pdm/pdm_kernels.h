@@ -66,7 +66,7 @@ typedef struct {
   int64_t M, H, wrap;
   const REAL *poses;              /* (R, M + 1, 3) rear-axle poses */
   const REAL *v_prof, *k_prof;    /* (R, M) the fitted profiles, or (minv set) fitted here */
-  const REAL *minv;               /* (M, M) the speed fit's inverse (control.lqr._velocity_system), or NULL */
+  const REAL *minv;               /* (M, M) the speed fit's inverse (control.lqr.velocity_system), or NULL */
   REAL cr_pen, init_pen;          /* the curvature fit's penalties */
   const REAL *state0;             /* (R, 6) */
   REAL *states;                   /* (R, M + 1, 6) out */

@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 
 from ... import _kernels
-from ...control.lqr import LQRParams, _velocity_system, fit_profiles, lqr_feedback
+from ...control.lqr import LQRParams, fit_profiles, lqr_feedback, velocity_system
 from ...vehicle.bicycle import KinematicBicycle
 from . import _pdm_kernels
 
@@ -31,7 +31,7 @@ def simulate(poses: torch.Tensor, state0: torch.Tensor, model: KinematicBicycle,
     H = lqr.tracking_horizon
     state = state0[:, None].expand(B, N, 6).reshape(B * N, 6)
     if M > 1 and _kernels.takes("pdm_simulate", flat, state, when=fast):
-        minv = _velocity_system(M, lqr.discretization_time, lqr.jerk_penalty, str(poses.device))
+        minv = velocity_system(M, lqr.discretization_time, lqr.jerk_penalty, str(poses.device))
         return _pdm_kernels.simulate(flat, state, lqr, model.params, model.wrap_heading, minv=minv).view(B, N, M1, 6)
     v_prof, k_prof = fit_profiles(flat, lqr)  # (BN, M)
     out = [state]
