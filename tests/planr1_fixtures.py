@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from nutruck.planning.planr1.model import PlanR1, PlanR1Config
@@ -30,3 +31,12 @@ def small_model(vocab: MotionVocabulary, seed: int = 0) -> PlanR1:
     model = PlanR1(cfg)
     model.init_plan_from_pred()
     return model.eval()
+
+
+@pytest.fixture
+def one_thread():
+    """One intra-op thread: the network's many small operations only contend for the cores otherwise."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -79,15 +79,22 @@ def test_pairs_kernel_equals_torch(last, monkeypatch):
         assert torch.equal(ref, got)
 
 
-def test_ego_areas_on_the_lanes_near_equal_every_lane(last):
-    """The scorer's ego areas, tested on the lanes near each scenario's proposals only, equal the test on every lane."""
+def _ego_area_inputs(last):
+    """The last plan's simulated proposal states as the scorer's ego areas read them: box centres ``(B, N, T1, 2)``,
+    corners of a 5.2 x 2.3 m box 1.4 m ahead of the rear axle, the batch, its route lanes."""
     pl, batch = last
     states = pl["states"]
     B, N, T1, _ = states.shape
     h = states[..., 2]
     center = states[..., :2] + 1.4 * unit(h)
     corners = box_corners(center, h, torch.full((B, N, T1), 5.2, dtype=h.dtype), torch.full((B, N, T1), 2.3, dtype=h.dtype))
-    route = batch.lane_on_route & batch.lane_valid
+    return center, corners, batch, batch.lane_on_route & batch.lane_valid
+
+
+def test_ego_areas_on_the_lanes_near_equal_every_lane(last):
+    """The scorer's ego areas, tested on the lanes near each scenario's proposals only, equal the test on every lane."""
+    center, corners, batch, route = _ego_area_inputs(last)
+    B, N, T1 = center.shape[:3]
     got = scorer.ego_areas(center, corners, batch, route)
     pts = torch.cat([corners, center[..., None, :]], -2).reshape(B, N * T1 * 5, 2).to(batch.lane_polygon.dtype)
     inside = points_in_polygons_sparse(pts, batch.lane_polygon, batch.lane_polygon_valid, batch.lane_bounds)
@@ -180,13 +187,7 @@ def test_simulate_kernel_profiles_equal_torch_loop():
 
 def test_areas_kernel_equals_torch(last, monkeypatch):
     """The ego areas' reduction in C (pdm_areas) against the torch code, on the last plan's simulated states."""
-    pl, batch = last
-    states = pl["states"]
-    B, N, T1, _ = states.shape
-    h = states[..., 2]
-    center = states[..., :2] + 1.4 * unit(h)
-    corners = box_corners(center, h, torch.full((B, N, T1), 5.2, dtype=h.dtype), torch.full((B, N, T1), 2.3, dtype=h.dtype))
-    route = batch.lane_on_route & batch.lane_valid
+    center, corners, batch, route = _ego_area_inputs(last)
     ref, got = _both(monkeypatch, lambda: scorer.ego_areas(center, corners, batch, route), "pdm_areas")
     for r, g in zip(ref, got):
         assert bool(r.any()) and bool((~r).any())  # not vacuous

@@ -8,7 +8,7 @@ from dataclasses import fields, replace
 
 import pytest
 import torch
-from planr1_fixtures import grid_vocabulary, shipped_scenes, small_model
+from planr1_fixtures import grid_vocabulary, one_thread, shipped_scenes, small_model  # noqa: F401 (one_thread: a fixture)
 
 from nutruck.benchmark.runner import check_names, planner_options, run_benchmark
 from nutruck.control import LogPlaybackController, build_controller
@@ -20,14 +20,7 @@ from nutruck.planning.planr1.planner import PlanR1Planner, interpolate_plan, obs
 from nutruck.scenario.batch import collate
 from nutruck.sim.engine import Simulation
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One intra-op thread: the network's many small operations only contend for the cores otherwise."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_features_from_the_observation_equal_the_logs_when_the_ego_follows_the_log():

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 from engine_scenarios import straight_scenario
-from planr1_fixtures import grid_vocabulary, small_model
+from planr1_fixtures import grid_vocabulary, one_thread, small_model  # noqa: F401 (one_thread: a fixture)
 
 from nutruck.learning.planr1_rl import (
     RLConfig,
@@ -28,14 +28,6 @@ from nutruck.scenario.batch import collate
 DECISIONS = 4  # 2 s windows keep the test short
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def scenes():
     car = dict(x=30.0 + 6.0 * (np.arange(120) - 20) * 0.1, vx=6.0)
     return [straight_scenario("a", speed=6.0, num_steps=120, objects=[car]), straight_scenario("b", speed=3.0, num_steps=120)]
@@ -43,6 +35,9 @@ def scenes():
 
 def config(**kw) -> RLConfig:
     return RLConfig(**{"decisions": DECISIONS, "group_size": 2, "max_agents": 8, **kw})
+
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_teacher_forced_logps_equal_the_decision_time_ones():

@@ -35,8 +35,8 @@ import numpy as np
 import shapely
 import torch
 
-from ..scenario.batch import ScenarioBatch
-from ..scenario.schema import TrafficLightState
+from ..scenario.batch import ScenarioBatch, of_types
+from ..scenario.schema import STATIC_TYPES, TrafficLightState
 
 MAX_AGENTS = 20
 """Agents besides the ego in training (the original's dataset: ``max_agents=20``); 60 in simulation."""
@@ -50,8 +50,6 @@ TRAIN_MARGIN = 20.0
 HISTORY_STEPS, FUTURE_STEPS = 20, 80
 LANE, CROSSWALK, DRIVABLE_SEGMENT, STATIC_OBJECT = 0, 1, 2, 3
 LIGHT_NONE = 4
-STATIC_TYPES = (3, 4, 5, 6)
-"""ObjectType values of static objects (traffic cone, barrier, construction-zone sign, generic object)."""
 
 
 def _wrap(a):
@@ -305,7 +303,7 @@ def static_objects(batch: ScenarioBatch, index: torch.Tensor) -> dict[str, torch
     sz, _ = _window(batch.agent_size, index, 0, 0, 2)
     vis, _ = _window(batch.agent_valid, index, 0, 0, 2)
     xy, h, sz, vis = xy[:, :, 0], h[:, :, 0], sz[:, :, 0], vis[:, :, 0]
-    is_static = (batch.agent_type[..., None] == torch.tensor(STATIC_TYPES, device=xy.device)).any(-1)
+    is_static = of_types(batch.agent_type, STATIC_TYPES)
     c, s = torch.cos(h), torch.sin(h)
     fwd, lat = torch.stack([c, s], -1) * sz[..., :1] / 2, torch.stack([-s, c], -1) * sz[..., 1:2] / 2
     corners = torch.stack([xy + fwd + lat, xy - fwd + lat, xy - fwd - lat, xy + fwd - lat], -2)  # (B, A, 4, 2)

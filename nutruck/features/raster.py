@@ -54,8 +54,8 @@ import torch
 
 from .. import _kernels
 from ..datatypes.interfaces import Observation
-from ..scenario.batch import ScenarioBatch
-from ..scenario.schema import ObjectType, TrafficLightState
+from ..scenario.batch import ScenarioBatch, of_types
+from ..scenario.schema import STATIC_TYPES, ObjectType, TrafficLightState
 from ._raster_kernel import fill_boxes, sample_static
 
 RASTER_SIZE = 256
@@ -87,8 +87,6 @@ LIGHT_VALUES = {TrafficLightState.GREEN: 80, TrafficLightState.YELLOW: 170, Traf
 
 VEHICLE_TYPES = (ObjectType.VEHICLE, ObjectType.BICYCLE)
 """Drawn in the vehicles channel (as CaRL does with nuPlan's VEHICLE and BICYCLE)."""
-STATIC_TYPES = (ObjectType.TRAFFIC_CONE, ObjectType.BARRIER, ObjectType.CZONE_SIGN, ObjectType.GENERIC_OBJECT)
-"""Drawn in the pedestrians channel with :data:`STATIC_OBJECT_VALUE`."""
 
 MAP_RESOLUTION = 0.5
 """m per pixel of the world-aligned static rasters (the output's own resolution; 0.25 halves the aliasing of edges
@@ -341,9 +339,9 @@ class BEVRenderer:
         dev = flat.device
         B, A = obs.agent_type.shape
         kind = obs.agent_type
-        is_vehicle = _isin(kind, VEHICLE_TYPES)
+        is_vehicle = of_types(kind, VEHICLE_TYPES)
         is_ped = kind == ObjectType.PEDESTRIAN
-        is_static = _isin(kind, STATIC_TYPES)
+        is_static = of_types(kind, STATIC_TYPES)
         speed = torch.linalg.norm(obs.agent_vel.float(), dim=-1)
         value = torch.where(is_vehicle, speed_value(speed, MAX_VEHICLE_SPEED),
                             torch.where(is_ped, speed_value(speed, MAX_PEDESTRIAN_SPEED), torch.full_like(kind, STATIC_OBJECT_VALUE, dtype=torch.uint8)))
@@ -424,11 +422,6 @@ def _expand(start: torch.Tensor, count: torch.Tensor) -> tuple[torch.Tensor, tor
     return owner, start[owner] + step
 
 
-def _isin(kind: torch.Tensor, types: tuple) -> torch.Tensor:
-    out = torch.zeros_like(kind, dtype=torch.bool)
-    for t in types:
-        out |= kind == int(t)
-    return out
 
 
 # ----- static rasterisation (prepare) --------------------------------------------------------------------------------

@@ -58,12 +58,10 @@ from ..planning.planr1.model import BackboneCache, PlanR1
 from ..planning.planr1.planner import TOKEN_SECONDS, interpolate_plan, load_planr1, observed_inputs
 from ..planning.planr1.rollout import sample_top_k_top_p
 from ..planning.planr1.tokens import INTERVAL_STEPS, MotionVocabulary, tokenize, transition
-from ..scenario.batch import ScenarioBatch, collate, take_rows
-from ..scenario.schema import AGENT_TYPES, Scenario
+from ..scenario.batch import ScenarioBatch, collate, of_types, take_rows
+from ..scenario.schema import AGENT_TYPES, STATIC_TYPES, Scenario
 from ..sim.engine import Simulation
 from .reward import in_drivable
-
-STATIC_TYPES = features.STATIC_TYPES
 
 
 @dataclass(frozen=True)
@@ -241,10 +239,6 @@ def teacher_forced_logps(model: PlanR1, inputs: PlanR1Inputs, sampled: torch.Ten
 # ---------------------------------------------------------------------------------------------------------
 # the reward
 # ---------------------------------------------------------------------------------------------------------
-def _type_in(agent_type: torch.Tensor, values) -> torch.Tensor:
-    return torch.isin(agent_type, torch.tensor([int(v) for v in values], device=agent_type.device))
-
-
 def _any_overlap(ego: torch.Tensor, others: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
     """``(B, D)`` the ego's box ``(B, D, 4, 2)`` overlaps one of ``others`` ``(B, A, D, 4, 2)`` where ``ok``
     ``(B, A, D)``."""
@@ -313,8 +307,8 @@ def planr1_reward(sim: Simulation, sampler: GroupSampler, config: RLConfig) -> d
     a_xy, a_h = tr.xy[:, :, aj].to(**f), tr.heading[:, :, aj].to(**f)
     a_size, a_ok = tr.size[:, :, aj].to(**f), tr.valid[:, :, aj]
     a_box = box_corners(a_xy, a_h, a_size[..., 0], a_size[..., 1])                       # (B, A, D, 4, 2)
-    moving = _type_in(tr.type, AGENT_TYPES)[..., None] & a_ok
-    static = _type_in(tr.type, STATIC_TYPES)[..., None] & a_ok
+    moving = of_types(tr.type, AGENT_TYPES)[..., None] & a_ok
+    static = of_types(tr.type, STATIC_TYPES)[..., None] & a_ok
     agent_hit = _any_overlap(ego_box, a_box, moving)
     obstacle_hit = _any_overlap(ego_box, a_box, static)
     on_road = in_drivable(sim.batch, ego_box.reshape(B, D * 4, 2).to(sim.dtype)).view(B, D, 4).all(-1)

@@ -19,7 +19,8 @@ import torch
 
 from .. import _kernels
 from ..geometry import box_corners, boxes_overlap, segment_box_overlap
-from ..scenario.schema import AGENT_TYPES, ObjectType
+from ..scenario.batch import of_types
+from ..scenario.schema import AGENT_TYPES, STATIC_TYPES, ObjectType
 from . import _box_kernels
 from .config import MetricConfig
 from .frame import MetricFrame
@@ -37,11 +38,6 @@ class CollisionType(IntEnum):
 
 VRU_TYPES = (ObjectType.PEDESTRIAN, ObjectType.BICYCLE)
 VEHICLE_TYPES = (ObjectType.VEHICLE,)
-OBJECT_TYPES = (ObjectType.TRAFFIC_CONE, ObjectType.BARRIER, ObjectType.CZONE_SIGN, ObjectType.GENERIC_OBJECT)
-
-
-def _isin(types: torch.Tensor, values) -> torch.Tensor:
-    return torch.isin(types, torch.tensor([int(v) for v in values], device=types.device))
 
 
 def relative_angle(origin: torch.Tensor, heading: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -141,7 +137,7 @@ def classify_collisions(frame: MetricFrame, in_common: torch.Tensor, config: Met
     bi, ai = has.nonzero(as_tuple=True)
     ki = first[bi, ai]
     ego_speed = frame.speed[bi, ki]
-    static = ~_isin(frame.agent_type[bi, ai], AGENT_TYPES)
+    static = ~of_types(frame.agent_type[bi, ai], AGENT_TYPES)
     tr_speed = torch.linalg.norm(frame.agent_vel[bi, ai, ki], dim=-1)
     stopped_ego = ego_speed <= config.stopped_speed_threshold
     stopped_track = static | (tr_speed <= config.stopped_speed_threshold)
@@ -161,7 +157,7 @@ def classify_collisions(frame: MetricFrame, in_common: torch.Tensor, config: Met
     kind[bi, ai] = kind_n
     at_fault = torch.zeros((B, A), device=dev, dtype=torch.bool)
     at_fault[bi, ai] = fault_n
-    counts = torch.stack([(at_fault & _isin(frame.agent_type, t)).sum(-1) for t in (VRU_TYPES, VEHICLE_TYPES, OBJECT_TYPES)], -1)
+    counts = torch.stack([(at_fault & of_types(frame.agent_type, t)).sum(-1) for t in (VRU_TYPES, VEHICLE_TYPES, STATIC_TYPES)], -1)
     thr = torch.tensor(
         [config.max_violation_threshold_vru, config.max_violation_threshold_vehicle, config.max_violation_threshold_object],
         device=dev, dtype=frame.center.dtype,

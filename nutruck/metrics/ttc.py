@@ -18,9 +18,10 @@ import numpy as np
 import torch
 
 from ..geometry import box_corners, boxes_overlap
+from ..scenario.batch import of_types
 from ..scenario.schema import AGENT_TYPES
 from . import _box_kernels
-from .collisions import CollisionResult, Rows, _isin, _kernel_ready, relative_angle
+from .collisions import CollisionResult, Rows, _kernel_ready, relative_angle
 from .config import MetricConfig
 from .frame import MetricFrame
 
@@ -60,7 +61,7 @@ def time_to_collision(frame: MetricFrame, in_common: torch.Tensor, collisions: C
     bounds = (_box_kernels.dot_threshold(dtype, ahead_angle, "lt"), _box_kernels.dot_threshold(dtype, behind_angle, "gt")) \
         if dtype in (torch.float32, torch.float64) else (None, None)
     if _kernel_ready(frame, "ttc", when=None not in bounds):  # the same rules in C, straight on the (B, A, K) tensors
-        ttc = _box_kernels.time_to_collision(frame, collisions.first_sample, sample_ok, lateral_ok, _isin(frame.agent_type, AGENT_TYPES),
+        ttc = _box_kernels.time_to_collision(frame, collisions.first_sample, sample_ok, lateral_ok, of_types(frame.agent_type, AGENT_TYPES),
                                              *bounds, config.ttc_time_step, half_steps, full_steps, step_time)
     elif A:
         k = torch.arange(K, device=dev)
@@ -81,7 +82,7 @@ def time_to_collision(frame: MetricFrame, in_common: torch.Tensor, collisions: C
             e_d = torch.stack([h.cos() * v, h.sin() * v], -1) * config.ttc_time_step  # ego displacement per step
             th = at.take(frame.agent_heading)
             # track speed: |v| for agents, 0 for static objects (nuPlan reads no velocity from them)
-            tv = torch.linalg.norm(at.take(frame.agent_vel), dim=-1) * Rows(b, a).take(_isin(frame.agent_type, AGENT_TYPES))
+            tv = torch.linalg.norm(at.take(frame.agent_vel), dim=-1) * Rows(b, a).take(of_types(frame.agent_type, AGENT_TYPES))
             t_d = torch.stack([th.cos() * tv, th.sin() * tv], -1) * config.ttc_time_step
             e_c, t_c = bk.take(frame.center), at.take(frame.agent_xy)
             e_l, e_w = frame.length[b], frame.width[b]

@@ -21,6 +21,15 @@ from .common import extend_route, reach_distance
 from .schema import Area, MapData, Scenario, TrafficLightState
 
 
+def of_types(types: torch.Tensor, group) -> torch.Tensor:
+    """Bool, the shape of ``types`` (the batch's ``agent_type``, :class:`~.schema.ObjectType` values, -1 for
+    padding): each entry is one of the types in ``group`` (e.g. :data:`~.schema.AGENT_TYPES`)."""
+    out = torch.zeros_like(types, dtype=torch.bool)
+    for t in group:
+        out |= types == int(t)
+    return out
+
+
 @dataclass
 class ScenarioBatch:
     ids: list[str]

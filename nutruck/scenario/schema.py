@@ -51,6 +51,8 @@ class ObjectType(IntEnum):
 
 AGENT_TYPES = (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.BICYCLE)
 """Types that nuPlan treats as moving agents; the others are static objects."""
+STATIC_TYPES = (ObjectType.TRAFFIC_CONE, ObjectType.BARRIER, ObjectType.CZONE_SIGN, ObjectType.GENERIC_OBJECT)
+"""The static objects."""
 
 
 class LaneType(IntEnum):
