@@ -41,6 +41,21 @@
 
 static inline REAL KN(pdm_margin)(REAL g) { return g * (REAL)(1 + 1e-6) + (REAL)1e-4; }
 
+/* route.project_polyline's per-segment term: the squared distance from q to segment a-b and its clamped parameter t
+   (t = (q - a).d / max(d.d, 1e-18), d = b - a; the remainder q - a - t d), in the torch code's order */
+static inline REAL KN(pdm_segment_d2)(REAL qx, REAL qy, REAL ax, REAL ay, REAL bx, REAL by, REAL *t_out) {
+  const REAL dx = bx - ax, dy = by - ay;
+  REAL dd = dx * dx + dy * dy;
+  dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
+  const REAL rx = qx - ax, ry = qy - ay;
+  REAL t = (rx * dx + ry * dy) / dd;
+  t = t < 0 ? 0 : (t > 1 ? 1 : t);
+  const REAL ex = rx - t * dx, ey = ry - t * dy;
+  *t_out = t;
+  return ex * ex + ey * ey;
+}
+
+
 int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *a, int64_t b0, int64_t b1, int64_t cap, int64_t *idx,
                          REAL *arc, REAL *lateral, REAL *sdx, REAL *sdy) {
   const long K = a->K, W = a->W, O = a->O, S = a->S;
@@ -102,15 +117,8 @@ int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *a, int64_t b0, int64_t b1,
             if (i >= 0 && lb[c] > best * (REAL)(1 + 1e-6) + (REAL)1e-9) continue;
             const long p1 = (c + 1) * PDM_CHUNK < W - 1 ? (c + 1) * PDM_CHUNK : W - 1;
             for (long p = c * PDM_CHUNK; p < p1; p++) {
-              const REAL ax = xy[2 * p], ay = xy[2 * p + 1];
-              const REAL dx = xy[2 * p + 2] - ax, dy = xy[2 * p + 3] - ay;
-              REAL dd = dx * dx + dy * dy;
-              dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
-              const REAL rx = cx - ax, ry = cy - ay;
-              REAL t = (rx * dx + ry * dy) / dd;
-              t = t < 0 ? 0 : (t > 1 ? 1 : t);
-              const REAL ex = rx - t * dx, ey = ry - t * dy;
-              REAL d2 = ex * ex + ey * ey;
+              REAL t;
+              REAL d2 = KN(pdm_segment_d2)(cx, cy, xy[2 * p], xy[2 * p + 1], xy[2 * p + 2], xy[2 * p + 3], &t);
               if (!(v[p] && v[p + 1])) d2 = INFINITY;
               if (kk < 0 || d2 < best || (d2 == best && p < kk)) { best = d2; bt = t; kk = p; }
             }
@@ -478,15 +486,8 @@ void KN(pdm_project)(const KN(pdm_project_args) *a, int64_t b0, int64_t b1) {
         REAL best = INFINITY, bt = 0;
         long kk = -1;
         for (long p = 0; p < P - 1; p++) {
-          const REAL ax = xyh[3 * p], ay = xyh[3 * p + 1];
-          const REAL dx = xyh[3 * p + 3] - ax, dy = xyh[3 * p + 4] - ay;
-          REAL dd = dx * dx + dy * dy;
-          dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
-          const REAL rx = qx - ax, ry = qy - ay;
-          REAL t = (rx * dx + ry * dy) / dd;
-          t = t < 0 ? 0 : (t > 1 ? 1 : t);
-          const REAL ex = rx - t * dx, ey = ry - t * dy;
-          REAL d2 = ex * ex + ey * ey;
+          REAL t;
+          REAL d2 = KN(pdm_segment_d2)(qx, qy, xyh[3 * p], xyh[3 * p + 1], xyh[3 * p + 3], xyh[3 * p + 4], &t);
           if (!(v[p] && v[p + 1])) d2 = INFINITY;
           if (kk < 0 || d2 < best) { best = d2; bt = t; kk = p; }
         }
