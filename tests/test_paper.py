@@ -9,15 +9,17 @@ from nutruck.report import paper
 from nutruck.report.paper import TABLES, Row, Table, paper_tables
 
 
-def test_the_main_table_carries_the_papers_rule_based_and_carl_rows():
+def test_the_main_table_carries_the_papers_rule_based_planr1_and_carl_rows():
     main = TABLES["main"]
     assert main.challenges == ("static", "nonreactive", "reactive") and main.metrics == ("CLS", "CLS-Safe", "NRS", "EPAR")
     keys = [(r.planner, r.controller, r.checkpoint) for r in main.rows]
     assert keys[:4] == [("idm", "ilqr", None), ("idm", "ilqr-s", None), ("pdm-closed", "ilqr", None), ("pdm-closed", "ilqr-s", None)]
-    assert keys[4:] == [("carl", None, f"checkpoints/carl-{p}.pt") for p in ("a12", "a2-fro", "a2-rwl", "a4")]
+    assert keys[4:6] == [("planr1", c, paper.PLANR1_CHECKPOINT) for c in ("ilqr", "ilqr-s")]
+    assert keys[6:] == [("carl", None, f"checkpoints/carl-{p}.pt") for p in ("a12", "a2-fro", "a2-rwl", "a4")]
     idm = main.rows[0].paper
     assert len(idm) == 12 and idm["Static CLS"] == 75.65 and idm["Reactive EPAR"] == 76.65
-    fro = main.rows[5].paper
+    assert main.rows[4].paper["Nonreactive NRS"] == 9.17 and main.rows[5].paper["Static CLS-Safe"] == 52.87
+    fro = main.rows[7].paper
     assert fro["Static NRS"] == 97.67 and fro["Reactive CLS-Safe"] == 68.17
     assert len({r.key for r in main.rows}) == len(main.rows)
 

@@ -10,8 +10,8 @@ against their score.
 Tables (:data:`TABLES`): ``intro``, the paper's introductory table (the nuPlan car with nuPlan's tracker,
 the DET with iLQR and with iLQR-S, all tracking the expert, non-reactive); ``main``, the paper's main table
 (Tab. "Closed-loop performance of existing planners"): the rule-based rows (IDM and PDM-Closed, each with iLQR and
-iLQR-S) and the CaRL rows (the policies shipped in ``checkpoints/``, one per action pattern), in the three
-challenges.  A row whose planner is not registered (:data:`nutruck.planning.PLANNERS`) or whose checkpoint is not
+iLQR-S), the Plan-R1 rows (:data:`PLANR1_CHECKPOINT` with iLQR and iLQR-S) and the CaRL rows (the policies
+shipped in ``checkpoints/``, one per action pattern), in the three challenges.  A row whose planner is not registered (:data:`nutruck.planning.PLANNERS`) or whose checkpoint is not
 there is left out of the table with a note, not run.
 """
 
@@ -62,6 +62,11 @@ CHECKPOINTS = Path(__file__).resolve().parents[2] / "checkpoints"
 """Where the shipped policies lie (``checkpoints/carl-<pattern>.pt``, with ``checkpoints/README.md``)."""
 
 
+PLANR1_CHECKPOINT = "checkpoints/planr1-rl-small.pt"
+"""The Plan-R1 rows' model: nuTruck's own, stage 2 (the paper ran the released nuPlan checkpoint, which cannot be
+had here); until it is shipped the rows are left out with a note."""
+
+
 def _paper_cells(values: tuple[float, ...]) -> dict[str, float]:
     """The paper's main-table row (static, non-reactive, reactive; CLS, CLS-Safe, NRS, EPAR each) by column name."""
     keys = [f"{CHALLENGE_TITLES[c]} {m}" for c in ("static", "nonreactive", "reactive") for m in ("CLS", "CLS-Safe", "NRS", "EPAR")]
@@ -97,6 +102,11 @@ TABLES = {
                   ("PDM", "pdm-closed", "iLQR", "ilqr", (69.96, 14.90, 20.79, 68.77, 56.72, 18.94, 31.54, 60.11, 59.72, 17.02, 28.54, 59.53)),
                   ("PDM", "pdm-closed", "iLQR-S", "ilqr-s", (70.60, 23.62, 32.92, 74.69, 59.40, 26.92, 44.14, 65.60, 61.36, 27.28, 42.33, 64.05)),
               ))
+        + tuple(Row({"Planner": "Plan-R1", "Controller": ctl_label}, "planr1", ctl, "det", _paper_cells(values), PLANR1_CHECKPOINT)
+                for ctl_label, ctl, values in (
+                    ("iLQR", "ilqr", (77.93, 8.76, 9.84, 82.35, 73.67, 8.16, 9.17, 88.76, 71.84, 7.25, 9.18, 84.59)),
+                    ("iLQR-S", "ilqr-s", (83.44, 52.87, 61.21, 84.28, 71.92, 42.82, 60.04, 87.97, 69.71, 44.78, 62.39, 84.47)),
+                ))
         + tuple(Row({"Planner": label, "Controller": "-"}, "carl", None, "det", _paper_cells(values), f"checkpoints/carl-{pattern}.pt")
                 for label, pattern, values in (
                     ("CaRL-A12", "a12", (75.09, 67.11, 89.83, 68.99, 68.33, 55.83, 81.77, 70.99, 70.14, 59.16, 85.28, 69.72)),
