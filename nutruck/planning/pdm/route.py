@@ -8,11 +8,21 @@ Per scenario (host, numpy and shapely; the only per-scenario Python of the plann
    else the roadblocks (``batch.lane_roadblock``) of the on-route lanes, ordered along the lane graph (the
    roadblock graph's breadth-first order from the route's first roadblock); the route's lanes are **every** lane of those roadblocks, as nuPlan's
    ``route_lane_dict``.
-2. Route correction (fix 1 of ``route_roadblock_correction``): the starting roadblock among those with a lane
-   polygon within 1 m of the rear axle whose nearest centreline vertex is within 3 m with a heading error
-   under pi/4 (on-route ones preferred, then the least displacement); when it is off the route, a backward
-   breadth-first search (depth 15) from the route's first roadblock to the candidates, else a forward one
-   (depth 30) from it to the route's first three roadblocks, joins it to the route.
+2. Route correction (``route_roadblock_correction``'s three fixes, with tuplan_garage's breadth-first search,
+   :func:`_bfs`):
+
+   a. the starting roadblock among those with a lane polygon within 1 m of the rear axle whose nearest
+      centreline vertex is within 3 m with a heading error under pi/4 (on-route ones preferred, then the
+      least displacement); when it is off the route, a backward search (depth 15) from the route's first
+      roadblock to the candidates, else a forward one (depth 30) from it to the route's first three
+      roadblocks, joins it to the route;
+   b. gaps: where a route roadblock is not a predecessor of the next one, a forward search (depth 30) from
+      it to the next inserts the roadblocks between them (a path of at least 3 roadblocks; the searches
+      run on the route of step a, the insertions follow);
+   c. loops: the route ends before the first roadblock connector whose polygon overlaps that of an earlier
+      route connector by more than 1 m^2 (only connectors are compared, as the original's occupancy map
+      holds only them).  A roadblock's polygon is the union of its lanes' polygons (what nuTruck's nuPlan
+      writer stores as a lane group connector's geometry).
 3. Starting lane: among the route lanes whose polygon holds the rear axle the least heading error at the
    nearest centreline vertex; else the first route lane holding the centre; else the nearest to the centre.
 4. Dijkstra over the route lanes from the starting lane (edge cost: the successor's length, start cost 1,
@@ -74,6 +84,8 @@ class ScenarioMap:
         inf = np.full_like(poly, np.inf)
         self.box = np.concatenate([np.where(ppv[..., None], poly, inf).min(1), np.where(ppv[..., None], poly, -inf).max(1)], 1)
         self.rb = batch.lane_roadblock[b].cpu().numpy()
+        self.is_connector = batch.lane_is_connector[b].cpu().numpy()
+        self.rb_poly: dict[int, shapely.Geometry] = {}
         self.on_route = batch.lane_on_route[b].cpu().numpy() & valid
         # the route's roadblocks in order, where the batch has them (nuPlan's route_roadblock_ids: the scene's
         # mission, which a nuPlan log carries on past the expert); else ordered from the on-route lanes
@@ -93,6 +105,18 @@ class ScenarioMap:
                 if self.rb[i] != self.rb[j]:
                     self.rb_succ[int(self.rb[i])].add(int(self.rb[j]))
                     self.rb_pred[int(self.rb[j])].add(int(self.rb[i]))
+
+    def rb_is_connector(self, r: int) -> bool:
+        """Roadblock ``r`` is a roadblock connector (its lanes are lane connectors: the batch keys roadblocks on
+        the lanes' ``is_connector``)."""
+        return bool(self.is_connector[self.rb_lanes[r][0]]) if r in self.rb_lanes else False
+
+    def rb_polygon(self, r: int):
+        """Roadblock ``r``'s area: the union of its lanes' polygons (made valid)."""
+        if r not in self.rb_poly:
+            polys = [self.polys[i] for i in self.rb_lanes.get(r, []) if self.polys[i] is not None]
+            self.rb_poly[r] = shapely.union_all(shapely.make_valid(np.array(polys, dtype=object))) if polys else shapely.Polygon()
+        return self.rb_poly[r]
 
     def near(self, i: int, point: np.ndarray, dist: float) -> bool:
         """Whether lane ``i``'s polygon can lie within ``dist`` of ``point``: its bounding box, grown by ``dist`` (and a
@@ -116,31 +140,37 @@ class ScenarioMap:
         return float(d[k]), float(self.headings(i)[k])
 
 
-def _bfs(start: int, graph: dict[int, set[int]], targets: set[int], depth: int) -> list[int] | None:
-    """Shortest roadblock path ``[start, ..., target]`` within ``depth`` hops, or None."""
-    if start in targets:
-        return [start]
-    parent = {start: None}
-    q = deque([(start, 0)])
-    while q:
-        r, d = q.popleft()
-        if d >= depth:
-            continue
-        for n in sorted(graph.get(r, ())):
-            if n in parent:
-                continue
-            parent[n] = r
-            if n in targets:
-                path = [n]
-                while parent[path[-1]] is not None:
-                    path.append(parent[path[-1]])
-                return path[::-1]
-            q.append((n, d + 1))
+def _bfs(start: int, graph: dict[int, set[int]], targets: set[int], max_depth: int) -> list[int] | None:
+    """tuplan_garage's ``BreadthFirstSearchRoadBlock.search``: the path ``[start, ..., target]`` of at most
+    ``max_depth`` roadblocks (the start is depth 1), or None.  Its rules are kept: no visited set (a roadblock
+    is queued once per edge into it), the goal tested when a roadblock is taken from the queue (the first
+    target of the shallowest level), and the parent of a roadblock at a level the **last** one of the level
+    before to reach it.  A level is kept here as its distinct roadblocks in the order of their first and of
+    their last place in the original's queue (what those two rules read), so that the search does not grow
+    with the number of paths; neighbours in ascending index order."""
+    first, last = [start], [start]
+    parent: dict[tuple[int, int], int] = {}
+    depth = 1
+    while first and depth <= max_depth:
+        hit = next((r for r in first if r in targets), None)
+        if hit is not None:
+            path = [hit]
+            for d in range(depth, 1, -1):
+                path.append(parent[(path[-1], d)])
+            return path[::-1]
+        nxt_first = list(dict.fromkeys(n for r in first for n in sorted(graph.get(r, ()))))
+        place: dict[int, tuple[int, int]] = {}
+        for k, r in enumerate(last):
+            for j, n in enumerate(sorted(graph.get(r, ()))):
+                place[n] = (k, j)
+                parent[(n, depth + 1)] = r
+        first, last = nxt_first, sorted(place, key=place.__getitem__)
+        depth += 1
     return None
 
 
 def route_roadblocks(m: ScenarioMap, rear: np.ndarray, heading: float, depth_backward: int, depth_forward: int) -> list[int]:
-    """The ordered, corrected route roadblocks (steps 1-2)."""
+    """The ordered, corrected route roadblocks (steps 1-2: 2a here, then :func:`link_gaps`, :func:`cut_loops`)."""
     if m.mission:
         order = list(dict.fromkeys(r for r in m.mission if r in m.rb_lanes))
         route_set = set(order)
@@ -174,15 +204,8 @@ def route_roadblocks(m: ScenarioMap, rear: np.ndarray, heading: float, depth_bac
             if abs(_wrap(h - heading)) < math.pi / 4 and dist < 3.0:
                 (on_c if r in route_set else off_c).append((dist, r))
         disp_all.append((best, r))
-    if on_c:
-        start = min(on_c)[1]
-    elif off_c:
-        start = min(off_c)[1]
-    elif disp_all:
-        start = min(disp_all)[1]
-    else:
-        return order
-    if start not in route_set and order:
+    start = min(on_c)[1] if on_c else min(off_c)[1] if off_c else min(disp_all)[1] if disp_all else None
+    if start is not None and start not in route_set and order:
         cands = {r for _, r in on_c + off_c} or set(cand)
         path = _bfs(order[0], m.rb_pred, cands, depth_backward)
         if path is not None:
@@ -192,6 +215,37 @@ def route_roadblocks(m: ScenarioMap, rear: np.ndarray, heading: float, depth_bac
             if path is not None:
                 end = order.index(path[-1])
                 order = path + order[end + 1:]
+    return cut_loops(m, link_gaps(m, order, depth_forward))
+
+
+def link_gaps(m: ScenarioMap, order: list[int], depth: int) -> list[int]:
+    """Step 2b: the roadblocks between consecutive route roadblocks that are not joined, by forward searches
+    (``depth``) on ``order`` as it is; a path found of fewer than 3 roadblocks adds nothing."""
+    fills = {}
+    for i in range(len(order) - 1):
+        if order[i] in m.rb_pred.get(order[i + 1], ()):
+            continue
+        path = _bfs(order[i], m.rb_succ, {order[i + 1]}, depth)
+        if path is not None and len(path) >= 3:
+            fills[i] = path[1:-1]
+    out = []
+    for i, r in enumerate(order):
+        out += [r] + fills.get(i, [])
+    return out
+
+
+def cut_loops(m: ScenarioMap, order: list[int]) -> list[int]:
+    """Step 2c: ``order`` up to (without) the first roadblock connector whose polygon overlaps an earlier route
+    connector's by more than 1 m^2 (tuplan_garage ``remove_route_loops``: the first connector only starts the
+    comparison)."""
+    seen: list[shapely.Geometry] = []
+    for k, r in enumerate(order):
+        if not m.rb_is_connector(r):
+            continue
+        poly = m.rb_polygon(r)
+        if seen and any(g.intersects(poly) and g.intersection(poly).area > 1.0 for g in seen):
+            return order[:k]
+        seen.append(poly)
     return order
 
 
