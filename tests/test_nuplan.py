@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 
 from nutruck.scenario import nuplan_format as nf
+from nutruck.scenario.batch import collate
 from nutruck.scenario.io import load_scenarios
 from nutruck.scenario.nuplan import read_nuplan
 from nutruck.scenario.nuplan_writer import MAP_VERSION, log_name_for, write_nuplan
-from nutruck.scenario.schema import DT, ScenarioError
+from nutruck.scenario.schema import CARPARK, DT, Area, ScenarioError
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 PEACH = DATA / "commonroad" / "USA_Peach-4_8_T-1.xml"
@@ -76,7 +77,7 @@ def written(real, tmp_path_factory):
 
 def _edge_case(s):
     """The Peach scene with what the real scenes lack: a track with a gap, an invalid ego sample, a lane without
-    roadblock, two tags, no goal."""
+    roadblock, two tags, no goal, a car park between two other drivable areas."""
     tr = s.tracks
     valid = tr.valid.copy()
     a = int(np.argmax(valid.sum(1)))
@@ -93,8 +94,12 @@ def _edge_case(s):
     lone = next(k for k, l in lanes.items() if k not in route_lanes and not l.is_connector)
     lanes[lone] = type(lanes[lone])(**{**lanes[lone].__dict__, "roadblock_id": None})
     md = type(s.metadata)(**{**s.metadata.__dict__, "tags": ("starting_left_turn", "near_multiple_vehicles")})
+    x0, y0 = s.ego.x[0], s.ego.y[0]
+    park = Area("park", np.array([[x0 + 5, y0 + 5], [x0 + 25, y0 + 5], [x0 + 25, y0 + 20], [x0 + 5, y0 + 20]]), CARPARK)
+    small = lambda k, d: Area(k, np.array([[x0 - d, y0 - d], [x0 - d + 3, y0 - d], [x0 - d + 3, y0 - d + 3]]))  # noqa: E731
+    drivable = [small("before", 40.0), park, small("after", 60.0)] + list(s.map.drivable_areas)
     return s.replace(id=s.id + "@edge", tracks=tracks, ego=ego, goal=None, metadata=md,
-                     map=type(s.map)(**{**s.map.__dict__, "lanes": lanes})), a, lone
+                     map=type(s.map)(**{**s.map.__dict__, "lanes": lanes, "drivable_areas": drivable})), a, lone
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -159,7 +164,7 @@ def assert_round_trip(s, r):
             assert getattr(lr, f) == getattr(lo, f), (k, f)
     for f in ("drivable_areas", "crosswalks", "intersections"):
         got, want = getattr(r.map, f), getattr(s.map, f)
-        assert [x.id for x in got] == [x.id for x in want], f
+        assert [(x.id, x.kind) for x in got] == [(x.id, x.kind) for x in want], f
         assert all(np.array_equal(x.polygon, _ring(y.polygon)) for x, y in zip(got, want)), f
     assert [(x.id, x.lane_ids, x.kind) for x in r.map.stop_lines] == [(x.id, x.lane_ids, x.kind) for x in s.map.stop_lines]
     assert all(np.array_equal(x.polygon, _ring(y.polygon)) for x, y in zip(r.map.stop_lines, s.map.stop_lines))
@@ -229,6 +234,10 @@ def test_edge_cases_round_trip(tmp_path):
     assert_round_trip(s, r)
     assert not r.ego.valid[7] and not r.tracks.valid[list(r.tracks.ids).index(s.tracks.ids[gap_track]), 12:15].any()
     assert r.map.lanes[lone].roadblock_id is None
+    assert [a.kind for a in r.map.drivable_areas[:3]] == ["", CARPARK, ""]
+    assert collate([r], crop_radius=None).drivable_is_carpark[0, :3].tolist() == [False, True, False]
+    (plain,) = read_nuplan(_strip_nutruck(tmp_path, s))  # a real nuPlan map: its carpark_areas layer
+    assert [a.kind for a in plain.map.drivable_areas].count(CARPARK) == 1
     assert r.metadata.extra["nuplan_scenario_type"] == "starting_left_turn"  # nuPlan's MAX(type)
     con = sqlite3.connect(tmp_path / f"{log_name_for(s)}.db")
     assert con.execute("SELECT COUNT(*), COUNT(DISTINCT lidar_pc_token) FROM scenario_tag").fetchone() == (2, 1)

@@ -4,6 +4,7 @@ engine_scenarios: lane a at y = 0 on the route, lane b at y = 3.5 beside it, not
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -17,9 +18,9 @@ from nutruck.planning import PLANNERS
 from nutruck.planning.pdm import PDMClosedPlanner, load_params
 from nutruck.planning.pdm.forecast import Forecast
 from nutruck.planning.pdm.route import Paths
-from nutruck.planning.pdm.scorer import comfort, score
+from nutruck.planning.pdm.scorer import comfort, ego_areas, score
 from nutruck.scenario.batch import collate
-from nutruck.scenario.schema import ObjectType
+from nutruck.scenario.schema import CARPARK, Area, ObjectType
 from nutruck.sim.engine import Simulation, simulate
 from nutruck.vehicle.params import BicycleParams
 
@@ -112,6 +113,43 @@ def test_scorer_drivable_area_and_driving_direction_runs():
     assert sc.progress[0, 2].item() == pytest.approx(0.5)
     assert sc.ttc[0, 2].item() == 1.0 and sc.comfort[0, 2].item() == 1.0
     assert sc.score[0, 2].item() == pytest.approx(0.5 * (5 * 0.5 + 5 + 2) / 12)
+
+
+def test_ego_areas_count_car_parks_as_drivable_and_never_on_route():
+    # a car park beside the left lane (lane b's outer edge is y = 5.25): x 0 .. 60, y 5.25 .. 30
+    s = straight_scenario("park")
+    park = Area("park", np.array([[0.0, 5.25], [60.0, 5.25], [60.0, 30.0], [0.0, 30.0]]) + [s.ego.x[s.sim_start_index], 0.0], CARPARK)
+    s.map.drivable_areas.append(park)
+    with_parks = collate([s], dtype=F64)
+    assert with_parks.drivable_is_carpark[0].tolist() == [False, True]
+    without = dataclasses.replace(with_parks, drivable_is_carpark=torch.zeros_like(with_parks.drivable_is_carpark))
+    size = lambda v: torch.tensor([v], dtype=F64)  # noqa: E731
+
+    def areas(batch, y):
+        st = _states(_const(2.0, 10.0), y=y)[None, None]  # (1, 1, 41, 6), rear axle
+        c = st[..., :2] + CAR.rear_axle_to_center * torch.stack([st[..., 2].cos(), st[..., 2].sin()], -1)
+        corners = box_corners(c, st[..., 2], size(CAR.length).expand(1, 1, T1), size(CAR.width).expand(1, 1, T1))
+        route = batch.lane_on_route.clone()
+        multiple, nondrivable, oncoming = ego_areas(c, corners, batch, route)
+        return multiple[0, 0], nondrivable[0, 0], oncoming[0, 0]
+
+    # wholly in the car park: drivable with car parks, not without; oncoming either way (no route lane)
+    m, nd, on = areas(with_parks, 15.0)
+    assert not nd.any() and not m.any() and on.all()
+    m, nd, on = areas(without, 15.0)
+    assert nd.all() and on.all()
+    # across lane b's edge into the car park: two polygons hold corners, none all 4
+    m, nd, _ = areas(with_parks, 5.25)
+    assert m.all() and not nd.any()
+    m, nd, _ = areas(without, 5.25)
+    assert not m.any() and nd.all()
+    # the planner's scorer: the drivable-area multiplier of a proposal in the car park
+    line = np.stack([np.linspace(-100, 500, 61), np.zeros(61), np.zeros(61)], 1)
+    states = _states(_const(2.0, 10.0), y=15.0)[None, None]
+    for batch, want in ((with_parks, 1.0), (without, 0.0)):
+        sc = score(states, _forecast(), Paths([[line]], device="cpu"), batch, batch.lane_on_route.clone(), size(CAR.length),
+                   size(CAR.width), size(CAR.rear_axle_to_center))
+        assert sc.drivable_area[0, 0].item() == want
 
 
 def test_scorer_collision_multiplier_static_half_agent_zero_and_first_time():

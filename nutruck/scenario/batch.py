@@ -18,7 +18,7 @@ import torch
 from shapely import STRtree
 
 from .common import extend_route, reach_distance
-from .schema import Area, MapData, Scenario, TrafficLightState
+from .schema import CARPARK, Area, MapData, Scenario, TrafficLightState
 
 
 def of_types(types: torch.Tensor, group) -> torch.Tensor:
@@ -90,6 +90,9 @@ class ScenarioBatch:
     lane_polygon_valid: torch.Tensor | None = None
     """``(B, L, Q)`` bool."""
     drivable_bounds: torch.Tensor | None = None
+    drivable_is_carpark: torch.Tensor | None = None
+    """``(B, G)`` bool: the drivable polygon is a car park (``Area.kind == CARPARK``; PDM-Closed's drivable map is
+    the lane polygons and these)."""
     intersection_bounds: torch.Tensor | None = None
     """``(B, G, 4)`` bounds of the intersection polygons."""
     stop_polygons: torch.Tensor | None = None
@@ -307,7 +310,7 @@ def crop_map(s: Scenario, radius: float = CROP_RADIUS, reach: float | None = Non
             part = poly.intersection(box)
             for k, g in enumerate(getattr(part, "geoms", [part])):
                 if isinstance(g, shapely.Polygon) and g.area > 0:
-                    out.append(Area(f"{a.id}#{k}", np.asarray(g.exterior.coords)[:-1]))
+                    out.append(Area(f"{a.id}#{k}", np.asarray(g.exterior.coords)[:-1], a.kind))
         return out
 
     return dataclasses.replace(s.map, lanes=kept, drivable_areas=clip(s.map.drivable_areas), intersections=clip(s.map.intersections))
@@ -413,6 +416,9 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
     # (what point-in-lane tests) reaches a path
     lane_box = bounds(np.concatenate([lb, rb, lp], 2), np.concatenate([pv, pv, lpv], 2)) if L else np.zeros((B, 0, 4))
     drivable_box = bounds(dp, dv)
+    carpark = np.zeros(dv.shape[:2], bool)
+    for b, s in enumerate(scenarios):
+        carpark[b, : len(s.map.drivable_areas)] = [a.kind == CARPARK for a in s.map.drivable_areas]
     roadblock = np.full((B, L), -1, np.int64)
     route_rb: list[list[int]] = []
     for b, lanes in enumerate(lane_lists):
@@ -439,7 +445,7 @@ def collate(scenarios: list[Scenario], dtype: torch.dtype = torch.float32, devic
         lane_centerline=f(cl), lane_left=f(lb), lane_right=f(rb), lane_point_valid=boolean(pv),
         lane_valid=boolean(lane_valid), lane_speed_limit=f(speed), lane_speed_limit_is_default=boolean(speed_default),
         lane_is_connector=boolean(conn), lane_on_route=boolean(on_route), lane_successors=long(succ),
-        drivable_polygons=f(dp), drivable_point_valid=boolean(dv),
+        drivable_polygons=f(dp), drivable_point_valid=boolean(dv), drivable_is_carpark=boolean(carpark),
         lane_traffic_light=torch.as_tensor(tl, device=device),
         goal=f(goal),
         lane_ids=[[l.id for l in x] for x in lane_lists],

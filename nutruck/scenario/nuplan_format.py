@@ -190,6 +190,7 @@ NUTRUCK_LAYER_COLUMNS: dict[str, list[tuple[str, str]]] = {
     "stop_polygons": [("nutruck_id", "TEXT"), ("nutruck_lane_ids", "TEXT")],
     "crosswalks": [("nutruck_id", "TEXT")],
     "generic_drivable_areas": [("nutruck_id", "TEXT")],
+    "carpark_areas": [("nutruck_id", "TEXT")],
 }
 """nuTruck's extra columns (JSON lists for the id lists); absent from real nuPlan maps."""
 

@@ -9,7 +9,8 @@
   group connectors their roadblocks; the graph is the ``nutruck_*`` columns' exact lists where a map has them
   (written by nuTruck), else nuPlan's own: predecessors and successors through the connectors'
   ``exit_lane_fid`` / ``entry_lane_fid``, neighbours ``lane_index +- 1`` within a group;
-* the drivable area is nuPlan's ``DRIVABLE_AREA`` layers (a nuTruck map keeps its intersections apart).
+* the drivable area is nuPlan's ``DRIVABLE_AREA`` layers (a nuTruck map keeps its intersections apart); the
+  ``carpark_areas`` among them are :data:`~.schema.CARPARK` areas.
 
 See docs/data.md, "nuPlan format".
 """
@@ -29,7 +30,7 @@ import shapely
 
 from . import nuplan_format as nf
 from .common import lane_polygon
-from .schema import DEFAULT_SPEED_LIMITS, Area, Lane, LaneType, MapData, ScenarioError, StopLine
+from .schema import CARPARK, DEFAULT_SPEED_LIMITS, Area, Lane, LaneType, MapData, ScenarioError, StopLine
 
 
 def resolve_map(db_path: Path, location: str, map_root: Path | None = None) -> Path:
@@ -292,8 +293,8 @@ def _read_map(g: _Gpkg) -> tuple[MapData, MapIds]:
                               roadblock_id=roadblock, **graph)))
     lanes.sort(key=lambda x: x[0])
 
-    def areas(rows) -> list[Area]:
-        return [Area(rid(r, str(r["fid"])), _coords(r["geom"])) for r in rows if r["geom"] is not None]
+    def areas(rows, kind: str = "") -> list[Area]:
+        return [Area(rid(r, str(r["fid"])), _coords(r["geom"]), kind) for r in rows if r["geom"] is not None]
 
     stop_kinds = nf.STOP_POLYGON_TYPES
     tl_lanes: dict[int, list[str]] = {}
@@ -307,8 +308,14 @@ def _read_map(g: _Gpkg) -> tuple[MapData, MapIds]:
         kind = stop_kinds[int(t)] if t is not None and 0 <= int(t) < len(stop_kinds) else "unknown"
         lane_ids = _json_ids(r["nutruck_lane_ids"]) if r.get("nutruck_id") is not None else tuple(tl_lanes.get(r["fid"], ()))
         stops.append(StopLine(rid(r, str(r["fid"])), _coords(r["geom"]), lane_ids, kind))
-    # nuPlan's DRIVABLE_AREA includes the intersections; a nuTruck map keeps its drivable areas apart from them
-    drivable = [a for layer in nf.DRIVABLE_AREA_LAYERS if not (nutruck and layer == "intersections") for a in areas(L[layer])]
+    # nuPlan's DRIVABLE_AREA includes the intersections; a nuTruck map keeps its drivable areas apart from them,
+    # and its car parks among them in the map's order (the fids')
+    layers = [layer for layer in nf.DRIVABLE_AREA_LAYERS if not (nutruck and layer == "intersections")]
+    rows = [r for layer in layers for r in L[layer]]
+    if nutruck:
+        rows.sort(key=lambda r: r["fid"])
+    carparks = {id(r) for r in L["carpark_areas"]}
+    drivable = [a for r in rows for a in areas([r], CARPARK if id(r) in carparks else "")]
     m = MapData({l.id: l for _, l in lanes}, drivable, areas(L["crosswalks"]), stops, areas(L["intersections"]),
                 g.meta.get("nutruck_map_name", g.path.parent.parent.name))
     return m, MapIds(lane_id, roadblock_ids, nutruck, frozenset(groups))

@@ -47,7 +47,7 @@ import shapely
 
 from . import nuplan_format as nf
 from .common import extend_route, reach_distance
-from .schema import DT, Lane, Scenario, ScenarioError, validate
+from .schema import CARPARK, DT, Lane, Scenario, ScenarioError, validate
 
 MAP_VERSION = "nutruck-1"
 """The map version directory the writer uses for every location it writes."""
@@ -482,7 +482,10 @@ def _write_map(s: Scenario, path: Path) -> _MapIndex:
     layers["stop_polygons"] = [(stop_fids[st.id], poly(st.polygon), kinds.get(st.kind, 5), st.id, ids(st.lane_ids))
                                for st in m.stop_lines]
     layers["crosswalks"] = [(next(counter), poly(a.polygon), a.id) for a in m.crosswalks]
-    layers["generic_drivable_areas"] = [(next(counter), poly(a.polygon), a.id) for a in m.drivable_areas]
+    # car parks go to nuPlan's own layer (fids in the map's order, by which the reader restores it)
+    for a in m.drivable_areas:
+        layer = "carpark_areas" if a.kind == CARPARK else "generic_drivable_areas"
+        layers[layer].append((next(counter), poly(a.polygon), a.id))
 
     for st in stubs:  # their fids come last, so that every other fid is as without them
         st.lane.fid, st.group.fid = next(counter), next(counter)

@@ -119,12 +119,19 @@ class StopLine:
     kind: str = "traffic_light"  # nuPlan stop_polygon types: ped_crossing, stop_sign, traffic_light, turn_stop, yield, unknown
 
 
+CARPARK = "carpark"
+""":attr:`Area.kind` of a car park (nuPlan's ``CARPARK_AREA`` layer, ``carpark_areas``)."""
+
+
 @dataclass
 class Area:
     """A polygonal map element (drivable area, crosswalk, intersection)."""
 
     id: str
     polygon: np.ndarray
+    kind: str = ""
+    """What a drivable area is where a planner tells them apart: :data:`CARPARK` for a car park (PDM-Closed drives
+    on car parks and lanes only), else ``""``."""
 
 
 @dataclass

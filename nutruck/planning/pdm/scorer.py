@@ -5,9 +5,9 @@ nuPlan's closed-loop metrics re-read for proposals, batched over scenarios and p
 On the simulated rear-axle states ``(B, N, T + 1)`` (T = 40, 0.1 s), with the ego's own footprint (its box
 length and width, rear axle to centre):
 
-* ego areas per step, from the 4 corners and the centre in the lane polygons of the map: MULTIPLE_LANES (more
-  than one polygon holds a corner and none holds all 4), NON_DRIVABLE (a corner in no polygon), ONCOMING (the
-  centre in no route lane);
+* ego areas per step, from the 4 corners and the centre in the lane polygons and the car parks of the map:
+  MULTIPLE_LANES (more than one polygon holds a corner and none holds all 4), NON_DRIVABLE (a corner in no
+  polygon), ONCOMING (the centre in no route lane);
 * ``no_at_fault_collision`` (multiplier): the ego box at t against the forecast at t (red lights and collided
   objects skipped); each object counts at its first contact only (a contact that is not at fault removes it,
   one at fault leaves the same outcome); nuPlan's collision type (stopped threshold 0.05 m/s); at fault:
@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from ... import _kernels
-from ...geometry import box_corners, boxes_overlap, points_in_polygons_sparse, segment_box_overlap, unit
+from ...geometry import box_corners, boxes_overlap, points_in_polygons_sparse, polygon_bounds, segment_box_overlap, unit
 from . import _pdm_kernels
 from .forecast import Forecast, compact
 from .route import Paths
@@ -160,24 +160,40 @@ def comfort(states: torch.Tensor, dt: float = 0.1) -> torch.Tensor:
             & within(yaw_acc, -MAX_ABS_YAW_ACCEL, MAX_ABS_YAW_ACCEL) & within(yaw_rate, -MAX_ABS_YAW_RATE, MAX_ABS_YAW_RATE))
 
 
+def _inside_near(pts: torch.Tensor, poly: torch.Tensor, pv: torch.Tensor, bounds: torch.Tensor, valid: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``pts`` ``(B, M, 2)`` in the polygons ``poly`` ``(B, G, Q, 2)`` (vertex validity ``pv``, ``bounds`` ``(B, G,
+    4)``, ``valid`` ``(B, G)``) whose bounding box meets the box of the row's points (the others hold none of
+    them): ``(B, M, Gc)`` bool, the polygons' indices and validity ``(B, Gc)``."""
+    lo, hi = pts.amin(1), pts.amax(1)  # (B, 2)
+    bd = bounds.to(pts.dtype)
+    near = ((bd[..., 0] <= hi[:, None, 0]) & (bd[..., 2] >= lo[:, None, 0]) & (bd[..., 1] <= hi[:, None, 1])
+            & (bd[..., 3] >= lo[:, None, 1]) & valid)  # (B, G)
+    idx, ok = compact(near, at_least=1)  # (B, Gc)
+    Q = poly.shape[2]
+    poly = poly.gather(1, idx[..., None, None].expand(-1, -1, Q, 2))
+    pv = pv.gather(1, idx[..., None].expand(-1, -1, Q)) & ok[..., None]
+    return points_in_polygons_sparse(pts, poly, pv, bounds.gather(1, idx[..., None].expand(-1, -1, 4))), idx, ok
+
+
 def ego_areas(center: torch.Tensor, corners: torch.Tensor, batch, route_lanes: torch.Tensor):
     """MULTIPLE_LANES, NON_DRIVABLE, ONCOMING ``(B, N, T)`` from ``center`` ``(B, N, T, 2)`` and ``corners``
-    ``(B, N, T, 4, 2)`` in the lane polygons.  Only the lanes whose bounding box meets the box of the scenario's
-    points are tested (the others hold none of them).  On the CPU a C kernel reduces the point-in-lane tests
-    (:mod:`._pdm_kernels`)."""
+    ``(B, N, T, 4, 2)`` in PDM's drivable polygons: the lane polygons and the car parks
+    (``batch.drivable_is_carpark``), which count for MULTIPLE_LANES and NON_DRIVABLE as any lane and are never
+    on the route.  Only the polygons whose bounding box meets the box of the scenario's points are tested.  On
+    the CPU a C kernel reduces the point-in-polygon tests (:mod:`._pdm_kernels`)."""
     B, N, T = center.shape[:3]
     poly = batch.lane_polygon
     pts = torch.cat([corners, center[..., None, :]], -2).reshape(B, N * T * 5, 2).to(poly.dtype)
-    lo, hi = pts.amin(1), pts.amax(1)  # (B, 2)
-    bd = batch.lane_bounds.to(poly.dtype)
-    near = ((bd[..., 0] <= hi[:, None, 0]) & (bd[..., 2] >= lo[:, None, 0]) & (bd[..., 1] <= hi[:, None, 1])
-            & (bd[..., 3] >= lo[:, None, 1]) & batch.lane_valid)  # (B, L)
-    lane, ok = compact(near, at_least=1)  # (B, Lc)
-    Q = poly.shape[2]
-    poly = poly.gather(1, lane[..., None, None].expand(-1, -1, Q, 2))
-    pv = batch.lane_polygon_valid.gather(1, lane[..., None].expand(-1, -1, Q)) & ok[..., None]
-    inside = points_in_polygons_sparse(pts, poly, pv, batch.lane_bounds.gather(1, lane[..., None].expand(-1, -1, 4)))
+    inside, lane, ok = _inside_near(pts, poly, batch.lane_polygon_valid, batch.lane_bounds, batch.lane_valid)
     route = route_lanes.gather(1, lane)
+    park = batch.drivable_is_carpark
+    if park is not None and bool(park.any()):
+        dp = batch.drivable_polygons
+        dv = batch.drivable_point_valid
+        bounds = batch.drivable_bounds if batch.drivable_bounds is not None else polygon_bounds(dp, dv)
+        p_in, _, p_ok = _inside_near(pts, dp.to(poly.dtype), dv, bounds, park)
+        inside, ok, route = torch.cat([inside, p_in], -1), torch.cat([ok, p_ok], -1), torch.cat([route, torch.zeros_like(p_ok)], -1)
     if _kernels.takes("pdm_areas", inside, ok, route, floats=False):
         return tuple(x.view(B, N, T) for x in _pdm_kernels.areas(inside.view(B, N * T, 5, -1), ok, route))
     inside = (inside & ok[:, None]).view(B, N, T, 5, -1)
