@@ -156,6 +156,9 @@ CHALLENGE_HELP = "static | nonreactive | reactive | all (repeatable)."
 def benchmark(
     planner: str = typer.Option(..., "--planner", help="Planner name (nutruck.planning.PLANNERS)."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="A learned planner's policy file (carl: from `nutruck train carl`)."),
+    planner_param: Optional[List[str]] = typer.Option(
+        None, "--planner-param", help="KEY=VALUE overriding a parameter of the planner's section of nutruck/planning/planners.yaml "
+                                      "(pdm-closed, e.g. simulate=det; repeatable)."),
     controller: Optional[str] = typer.Option(None, "--controller", help="Controller name (nutruck.control.CONTROLLERS); none for action planners."),
     controller_param: Optional[List[str]] = typer.Option(
         None, "--controller-param", help="KEY=VALUE overriding a parameter of nutruck/control/controllers.yaml (repeatable; lists comma-separated)."),
@@ -195,7 +198,7 @@ def benchmark(
         _fail(f"unknown dtype {dtype!r}; choose {' or '.join(DTYPES)}")
     try:
         overrides = parse_overrides(controller_param)
-        options = planner_options(planner, checkpoint)
+        options = planner_options(planner, checkpoint, parse_overrides(planner_param))
         check_names(planner, controller, vehicle, overrides, options)
     except KeyError as e:
         _fail(str(e.args[0]))

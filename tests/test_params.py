@@ -56,5 +56,5 @@ def test_the_shipped_planner_parameters_load():
     assert (car.target_velocity, car.min_gap_to_lead_agent, car.headway_time) == (10.0, 1.0, 1.5)
     assert (truck.min_gap_to_lead_agent, truck.headway_time) == (2.0, 2.0)
     pdm = load_params()
-    assert pdm.num_proposals == 15 and pdm.acceleration_exponent == 10 and pdm.simulate_with_det is False
+    assert pdm.num_proposals == 15 and pdm.acceleration_exponent == 10 and pdm.simulate == "bicycle"
     assert load_params(headway_time="2.0").headway_time == 2.0

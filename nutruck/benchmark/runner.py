@@ -208,15 +208,18 @@ def _build_planner(name: str, options: dict | None = None):
     return entry(**kwargs) if callable(entry) else entry
 
 
-def planner_options(planner: str, checkpoint: str | Path | None = None) -> dict:
+def planner_options(planner: str, checkpoint: str | Path | None = None, params: dict | None = None) -> dict:
     """The planner's options as a run stores them: a learned planner's checkpoint path and the SHA-256 of its file
-    (a run directory never mixes the results of two policies)."""
+    (a run directory never mixes the results of two policies), and ``params``, the ``--planner-param`` overrides of
+    the planner's ``planners.yaml`` section (keyword arguments of its constructor, e.g. ``pdm-closed``'s
+    ``simulate=det``)."""
+    out = dict(params or {})
     if checkpoint is None:
-        return {}
+        return out
     path = Path(checkpoint).resolve()
     if not path.is_file():
         raise ValueError(f"{checkpoint}: no such checkpoint file")
-    return {"checkpoint": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+    return {**out, "checkpoint": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
 
 
 def check_names(planner: str, controller: str | None, vehicle: str = "det", controller_params: dict | None = None,
@@ -228,7 +231,10 @@ def check_names(planner: str, controller: str | None, vehicle: str = "det", cont
     if planner not in PLANNERS:
         raise KeyError(f"unknown planner {planner!r}; known: {', '.join(sorted(PLANNERS))}")
     if options or getattr(PLANNERS[planner], "needs_options", False):
-        built = _build_planner(planner, options)  # raises ValueError on a missing or bad checkpoint
+        try:
+            built = _build_planner(planner, options)  # raises ValueError on a missing or bad checkpoint or parameter
+        except TypeError as e:
+            raise ValueError(f"planner {planner!r} does not take the options {sorted(options or {})}: {e}") from e
         if isinstance(built, ActionPlanner) and controller is not None:
             raise ValueError(f"planner {planner!r} drives the wheels itself (pattern {built.pattern}); pass no --controller")
         if isinstance(built, ActionPlanner) and vehicle != "det":

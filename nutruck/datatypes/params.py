@@ -75,6 +75,8 @@ def _convert(name: str, key: str, value, kind):
             return int(f)
         if kind is float:
             return float(value)
+        if kind is str:
+            return str(value)
     except (TypeError, ValueError) as e:
         raise ParamsError(f"{name}.{key}: bad value {value!r} ({e})") from e
     raise ParamsError(f"{name}.{key}: unsupported parameter type {kind}")

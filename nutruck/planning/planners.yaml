@@ -53,4 +53,5 @@ pdm-closed:
   brake_max_ego_speed: {value: 5.0, unit: m/s, note: "... and the ego is at most this fast"}
   brake_max_long_accel: {value: 2.40, unit: m/s^2, note: ""}
   brake_min_long_accel: {value: -4.05, unit: m/s^2, note: ""}
-  simulate_with_det: {value: false, unit: "", note: "simulate proposals with the DET and its controller instead of the bicycle (not implemented)"}
+  simulate: {value: bicycle, unit: "", note: "proposals simulated with nuPlan's LQR + kinematic bicycle (bicycle, the paper's) or with the DET and det_controller (det, the truck only)"}
+  det_controller: {value: ilqr, unit: "", note: "the tracking controller of simulate: det (ilqr or ilqr-s)"}

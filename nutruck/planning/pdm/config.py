@@ -37,7 +37,11 @@ class PDMParams:
     brake_max_ego_speed: float
     brake_max_long_accel: float
     brake_min_long_accel: float
-    simulate_with_det: bool
+    simulate: str
+    """``bicycle`` (tuplan_garage: nuPlan's LQR tracker and the kinematic bicycle) or ``det`` (the DET and
+    ``det_controller``, :func:`.simulation.simulate_det`; the truck only)."""
+    det_controller: str
+    """The tracking controller of ``simulate: det``: ``ilqr`` or ``ilqr-s`` (``controllers.yaml``)."""
 
     @property
     def num_paths(self) -> int:

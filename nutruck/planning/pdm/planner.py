@@ -1,7 +1,8 @@
 """PDM-Closed (Dauner et al., tuplan_garage), batched over scenarios and proposals.
 
 Each ``plan``: the forecast (:mod:`.forecast`), the start lane's speed limit, 15 proposals unrolled with IDM
-(:mod:`.proposals`), simulated with the LQR tracker and the ego's kinematic bicycle (:mod:`.simulation`),
+(:mod:`.proposals`), simulated with the LQR tracker and the ego's kinematic bicycle (:mod:`.simulation`; with
+``simulate: det``, the truck's DET and its tracking controller),
 scored (:mod:`.scorer`); the best one's IDM unroll extended to 8 s is the plan, unless the emergency brake
 fires (the best proposal collides at fault within 2 s while the ego is at most 5 m/s fast): then a straight
 line along the current heading at the braking controller's "correcting" speed.  The route and the centreline
@@ -16,19 +17,21 @@ import math
 import numpy as np
 import torch
 
+from ...control import build_controller
 from ...control.config import controller_params
 from ...control.lqr import LQRParams
 from ...datatypes.interfaces import MIN_HORIZON, Observation, TrajectoryPlanner
 from ...geometry import unit
 from ...scenario.schema import DT
 from ...vehicle.bicycle import KinematicBicycle
+from ...vehicle.det import DETModel
 from ...vehicle.params import BicycleParams, DETParams
 from .config import PDMParams, load_params
 from .forecast import build_forecast
 from .proposals import Unroll
 from .route import Paths, ScenarioMap, centreline, dijkstra, offset_path, route_roadblocks, starting_lane, starting_lanes
 from .scorer import score
-from .simulation import simulate
+from .simulation import DET_CONTROLLERS, simulate, simulate_det
 
 
 class PDMClosedPlanner(TrajectoryPlanner):
@@ -40,10 +43,14 @@ class PDMClosedPlanner(TrajectoryPlanner):
         self.params = params if params is not None else load_params(**overrides)
         if self.params.trajectory_poses < MIN_HORIZON:
             raise ValueError(f"pdm-closed: trajectory_poses must be at least {MIN_HORIZON}")
-        if self.params.simulate_with_det:
-            raise NotImplementedError("pdm-closed: simulate_with_det (the DET and its controller for the proposals) is not implemented")
+        if self.params.simulate not in ("bicycle", "det"):
+            raise ValueError(f"pdm-closed: simulate must be bicycle or det, not {self.params.simulate!r}")
+        if self.params.det_controller not in DET_CONTROLLERS:
+            raise ValueError(f"pdm-closed: det_controller must be one of {', '.join(DET_CONTROLLERS)}, not {self.params.det_controller!r}")
         self.horizon = self.params.trajectory_poses
         self.lqr = controller_params("lqr", LQRParams)
+        self.det_controller = build_controller(self.params.det_controller) if self.params.simulate == "det" else None
+        self._det_model: DETModel | None = None
         self.paths: Paths | None = None
         self.last: dict = {}
 
@@ -114,7 +121,11 @@ class PDMClosedPlanner(TrajectoryPlanner):
         un = Unroll(p, self.paths, fc, rear, v_long, limit, length, width, r)
         B, N, M = obs.batch_size, p.num_proposals, p.proposal_poses
         rows = torch.arange(N, device=rear.device)[None].expand(B, N)
-        un.run(1, M, rows)
+        det = p.simulate == "det"
+        if det and obs.vehicle != "det":
+            raise ValueError("pdm-closed: simulate: det simulates the proposals with the truck (--vehicle det)")
+        # the DET's controller looks ahead of the 4 s: every proposal is unrolled to the 8 s of the output
+        un.run(1, p.trajectory_poses if det else M, rows)
         model = self._bicycle(obs)
         if obs.vehicle == "car":
             state0 = obs.vehicle_state.to(**f64)
@@ -122,12 +133,19 @@ class PDMClosedPlanner(TrajectoryPlanner):
             wb = model.params.wheelbase
             steer = torch.where(v_long.abs() > 0.1, torch.atan(wb * w / v_long.abs().clamp_min(0.1)) * torch.sign(v_long), torch.zeros_like(w))
             state0 = torch.stack([rear[:, 0], rear[:, 1], h, v_long, steer, obs.ego_accel[:, 0].to(**f64)], -1)
-        states = simulate(un.poses[:, :, :M + 1], state0, model, self.lqr)
+        if det:
+            if self._det_model is None or self._det_model.params is not obs.vehicle_params:
+                self._det_model = DETModel(obs.vehicle_params)
+            centre = torch.cat([un.poses[..., :2] + r[:, None, None, None] * unit(un.poses[..., 2]), un.poses[..., 2:]], -1)
+            states = simulate_det(centre, M, state0, obs, self._det_model, self.det_controller)
+        else:
+            states = simulate(un.poses[:, :, :M + 1], state0, model, self.lqr)
         sc = score(states, fc, self.paths, batch, self.route_lanes, length, width, r)
         best = sc.score.argmax(-1)  # (B,)
         bidx = torch.arange(B, device=rear.device)
         # the best proposal's unroll to 8 s
-        un.run(M + 1, p.trajectory_poses, best[:, None])
+        if not det:
+            un.run(M + 1, p.trajectory_poses, best[:, None])
         traj = un.poses[bidx, best]  # (B, H + 1, 3) rear axle, from t = 0
         traj = torch.cat([traj[..., :2] + r[:, None, None] * unit(traj[..., 2]), traj[..., 2:]], -1)
         anchor, out = traj[:, 0], traj[:, 1:]
