@@ -4,6 +4,7 @@ scenario-steps per second, against the expert + iLQR baseline in the same run.
     .venv/bin/python benchmarks/bench_pdm.py                          # B = 256, one thread, full windows
     .venv/bin/python benchmarks/bench_pdm.py --batch 256 --max-steps 20 --profile
     .venv/bin/python benchmarks/bench_pdm.py --batch 256 --max-steps 10 --stages     # CPU time per PDM stage
+    .venv/bin/python benchmarks/bench_pdm.py --batch 16 --max-steps 5 --simulate-det  # + PDM with simulate: det
 
 The shipped scenes are repeated to fill B scenarios; both planners first run untimed on 16 scenarios for 2 steps
 (imports and first-call costs: the metrics' first call alone took 1 to 3 CPU s, charged to the expert row before).
@@ -12,7 +13,8 @@ per step, PDM's first-plan route search included).  A
 scenario-step is one 0.1 s planner step of one scenario inside its window.  Times are this process's CPU time
 (one thread: the compute time, steadier than wall time on a shared machine) and wall time; the planner's own
 time is measured around its ``plan`` calls, so "where the time goes" splits PDM from the rest of the loop, and
-inside PDM by stage with ``--stages`` (CPU time, inclusive) or ``--profile`` (cProfile).
+inside PDM by stage with ``--stages`` (CPU time, inclusive) or ``--profile`` (cProfile).  ``--simulate-det`` adds
+a third row in the same run: PDM-Closed with ``simulate: det`` (its proposals simulated with the DET and iLQR).
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ STAGES = (  # (module, attribute, label) of PDM-Closed's stages, timed by --stag
     ("proposals", "Unroll._box_corridor_all", "  of which the corridor test"),
     ("proposals", "Unroll.idm", "IDM steps and path interpolation"),
     ("planner", "simulate", "LQR + bicycle simulation"),
+    ("planner", "simulate_det", "DET + iLQR simulation (simulate: det)"),
     ("planner", "score", "scorer"),
     ("scorer", "ego_areas", "  ego areas"),
     ("scorer", "_first_overlaps", "  collision and TTC pairs"),
@@ -85,12 +88,13 @@ def time_stages() -> dict:
 
 
 def run(batch, planner_name: str, challenge: str) -> dict:
+    """``planner_name``: a PLANNERS name, or ``pdm-closed-det`` (PDM-Closed with ``simulate: det``)."""
     from nutruck.control import build_controller
     from nutruck.metrics import compute_metrics
     from nutruck.planning import PLANNERS
     from nutruck.sim.engine import simulate
 
-    planner = Timed(PLANNERS[planner_name]())
+    planner = Timed(PLANNERS["pdm-closed"](simulate="det") if planner_name == "pdm-closed-det" else PLANNERS[planner_name]())
     w, c = time.perf_counter(), time.process_time()
     history = simulate(batch, planner, build_controller("ilqr"), challenge=challenge, vehicle="det")
     sim_cpu = time.process_time() - c
@@ -110,6 +114,7 @@ def main() -> None:
     ap.add_argument("--profile", action="store_true", help="cProfile the PDM run and print the top functions")
     ap.add_argument("--stages", action="store_true", help="CPU time of PDM-Closed's stages (inclusive) in the PDM run")
     ap.add_argument("--no-warmup", action="store_true", help="time the first runs too (imports, first-call costs)")
+    ap.add_argument("--simulate-det", action="store_true", help="also PDM-Closed with simulate: det (DET + iLQR proposals)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     spent = time_stages() if args.stages else None
@@ -125,15 +130,16 @@ def main() -> None:
     steps = int(batch.sim_steps.sum())
     print(f"B = {args.batch} ({len(scenes)} shipped scenes repeated), {steps} scenario-steps, challenge {args.challenge}, "
           f"iLQR + DET + metrics, {args.threads} thread(s)")
+    names = ("expert", "pdm-closed") + (("pdm-closed-det",) if args.simulate_det else ())
     if not args.no_warmup:  # imports, the metrics' and kernels' first-call costs: not the loop's
         warm = collate([scenes[i % len(scenes)] for i in range(min(args.batch, len(scenes)))])
         warm.sim_steps.clamp_(max=2)
-        for name in ("expert", "pdm-closed"):
+        for name in names:
             run(warm, name, args.challenge)
         if spent is not None:
             spent.update({k: 0.0 for k in spent})
     rows = {}
-    for name in ("expert", "pdm-closed"):
+    for name in names:
         if name == "pdm-closed" and args.profile:
             prof = cProfile.Profile()
             prof.enable()
@@ -150,8 +156,12 @@ def main() -> None:
               f"{r['metrics']:.1f} | {r['wall']:.1f} | {r['failed']} |")
     ratio = (steps / rows["pdm-closed"]["cpu"]) / (steps / rows["expert"]["cpu"])
     print(f"PDM-Closed / expert throughput: {ratio:.3f}")
+    if args.simulate_det:
+        det = rows["pdm-closed-det"]
+        print(f"simulate: det / bicycle: planner CPU {det['planner'] / rows['pdm-closed']['planner']:.1f}x, "
+              f"throughput {rows['pdm-closed']['cpu'] / det['cpu']:.1f}x lower")
     if spent is not None:
-        print(f"PDM-Closed's stages, CPU s over the run ({rows['pdm-closed']['planner']:.2f} s in plan):")
+        print(f"PDM-Closed's stages, CPU s over the run(s) ({sum(rows[n]['planner'] for n in names if n != 'expert'):.2f} s in plan):")
         for label, sec in spent.items():
             print(f"  {label:36s} {sec:7.2f}")
 
