@@ -158,8 +158,8 @@ def main() -> None:
     print(f"PDM-Closed / expert throughput: {ratio:.3f}")
     if args.simulate_det:
         det = rows["pdm-closed-det"]
-        print(f"simulate: det / bicycle: planner CPU {det['planner'] / rows['pdm-closed']['planner']:.1f}x, "
-              f"throughput {rows['pdm-closed']['cpu'] / det['cpu']:.1f}x lower")
+        print(f"simulate: det against bicycle: {det['planner'] / rows['pdm-closed']['planner']:.1f}x the planner CPU time, "
+              f"{det['cpu'] / rows['pdm-closed']['cpu']:.1f}x the closed loop's")
     if spent is not None:
         print(f"PDM-Closed's stages, CPU s over the run(s) ({sum(rows[n]['planner'] for n in names if n != 'expert'):.2f} s in plan):")
         for label, sec in spent.items():
