@@ -47,14 +47,15 @@ class ObservationBuilder:
         return compact_path(*window_path(expert_xy, expert_valid, start, steps, length))
 
     def __call__(self, obs: Observation, last_action: torch.Tensor, prev_steer: torch.Tensor, value: torch.Tensor, path,
-                 lane: CurrentLane | None = None, rows: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                 lane: CurrentLane | None = None, rows: torch.Tensor | None = None, arc: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """The observation dict.  ``last_action`` ``(B, k)`` in ``[-1, 1]``; ``prev_steer`` ``(B,)`` rad; ``value``
         ``(B, 4)`` the critic's inputs; ``path`` from :meth:`paths`; ``lane`` the ego's current lane (computed when
-        None); ``rows`` ``(B,)`` each row's scenario in the prepared pool (the raster)."""
+        None); ``rows`` ``(B,)`` each row's scenario in the prepared pool (the raster); ``arc`` ``(B,)`` the ego's
+        projection on ``path`` (:func:`~.route.project`; computed when None)."""
         out = {"measurements": vector_features.measurements(obs, last_action, self.static_load, prev_steer), "value": value.float()}
         if self.kind == "vector":
             lane = lane if lane is not None else current_lane(obs.batch, obs.ego_xy, obs.ego_heading)
-            out["vector"] = vector_features.vector(obs, lane, path)
+            out["vector"] = vector_features.vector(obs, lane, path, arc)
         else:
             if self.maps is None:
                 raise RuntimeError("ObservationBuilder.prepare(pool) must run before a raster observation")

@@ -56,18 +56,22 @@ def _segment_distance(p: torch.Tensor, line: torch.Tensor, valid: torch.Tensor) 
     return lat.abs(), lat, direction
 
 
-def current_lane(batch: ScenarioBatch, xy: torch.Tensor, heading: torch.Tensor, bounds: torch.Tensor | None = None) -> CurrentLane:
+def current_lane(batch: ScenarioBatch, xy: torch.Tensor, heading: torch.Tensor, bounds: torch.Tensor | None = None,
+                 inside: torch.Tensor | None = None) -> CurrentLane:
     """The current lane of the ego centres ``xy`` ``(B, 2)`` with headings ``heading`` ``(B,)`` on ``batch``'s lanes.
 
     ``bounds`` ``(B, L, 4)``: the lane polygons' bounding boxes, to reuse between steps
     (:func:`nutruck.geometry.polygon_bounds` of ``batch.lane_polygon``).  The heading test uses the nearest
     segment of each candidate's centreline (CaRL: the nearest vertex of the baseline path, sampled finely).
+    ``inside`` ``(B, L)`` bool: the lane polygons that hold ``xy``, where the caller has tested them already
+    (:func:`nutruck.geometry.points_in_polygons_sparse` of ``xy[:, None]``, e.g. in one test with other points).
     """
     B, L = batch.lane_valid.shape
     dev, dtype = xy.device, xy.dtype
-    if bounds is None:  # the batch's lane boxes hold the polygons too (a larger box only tests more pairs)
-        bounds = batch.lane_bounds if batch.lane_bounds is not None else polygon_bounds(batch.lane_polygon, batch.lane_polygon_valid)
-    inside = points_in_polygons_sparse(xy[:, None], batch.lane_polygon.to(dtype), batch.lane_polygon_valid, bounds=bounds)[:, 0]  # (B, L)
+    if inside is None:
+        if bounds is None:  # the batch's lane boxes hold the polygons too (a larger box only tests more pairs)
+            bounds = batch.lane_bounds if batch.lane_bounds is not None else polygon_bounds(batch.lane_polygon, batch.lane_polygon_valid)
+        inside = points_in_polygons_sparse(xy[:, None], batch.lane_polygon.to(dtype), batch.lane_polygon_valid, bounds=bounds)[:, 0]  # (B, L)
     inside = inside & batch.lane_valid
     cb, cl = inside.nonzero(as_tuple=True)  # candidate (scenario, lane) pairs
     index = torch.full((B,), -1, dtype=torch.long, device=dev)

@@ -116,11 +116,13 @@ def _lane(obs: Observation, lane: CurrentLane) -> torch.Tensor:
     return torch.stack(cols, -1).float()
 
 
-def vector(obs: Observation, lane: CurrentLane, path: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> torch.Tensor:
+def vector(obs: Observation, lane: CurrentLane, path: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+           arc: torch.Tensor | None = None) -> torch.Tensor:
     """``(B, VECTOR_DIM)`` float32.  ``lane``: :func:`~.lanes.current_lane` of the ego; ``path``: the compact
-    recorded path over the window (:func:`~.route.compact_path` of :func:`~.route.window_path`)."""
+    recorded path over the window (:func:`~.route.compact_path` of :func:`~.route.window_path`); ``arc`` ``(B,)``:
+    the ego's projection on it (:func:`~.route.project`), where the caller has it (the reward's)."""
     pts, ok, cum = path
-    s0 = project(obs.ego_xy, pts)
+    s0 = project(obs.ego_xy, pts) if arc is None else arc
     total = cum.gather(1, (ok.sum(1, keepdim=True) - 1).clamp_min(0))[:, 0]
     arcs = s0[:, None] + PATH_SPACING * torch.arange(PATH_POINTS, device=pts.device, dtype=pts.dtype)
     ahead, on = points_at(pts, ok, cum, arcs)

@@ -26,12 +26,13 @@ import torch
 from ..datatypes.interfaces import ActionPlanner
 from ..features.builder import OBS_KINDS, ObservationBuilder
 from ..features.lanes import current_lane, current_lane_rows
+from ..features.route import project
 from ..scenario.batch import WindowSource, collate
 from ..scenario.schema import HISTORY_STEPS, SIM_STEPS
 from ..sim.engine import Simulation
 from ..vehicle.actions import ACTION_DIMS, expand_action, scale_action
 from ..vehicle.params import DETParams, load_params
-from .reward import CaRLReward, RewardConfig, route_completion
+from .reward import CaRLReward, RewardConfig, ego_geometry, route_completion
 
 ENV_CHALLENGES = ("static", "nonreactive", "reactive")
 
@@ -157,10 +158,11 @@ class TruckEnv:
         self.episode_return = torch.zeros(B, **f)
         self.episode_length = torch.zeros(B, dtype=torch.long, device=self.device)
 
-    def _observe(self, obs=None, lane=None) -> dict[str, torch.Tensor]:
+    def _observe(self, obs=None, lane=None, arc=None) -> dict[str, torch.Tensor]:
         sim = self.sim
         obs = obs if obs is not None else sim.observe(agent_history=False)
-        return self.builder(obs, self.last_action, self.prev_steer, self.reward.value_inputs(sim), self.path, lane=lane, rows=self.scene)
+        return self.builder(obs, self.last_action, self.prev_steer, self.reward.value_inputs(sim), self.path, lane=lane, rows=self.scene,
+                            arc=arc)
 
     # ----- one step ------------------------------------------------------------------------------------------
     def step(self, action: torch.Tensor):
@@ -180,8 +182,12 @@ class TruckEnv:
         sim.step(scale_action(self.pattern, a, p.torque_drive_max, p.torque_brake_max))
         self.last_action = a
         obs = sim.observe(agent_history=False)
-        lane = current_lane(obs.batch, obs.ego_xy, obs.ego_heading)
-        reward, terminated, parts = self.reward(sim, obs, lane, self.path)
+        # one lane-polygon test of the ego's corners and centre and the recorded ego's centre, one projection on
+        # the path: the reward and the observation share them
+        geometry = ego_geometry(obs, sim)
+        lane = current_lane(obs.batch, obs.ego_xy, obs.ego_heading, inside=geometry.center_in_lanes)
+        arc = project(obs.ego_xy, self.path[0])
+        reward, terminated, parts = self.reward(sim, obs, lane, self.path, geometry, arc)
         terminated = terminated | bad  # a non-finite action ends its episode, with no reward (its step drove a zero action)
         reward = torch.where(bad, torch.zeros_like(reward), reward)
         truncated = (sim.t >= sim.steps) & ~terminated
@@ -192,19 +198,20 @@ class TruckEnv:
                 "route_completion": parts["route_completion"], "collision": parts["collision"], "off_road": parts["off_road"],
                 "done": done, "reward_parts": parts}
         if self.final_obs and bool(done.any()):
-            info["final_obs"] = self._observe(obs, lane)
+            info["final_obs"] = self._observe(obs, lane, arc)
         if bool(done.any()):
             rows = done.nonzero().flatten()
-            self._restart(rows)
+            arc[rows] = self._restart(rows)
             obs = sim.refresh_observation(obs, rows)  # the restarted slots' first observation (the others' unchanged)
             if self.obs_kind == "vector":  # the current lane changes only in the restarted slots
                 lane.put(rows, current_lane_rows(sim.batch, rows, obs.ego_xy[rows], obs.ego_heading[rows]))
-            out = self._observe(obs, lane)
+            out = self._observe(obs, lane, arc)
         else:
-            out = self._observe(obs, lane)
+            out = self._observe(obs, lane, arc)
         return out, reward.float(), terminated, truncated, info
 
-    def _restart(self, rows: torch.Tensor) -> None:
+    def _restart(self, rows: torch.Tensor) -> torch.Tensor:
+        """New windows in the slots ``rows``; returns the ego's projection on each new path ``(R,)`` (m)."""
         scene, start, windows = self._windows(rows.numel())
         sim = self.sim
         sim.reset_rows(rows, windows)
@@ -213,11 +220,14 @@ class TruckEnv:
         pts, ok, cum = self._paths(sim, rows)
         for dst, src in zip(self.path, (pts, ok, cum)):
             dst[rows] = src
-        self.reward.reset(rows, route_completion(sim.ego_xy[rows, sim.K], (pts, ok, cum)))
+        xy0 = sim.ego_xy[rows, sim.K]
+        arc = project(xy0, pts)
+        self.reward.reset(rows, route_completion(xy0, (pts, ok, cum), arc))
         self.last_action[rows] = 0.0
         self.prev_steer[rows] = 0.0
         self.episode_return[rows] = 0.0
         self.episode_length[rows] = 0
+        return arc
 
     # ----- resume --------------------------------------------------------------------------------------------
     @property

@@ -74,19 +74,23 @@ class CaRLReward:
         self.ttc_failed[rows] = False
         self.comfort_bad[rows] = False
 
-    def __call__(self, sim, obs, lane: CurrentLane, path) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+    def __call__(self, sim, obs, lane: CurrentLane, path, geometry: "EgoGeometry | None" = None,
+                 arc: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """The reward ``(B,)``, the termination ``(B,)`` bool and the components, for the state ``obs`` that
-        :meth:`Simulation.step` just reached (``sim`` the :class:`~nutruck.sim.engine.Simulation`)."""
+        :meth:`Simulation.step` just reached (``sim`` the :class:`~nutruck.sim.engine.Simulation`).  ``geometry``:
+        :func:`ego_geometry` of this step (computed when None); ``arc`` ``(B,)``: the ego centre's projection on the
+        path (:func:`nutruck.features.route.project`; computed when None), which the observation shares."""
         c, batch = self.config, obs.batch
         dtype = obs.ego_xy.dtype
-        rc_now = route_completion(obs.ego_xy, path)
+        rc_now = route_completion(obs.ego_xy, path, arc)
         d_rc = (rc_now - self.rc).clamp_min(0.0)
         self.rc = torch.maximum(self.rc, rc_now)
 
-        corners = box_corners(obs.ego_xy, obs.ego_heading, obs.ego_size[:, 0], obs.ego_size[:, 1])  # (B, 4, 2)
+        geometry = geometry if geometry is not None else ego_geometry(obs, sim)
+        corners = geometry.corners
         near = _Nearby(obs)
         collision = _moving_collision(obs, corners, c.moving_speed, near)
-        off_road = ~in_drivable(batch, corners).all(-1)
+        off_road = ~in_drivable(batch, corners, geometry.in_lanes[:, :4]).all(-1)
         terminated = collision | off_road | sim.failed
 
         # soft factors
@@ -100,7 +104,7 @@ class CaRLReward:
         has_limit = (lane.index >= 0) & ~batch.lane_speed_limit_is_default.gather(1, i)[:, 0]
         fast_f = torch.where(has_limit & (speed > limit), (1.0 - (speed - limit) / max(c.max_overspeed, 1e-3)).clamp_min(0.0),
                              torch.ones_like(speed))
-        route_f = _route_factor(obs, lane, sim)
+        route_f = _route_factor(obs, lane, sim, geometry)
         comfort_f = self._comfort(sim)
         self.ttc_failed |= _ttc_fails(obs, corners, c, near)
         ttc_f = torch.where(self.ttc_failed, torch.full_like(speed, c.ttc_fail), torch.ones_like(speed))
@@ -143,13 +147,47 @@ class CaRLReward:
         return torch.stack([remaining, 1.0 - self.rc, comfort, ttc], -1).float()
 
 
-def route_completion(xy: torch.Tensor, path) -> torch.Tensor:
+def route_completion(xy: torch.Tensor, path, arc: torch.Tensor | None = None) -> torch.Tensor:
     """``(B,)`` the projection of ``xy`` on the compact path ``(points, ok, cum)`` over its length (0 for a path
-    of no length)."""
+    of no length).  ``arc`` ``(B,)``: that projection (:func:`~nutruck.features.route.project`), where known."""
     pts, ok, cum = path
     total = cum.gather(1, (ok.sum(1, keepdim=True) - 1).clamp_min(0))[:, 0]
-    s = project(xy, pts)
+    s = project(xy, pts) if arc is None else arc
     return torch.where(total > 1e-6, s / total.clamp_min(1e-6), torch.zeros_like(s)).clamp(0.0, 1.0)
+
+
+@dataclass
+class EgoGeometry:
+    """The step's ego geometry that the reward's tests and the current lane share: one point-in-polygon test of
+    six points against the lane polygons instead of three tests."""
+
+    corners: torch.Tensor
+    """``(B, 4, 2)`` m: the ego box's corners (:func:`nutruck.geometry.box_corners`)."""
+    in_lanes: torch.Tensor
+    """``(B, 6, L)`` bool: which lane polygons hold each of the four corners, the ego's centre (row 4) and the
+    recorded ego's centre at the same time (row 5; the off-route test)."""
+    expert_ok: torch.Tensor
+    """``(B,)`` bool: the recorded ego is valid at that time (and inside the log)."""
+
+    @property
+    def center_in_lanes(self) -> torch.Tensor:
+        """``(B, L)``: the lane polygons that hold the ego's centre (:func:`~nutruck.features.lanes.current_lane`'s
+        ``inside``)."""
+        return self.in_lanes[:, 4]
+
+
+def ego_geometry(obs, sim) -> EgoGeometry:
+    """:class:`EgoGeometry` of the state ``obs`` that ``sim`` just reached."""
+    batch, dtype = obs.batch, obs.ego_xy.dtype
+    corners = box_corners(obs.ego_xy, obs.ego_heading, obs.ego_size[:, 0], obs.ego_size[:, 1])  # (B, 4, 2)
+    j = sim.K + sim.t.clamp_max(sim.N)
+    b = sim._rows
+    i = sim.buf_index[b, j]
+    expert_xy = sim.expert["xy"][b, i]
+    expert_ok = sim.expert["valid"][b, i] & sim.buf_inside[b, j]
+    pts = torch.cat([corners, obs.ego_xy[:, None], expert_xy[:, None].to(dtype)], 1)  # (B, 6, 2)
+    inside = points_in_polygons_sparse(pts, batch.lane_polygon.to(dtype), batch.lane_polygon_valid, bounds=batch.lane_bounds)
+    return EgoGeometry(corners=corners, in_lanes=inside, expert_ok=expert_ok)
 
 
 def _is_agent(agent_type: torch.Tensor) -> torch.Tensor:
@@ -186,31 +224,32 @@ def _moving_collision(obs, corners: torch.Tensor, moving_speed: float, near: _Ne
     return hit
 
 
-def in_drivable(batch, corners: torch.Tensor) -> torch.Tensor:
-    """``(B, 4)`` each corner lies in a lane polygon, a drivable-area polygon or an intersection."""
+def in_drivable(batch, corners: torch.Tensor, in_lanes: torch.Tensor | None = None) -> torch.Tensor:
+    """``(B, 4)`` each corner lies in a lane polygon, a drivable-area polygon or an intersection.  ``in_lanes``
+    ``(B, 4, L)``: the lane polygons holding each corner, where known (:class:`EgoGeometry`).  A corner found in
+    one layer is not tested against the next (the same result: an OR)."""
     dtype = corners.dtype
-    inside = points_in_polygons_sparse(corners, batch.lane_polygon.to(dtype), batch.lane_polygon_valid, bounds=batch.lane_bounds).any(-1)
+    if in_lanes is None:
+        in_lanes = points_in_polygons_sparse(corners, batch.lane_polygon.to(dtype), batch.lane_polygon_valid, bounds=batch.lane_bounds)
+    inside = in_lanes.any(-1)
     for polys, valid, bounds in ((batch.drivable_polygons, batch.drivable_point_valid, batch.drivable_bounds),
                                  (batch.intersection_polygons, batch.intersection_point_valid, batch.intersection_bounds)):
         if polys is not None and polys.shape[1]:
+            if bool(inside.all()):
+                break
             if bounds is None:
                 bounds = polygon_bounds(polys, valid)
-            inside |= points_in_polygons_sparse(corners, polys.to(dtype), valid, bounds=bounds).any(-1)
+            inside = inside | points_in_polygons_sparse(corners, polys.to(dtype), valid, bounds=bounds, point_mask=~inside).any(-1)
     return inside
 
 
-def _route_factor(obs, lane: CurrentLane, sim) -> torch.Tensor:
+def _route_factor(obs, lane: CurrentLane, sim, geometry: EgoGeometry | None = None) -> torch.Tensor:
     """``(B,)`` 0 where the ego's centre is off the route's lanes while the recorded ego's (at the same time) is on
     them, else 1."""
     batch = obs.batch
+    geometry = geometry if geometry is not None else ego_geometry(obs, sim)
     ego_on = (lane.in_lanes & batch.lane_on_route).any(-1)
-    j = sim.K + sim.t.clamp_max(sim.N)
-    b = sim._rows
-    expert_xy = sim.expert["xy"][b, sim.buf_index[b, j]]
-    expert_ok = sim.expert["valid"][b, sim.buf_index[b, j]] & sim.buf_inside[b, j]
-    inside = points_in_polygons_sparse(expert_xy[:, None].to(obs.ego_xy.dtype), batch.lane_polygon.to(obs.ego_xy.dtype),
-                                       batch.lane_polygon_valid, bounds=batch.lane_bounds)[:, 0]
-    expert_on = (inside & batch.lane_on_route).any(-1) & expert_ok
+    expert_on = (geometry.in_lanes[:, 5] & batch.lane_on_route).any(-1) & geometry.expert_ok
     return torch.where(~ego_on & expert_on, torch.zeros_like(obs.ego_heading), torch.ones_like(obs.ego_heading))
 
 
