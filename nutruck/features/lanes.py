@@ -14,7 +14,7 @@ from types import SimpleNamespace
 import torch
 
 from ..geometry import points_in_polygons_sparse, polygon_bounds, project_on_paths, wrap_angle
-from ..scenario.batch import ScenarioBatch
+from ..scenario.batch import ScenarioBatch, put_rows
 
 
 @dataclass
@@ -41,7 +41,7 @@ class CurrentLane:
     def put(self, rows: torch.Tensor, other: "CurrentLane") -> None:
         """Write ``other`` (of the scenarios ``rows``) into these rows, in place."""
         for f in fields(self):
-            getattr(self, f.name)[rows] = getattr(other, f.name)
+            put_rows(getattr(self, f.name), rows, getattr(other, f.name))
 
 
 def _segment_distance(p: torch.Tensor, line: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -27,7 +27,7 @@ from ..datatypes.interfaces import ActionPlanner
 from ..features.builder import OBS_KINDS, ObservationBuilder
 from ..features.lanes import current_lane, current_lane_rows
 from ..features.route import project
-from ..scenario.batch import WindowSource, collate
+from ..scenario.batch import WindowSource, collate, put_rows
 from ..scenario.schema import HISTORY_STEPS, SIM_STEPS
 from ..sim.engine import Simulation
 from ..vehicle.actions import ACTION_DIMS, expand_action, scale_action
@@ -147,8 +147,11 @@ class TruckEnv:
     def _build(self, batch) -> None:
         """A new simulation of the slots' windows ``batch``, every slot at its first step."""
         B = self.num_envs
+        # the slots read the replayed agents' samples from the pool's time-major table (not reactive, whose IDM
+        # agents edit their tracks): a restart copies none
+        source = None if self.challenge == "reactive" else (self.windows.time_major(), self.windows.track_base(self.scene, self.start))
         self.sim = Simulation(batch, self._given, None, self.challenge, "det", det_params=self._det_params, horizon=self.window_steps,
-                              resettable=True)
+                              resettable=True, track_source=source)
         f = dict(dtype=self.sim.dtype, device=self.device)
         self.path = self._paths(self.sim, torch.arange(B, device=self.device))
         self.reward = CaRLReward(B, self.device, self.sim.dtype, self.reward_config)
@@ -214,12 +217,12 @@ class TruckEnv:
         """New windows in the slots ``rows``; returns the ego's projection on each new path ``(R,)`` (m)."""
         scene, start, windows = self._windows(rows.numel())
         sim = self.sim
-        sim.reset_rows(rows, windows)
+        sim.reset_rows(rows, windows, self.windows.track_base(scene, start) if self.challenge != "reactive" else None)
         self.scene[rows] = scene
         self.start[rows] = start
         pts, ok, cum = self._paths(sim, rows)
         for dst, src in zip(self.path, (pts, ok, cum)):
-            dst[rows] = src
+            put_rows(dst, rows, src)
         xy0 = sim.ego_xy[rows, sim.K]
         arc = project(xy0, pts)
         self.reward.reset(rows, route_completion(xy0, (pts, ok, cum), arc))
@@ -258,6 +261,7 @@ class TruckEnv:
             return
         env, dev = state["env"], self.device
         windows = self.windows.take(env["scene"].to(dev), env["start"].to(dev), state["sim"]["steps"].to(dev))
+        self.scene, self.start = env["scene"].to(dev).clone(), env["start"].to(dev).clone()  # (_build reads them)
         self._build(windows)  # the windows' samples, placement and replay, as they were built
         sim = self.sim
         for name, value in state["sim"].items():

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import heapq
+import math
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -496,6 +497,14 @@ def _pick_rows(v, idx: torch.Tensor):
     return v
 
 
+def put_rows(dst: torch.Tensor, rows: torch.Tensor, src: torch.Tensor) -> None:
+    """``dst[rows] = src`` in place, for distinct ``rows`` ``(R,)`` long and ``src`` broadcastable to ``(R,
+    *dst.shape[1:])`` (cast to ``dst``'s dtype and device): one ``index_copy_``, a slice copy per row (the indexed
+    assignment's element-wise kernel is 10-30x slower on rows of many elements, e.g. a slot's tracks)."""
+    rows = rows.to(dst.device)
+    dst.index_copy_(0, rows, src.to(device=dst.device, dtype=dst.dtype).expand(rows.numel(), *dst.shape[1:]))
+
+
 def take_rows(batch: ScenarioBatch, idx: torch.Tensor) -> ScenarioBatch:
     """The scenarios ``idx`` (``(R,)`` long, repeats allowed) of ``batch`` as a batch of the same padding
     (every per-scenario tensor indexed on its first dimension, lists and the origin picked)."""
@@ -512,7 +521,7 @@ def assign_rows(dst: ScenarioBatch, rows: torch.Tensor, src: ScenarioBatch) -> N
             if v.shape[1:] != w.shape[1:]:
                 raise ValueError(f"ScenarioBatch.{f.name}: rows of shape {tuple(w.shape[1:])} do not fit {tuple(v.shape[1:])} "
                                  "(collate the windows with the same padding)")
-            v[rows.to(v.device)] = w.to(v.device)
+            put_rows(v, rows, w)
         elif isinstance(v, np.ndarray):
             v[np.asarray(r, dtype=np.int64)] = w
         elif isinstance(v, list):
@@ -559,11 +568,33 @@ class WindowSource:
             v = getattr(pool, f.name)
             if f.name in self.padded:
                 dim = 2 if f.name.startswith("agent_") else 1
-                win = self.padded[f.name].unfold(dim, J, 1)  # (..., T', ..., J): the window starting at each sample
+                pad = self.padded[f.name]
+                # the time dim and those after it as one (the samples' values contiguous): the window starting at
+                # each sample is then a run of J samples of that flat dim (one gather, no transposing copy)
+                inner = math.prod(pad.shape[dim + 1:])
+                flat = pad.reshape(*pad.shape[:dim], pad.shape[dim] * inner)
+                win = flat.unfold(dim, J * inner, inner)  # (..., T' - J + 1, J inner)
                 x = win[idx, :, start] if dim == 2 else win[idx, start]  # padded start - history + history = start
-                kw[f.name] = x.movedim(-1, dim).contiguous()
+                kw[f.name] = x.reshape(R, *pad.shape[1:dim], J, *pad.shape[dim + 1:])
             else:
                 kw[f.name] = _pick_rows(v, idx)
         kw.update(sim_start=torch.full((R,), self.history, dtype=torch.long, device=dev), sim_steps=steps.to(dev).long(),
                   num_steps=torch.full((R,), J, dtype=torch.long, device=dev))
         return ScenarioBatch(**kw)
+
+    def time_major(self) -> dict[str, torch.Tensor]:
+        """The pool's padded agent samples time-major: ``{"xy", "heading", "vel", "size", "valid"}`` of ``(P, T', A,
+        ...)`` each (``T'`` the padded log; built at the first call, then kept), so that a slot reads its
+        window's sample ``j`` as row :meth:`track_base` ``+ j`` of ``table.flatten(0, 1)`` (the ``agent_<name>``
+        of :meth:`take` at ``[:, :, j]``, the same values) instead of holding a copy."""
+        if not hasattr(self, "_time_major"):
+            self._time_major = {name[len("agent_"):]: v.movedim(2, 1).contiguous() for name, v in self.padded.items()
+                                if name.startswith("agent_")}
+        return self._time_major
+
+    def track_base(self, idx: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+        """``(R,)`` long: the row of :meth:`time_major`'s flattened tables at which the window of pool row ``idx``
+        starting at log index ``start`` (:meth:`take`) begins."""
+        T = self.padded["agent_valid"].shape[2]
+        dev = self.pool.ego_xy.device
+        return idx.to(dev) * T + start.to(dev)

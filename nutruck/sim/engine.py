@@ -38,7 +38,7 @@ from ..datatypes.history import SimHistory
 from ..datatypes.interfaces import MIN_HORIZON, ActionPlanner, Controller, Observation, TrajectoryPlanner
 from ..datatypes.placement import log_offset, log_yaw_rate, place_on_log
 from ..planning.expert import ExpertPlanner
-from ..scenario.batch import ScenarioBatch, assign_rows
+from ..scenario.batch import ScenarioBatch, assign_rows, put_rows
 from ..scenario.schema import DT, HISTORY_STEPS
 from ..vehicle.actions import expand_action
 from .vehicles import DETVehicle, make_vehicle
@@ -59,7 +59,7 @@ class Simulation:
 
     def __init__(self, batch: ScenarioBatch, planner, controller=None, challenge: str = "nonreactive", vehicle: str = "det",
                  det_params=None, car_params=None, fast: bool = True, horizon: int | None = None, resettable: bool = False,
-                 _reset_components: bool = True, _for_rows: bool = False):
+                 _reset_components: bool = True, _for_rows: bool = False, track_source: tuple[dict, torch.Tensor] | None = None):
         if challenge not in CHALLENGES:
             raise ValueError(f"unknown challenge {challenge!r}; expected one of {', '.join(CHALLENGES)}")
         if not isinstance(planner, (TrajectoryPlanner, ActionPlanner)):
@@ -173,11 +173,23 @@ class Simulation:
             self.tracks.valid[:, :, self.K :] = False
         elif challenge == "reactive":
             self.idm = IDMAgents(batch, self.tracks, N, self.ego_xy[:, self.K], self.ego_heading[:, self.K], self.ego_size)
-        # per-slot episodes read one sample per slot each step: a time-major copy makes that a row copy
-        # (a simulation built only to be copied into another's slots, _for_rows, has none: reset_rows writes the slots'
-        # copy from its tracks directly)
-        self._tracks_tm = ({name: getattr(self.tracks, name).movedim(2, 1).contiguous() for name in _TRACK_FIELDS}
-                           if resettable and not _for_rows else None)
+        # per-slot episodes read one sample per slot each step: a time-major table makes that a row copy.  Each
+        # slot's sample j is row _tm_base[b] + j of the flattened (rows, A, ...) tables _tm: the simulation's own
+        # time-major copy of its tracks (base b J); or, with track_source (the replay of a pool's samples, not
+        # reactive), the pool's time-major padded samples (WindowSource.time_major_tables) at each window's first
+        # row, read in place, so that a restart copies no track samples (a simulation built only to be copied into
+        # another's slots, _for_rows, has neither)
+        self._tm = self._tm_base = None
+        self._tracks_tm = None
+        self._pool_tracks = track_source is not None and resettable and challenge != "reactive" and not _for_rows
+        if self._pool_tracks:
+            tables, base = track_source
+            self._tm = {name: tables[name].flatten(0, 1) for name in _TRACK_FIELDS}
+            self._tm_base = base.to(self.device).long().clone()
+        elif resettable and not _for_rows:
+            self._tracks_tm = {name: getattr(self.tracks, name).movedim(2, 1).contiguous() for name in _TRACK_FIELDS}
+            self._tm = {name: v.flatten(0, 1) for name, v in self._tracks_tm.items()}
+            self._tm_base = torch.arange(B, device=self.device) * (self.K + N + 1)
         # the track fields that are views of the batch's (the windowed replay): reset_rows's assign_rows writes them
         self._track_views = {name for name in (*_TRACK_FIELDS, "type")
                              if _same_memory(getattr(self.tracks, name), getattr(batch, f"agent_{name}"))}
@@ -254,14 +266,15 @@ class Simulation:
     """The per-slot tensors (first dimension B) that :meth:`reset_rows` replaces; with ``expert``, ``tracks``,
     ``plan``, ``failure`` and the batch's rows."""
 
-    def reset_rows(self, rows: torch.Tensor, windows: ScenarioBatch) -> None:
+    def reset_rows(self, rows: torch.Tensor, windows: ScenarioBatch, track_base: torch.Tensor | None = None) -> None:
         """Start new windows in the slots ``rows`` (``(R,)`` long, distinct), the others running on: slot
         ``rows[i]`` takes scenario ``i`` of ``windows`` (a batch padded like this one, e.g. rows of the same
         pool: :func:`nutruck.scenario.batch.take_rows`) at its ``sim_start``, step 0.
 
         The new state is what the constructor builds for ``windows`` alone (the same placement, initial
         state and log replay; the IDM agents, their paths and pairs), copied into the slots.  Needs
-        ``resettable=True``."""
+        ``resettable=True``.  ``track_base`` ``(R,)`` long: with the constructor's ``track_source``, each window's
+        first row in the source's tables (the slots then read their samples there; nothing is copied)."""
         if not self.resettable:
             raise RuntimeError("reset_rows needs a Simulation built with resettable=True")
         rows = rows.to(self.device)
@@ -274,14 +287,19 @@ class Simulation:
                            _reset_components=False, _for_rows=True,
                            det_params=getattr(self.veh, "params", None) if self.vehicle_name == "det" else None)
         for name in self._ROW_STATE:
-            getattr(self, name)[rows] = getattr(fresh, name)
+            put_rows(getattr(self, name), rows, getattr(fresh, name))
         for key, value in self.expert.items():
-            value[rows] = fresh.expert[key]
+            put_rows(value, rows, fresh.expert[key])
         for name in (*_TRACK_FIELDS, "type"):
             if name not in self._track_views:  # (the views of the batch's fields get their rows from assign_rows below)
-                getattr(self.tracks, name)[rows] = getattr(fresh.tracks, name)
-        for name, value in self._tracks_tm.items():
-            value[rows] = getattr(fresh.tracks, name).movedim(2, 1)  # (R, A, J, ...) -> the slots' (R, J, A, ...)
+                put_rows(getattr(self.tracks, name), rows, getattr(fresh.tracks, name))
+        if self._pool_tracks:
+            if track_base is None:
+                raise ValueError("a simulation over a track_source needs each new window's track_base")
+            put_rows(self._tm_base, rows, track_base)
+        else:
+            for name, value in self._tracks_tm.items():
+                put_rows(value, rows, getattr(fresh.tracks, name).movedim(2, 1))  # (R, A, J, ...) -> the slots' (R, J, A, ...)
         if self.idm is not None:  # the new windows' IDM agents (placed, with their paths and pairs) replace those rows'
             self.idm.replace_rows(rows, fresh.idm)
         if self.plan is not None:
@@ -343,7 +361,7 @@ class Simulation:
         for f in fields(obs):
             old, new = getattr(obs, f.name), getattr(sub, f.name)
             if isinstance(old, torch.Tensor) and new is not old:
-                old[rows] = new
+                put_rows(old, rows, new)
         return obs
 
     def _observe_slots(self, agent_history: bool = True, rows: torch.Tensor | None = None) -> Observation:
@@ -353,18 +371,22 @@ class Simulation:
         b, t = (self._rows, self.t) if rows is None else (rows, self.t[rows])
         j = self.K + t  # (B,)
         h = j[:, None] + torch.arange(-K, 1, device=self.device)  # (B, K + 1) the history's buffer samples
-        tm = self._tracks_tm  # (B, J, A, ...) each
+        base = self._tm_base[b]
+        static_pool = self._pool_tracks and self.challenge == "static"  # the replay's rule: no agent from sample K on
 
-        def now(name):  # (B, A, ...) at each slot's sample j: rows b J + j of the (B J, A, ...) view (one index_select)
-            x = tm[name]
-            return x.flatten(0, 1).index_select(0, b * x.shape[1] + j)
+        def now(name):  # (B, A, ...) at each slot's sample j: row base + j of the (rows, A, ...) table (one index_select)
+            x = self._tm[name].index_select(0, base + j)
+            return x & (j < K)[:, None] if name == "valid" and static_pool else x
 
         current = {name: now(name) for name in _TRACK_FIELDS}
 
         def hist(name):  # (B, A, K + 1, ...), or (B, A, 1, ...) (the current sample) without history
             if not agent_history:
                 return current[name].unsqueeze(2)
-            return tm[name][b[:, None], h].movedim(1, 2)
+            x = self._tm[name].index_select(0, (base[:, None] + h).flatten()).view(*h.shape, *self._tm[name].shape[1:])
+            if name == "valid" and static_pool:
+                x = x & (h < K)[..., None]
+            return x.movedim(1, 2)
 
         log_index = (batch.sim_start if rows is None else batch.sim_start[rows]) + t
         T = batch.lane_traffic_light.shape[1]
