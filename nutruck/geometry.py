@@ -17,6 +17,18 @@ def wrap_angle(a: torch.Tensor) -> torch.Tensor:
     return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
 
 
+def norm2(v: torch.Tensor) -> torch.Tensor:
+    """``(...)`` the lengths of 2-vectors ``v`` ``(..., 2)``: ``torch.linalg.norm(v, dim=-1)``, bit for bit.  On the
+    CPU, for a contiguous finite ``v``, a C loop computes it in the form torch does on this machine
+    (:func:`nutruck._kernels.norm2_mode`), about 3x faster than torch's reduction over a dimension of 2 on the
+    environment's ``(B, A, 2)`` tables."""
+    if v.shape[-1] == 2 and v.is_contiguous() and v.numel() >= 4096 and _kernels.takes("norm2", v, norm2="any", finite=True):
+        out = torch.empty(v.shape[:-1], dtype=v.dtype)
+        _kernels.variant("norm2", v.dtype)(out.numel(), _kernels.ptr(v), _kernels.norm2_mode(v.dtype), _kernels.ptr(out))
+        return out
+    return torch.linalg.norm(v, dim=-1)
+
+
 def unit(heading: torch.Tensor) -> torch.Tensor:
     """``(..., 2)`` unit vectors of headings ``(...)``."""
     return torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)

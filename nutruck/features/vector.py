@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 
 from ..datatypes.interfaces import Observation
-from ..geometry import rotate, wrap_angle
+from ..geometry import norm2, rotate, wrap_angle
 from ..scenario.schema import DT, ObjectType, TrafficLightState
 from ..vehicle.actions import STEER_RANGE
 from .lanes import CurrentLane
@@ -73,7 +73,7 @@ def _agents(obs: Observation) -> torch.Tensor:
     B, A = obs.agent_valid.shape
     dtype = obs.ego_xy.dtype
     rel = to_ego(obs.agent_xy, obs.ego_xy, obs.ego_heading)  # (B, A, 2)
-    dist = torch.linalg.norm(rel, dim=-1)
+    dist = norm2(rel)
     ok = obs.agent_valid & (dist < AGENT_RADIUS)
     n = min(AGENTS, A)
     out = torch.zeros(B, AGENTS, AGENT_FEATURES, dtype=dtype, device=rel.device)

@@ -32,10 +32,11 @@ import torch
 
 from ..features.lanes import CurrentLane
 from ..features.route import project
-from ..geometry import box_corners, boxes_overlap, points_in_polygons_sparse, polygon_bounds
+from ..geometry import box_corners, boxes_overlap, norm2, points_in_polygons_sparse, polygon_bounds
 from ..metrics.comfort import CHECKS, comfort_checks
 from ..metrics.config import MetricConfig
 from ..metrics.ttc import first_overlap_step
+from ..scenario.batch import of_types
 from ..scenario.schema import AGENT_TYPES, DT
 
 COMFORT_WINDOW = 20
@@ -190,26 +191,16 @@ def ego_geometry(obs, sim) -> EgoGeometry:
     return EgoGeometry(corners=corners, in_lanes=inside, expert_ok=expert_ok)
 
 
-def _is_agent(agent_type: torch.Tensor) -> torch.Tensor:
-    """``agent_type`` is one of nuPlan's moving agents (vehicle, pedestrian, bicycle), not a static object (one
-    comparison per type: cheaper than ``torch.isin`` on a ``(B, A)`` table)."""
-    kinds = [int(k) for k in AGENT_TYPES]
-    out = agent_type == kinds[0]
-    for k in kinds[1:]:
-        out |= agent_type == k
-    return out
-
-
 class _Nearby:
     """What the collision and the TTC tests share, computed once a step, ``(B, A)`` each: whether each object is a
     moving agent's type, its speed (m/s), the sum of the ego's and its half diagonals (m) and its distance from the
     ego's centre (m)."""
 
     def __init__(self, obs):
-        self.agent = _is_agent(obs.agent_type)
-        self.speed = torch.linalg.norm(obs.agent_vel, dim=-1)
+        self.agent = of_types(obs.agent_type, AGENT_TYPES)
+        self.speed = norm2(obs.agent_vel)
         self.reach = 0.5 * (torch.linalg.norm(obs.ego_size[:, :2], dim=-1)[:, None] + torch.linalg.norm(obs.agent_size[..., :2], dim=-1))
-        self.dist = torch.linalg.norm(obs.agent_xy - obs.ego_xy[:, None], dim=-1)
+        self.dist = norm2(obs.agent_xy - obs.ego_xy[:, None])
 
 
 def _moving_collision(obs, corners: torch.Tensor, moving_speed: float, near: _Nearby | None = None) -> torch.Tensor:

@@ -1,0 +1,72 @@
+"""The training environment's shared and fast paths give what the paths they replace give: the C 2-vector norm
+(torch's bit for bit), the step's one lane-polygon test (:class:`EgoGeometry`) against the reward's and the
+current lane's own tests, and the slots reading the replayed agents from the pool's time-major table against
+the slots' own tracks."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from nutruck import _kernels
+from nutruck.features.lanes import current_lane
+from nutruck.geometry import norm2
+from nutruck.learning.env import TruckEnv
+from nutruck.learning.reward import _route_factor, ego_geometry, in_drivable
+from nutruck.scenario.io import load_scenarios
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return load_scenarios()
+
+
+def test_norm2_is_torchs_norm_bit_for_bit():
+    g = torch.Generator().manual_seed(0)
+    for dtype in (torch.float32, torch.float64):
+        v = (torch.randn(64, 225, 2, generator=g, dtype=torch.float64)
+             * 10.0 ** torch.randint(-4, 6, (64, 225, 1), generator=g)).to(dtype)
+        before = _kernels.taken()["norm2"]
+        got = norm2(v)
+        assert torch.equal(got, torch.linalg.norm(v, dim=-1))
+        if _kernels.library() is not None and not _kernels.disabled():
+            assert _kernels.taken()["norm2"] == before + 1  # the C loop ran
+    v[0, 0, 0] = float("nan")  # not finite: torch's code, the same result
+    assert torch.equal(torch.isnan(norm2(v)), torch.isnan(torch.linalg.norm(v, dim=-1)))
+    small = torch.randn(3, 2, generator=g)
+    assert torch.equal(norm2(small), torch.linalg.norm(small, dim=-1))
+
+
+@pytest.mark.parametrize("challenge", ["static", "nonreactive"])
+def test_shared_geometry_and_pool_tracks_match_the_separate_paths(scenes, challenge):
+    torch.manual_seed(0)
+    B = 24
+    env = TruckEnv(scenes, num_envs=B, challenge=challenge, seed=1)
+    env.reset(seed=1)
+    g = torch.Generator().manual_seed(2)
+    restarts = 0
+    for _ in range(14):
+        _, _, term, trunc, _ = env.step(torch.rand(B, env.action_dim, generator=g) * 1.4 - 0.4)
+        restarts += int((term | trunc).sum())
+        sim = env.sim
+        obs = sim.observe(agent_history=True)
+        # the one lane test of six points against the reward's and the current lane's own tests
+        geo = ego_geometry(obs, sim)
+        assert torch.equal(in_drivable(obs.batch, geo.corners, geo.in_lanes[:, :4]), in_drivable(obs.batch, geo.corners))
+        shared = current_lane(obs.batch, obs.ego_xy, obs.ego_heading, inside=geo.center_in_lanes)
+        alone = current_lane(obs.batch, obs.ego_xy, obs.ego_heading)
+        for name in ("index", "center_distance", "boundary_distance", "in_lanes"):
+            assert torch.equal(getattr(shared, name), getattr(alone, name)), name
+        assert torch.equal(_route_factor(obs, shared, sim, geo), _route_factor(obs, alone, sim))
+        # the agents read from the pool's table are the slots' own tracks at each slot's sample (history included)
+        assert sim._pool_tracks
+        b, j = torch.arange(B), sim.K + sim.t
+        h = j[:, None] + torch.arange(-sim.K, 1)
+        for name in ("xy", "heading", "vel", "size", "valid"):
+            mine = getattr(sim.tracks, name)  # (B, A, J, ...): the windows' replay, static rule applied
+            assert torch.equal(getattr(obs, f"agent_{name}"), mine[b, :, j]), name
+            if name != "size":  # (the observation's history has no sizes)
+                assert torch.equal(getattr(obs, f"agent_history_{name}"), mine[b[:, None], :, h].movedim(1, 2)), name
+        if challenge == "static":
+            assert not obs.agent_valid.any()
+    assert restarts > 0
