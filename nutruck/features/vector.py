@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 
 from ..datatypes.interfaces import Observation
-from ..geometry import rotate, wrap_angle
+from ..geometry import norm2, rotate, wrap_angle
 from ..scenario.schema import DT, ObjectType, TrafficLightState
 from ..vehicle.actions import STEER_RANGE
 from .lanes import CurrentLane
@@ -73,7 +73,7 @@ def _agents(obs: Observation) -> torch.Tensor:
     B, A = obs.agent_valid.shape
     dtype = obs.ego_xy.dtype
     rel = to_ego(obs.agent_xy, obs.ego_xy, obs.ego_heading)  # (B, A, 2)
-    dist = torch.linalg.norm(rel, dim=-1)
+    dist = norm2(rel)
     ok = obs.agent_valid & (dist < AGENT_RADIUS)
     n = min(AGENTS, A)
     out = torch.zeros(B, AGENTS, AGENT_FEATURES, dtype=dtype, device=rel.device)
@@ -116,11 +116,13 @@ def _lane(obs: Observation, lane: CurrentLane) -> torch.Tensor:
     return torch.stack(cols, -1).float()
 
 
-def vector(obs: Observation, lane: CurrentLane, path: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> torch.Tensor:
+def vector(obs: Observation, lane: CurrentLane, path: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+           arc: torch.Tensor | None = None) -> torch.Tensor:
     """``(B, VECTOR_DIM)`` float32.  ``lane``: :func:`~.lanes.current_lane` of the ego; ``path``: the compact
-    recorded path over the window (:func:`~.route.compact_path` of :func:`~.route.window_path`)."""
+    recorded path over the window (:func:`~.route.compact_path` of :func:`~.route.window_path`); ``arc`` ``(B,)``:
+    the ego's projection on it (:func:`~.route.project`), where the caller has it (the reward's)."""
     pts, ok, cum = path
-    s0 = project(obs.ego_xy, pts)
+    s0 = project(obs.ego_xy, pts) if arc is None else arc
     total = cum.gather(1, (ok.sum(1, keepdim=True) - 1).clamp_min(0))[:, 0]
     arcs = s0[:, None] + PATH_SPACING * torch.arange(PATH_POINTS, device=pts.device, dtype=pts.dtype)
     ahead, on = points_at(pts, ok, cum, arcs)
