@@ -229,3 +229,25 @@ def test_ego_alone_and_no_map():
             assert torch.isfinite(net(inputs)).all()
             out = rollout(net, inputs.intervals(0, 4), vocab, num_steps=3)
             assert out.position.shape == (1, 1, 3, 2) and torch.isfinite(out.position).all()
+
+
+def test_gathered_edges_equal_the_dense_implementation():
+    """The edge lists (only the pairs within the radii, only the valid agents) give what the dense, padded
+    implementation gave (tests/data/planr1/dense_reference.pt, tools/parity/planr1/dense_reference.py) on three
+    shipped scenes where most pairs are masked: the forward's logits and a 10-token rollout of the pair."""
+    ref = torch.load(DATA / "dense_reference.pt")
+    assert ref["agent_pairs"][0] < 0.1 * ref["agent_pairs"][1] and ref["map_pairs"][0] < 0.05 * ref["map_pairs"][1]
+    inputs = PlanR1Inputs.from_dict(ref["inputs"])
+    model = PlanR1(PlanR1Config(**ref["config"]))
+    model.pred.load_state_dict(ref["pred"])
+    model.plan.load_state_dict(ref["plan"])
+    av = inputs.agent_valid
+    with torch.no_grad():
+        logits = model.eval().pred(inputs)
+        out = rollout(model.pred, inputs.intervals(0, 4), ref["vocabulary"], num_steps=10, plan=model.plan,
+                      return_logits=True)
+    assert (logits[av] - ref["logits"]).abs().max() < 1e-5
+    assert (out.logits[av] - ref["rollout_logits"]).abs().max() < 1e-5
+    assert torch.equal(out.token[av], ref["rollout_token"])
+    assert (out.position[av] - ref["rollout_position"]).abs().max() < 1e-4
+    assert (out.heading[av] - ref["rollout_heading"]).abs().max() < 1e-5

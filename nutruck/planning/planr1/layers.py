@@ -13,9 +13,10 @@ output projection.  The residual adds to the *normalised* query (the original's 
 valid key gets a zero attention term, as a node without incoming edges does in the original's message passing.
 
 Two ways to supply the keys: :meth:`GraphAttention.attend` takes them padded, ``(..., K, D)`` with a mask
-``(..., K)`` (the backbone: temporal window, nearby polygons, nearby agents), and :meth:`GraphAttention.attend_edges`
-takes a flat edge list and normalises with a scatter softmax (the map encoder, whose multi-hop lane graph is a
-multiset of edges).
+``(..., K)``, for small dense neighbourhoods (the backbone's temporal window of 7 intervals, a polygon's
+segments), and :meth:`GraphAttention.attend_edges` takes a flat edge list and normalises with a scatter softmax,
+for sparse ones (the backbone's nearby polygons and nearby agents, whose radius graphs keep a few percent of
+the padded pairs, and the map encoder's multi-hop lane graph, a multiset of edges).
 """
 
 from __future__ import annotations
@@ -109,9 +110,11 @@ class GraphAttention(nn.Module):
         """Key and value projections ``(..., D)`` of normalised source nodes (what a cache keeps)."""
         return self.k(x_src_normed), self.v(x_src_normed)
 
-    def _edge_kv(self, edge: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        e = self.mha_prenorm_edge(edge)
-        return self.edge_k(e), self.edge_v(e)
+    def _edge_projection(self, linear: nn.Linear, edge_hat: torch.Tensor) -> torch.Tensor:
+        """``linear(LN_edge(e))`` ``(E, D)`` from the standardised edges ``edge_hat`` ``(E, D)``: the norm's scale
+        folded into the weight, its shift into the bias."""
+        gamma, beta = self.mha_prenorm_edge.weight, self.mha_prenorm_edge.bias
+        return F.linear(edge_hat, linear.weight * gamma, linear.weight @ beta + linear.bias)
 
     def finish(self, x_dst_normed: torch.Tensor, attn: torch.Tensor) -> torch.Tensor:
         """Residual on the normalised query, then the feed-forward block."""
@@ -143,33 +146,6 @@ class GraphAttention(nn.Module):
             out = out + self._edge_value(weight, edge_hat)
         return out.flatten(-2)
 
-    def attend_shared(self, x_dst_normed: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
-                      edge_hat: torch.Tensor | None, mask: torch.Tensor, index: torch.Tensor | None = None
-                      ) -> torch.Tensor:
-        """Attention of queries over keys that all queries of a group share (the polygons of a scenario, the
-        agents of an interval), each query with edges to K of them.
-
-        x_dst_normed: ``(G, Q, D)``; k, v: ``(G, M, D)``; edge_hat: ``(G, Q, K, D)`` (as :meth:`attend`);
-        mask: bool ``(G, Q, K)``; index: int64 ``(G, Q, K)``, the key of each edge, distinct per query (None:
-        ``K = M``, key j is edge j).  Returns ``(G, Q, D)``.  The query-key products are one matrix product
-        per group and head."""
-        h, d = self.num_heads, self.head_dim
-        g, nq, m = x_dst_normed.shape[0], x_dst_normed.shape[1], k.shape[1]
-        q = self.q(x_dst_normed).unflatten(-1, (h, d))                              # (G, Q, H, d)
-        kh, vh = k.unflatten(-1, (h, d)), v.unflatten(-1, (h, d))
-        score = torch.einsum("gqhd,gmhd->gqmh", q, kh)                              # (G, Q, M, H)
-        pick = None if index is None else index.unsqueeze(-1).expand(-1, -1, -1, h)
-        if pick is not None:
-            score = torch.gather(score, 2, pick)                                    # (G, Q, K, H)
-        if self.has_edge_attr:
-            score = score + self._edge_score(q, edge_hat)
-        weight = self.attn_drop(masked_softmax(score / math.sqrt(d), mask.unsqueeze(-1), dim=-2))
-        full = weight if pick is None else weight.new_zeros(g, nq, m, h).scatter_(2, pick, weight)
-        out = torch.einsum("gqmh,gmhd->gqhd", full, vh)
-        if self.has_edge_attr:
-            out = out + self._edge_value(weight, edge_hat)
-        return out.flatten(-2)
-
     def _edge_score(self, q: torch.Tensor, edge_hat: torch.Tensor) -> torch.Tensor:
         """``q . (W_ek LN_edge(e) + b_ek)`` per head: q ``(..., H, d)``, edge_hat ``(..., K, D)`` ->
         ``(..., K, H)``.  The norm's scale is folded into ``W_ek``, its shift into the bias."""
@@ -192,22 +168,28 @@ class GraphAttention(nn.Module):
         return torch.einsum("...hc,hdc->...hd", mean_e, w_v) + weight.sum(-2).unsqueeze(-1) * shift
 
     # an edge list ------------------------------------------------------------------------------------------
-    def attend_edges(self, x_dst_normed: torch.Tensor, k: torch.Tensor, v: torch.Tensor, edge: torch.Tensor,
+    def attend_edges(self, x_dst_normed: torch.Tensor, k: torch.Tensor, v: torch.Tensor, edge_hat: torch.Tensor | None,
                      src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
-        """Attention over an edge list (duplicated edges count twice, as in the original).
+        """Attention over an edge list, each query over exactly its own edges (duplicated edges count twice, as
+        in the original's message passing).
 
-        x_dst_normed: ``(Nd, D)``; k, v: ``(Ns, D)``; edge: ``(E, D)``; src, dst: int64 ``(E,)``.
-        Returns ``(Nd, D)``."""
+        x_dst_normed: ``(Q, D)``; k, v: ``(S, D)`` the keys and values of the source nodes; edge_hat: ``(E, D)``
+        the edge embeddings standardised (:func:`standardise`) or None; src, dst: int64 ``(E,)``, indices into
+        the sources and the queries.  Returns the attention term ``(Q, D)`` (zero for a query without edges).
+
+        The edge terms are the original's, ``W_ek LN_edge(e) + b_ek`` added to the source's key (the same for
+        the value), one ``(E, D) x (D, D)`` product per term; the softmax is a scatter softmax over each query's
+        edges (:func:`scatter_softmax`).  Cost and memory are linear in the number of edges: no pair outside the
+        radius or in the padding is computed."""
         h, d = self.num_heads, self.head_dim
         num_dst = x_dst_normed.shape[0]
-        q = self.q(x_dst_normed)[dst].unflatten(-1, (h, d))
-        kj, vj = k[src], v[src]
+        q = self.q(x_dst_normed).index_select(0, dst)
+        kj, vj = k.index_select(0, src), v.index_select(0, src)
         if self.has_edge_attr:
-            ek, ev = self._edge_kv(edge)
-            kj, vj = kj + ek, vj + ev
-        score = (q * kj.unflatten(-1, (h, d))).sum(-1) / math.sqrt(d)              # (E, H)
-        weight = scatter_softmax(score, dst, num_dst)
-        weight = self.attn_drop(weight)
+            kj = kj + self._edge_projection(self.edge_k, edge_hat)
+            vj = vj + self._edge_projection(self.edge_v, edge_hat)
+        score = (q * kj).unflatten(-1, (h, d)).sum(-1) / math.sqrt(d)               # (E, H)
+        weight = self.attn_drop(scatter_softmax(score, dst, num_dst))
         msg = (vj.unflatten(-1, (h, d)) * weight.unsqueeze(-1)).flatten(-2)
         return msg.new_zeros(num_dst, msg.shape[-1]).index_add_(0, dst, msg)
 
@@ -232,10 +214,10 @@ def scatter_softmax(score: torch.Tensor, index: torch.Tensor, num_groups: int) -
     """Softmax of ``score`` ``(E, H)`` over the entries sharing ``index`` ``(E,)`` (the original's
     ``torch_geometric.utils.softmax``)."""
     idx = index.unsqueeze(-1).expand_as(score)
-    top = score.new_full((num_groups, score.shape[1]), -math.inf).scatter_reduce(0, idx, score, "amax")
-    e = torch.exp(score - top[index])
+    top = score.new_full((num_groups, score.shape[1]), -math.inf).scatter_reduce(0, idx, score.detach(), "amax")
+    e = torch.exp(score - top.index_select(0, index))  # the shift cancels: no gradient through the maximum
     total = score.new_zeros(num_groups, score.shape[1]).index_add_(0, index, e)
-    return e / (total[index] + SOFTMAX_EPS)
+    return e / (total.index_select(0, index) + SOFTMAX_EPS)
 
 
 # geometry ----------------------------------------------------------------------------------------------------

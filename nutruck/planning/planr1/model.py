@@ -126,7 +126,7 @@ class MapEncoder(nn.Module):
         head = inputs.polygon_heading.reshape(-1)
         length, theta = length_angle(to_local(pos[src], pos[dst], head[dst]))
         dpsi = wrap_angle(head[src] - head[dst])
-        g2g_edge = self.g2g_emb_layer(torch.cat([length[:, None], theta[:, None], dpsi[:, None], rel], dim=-1))
+        g2g_edge = standardise(self.g2g_emb_layer(torch.cat([length[:, None], theta[:, None], dpsi[:, None], rel], dim=-1)))
         layer = self.g2g_attn_layer
         x = layer.norm_src(g_embs.reshape(-1, d))
         k, v = layer.keys_values(x)
@@ -137,26 +137,61 @@ class MapEncoder(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------------------
-# the backbone's edges
+# the backbone's agents and edges
 # ---------------------------------------------------------------------------------------------------------
+@dataclass
+class AgentIndex:
+    """The valid agents of a batch packed into one axis of ``A`` rows: ``flat`` ``(A,)`` their rows in the
+    flattened ``(B * N)`` agents (scenario-major), ``scene`` ``(A,)`` their scenario, ``slot`` ``(B, N)`` the packed
+    row of every padded one (-1 for a padded agent).  The backbone computes only these rows."""
+
+    flat: torch.Tensor
+    scene: torch.Tensor
+    slot: torch.Tensor
+
+    @classmethod
+    def of(cls, agent_valid: torch.Tensor) -> "AgentIndex":
+        b, n = agent_valid.shape
+        flat = agent_valid.reshape(-1).nonzero().squeeze(1)
+        slot = torch.full((b * n,), -1, dtype=torch.long, device=flat.device)
+        slot.index_copy_(0, flat, torch.arange(flat.shape[0], device=flat.device))
+        return cls(flat, torch.div(flat, n, rounding_mode="floor"), slot.view(b, n))
+
+    def pack(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, N, ...)`` -> ``(A, ...)``."""
+        return x.reshape(-1, *x.shape[2:]).index_select(0, self.flat)
+
+    def unpack(self, x: torch.Tensor) -> torch.Tensor:
+        """``(A, ...)`` -> ``(B, N, ...)``, zero in the padded rows."""
+        b, n = self.slot.shape
+        return x.new_zeros(b * n, *x.shape[1:]).index_copy(0, self.flat, x).view(b, n, *x.shape[1:])
+
+
 def temporal_window(x: torch.Tensor, window: int) -> torch.Tensor:
-    """``x`` ``(B, N, T, ...)`` -> ``(B, N, T, window, ...)``: entry ``[t, w]`` is ``x[t - window + 1 + w]``, zero
+    """``x`` ``(A, T, ...)`` -> ``(A, T, window, ...)``: entry ``[t, w]`` is ``x[t - window + 1 + w]``, zero
     (False) before the first interval."""
-    pad = [0, 0] * (x.dim() - 3) + [window - 1, 0]
+    pad = [0, 0] * (x.dim() - 2) + [window - 1, 0]
     xp = F.pad(x if x.dtype != torch.bool else x.to(torch.uint8), pad)
-    out = xp.unfold(2, window, 1)                                   # (B, N, T, ..., window)
-    out = out.movedim(-1, 3)
+    out = xp.unfold(1, window, 1).movedim(-1, 2)                    # (A, T, window, ...)
     return out.bool() if x.dtype == torch.bool else out
 
 
 @dataclass
 class Edges:
-    """One block's padded keys: ``attr`` ``(..., K, F)`` edge features, ``mask`` ``(..., K)``, and for the
-    map block ``index`` ``(..., K)``, the polygon of each key."""
+    """The temporal block's padded keys: ``attr`` ``(..., W, F)`` edge features and ``mask`` ``(..., W)``."""
 
     attr: torch.Tensor
     mask: torch.Tensor
-    index: torch.Tensor | None = None
+
+
+@dataclass
+class EdgeList:
+    """A sparse block's edges: ``attr`` ``(E, F)`` features, ``src`` ``(E,)`` the key of each (a row of the
+    block's key nodes) and ``dst`` ``(E,)`` its query (a row of the flattened ``(A * T)`` tokens)."""
+
+    attr: torch.Tensor
+    src: torch.Tensor
+    dst: torch.Tensor
 
 
 def temporal_edges(pos_src: torch.Tensor, head_src: torch.Tensor, valid_src: torch.Tensor, pos_dst: torch.Tensor,
@@ -172,38 +207,45 @@ def temporal_edges(pos_src: torch.Tensor, head_src: torch.Tensor, valid_src: tor
     return Edges(attr, valid_src & valid_dst.unsqueeze(-1))
 
 
-def map_edges(pos: torch.Tensor, head: torch.Tensor, valid: torch.Tensor, inputs: PlanR1Inputs,
-              radius: float) -> Edges:
-    """Edges from the polygons within ``radius`` (strictly) to each token, ``pos`` ``(B, N, T, 2)``: padded to
-    the largest count K in the batch.  Features: the polygon's position in the token's frame, the heading
-    change polygon - token, and the polygon's heading-valid flag."""
-    b = pos.shape[0]
-    pg = inputs.polygon_position[:, None, None]                               # (B, 1, 1, M, 2)
-    dist = torch.norm(pg - pos.unsqueeze(-2), p=2, dim=-1)                    # (B, N, T, M)
-    near = (dist < radius) & inputs.polygon_valid[:, None, None] & valid.unsqueeze(-1)
-    k = max(int(near.sum(-1).max()) if near.numel() else 0, 1)
-    index = torch.sort(near.to(torch.uint8), dim=-1, descending=True, stable=True).indices[..., :k]
-    mask = torch.gather(near, -1, index)
-    bi = torch.arange(b, device=pos.device).view(b, 1, 1, 1)
-    p_src, h_src = inputs.polygon_position[bi, index], inputs.polygon_heading[bi, index]
-    length, theta = length_angle(to_local(p_src, pos.unsqueeze(-2), head.unsqueeze(-1)))
-    dpsi = wrap_angle(h_src - head.unsqueeze(-1))
-    hv = inputs.polygon_heading_valid[bi, index].float()
+def map_edges(pos: torch.Tensor, head: torch.Tensor, valid: torch.Tensor, scene: torch.Tensor, inputs: PlanR1Inputs,
+              radius: float) -> EdgeList:
+    """Edges from the polygons within ``radius`` (strictly) of each valid token, ``pos`` ``(A, T, 2)`` of the
+    packed agents of scenarios ``scene`` ``(A,)``; ``src`` indexes the flattened ``(B * M)`` polygons.  Features:
+    the polygon's position in the token's frame, the heading change polygon - token, and the polygon's
+    heading-valid flag."""
+    a, t = valid.shape
+    m = inputs.num_polygons
+    pg = inputs.polygon_position.index_select(0, scene).unsqueeze(1)              # (A, 1, M, 2)
+    dist = torch.norm(pg - pos.unsqueeze(-2), p=2, dim=-1)                       # (A, T, M)
+    near = (dist < radius) & inputs.polygon_valid.index_select(0, scene).unsqueeze(1) & valid.unsqueeze(-1)
+    ai, ti, j = near.nonzero(as_tuple=True)
+    dst, src = ai * t + ti, scene.index_select(0, ai) * m + j
+    p_dst, h_dst = pos.reshape(-1, 2).index_select(0, dst), head.reshape(-1).index_select(0, dst)
+    p_src = inputs.polygon_position.reshape(-1, 2).index_select(0, src)
+    h_src = inputs.polygon_heading.reshape(-1).index_select(0, src)
+    length, theta = length_angle(to_local(p_src, p_dst, h_dst))
+    dpsi = wrap_angle(h_src - h_dst)
+    hv = inputs.polygon_heading_valid.reshape(-1).index_select(0, src).float()
     attr = torch.stack([length, theta.cos(), theta.sin(), dpsi.cos(), dpsi.sin(), hv], dim=-1)
-    return Edges(attr, mask, index)
+    return EdgeList(attr, src, dst)
 
 
-def agent_edges(pos: torch.Tensor, head: torch.Tensor, valid: torch.Tensor, radius: float) -> Edges:
-    """Edges between the agents of one interval, ``pos`` ``(B, T, N, 2)`` -> ``(B, T, N_dst, N_src)``: both
-    valid and strictly within ``radius`` (self included); the source pose in the query's frame and the
-    heading change."""
-    ps, pd = pos.unsqueeze(-3), pos.unsqueeze(-2)                             # src (.., 1, N, 2), dst (.., N, 1, 2)
-    mask = valid.unsqueeze(-1) & valid.unsqueeze(-2)
-    mask = mask & (torch.norm(ps - pd, p=2, dim=-1) < radius)
-    length, theta = length_angle(to_local(ps, pd, head.unsqueeze(-1)))
-    dpsi = wrap_angle(head.unsqueeze(-2) - head.unsqueeze(-1))
+def agent_edges(pos: torch.Tensor, head: torch.Tensor, valid: torch.Tensor, slot: torch.Tensor, radius: float
+                ) -> EdgeList:
+    """Edges between the agents of one interval, from the padded poses ``pos`` ``(B, N, T, 2)``, ``head``,
+    ``valid`` ``(B, N, T)``: both valid and strictly within ``radius`` (self included); ``src`` and ``dst`` index
+    the packed tokens ``(A * T)`` (``slot``: :attr:`AgentIndex.slot`).  Features: the source pose in the query's
+    frame and the heading change."""
+    t = pos.shape[2]
+    p, h, v = pos.transpose(1, 2), head.transpose(1, 2), valid.transpose(1, 2)     # (B, T, N, ...)
+    near = v.unsqueeze(-1) & v.unsqueeze(-2)                                      # [b, t, dst i, src j]
+    near = near & (torch.norm(p.unsqueeze(-3) - p.unsqueeze(-2), p=2, dim=-1) < radius)
+    bi, ti, i, j = near.nonzero(as_tuple=True)
+    dst, src = slot[bi, i] * t + ti, slot[bi, j] * t + ti
+    length, theta = length_angle(to_local(p[bi, ti, j], p[bi, ti, i], h[bi, ti, i]))
+    dpsi = wrap_angle(h[bi, ti, j] - h[bi, ti, i])
     attr = torch.stack([length, theta.cos(), theta.sin(), dpsi.cos(), dpsi.sin()], dim=-1)
-    return Edges(attr, mask)
+    return EdgeList(attr, src, dst)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -211,9 +253,10 @@ def agent_edges(pos: torch.Tensor, head: torch.Tensor, valid: torch.Tensor, radi
 # ---------------------------------------------------------------------------------------------------------
 @dataclass
 class BackboneCache:
-    """What a rollout keeps between steps, per network: the agents' embeddings ``a_embs`` ``(B, N, D)``, the
-    map's per-layer keys and values ``(B, M, D)``, and for the temporal blocks the keys and values of the last
-    ``TEMPORAL_WINDOW - 1`` intervals per layer ``(B, N, W, D)`` with their poses and validity ``(B, N, W)``.
+    """What a rollout keeps between steps, per network, for the packed agents (:class:`AgentIndex`, ``agents``):
+    their embeddings ``a_embs`` ``(A, D)``, the map's per-layer keys and values ``(B * M, D)``, and for the
+    temporal blocks the keys and values of the last ``TEMPORAL_WINDOW - 1`` intervals per layer ``(A, W, D)``
+    with their poses and validity ``(A, W)``.
 
     :meth:`Backbone.step` replaces these tensors and never writes into them, so a copy with its own
     ``temporal_kv`` list (``dataclasses.replace(state, temporal_kv=list(state.temporal_kv))``) forks a rollout."""
@@ -224,11 +267,13 @@ class BackboneCache:
     position: torch.Tensor | None = None
     heading: torch.Tensor | None = None
     valid: torch.Tensor | None = None
+    agents: AgentIndex | None = None
 
 
 class Backbone(nn.Module):
     """Motion-token embeddings ``(B, N, T, D)`` for every agent and interval, attending causally over time, to
-    the map and to the other agents."""
+    the map and to the other agents.  Computed for the valid agents only (packed, :class:`AgentIndex`); the
+    padded agents' rows are zero."""
 
     def __init__(self, cfg: PlanR1Config) -> None:
         super().__init__()
@@ -255,50 +300,46 @@ class Backbone(nn.Module):
         self.apply(init_weights)
 
     # embeddings --------------------------------------------------------------------------------------------
-    def agent_embeddings(self, inputs: PlanR1Inputs) -> torch.Tensor:
-        """``(B, N, D)``: box MLP + type + identity."""
-        return (self.agent_emb_layer(inputs.agent_box) + self._agent_type_embs(inputs.agent_type)
-                + self._identity_type_embs(inputs.agent_identity))
+    def agent_embeddings(self, inputs: PlanR1Inputs, agents: AgentIndex) -> torch.Tensor:
+        """``(A, D)``: box MLP + type + identity of the packed agents."""
+        return (self.agent_emb_layer(agents.pack(inputs.agent_box)) + self._agent_type_embs(agents.pack(inputs.agent_type))
+                + self._identity_type_embs(agents.pack(inputs.agent_identity)))
 
     def token_embeddings(self, a_embs: torch.Tensor, token: torch.Tensor, agent_type: torch.Tensor) -> torch.Tensor:
-        """Fused agent and token embeddings ``(B, N, T, D)`` for tokens ``(B, N, T)`` (each agent's type picks
-        its token table)."""
+        """Fused agent and token embeddings ``(A, T, D)`` for tokens ``(A, T)`` of agents ``(A, D)`` of types
+        ``(A,)`` (each agent's type picks its token table)."""
         kind = agent_type.unsqueeze(-1).unsqueeze(-1)
         tok = torch.where(kind == 0, self.token_emb_vehicle(token),
                           torch.where(kind == 1, self.token_emb_pedestrian(token), self.token_emb_bicycle(token)))
-        return self.fusion_layer(torch.cat([a_embs.unsqueeze(2).expand_as(tok), tok], dim=-1))
+        return self.fusion_layer(torch.cat([a_embs.unsqueeze(-2).expand_as(tok), tok], dim=-1))
 
     def map_keys_values(self, g_embs: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Per layer, the map block's keys and values ``(B, M, D)`` (fixed for a rollout)."""
-        return [layer.keys_values(layer.norm_src(g_embs)) for layer in self.g2k_attn_layers]
+        """Per layer, the map block's keys and values ``(B * M, D)`` (fixed for a rollout)."""
+        g = g_embs.reshape(-1, g_embs.shape[-1])
+        return [layer.keys_values(layer.norm_src(g)) for layer in self.g2k_attn_layers]
 
     # one layer ---------------------------------------------------------------------------------------------
-    def _layer(self, i: int, x: torch.Tensor, t_kv: tuple[torch.Tensor, torch.Tensor], t_edge: torch.Tensor,
-               t_mask: torch.Tensor, map_kv: tuple[torch.Tensor, torch.Tensor], m_edges: Edges,
-               m_edge: torch.Tensor, a_edge: torch.Tensor, a_mask: torch.Tensor, xn: torch.Tensor) -> torch.Tensor:
-        """Layer ``i`` for the queries ``x`` ``(B, N, T, D)`` (``xn`` their temporal pre-norm) given the temporal
-        keys ``t_kv`` ``(B, N, T, W, D)``."""
+    def _layer(self, i: int, x: torch.Tensor, xn: torch.Tensor, t_kv: tuple[torch.Tensor, torch.Tensor],
+               t_edges: Edges, t_edge: torch.Tensor, map_kv: tuple[torch.Tensor, torch.Tensor], m_edges: EdgeList,
+               m_edge: torch.Tensor, a_edges: EdgeList, a_edge: torch.Tensor) -> torch.Tensor:
+        """Layer ``i`` for the queries ``x`` ``(A, T, D)`` (``xn`` their temporal pre-norm) given the temporal
+        keys ``t_kv`` ``(A, T, W, D)``."""
         layer = self.k2k_t_attn_layers[i]
-        x = layer.finish(xn, layer.attend(xn, t_kv[0], t_kv[1], t_edge, t_mask))
+        x = layer.finish(xn, layer.attend(xn, t_kv[0], t_kv[1], t_edge, t_edges.mask))
+        a, t, d = x.shape
         layer = self.g2k_attn_layers[i]
-        b, n, t, d = x.shape
-        xn = layer.norm_dst(x).reshape(b, n * t, d)
-        k_idx = m_edges.index.reshape(b, n * t, -1)
-        attn = layer.attend_shared(xn, map_kv[0], map_kv[1], m_edge.reshape(b, n * t, -1, d),
-                                   m_edges.mask.reshape(b, n * t, -1), k_idx)
-        x = layer.finish(xn, attn).reshape(b, n, t, d)
+        xn = layer.norm_dst(x.reshape(a * t, d))
+        x = layer.finish(xn, layer.attend_edges(xn, map_kv[0], map_kv[1], m_edge, m_edges.src, m_edges.dst))
         layer = self.k2k_a_attn_layers[i]
-        xn = layer.norm_dst(x.transpose(1, 2)).reshape(b * t, n, d)                 # (B T, N, D)
+        xn = layer.norm_dst(x)
         k, v = layer.keys_values(xn)
-        attn = layer.attend_shared(xn, k, v, a_edge.reshape(b * t, n, n, d), a_mask.reshape(b * t, n, n))
-        x = layer.finish(xn, attn).reshape(b, t, n, d)
-        return x.transpose(1, 2)
+        x = layer.finish(xn, layer.attend_edges(xn, k, v, a_edge, a_edges.src, a_edges.dst))
+        return x.reshape(a, t, d)
 
-    def _edge_embeddings(self, t_edges: Edges, m_edges: Edges, a_edges: Edges):
+    def _edge_embeddings(self, t_edges: Edges, m_edges: EdgeList, a_edges: EdgeList):
         d = self.cfg.hidden_dim
         return (standardise(masked_mlp(self.k2k_t_emb_layer, t_edges.attr, t_edges.mask, d)),
-                standardise(masked_mlp(self.g2k_emb_layer, m_edges.attr, m_edges.mask, d)),
-                standardise(masked_mlp(self.k2k_a_emb_layer, a_edges.attr, a_edges.mask, d)))
+                standardise(self.g2k_emb_layer(m_edges.attr)), standardise(self.k2k_a_emb_layer(a_edges.attr)))
 
     # every interval at once --------------------------------------------------------------------------------
     def forward(self, inputs: PlanR1Inputs, g_embs: torch.Tensor, cache: bool = False
@@ -306,29 +347,31 @@ class Backbone(nn.Module):
         """``(B, N, T, D)`` embeddings of every token (the original's training forward).  With ``cache``, also
         the :class:`BackboneCache` a rollout continues from after the last interval."""
         cfg = self.cfg
-        valid = inputs.pose_valid & inputs.agent_valid.unsqueeze(-1)
-        pos, head = inputs.position, inputs.heading
-        a_embs = self.agent_embeddings(inputs)
-        x = self.token_embeddings(a_embs, inputs.token, inputs.agent_type)
+        agents = AgentIndex.of(inputs.agent_valid)
+        valid_padded = inputs.pose_valid & inputs.agent_valid.unsqueeze(-1)
+        pos, head, valid = agents.pack(inputs.position), agents.pack(inputs.heading), agents.pack(valid_padded)
+        a_embs = self.agent_embeddings(inputs, agents)
+        x = self.token_embeddings(a_embs, agents.pack(inputs.token), agents.pack(inputs.agent_type))  # (A, T, D)
 
         w = TEMPORAL_WINDOW
         t_edges = temporal_edges(temporal_window(pos, w), temporal_window(head, w), temporal_window(valid, w),
                                  pos, head, valid, cfg.interval)
-        m_edges = map_edges(pos, head, valid, inputs, cfg.polygon_radius)
-        a_edges = agent_edges(pos.transpose(1, 2), head.transpose(1, 2), valid.transpose(1, 2), cfg.agent_radius)
+        m_edges = map_edges(pos, head, valid, agents.scene, inputs, cfg.polygon_radius)
+        a_edges = agent_edges(inputs.position, inputs.heading, valid_padded, agents.slot, cfg.agent_radius)
         t_edge, m_edge, a_edge = self._edge_embeddings(t_edges, m_edges, a_edges)
         map_kv = self.map_keys_values(g_embs)
 
         keep = w - 1
-        state = BackboneCache(a_embs, map_kv, [], pos[:, :, -keep:], head[:, :, -keep:], valid[:, :, -keep:])
+        state = BackboneCache(a_embs, map_kv, [], pos[:, -keep:], head[:, -keep:], valid[:, -keep:], agents)
         for i in range(cfg.num_attn_layers):
             layer = self.k2k_t_attn_layers[i]
             xn = layer.norm_src(x)
             k, v = layer.keys_values(xn)
             if cache:
-                state.temporal_kv.append((k[:, :, -keep:], v[:, :, -keep:]))
+                state.temporal_kv.append((k[:, -keep:], v[:, -keep:]))
             t_kv = (temporal_window(k, w), temporal_window(v, w))
-            x = self._layer(i, x, t_kv, t_edge, t_edges.mask, map_kv[i], m_edges, m_edge, a_edge, a_edges.mask, xn)
+            x = self._layer(i, x, xn, t_kv, t_edges, t_edge, map_kv[i], m_edges, m_edge, a_edges, a_edge)
+        x = agents.unpack(x)
         return (x, state) if cache else x
 
     # one new interval --------------------------------------------------------------------------------------
@@ -338,30 +381,32 @@ class Backbone(nn.Module):
         validity ``(B, N)``), attending to the cached earlier intervals; updates ``state`` in place.  Equal to
         the last interval of :meth:`forward` on the whole sequence."""
         cfg = self.cfg
+        agents = state.agents
         keep = TEMPORAL_WINDOW - 1
-        valid = valid & inputs.agent_valid
-        x = self.token_embeddings(state.a_embs, token.unsqueeze(-1), inputs.agent_type)        # (B, N, 1, D)
-        pos_w = torch.cat([state.position, position.unsqueeze(2)], dim=2)                      # (B, N, W, 2)
-        head_w = torch.cat([state.heading, heading.unsqueeze(2)], dim=2)
-        valid_w = torch.cat([state.valid, valid.unsqueeze(2)], dim=2)
-        pos1, head1, valid1 = position.unsqueeze(2), heading.unsqueeze(2), valid.unsqueeze(2)
-        t_edges = temporal_edges(pos_w.unsqueeze(2), head_w.unsqueeze(2), valid_w.unsqueeze(2), pos1, head1,
-                                 valid1, cfg.interval)                                          # (B, N, 1, W)
-        m_edges = map_edges(pos1, head1, valid1, inputs, cfg.polygon_radius)
-        a_edges = agent_edges(pos1.transpose(1, 2), head1.transpose(1, 2), valid1.transpose(1, 2), cfg.agent_radius)
+        valid_padded = valid & inputs.agent_valid
+        pos1, head1 = agents.pack(position).unsqueeze(1), agents.pack(heading).unsqueeze(1)   # (A, 1, ...)
+        valid1 = agents.pack(valid_padded).unsqueeze(1)
+        x = self.token_embeddings(state.a_embs, agents.pack(token).unsqueeze(1), agents.pack(inputs.agent_type))
+        pos_w = torch.cat([state.position, pos1], dim=1)                                       # (A, W, 2)
+        head_w = torch.cat([state.heading, head1], dim=1)
+        valid_w = torch.cat([state.valid, valid1], dim=1)
+        t_edges = temporal_edges(pos_w.unsqueeze(1), head_w.unsqueeze(1), valid_w.unsqueeze(1), pos1, head1,
+                                 valid1, cfg.interval)                                          # (A, 1, W)
+        m_edges = map_edges(pos1, head1, valid1, agents.scene, inputs, cfg.polygon_radius)
+        a_edges = agent_edges(position.unsqueeze(2), heading.unsqueeze(2), valid_padded.unsqueeze(2), agents.slot,
+                              cfg.agent_radius)
         t_edge, m_edge, a_edge = self._edge_embeddings(t_edges, m_edges, a_edges)
         for i in range(cfg.num_attn_layers):
             layer = self.k2k_t_attn_layers[i]
             xn = layer.norm_src(x)
-            k, v = layer.keys_values(xn)                                                       # (B, N, 1, D)
-            k_w = torch.cat([state.temporal_kv[i][0], k], dim=2)
-            v_w = torch.cat([state.temporal_kv[i][1], v], dim=2)
-            state.temporal_kv[i] = (k_w[:, :, -keep:], v_w[:, :, -keep:])
-            t_kv = (k_w.unsqueeze(2), v_w.unsqueeze(2))
-            x = self._layer(i, x, t_kv, t_edge, t_edges.mask, state.map_kv[i], m_edges, m_edge, a_edge,
-                            a_edges.mask, xn)
-        state.position, state.heading, state.valid = pos_w[:, :, -keep:], head_w[:, :, -keep:], valid_w[:, :, -keep:]
-        return x.squeeze(2)
+            k, v = layer.keys_values(xn)                                                       # (A, 1, D)
+            k_w = torch.cat([state.temporal_kv[i][0], k], dim=1)
+            v_w = torch.cat([state.temporal_kv[i][1], v], dim=1)
+            state.temporal_kv[i] = (k_w[:, -keep:], v_w[:, -keep:])
+            x = self._layer(i, x, xn, (k_w.unsqueeze(1), v_w.unsqueeze(1)), t_edges, t_edge, state.map_kv[i],
+                            m_edges, m_edge, a_edges, a_edge)
+        state.position, state.heading, state.valid = pos_w[:, -keep:], head_w[:, -keep:], valid_w[:, -keep:]
+        return agents.unpack(x.squeeze(1))
 
 
 # ---------------------------------------------------------------------------------------------------------
