@@ -61,7 +61,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
-    from nutruck.planning.planr1.model import PlanR1Network, token_loss
+    from nutruck.planning.planr1.model import PlanR1Network, next_token_loss
     from nutruck.planning.planr1.rollout import rollout
     from nutruck.planning.planr1.synthetic import random_batch
 
@@ -103,7 +103,7 @@ def main() -> None:
 
         def step():
             net.zero_grad(set_to_none=True)
-            token_loss(net(x), x).backward()
+            next_token_loss(net, x).backward()
         step()  # warm-up
         t = timed(step)
         net.eval()

@@ -15,7 +15,7 @@ import torch
 from nutruck.features import planr1 as features
 from nutruck.learning.planr1_il import make_windows, optimizer_groups
 from nutruck.planning.planr1.encode import TRUCK_BOX, build_inputs, tokenize_agents
-from nutruck.planning.planr1.model import PlanR1Config, PlanR1Network, token_loss
+from nutruck.planning.planr1.model import PlanR1Config, PlanR1Network, next_token_loss
 from nutruck.planning.planr1.tokens import MotionVocabulary
 from nutruck.scenario.batch import collate
 from nutruck.scenario.io import load_scenarios
@@ -69,7 +69,7 @@ def main() -> None:
         inp = w.inputs.take(torch.arange(B) % len(w))
 
         def step():
-            loss = token_loss(model(inp), inp)
+            loss = next_token_loss(model, inp)
             opt.zero_grad()
             loss.backward()
             opt.step()

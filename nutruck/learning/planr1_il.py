@@ -33,7 +33,7 @@ from torch import nn
 from ..features import planr1 as features
 from ..planning.planr1.encode import TRUCK_BOX, build_inputs
 from ..planning.planr1.inputs import PlanR1Inputs, cat
-from ..planning.planr1.model import PlanR1Config, PlanR1Network, next_token_targets, token_loss
+from ..planning.planr1.model import PlanR1Config, PlanR1Network, next_token_loss, next_token_targets
 from ..planning.planr1.rollout import rollout
 from ..planning.planr1.tokens import INTERVAL_STEPS, MotionVocabulary
 from ..scenario.batch import collate
@@ -299,7 +299,7 @@ def train_planr1_il(scenarios: list[Scenario], vocab: MotionVocabulary, out_dir:
             for i in range(0, len(perm), config.batch_size):
                 rows = perm[i : i + config.batch_size]
                 inp = train_w.inputs.take(rows).to(device)
-                loss = token_loss(model(inp), inp, config.label_smoothing)
+                loss = next_token_loss(model, inp, config.label_smoothing)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()

@@ -230,9 +230,12 @@ def teacher_forced_logps(model: PlanR1, inputs: PlanR1Inputs, sampled: torch.Ten
     the logits of interval ``history - 1 + d``."""
     d = sampled.shape[1]
     sl = slice(history - 1, history - 1 + d)
-    plan = F.log_softmax(model.plan(inputs)[:, 0, sl], -1).gather(-1, sampled[..., None])[..., 0]
+    def logp(net):  # the head on the ego's decision rows only
+        return F.log_softmax(net.decoder_head(net.features(inputs)[:, 0, sl]), -1).gather(-1, sampled[..., None])[..., 0]
+
+    plan = logp(model.plan)
     with torch.no_grad():
-        pred = F.log_softmax(model.pred(inputs)[:, 0, sl], -1).gather(-1, sampled[..., None])[..., 0]
+        pred = logp(model.pred)
     return plan, pred
 
 

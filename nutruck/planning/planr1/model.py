@@ -423,9 +423,13 @@ class PlanR1Network(nn.Module):
         self.map_encoder = MapEncoder(cfg.hidden_dim, cfg.num_hops, cfg.num_heads, cfg.dropout)
         self.decoder_head = TwoLayerMLP(cfg.hidden_dim, cfg.hidden_dim, cfg.num_tokens)
 
+    def features(self, inputs: PlanR1Inputs) -> torch.Tensor:
+        """The backbone's embeddings ``(B, N, T, D)`` (what the head turns into logits; zero for padded agents)."""
+        return self.backbone(inputs, self.map_encoder(inputs))
+
     def forward(self, inputs: PlanR1Inputs) -> torch.Tensor:
         """Logits ``(B, N, T, num_tokens)``: entry ``t`` scores the token of interval ``t + 1``."""
-        return self.decoder_head(self.backbone(inputs, self.map_encoder(inputs)))
+        return self.decoder_head(self.features(inputs))
 
 
 class PlanR1(nn.Module):
@@ -456,3 +460,11 @@ def token_loss(logits: torch.Tensor, inputs: PlanR1Inputs, label_smoothing: floa
     """Next-token cross-entropy with label smoothing over every valid (agent, interval), as the original."""
     target, mask = next_token_targets(inputs)
     return F.cross_entropy(logits[mask], target[mask], label_smoothing=label_smoothing)
+
+
+def next_token_loss(net: PlanR1Network, inputs: PlanR1Inputs, label_smoothing: float = 0.1) -> torch.Tensor:
+    """``token_loss(net(inputs), inputs)`` with the 1024-way head applied only to the (agent, interval) rows the
+    loss counts (the head is most of a small network's cost, and padded or last intervals are most rows)."""
+    target, mask = next_token_targets(inputs)
+    logits = net.decoder_head(net.features(inputs)[mask])
+    return F.cross_entropy(logits, target[mask], label_smoothing=label_smoothing)
