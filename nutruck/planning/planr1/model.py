@@ -2,12 +2,13 @@
 one :class:`PlanR1Network` of them (5,036,288 parameters at the original's configuration) and :class:`PlanR1`,
 the pair ``pred`` (the pre-trained model that drives every agent) and ``plan`` (the ego's policy).
 
-Batched over scenarios with padding (:class:`~.inputs.PlanR1Inputs`).  The backbone's attention is dense and
-padded: each token attends to the same agent's token and up to 6 earlier intervals (temporal), to the polygons
-within 30 m (map; padded to the largest count in the batch), and to the agents within 60 m at the same interval
-(agent-agent), exactly the original's edge sets, with the original's edge features in the query token's frame.
-The map encoder runs once per scenario and uses an edge list with a scatter softmax, since the original's
-multi-hop lane graph holds the same lane pair once per hop and relation.
+Batched over scenarios with padding (:class:`~.inputs.PlanR1Inputs`).  The backbone computes the valid agents
+only (packed, :class:`AgentIndex`): each token attends to the same agent's token and up to 6 earlier intervals
+(temporal; padded to the window of 7 with a mask), to the polygons within 30 m (map) and to the agents within
+60 m at the same interval (agent-agent), exactly the original's edge sets, with the original's edge features in
+the query token's frame.  The map and agent-agent blocks are edge lists of the pairs in range only (a few
+percent of the padded pairs on the shipped scenes) with a scatter softmax; so is the map encoder's multi-hop
+lane graph, which holds the same lane pair once per hop and relation.
 
 Every module keeps the original's parameter names, so a checkpoint of the original maps onto it by a prefix
 (:mod:`.convert`).  Dropout acts in train mode only.

@@ -99,12 +99,13 @@ def rollout(pred: PlanR1Network, inputs: PlanR1Inputs, vocabulary, num_steps: in
     pos, head = inputs.position[:, :, -1], inputs.heading[:, :, -1]
     valid = inputs.pose_valid[:, :, -1]
     tokens, positions, headings, logits_out = [], [], [], []
+    rows = [slice(None), slice(0, 1)]  # ``plan`` chooses the ego's token only: its head on row 0
     if use_cache:
         states, logits = [], []
-        for net in nets:
+        for net, r in zip(nets, rows):
             feat, state = net.backbone(inputs, net.map_encoder(inputs), cache=True)
             states.append(state)
-            logits.append(net.decoder_head(feat[:, :, -1]))
+            logits.append(net.decoder_head(feat[:, r, -1]))
         for step in range(steps):
             token, chosen = choose(logits)
             pos, head = transition(pos, head, token, inputs.agent_type, table)
@@ -112,13 +113,13 @@ def rollout(pred: PlanR1Network, inputs: PlanR1Inputs, vocabulary, num_steps: in
             if return_logits:
                 logits_out.append(chosen)
             if step + 1 < steps:
-                logits = [net.decoder_head(net.backbone.step(state, inputs, token, pos, head, valid))
-                          for net, state in zip(nets, states)]
+                logits = [net.decoder_head(net.backbone.step(state, inputs, token, pos, head, valid)[:, r])
+                          for net, state, r in zip(nets, states, rows)]
     else:
         g_embs = [net.map_encoder(inputs) for net in nets]
         seq = inputs
         for step in range(steps):
-            logits = [net.decoder_head(net.backbone(seq, g)[:, :, -1]) for net, g in zip(nets, g_embs)]
+            logits = [net.decoder_head(net.backbone(seq, g)[:, r, -1]) for net, g, r in zip(nets, g_embs, rows)]
             token, chosen = choose(logits)
             pos, head = transition(pos, head, token, inputs.agent_type, table)
             tokens.append(token), positions.append(pos), headings.append(head)
