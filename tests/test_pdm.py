@@ -16,7 +16,7 @@ from nutruck.geometry import box_corners
 from nutruck.planning import PLANNERS
 from nutruck.planning.pdm import PDMClosedPlanner, load_params
 from nutruck.planning.pdm.forecast import Forecast
-from nutruck.planning.pdm.route import Paths
+from nutruck.planning.pdm.route import Paths, ScenarioMap, centreline, offset_path
 from nutruck.planning.pdm.scorer import comfort, score
 from nutruck.scenario.batch import collate
 from nutruck.scenario.schema import ObjectType
@@ -304,3 +304,32 @@ def test_stops_before_a_red_route_connector_and_passes_a_green_one():
     front = CAR.length / 2  # box centre to front bumper
     assert 25.0 < ends[TrafficLightState.RED] < 40.0 - front
     assert ends[TrafficLightState.GREEN] > 45.0
+
+
+# --- parity details with tuplan_garage --------------------------------------------------------------------------
+
+class _Lanes:
+    """Two lanes' centrelines, as ``ScenarioMap`` holds them (its ``headings``: the segment leaving each vertex,
+    the last vertex repeating the one before)."""
+
+    headings = ScenarioMap.headings
+
+    def __init__(self, *lines):
+        self.lines = [np.asarray(x, dtype=float) for x in lines]
+
+
+def test_centreline_keeps_each_lanes_discrete_path_and_the_shared_vertex_twice():
+    """tuplan_garage's centreline is the lanes' discrete paths concatenated: the joint vertex twice, once with
+    each lane's heading; so the heading is the first lane's up to the joint and an offset path steps there."""
+    m = _Lanes([[0, 0], [5, 0], [10, 0]], [[10, 0], [15, 5], [20, 10]])
+    c = centreline(m, [0, 1])
+    assert c.shape == (6, 3)
+    np.testing.assert_allclose(c[2, :2], c[3, :2])
+    np.testing.assert_allclose(c[:, 2], [0, 0, 0, math.pi / 4, math.pi / 4, math.pi / 4])
+    off = offset_path(c, 2.0)
+    np.testing.assert_allclose(off[2, :2], [10, 2], atol=1e-12)  # the first lane's normal at its end
+    np.testing.assert_allclose(off[3, :2], [10 - 2 * math.sqrt(0.5), 2 * math.sqrt(0.5)], atol=1e-12)  # the next's
+    paths = Paths([[c, off]], device="cpu")
+    h = paths.interpolate(torch.tensor([[[7.5, 9.99]]], dtype=F64).expand(1, 2, 2))[0, 0, :, 2]
+    assert float(h.abs().max()) < 1e-12  # the first lane's last segment keeps its heading up to the joint
+

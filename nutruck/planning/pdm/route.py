@@ -18,8 +18,9 @@ Per scenario (host, numpy and shapely; the only per-scenario Python of the plann
 4. Dijkstra over the route lanes from the starting lane (edge cost: the successor's length, start cost 1,
    the goal tested when a lane is popped) to any lane of the last roadblock of the window of ``search_depth``
    route roadblocks from the start's; if none is reached, the cheapest of the deepest expanded lanes.
-5. The centreline: the lanes' centrelines concatenated (repeated vertices dropped), vertex headings from the
-   segment leaving each vertex, unwrapped.
+5. The centreline: the lanes' discrete paths concatenated as they are (each vertex's heading from the segment
+   leaving it within its lane, the last repeating the one before; the vertex two lanes share kept twice, once
+   per lane), headings unwrapped.
 """
 
 from __future__ import annotations
@@ -257,16 +258,17 @@ def dijkstra(m: ScenarioMap, start: int, route_lanes: np.ndarray, target_rb: int
 
 
 def centreline(m: ScenarioMap, lanes: list[int]) -> np.ndarray:
-    """Step 5: ``(P, 3)`` x, y, unwrapped heading."""
-    pts = np.concatenate([m.lines[i] for i in lanes if len(m.lines[i])], 0)
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6])
-    pts = pts[keep]
-    if len(pts) == 1:
-        pts = np.concatenate([pts, pts + [1e-3, 0.0]])
-    d = np.diff(pts, axis=0)
-    h = np.arctan2(d[:, 1], d[:, 0])
-    h = np.unwrap(np.concatenate([h, h[-1:]]))
-    return np.concatenate([pts, h[:, None]], 1)
+    """Step 5: ``(P, 3)`` x, y, unwrapped heading: the lanes' discrete paths (nuPlan's ``discrete_path``: each
+    vertex's heading the segment leaving it, the last vertex repeating the one before) concatenated as they are,
+    as tuplan_garage's ``_get_discrete_centerline``: the vertex two lanes share appears twice, once with each
+    lane's heading (so the heading holds the lane's last segment's up to the joint, and an offset path steps
+    there from one lane's normal to the next's)."""
+    rows = [np.concatenate([m.lines[i], m.headings(i)[:, None]], 1) for i in lanes if len(m.lines[i])]
+    path = np.concatenate(rows, 0)
+    if len(path) == 1:
+        path = np.concatenate([path, path + [1e-3, 0.0, 0.0]])
+    path[:, 2] = np.unwrap(path[:, 2])
+    return path
 
 
 def offset_path(path: np.ndarray, offset: float) -> np.ndarray:
