@@ -333,3 +333,37 @@ def test_centreline_keeps_each_lanes_discrete_path_and_the_shared_vertex_twice()
     h = paths.interpolate(torch.tensor([[[7.5, 9.99]]], dtype=F64).expand(1, 2, 2))[0, 0, :, 2]
     assert float(h.abs().max()) < 1e-12  # the first lane's last segment keeps its heading up to the joint
 
+
+def _tuplan_banded(n):
+    """tuplan_garage's ``_make_banded_difference_matrix`` (batch_lqr_utils.py) as written."""
+    d = np.zeros((n, n + 1))
+    d[:, 1:] = np.eye(n)
+    d[:, :-1] = -np.eye(n)
+    return d
+
+
+def test_proposal_speed_fit_is_tuplan_garages_with_its_difference_matrix():
+    """PDM's batched tracker fits the proposals' speed with tuplan_garage's difference matrix (its second slice
+    assignment overwrites the +1s: the accelerations themselves are penalised): the fit equals the least squares
+    with that matrix, and differs from the devkit tracker's (true differences) on a braking proposal."""
+    from nutruck.control.config import controller_params
+    from nutruck.control.lqr import LQRParams, _banded, fit_profiles
+
+    np.testing.assert_array_equal(_banded(6, F64, "cpu", tuplan=True).numpy(), _tuplan_banded(6))
+    lqr = controller_params("lqr", LQRParams)
+    M, dt = 40, 0.1
+    t = np.arange(M + 1) * dt
+    s = 8.0 * t - 0.5 * 3.0 * t ** 2  # braking at 3 m/s^2 from 8 m/s along a heading of 0.3 rad
+    poses = np.stack([s * math.cos(0.3), s * math.sin(0.3), np.full_like(s, 0.3)], 1)
+    d = np.diff(poses[:, :2], axis=0).reshape(-1)
+    col = np.tile([math.cos(0.3), math.sin(0.3)], M)
+    A = np.repeat(col[:, None] * dt ** 2, M, axis=1)
+    A[:, 0] = col * dt
+    A[np.repeat(np.triu(np.ones((M, M), bool), 1), 2, axis=0)] = 0.0
+    R = np.concatenate([np.zeros((M - 2, 1)), _tuplan_banded(M - 2)], 1)
+    x = np.linalg.pinv(A.T @ A + lqr.jerk_penalty * R.T @ R) @ A.T @ d
+    want = x[0] + np.concatenate([[0.0], np.cumsum(x[1:] * dt)])
+    got, _ = fit_profiles(torch.as_tensor(poses)[None], lqr, tuplan=True)
+    np.testing.assert_allclose(got[0].numpy(), want, atol=1e-9)
+    devkit, _ = fit_profiles(torch.as_tensor(poses)[None], lqr)
+    assert float((devkit[0] - got[0]).abs().max()) > 1e-3

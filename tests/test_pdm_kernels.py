@@ -178,7 +178,7 @@ def test_simulate_kernel_profiles_equal_torch_loop():
     poses, state0 = _simulate_inputs(2)
     B, N, M1, _ = poses.shape
     flat = poses.reshape(B * N, M1, 3)
-    v, k = fit_profiles(flat, lqr)
+    v, k = fit_profiles(flat, lqr, tuplan=True)
     state = state0[:, None].expand(B, N, 6).reshape(B * N, 6)
     got = _pdm_kernels.simulate(flat, state, lqr, model.params, True, v_prof=v, k_prof=k).view(B, N, M1, 6)
     ref = sim(poses, state0, model, lqr, fast=False)

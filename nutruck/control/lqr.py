@@ -54,31 +54,38 @@ class LQRParams:
     wheelbase: float
 
 
-def _banded(n: int, dtype, device) -> torch.Tensor:
-    """``(n, n + 1)``: ``[x_2 - x_1, ..., x_{n+1} - x_n]``."""
+def _banded(n: int, dtype, device, tuplan: bool = False) -> torch.Tensor:
+    """``(n, n + 1)``: ``[x_2 - x_1, ..., x_{n+1} - x_n]``.  ``tuplan``: the matrix that tuplan_garage's
+    ``_make_banded_difference_matrix`` (``batch_lqr_utils.py``, PDM's batched tracker) computes, ``D[:, 1:] = I``
+    then ``D[:, :-1] = -I``: the second assignment overwrites the +1 of every row but the last, so its rows are
+    ``[-x_1, ..., -x_{n-1}, x_{n+1} - x_n]`` (PDM's "jerk" penalty weighs the accelerations themselves)."""
     D = torch.zeros(n, n + 1, dtype=dtype, device=device)
     i = torch.arange(n, device=device)
-    D[i, i] = -1.0
     D[i, i + 1] = 1.0
+    if tuplan:
+        D[i[:-1], i[:-1] + 1] = 0.0
+    D[i, i] = -1.0
     return D
 
 
 @lru_cache(maxsize=16)
-def velocity_system(M: int, dt: float, jerk_penalty: float, device: str) -> torch.Tensor:
+def velocity_system(M: int, dt: float, jerk_penalty: float, device: str, tuplan: bool = False) -> torch.Tensor:
     """``(M, M)`` the inverse of ``A'A + jerk R'R`` of the speed fit for M displacements (A'A in closed form:
-    ``A'A[i, j] = (M - max(i, j)) dt^(2 + [i > 0] + [j > 0])`` since every row pair holds ``cos h, sin h``)."""
+    ``A'A[i, j] = (M - max(i, j)) dt^(2 + [i > 0] + [j > 0])`` since every row pair holds ``cos h, sin h``);
+    ``tuplan``: with the difference matrix of PDM-Closed's batched tracker (:func:`_banded`)."""
     f = dict(dtype=torch.float64, device=device)
     idx = torch.arange(M, device=device)
     pw = 2 + (idx[:, None] > 0).long() + (idx[None, :] > 0).long()
     AtA = (M - torch.maximum(idx[:, None], idx[None, :])).to(torch.float64) * dt ** pw.to(torch.float64)
-    Dm = _banded(M - 2, **f)
+    Dm = _banded(M - 2, **f, tuplan=tuplan)
     R = torch.cat([torch.zeros(M - 2, 1, **f), Dm], 1)
     return torch.linalg.inv(AtA + jerk_penalty * R.T @ R)
 
 
-def fit_profiles(poses: torch.Tensor, p: LQRParams) -> tuple[torch.Tensor, torch.Tensor]:
+def fit_profiles(poses: torch.Tensor, p: LQRParams, tuplan: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """Speed ``(B, M)`` and curvature ``(B, M)`` profiles of rear-axle poses ``(B, M + 1, 3)`` at 0.1 s, by the
-    devkit's two regularised least-squares fits (``get_velocity_curvature_profiles_with_derivatives_from_poses``)."""
+    devkit's two regularised least-squares fits (``get_velocity_curvature_profiles_with_derivatives_from_poses``);
+    ``tuplan``: the speed fit of PDM-Closed's batched tracker (:func:`velocity_system`)."""
     B, M1, _ = poses.shape
     M = M1 - 1
     dt = p.discretization_time
@@ -90,7 +97,7 @@ def fit_profiles(poses: torch.Tensor, p: LQRParams) -> tuple[torch.Tensor, torch
     # A'y: column 0 takes every displacement (dt), column j >= 1 the displacements k >= j (dt^2)
     tail = proj.flip(-1).cumsum(-1).flip(-1)  # sum_{k >= j}
     Aty = torch.cat([tail[:, :1] * dt, tail[:, 1:] * dt * dt], -1)
-    x = (velocity_system(M, dt, p.jerk_penalty, str(poses.device)) @ Aty[..., None])[..., 0]
+    x = (velocity_system(M, dt, p.jerk_penalty, str(poses.device), tuplan) @ Aty[..., None])[..., 0]
     v0, acc = x[:, 0], x[:, 1:]
     v = torch.cat([v0[:, None], v0[:, None] + torch.cumsum(acc * dt, -1)], -1)  # (B, M)
     # curvature: A = lower-triangular ones, column 0 = v dt, rows >= 1 scaled by v dt^2 from column 1

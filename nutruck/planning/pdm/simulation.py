@@ -2,9 +2,11 @@
 scenario in one batch (tuplan_garage ``pdm_simulator.py``, ``batch_lqr.py``, ``batch_kinematic_bicycle.py``).
 
 The tracker's speed and curvature profiles are fitted once per proposal over its whole 4 s (the devkit's fit,
-:func:`nutruck.control.lqr.fit_profiles`); at step i the reference is the proposal's pose i, the speed
-profile at ``min(i + 10, M - 1)`` and the curvature profile over the 10 steps from i (held at its value at the
-reference index past it); the feedback is the devkit tracker's (:func:`nutruck.control.lqr.lqr_feedback`).
+:func:`nutruck.control.lqr.fit_profiles`, with tuplan_garage's difference matrix: its speed fit penalises the
+accelerations themselves where the devkit's penalises their differences, ``nutruck.control.lqr._banded``); at
+step i the reference is the proposal's pose i, the speed profile at ``min(i + 10, M - 1)`` and the curvature
+profile over the 10 steps from i (held at its value at the reference index past it); the feedback is the
+devkit tracker's (:func:`nutruck.control.lqr.lqr_feedback`).
 The tracker keeps its own wheelbase (``lqr`` in ``controllers.yaml``, the Pacifica's, as tuplan_garage's
 ``BatchLQRTracker`` does: only its motion model takes the ego's); the bicycle is the ego's
 (:class:`nutruck.vehicle.bicycle.KinematicBicycle`).
@@ -31,9 +33,9 @@ def simulate(poses: torch.Tensor, state0: torch.Tensor, model: KinematicBicycle,
     H = lqr.tracking_horizon
     state = state0[:, None].expand(B, N, 6).reshape(B * N, 6)
     if M > 1 and _kernels.takes("pdm_simulate", flat, state, when=fast):
-        minv = velocity_system(M, lqr.discretization_time, lqr.jerk_penalty, str(poses.device))
+        minv = velocity_system(M, lqr.discretization_time, lqr.jerk_penalty, str(poses.device), tuplan=True)
         return _pdm_kernels.simulate(flat, state, lqr, model.params, model.wrap_heading, minv=minv).view(B, N, M1, 6)
-    v_prof, k_prof = fit_profiles(flat, lqr)  # (BN, M)
+    v_prof, k_prof = fit_profiles(flat, lqr, tuplan=True)  # (BN, M)
     out = [state]
     dt = lqr.discretization_time
     for i in range(M):
