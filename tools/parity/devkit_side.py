@@ -188,7 +188,7 @@ def expected_iterations(db: str) -> int:
 # ------------------------------------------------------------------------------------------ components
 
 
-def make_planner(name: str, scenario):
+def make_planner(name: str, scenario, trace: bool = False):
     if name == "log_future":
         return instantiate(OmegaConf.create(yaml("simulation/planner/log_future_planner.yaml")["log_future_planner"]),
                            scenario=scenario)
@@ -200,6 +200,8 @@ def make_planner(name: str, scenario):
         cfg = Path(tuplan_garage.__file__).resolve().parent / "planning/script/config/simulation/planner/pdm_closed_planner.yaml"
         planner = instantiate(OmegaConf.to_container(OmegaConf.load(cfg))["pdm_closed_planner"])
         _record_choices(planner)
+        if trace:
+            _record_trace(planner)
         return planner
     raise ValueError(name)
 
@@ -217,6 +219,35 @@ def _record_choices(planner) -> None:
         return out
 
     brake.brake_if_emergency = recording
+
+
+def _record_trace(planner) -> None:
+    """Keep, per call, PDM-Closed's inputs and outputs of its simulation and scoring: the 15 IDM unrolls
+    (rear-axle x, y, heading, 41 poses), the simulated states (all 11 fields of its state array), the raw
+    progress, the three multipliers and three weighted metrics (progress normalised), and at the first call its
+    centreline (the discrete path's x, y, heading, progress); the planner's code is not changed."""
+    planner.trace = []
+    sim, scorer = planner._simulator, planner._scorer
+    inner_sim, inner_score = sim.simulate_proposals, scorer.score_proposals
+
+    def simulating(states, ego_state):
+        out = inner_sim(states, ego_state)
+        planner.trace.append({"proposals": np.round(states[:, :, :3], 7).tolist(), "states": np.round(out, 7).tolist()})
+        return out
+
+    def scoring(states, ego_state, observation, centerline, *rest):
+        out = inner_score(states, ego_state, observation, centerline, *rest)
+        rec = planner.trace[-1]
+        rec["progress_raw"] = scorer._progress_raw.tolist()
+        rec["multi"] = scorer._multi_metrics.tolist()
+        rec["weighted"] = scorer._weighted_metrics.tolist()
+        rec["scores"] = np.asarray(out).tolist()
+        if len(planner.trace) == 1:
+            rec["centreline"] = [[s.x, s.y, s.heading] for s in centerline._discrete_path]
+            rec["centreline_progress"] = np.asarray(centerline._progress).tolist()
+        return out
+
+    sim.simulate_proposals, scorer.score_proposals = simulating, scoring
 
 
 def make_controller(name: str, scenario):
@@ -371,7 +402,7 @@ def run(args) -> dict:
         setup = SimulationSetup(StepSimulationTimeController(scenario), make_observation(args.observation, scenario),
                                 make_controller(args.controller, scenario), scenario)
         sim = Simulation(setup, simulation_history_buffer_duration=2.0)
-        planner = make_planner(args.planner, scenario)
+        planner = make_planner(args.planner, scenario, trace=bool(args.trace))
         planner.initialize(sim.initialize())
         plans = []
         while sim.is_simulation_running():
@@ -400,6 +431,9 @@ def run(args) -> dict:
             results[scenario.log_name]["plans"] = plans
         if hasattr(planner, "choices"):
             results[scenario.log_name]["choices"] = planner.choices
+        if args.trace and hasattr(planner, "trace"):
+            Path(args.trace).mkdir(parents=True, exist_ok=True)
+            (Path(args.trace) / f"{scenario.log_name}.json").write_text(json.dumps(planner.trace, separators=(",", ":")))
         log.info("%s: %d samples, %.1f s", scenario.log_name, len(samples), time.perf_counter() - t0)
 
     # the aggregator reads the metric files whose path names its challenge (the devkit's job name)
@@ -449,6 +483,8 @@ def main(argv=None) -> int:
                    help="leave out logs without history before the window (the devkit cannot simulate them)")
     p.add_argument("--skip-overlapping-lanes", action="store_true",
                    help="leave out logs whose map has overlapping lanes (the devkit's metrics cannot score them)")
+    p.add_argument("--trace", default=None, help="pdm_closed: write per log DIR/LOG.json with every call's proposals, "
+                   "simulated states and sub-scores (large)")
     p.add_argument("--work", default=None, help="folder for the devkit's metric files (default: a temporary one)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")

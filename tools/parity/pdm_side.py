@@ -34,22 +34,38 @@ from nutruck_side import read_logs  # noqa: E402
 
 
 class Recording(PDMClosedPlanner):
-    """PDM-Closed that keeps its chosen proposal and brake flag per step."""
+    """PDM-Closed that keeps its chosen proposal and brake flag per step; with ``trace``, also every step's
+    proposals, simulated states and sub-scores (as ``devkit_side.py --trace`` keeps tuplan_garage's)."""
+
+    def __init__(self, trace: bool = False, **kw):
+        super().__init__(**kw)
+        self.trace_on = trace
 
     def reset(self, batch):
         super().reset(batch)
         self.choices = []
+        self.trace = []
 
     def plan(self, obs):
         out = super().plan(obs)
         self.choices.append((self.last["best"].tolist(), self.last["brake"].tolist(), self.last["scores"].score.tolist()))
+        if self.trace_on:
+            sc = self.last["scores"]
+            rec = {"proposals": self.last["proposals"].double().numpy(), "states": self.last["states"].double().numpy(),
+                   "progress_raw": sc.progress_raw.double().numpy(),
+                   "multi": torch.stack([sc.no_collision, sc.drivable_area, sc.driving_direction], 1).double().numpy(),
+                   "weighted": torch.stack([sc.progress, sc.ttc, sc.comfort], 1).double().numpy(),
+                   "scores": sc.score.double().numpy()}
+            if not self.trace:
+                rec["centreline"] = [self.paths.xyh[b, 0][self.paths.valid[b, 0]].double().numpy() for b in range(obs.batch_size)]
+            self.trace.append(rec)
         return out
 
 
-def evaluate(logs: Path) -> dict:
+def evaluate(logs: Path, trace: str | None = None) -> dict:
     names, scenes = read_logs(logs)
     batch = collate(scenes, dtype=torch.float64)
-    planner = Recording()
+    planner = Recording(trace=bool(trace))
     h = simulate(batch, planner, LQRController(), challenge="nonreactive", vehicle="car")
     m = compute_metrics(h, batch, MetricConfig(nuplan_parity=True))
     out = {}
@@ -65,6 +81,23 @@ def evaluate(logs: Path) -> dict:
             "choices": [[c[0][b], bool(c[1][b]), [round(x, 6) for x in c[2][b]]] for c in planner.choices[:steps]],
             "metrics": {k: float(m[k][b]) for k in METRICS + ("score",)},
         }
+        if trace:
+            origin = np.asarray(batch.origin[b], dtype=np.float64)
+            recs = []
+            for i, t in enumerate(planner.trace[:steps]):
+                prop, st = t["proposals"][b].copy(), t["states"][b].copy()
+                prop[..., :2] += origin
+                st[..., :2] += origin
+                rec = {"proposals": prop.round(7).tolist(), "states": st.round(7).tolist(),
+                       "progress_raw": t["progress_raw"][b].tolist(), "multi": t["multi"][b].tolist(),
+                       "weighted": t["weighted"][b].tolist(), "scores": t["scores"][b].tolist()}
+                if i == 0:
+                    c = t["centreline"][b].copy()
+                    c[:, :2] += origin
+                    rec["centreline"] = c.tolist()
+                recs.append(rec)
+            Path(trace).mkdir(parents=True, exist_ok=True)
+            (Path(trace) / f"{name}.json").write_text(json.dumps(recs, separators=(",", ":")))
     return out
 
 
@@ -82,6 +115,8 @@ def compare(nt: dict, dk: dict) -> dict:
     """Per log: rear-axle position differences per sample, chosen-proposal differences per step, score differences."""
     rows = {}
     for name, mine in nt.items():
+        if name not in dk["scenarios"]:
+            continue
         theirs = dk["scenarios"][name]
         a = np.array(mine["rear_axle"])
         b = np.array(theirs["ego"]["rear_axle"])
@@ -109,6 +144,8 @@ def main(argv=None) -> int:
     p.add_argument("out")
     p.add_argument("--devkit", default=None, help="devkit_side.py --planner pdm_closed JSON to compare with")
     p.add_argument("--ours", default=None, help="a previous pdm_side.py OUT.json to compare instead of running again")
+    p.add_argument("--trace", default=None, help="write per log DIR/LOG.json with every step's proposals, states and "
+                   "sub-scores (map frame; as devkit_side.py --trace)")
     p.add_argument("--write-compact", default=None, help="also write the devkit run's compact file (tests/data/parity/) here")
     args = p.parse_args(argv)
     if args.write_compact:
@@ -122,7 +159,7 @@ def main(argv=None) -> int:
         Path(args.write_compact).write_text(json.dumps(small, separators=(",", ":")) + "\n")
         print(f"wrote {args.write_compact}")
     torch.set_num_threads(1)
-    res = json.loads(Path(args.ours).read_text())["scenarios"] if args.ours else evaluate(Path(args.logs))
+    res = json.loads(Path(args.ours).read_text())["scenarios"] if args.ours else evaluate(Path(args.logs), args.trace)
     doc = {"scenarios": res}
     if args.devkit:
         doc["comparison"] = compare(res, json.loads(Path(args.devkit).read_text()))
