@@ -12,6 +12,10 @@ engine (vehicle, agents, observation, the agents' and the planner's set-up) and 
 wall and in this process's CPU time (the CPU time is what a loaded machine changes least).  Each configuration runs
 once to warm up, then ``--repeats`` times; the best run is reported.  ``--profile N``: then one more IDM run under
 cProfile (CPU-time clock), its N most expensive functions by own time and by cumulative time.
+
+``--devkit-python PATH`` (the devkit's venv, tools/parity/README.md): then the devkit's own IDM closed loop on one
+shipped scene (``--devkit-scene``, its first ``--devkit-steps`` steps after the first, one core) beside nuTruck's
+like-for-like loop on it, and the ratios (``benchmarks/originals.py``); skipped with a message when PATH is absent.
 """
 
 from __future__ import annotations
@@ -68,6 +72,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--profile", type=int, default=0, metavar="N", help="then profile one IDM run: its N top functions")
+    ap.add_argument("--devkit-python", default=None, help="the devkit venv's python: also time the devkit's own IDM loop")
+    ap.add_argument("--devkit-scene", default="scene-0103", help="the shipped nuScenes scene of that comparison")
+    ap.add_argument("--devkit-steps", type=int, default=40, help="its planner steps timed (after the first)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -82,16 +89,22 @@ def main() -> None:
     print("| planner | wall s | steps/s (wall) | CPU s | steps/s (CPU) | planner s | controller s | engine s | metrics s |")
     print("|:--|--:|--:|--:|--:|--:|--:|--:|--:|")
     share = lambda x: f"{x[0]:.2f} / {x[1]:.2f}"  # noqa: E731  (wall / CPU)
-    rate = {}
+    rate, cpu_rate = {}, {}
     for name in (args.baseline, "idm"):
         run_once(batch, name, args.controller, args.challenge, args.vehicle)  # warm-up
         best = min((run_once(batch, name, args.controller, args.challenge, args.vehicle) for _ in range(args.repeats)),
                    key=lambda r: r["wall"])
         rate[name] = steps / best["wall"]
+        cpu_rate[name] = steps / best["cpu"]
         print(f"| {name} | {best['wall']:.2f} | {steps / best['wall']:,.0f} | {best['cpu']:.2f} | {steps / best['cpu']:,.0f} | "
               f"{share(best['plan'])} | {share(best['control'])} | {share(best['engine'])} | {share(best['metrics'])} |", flush=True)
     print(f"\n(planner, controller, engine, metrics: wall / CPU s)  IDM / {args.baseline} (wall): "
           f"{rate['idm'] / rate[args.baseline]:.2f}")
+    if args.devkit_python:
+        from originals import compare
+
+        compare(args.devkit_python, "idm", "idm", args.challenge, args.devkit_scene, args.devkit_steps, cpu_rate["idm"],
+                f" (B = {args.batch}, {args.vehicle}, {args.controller}, CPU)")
     if args.profile:
         import cProfile
         import pstats

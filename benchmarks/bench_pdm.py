@@ -13,6 +13,11 @@ scenario-step is one 0.1 s planner step of one scenario inside its window.  Time
 (one thread: the compute time, steadier than wall time on a shared machine) and wall time; the planner's own
 time is measured around its ``plan`` calls, so "where the time goes" splits PDM from the rest of the loop, and
 inside PDM by stage with ``--stages`` (CPU time, inclusive) or ``--profile`` (cProfile).
+
+``--devkit-python PATH`` (the devkit's venv with tuplan_garage, tools/parity/README.md): then tuplan_garage's own
+PDM-Closed closed loop on one shipped scene (``--devkit-scene``, its first ``--devkit-steps`` steps after the
+first, one core) beside nuTruck's like-for-like loop on it, and the ratios (``benchmarks/originals.py``);
+skipped with a message when PATH is absent.
 """
 
 from __future__ import annotations
@@ -110,6 +115,10 @@ def main() -> None:
     ap.add_argument("--profile", action="store_true", help="cProfile the PDM run and print the top functions")
     ap.add_argument("--stages", action="store_true", help="CPU time of PDM-Closed's stages (inclusive) in the PDM run")
     ap.add_argument("--no-warmup", action="store_true", help="time the first runs too (imports, first-call costs)")
+    ap.add_argument("--devkit-python", default=None, help="the devkit venv's python (with tuplan_garage): also time "
+                    "tuplan_garage's own PDM-Closed loop")
+    ap.add_argument("--devkit-scene", default="scene-0103", help="the shipped nuScenes scene of that comparison")
+    ap.add_argument("--devkit-steps", type=int, default=20, help="its planner steps timed (after the first)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     spent = time_stages() if args.stages else None
@@ -150,6 +159,11 @@ def main() -> None:
               f"{r['metrics']:.1f} | {r['wall']:.1f} | {r['failed']} |")
     ratio = (steps / rows["pdm-closed"]["cpu"]) / (steps / rows["expert"]["cpu"])
     print(f"PDM-Closed / expert throughput: {ratio:.3f}")
+    if args.devkit_python:
+        from originals import compare
+
+        compare(args.devkit_python, "pdm-closed", "pdm_closed", args.challenge, args.devkit_scene, args.devkit_steps,
+                steps / rows["pdm-closed"]["cpu"], f" (B = {args.batch}, DET, iLQR, CPU)")
     if spent is not None:
         print(f"PDM-Closed's stages, CPU s over the run ({rows['pdm-closed']['planner']:.2f} s in plan):")
         for label, sec in spent.items():

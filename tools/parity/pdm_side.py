@@ -1,10 +1,11 @@
 """PDM-Closed parity (run with nuTruck's venv): nuTruck's ``pdm-closed`` + ``lqr`` on the car beside tuplan_garage's
 PDM-Closed in the devkit (``devkit_side.py LOGS DK.json --planner pdm_closed --controller two_stage``).
 
-``pdm_side.py LOGS OUT.json [--devkit DK.json [--ours OUT.json] [--write-compact SMALL.json]]``
+``pdm_side.py LOGS OUT.json [--challenge nonreactive|reactive] [--trace DIR] [--devkit DK.json [--ours OUT.json]
+[--write-compact SMALL.json]]``
 
 Every log is read with ``read_nuplan`` and the scenes are run together (``collate(float64)``,
-``simulate(batch, PDMClosedPlanner(), LQRController(), 'nonreactive', 'car')``, metrics with
+``simulate(batch, PDMClosedPlanner(), LQRController(), challenge, 'car')``, metrics with
 ``MetricConfig(nuplan_parity=True)``).  Writes per log the rear-axle poses per sample (map frame), the chosen
 proposal and whether the emergency brake fired per planner step, the metric scores; with ``--devkit``, also the
 comparison: the largest rear-axle position difference per log, the first sample over 0.05 m, the steps whose
@@ -62,11 +63,11 @@ class Recording(PDMClosedPlanner):
         return out
 
 
-def evaluate(logs: Path, trace: str | None = None) -> dict:
+def evaluate(logs: Path, trace: str | None = None, challenge: str = "nonreactive") -> dict:
     names, scenes = read_logs(logs)
     batch = collate(scenes, dtype=torch.float64)
     planner = Recording(trace=bool(trace))
-    h = simulate(batch, planner, LQRController(), challenge="nonreactive", vehicle="car")
+    h = simulate(batch, planner, LQRController(), challenge=challenge, vehicle="car")
     m = compute_metrics(h, batch, MetricConfig(nuplan_parity=True))
     out = {}
     for b, name in enumerate(names):
@@ -144,6 +145,8 @@ def main(argv=None) -> int:
     p.add_argument("out")
     p.add_argument("--devkit", default=None, help="devkit_side.py --planner pdm_closed JSON to compare with")
     p.add_argument("--ours", default=None, help="a previous pdm_side.py OUT.json to compare instead of running again")
+    p.add_argument("--challenge", choices=("nonreactive", "reactive"), default="nonreactive",
+                   help="reactive: nuTruck's IDM agents, against a devkit_side.py --observation idm_agents run")
     p.add_argument("--trace", default=None, help="write per log DIR/LOG.json with every step's proposals, states and "
                    "sub-scores (map frame; as devkit_side.py --trace)")
     p.add_argument("--write-compact", default=None, help="also write the devkit run's compact file (tests/data/parity/) here")
@@ -159,7 +162,7 @@ def main(argv=None) -> int:
         Path(args.write_compact).write_text(json.dumps(small, separators=(",", ":")) + "\n")
         print(f"wrote {args.write_compact}")
     torch.set_num_threads(1)
-    res = json.loads(Path(args.ours).read_text())["scenarios"] if args.ours else evaluate(Path(args.logs), args.trace)
+    res = json.loads(Path(args.ours).read_text())["scenarios"] if args.ours else evaluate(Path(args.logs), args.trace, args.challenge)
     doc = {"scenarios": res}
     if args.devkit:
         doc["comparison"] = compare(res, json.loads(Path(args.devkit).read_text()))
