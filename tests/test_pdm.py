@@ -367,3 +367,18 @@ def test_proposal_speed_fit_is_tuplan_garages_with_its_difference_matrix():
     np.testing.assert_allclose(got[0].numpy(), want, atol=1e-9)
     devkit, _ = fit_profiles(torch.as_tensor(poses)[None], lqr)
     assert float((devkit[0] - got[0]).abs().max()) > 1e-3
+
+
+def test_scenario_map_reads_the_maps_own_vertices():
+    """PDM's lanes are the map's own vertices (nuPlan's discrete paths), not the batch's fitted centrelines: on
+    the straight road the fitted lanes keep their 2 end points, the map's have 21 vertices, and the centreline,
+    the starting lane's and the route correction's nearest vertex are read on those."""
+    batch = _batch()
+    m = ScenarioMap(batch, 0)
+    for i in range(len(m.valid)):
+        if m.valid[i]:
+            np.testing.assert_array_equal(m.lines[i], batch.lane_centerline_source[0][i])
+    i = int(np.flatnonzero(m.valid)[0])
+    assert len(m.lines[i]) == 21 and int(batch.lane_point_valid[0, i].sum()) == 2
+    d, _ = m.nearest_vertex(i, m.lines[i][10] + [0.2, 0.0])
+    assert d == pytest.approx(0.2)

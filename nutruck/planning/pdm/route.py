@@ -67,8 +67,12 @@ class ScenarioMap:
         self.valid = valid
         cl = batch.lane_centerline[b].double().cpu().numpy()
         pv = batch.lane_point_valid[b].cpu().numpy()
+        # the map's own vertices where the batch has them (nuPlan's discrete paths: the centreline, the starting
+        # lane's and the route correction's nearest vertex, the corridor's vertices), else the fitted ones;
         # centrelines, polygons and lengths are made on first use (most lanes of a map are never looked at)
-        self.lines = _Lazy(len(valid), lambda i: cl[i][pv[i]] if valid[i] else np.zeros((0, 2)))
+        src = batch.lane_centerline_source[b] if batch.lane_centerline_source is not None else None
+        line = (lambda i: np.asarray(src[i], np.float64)) if src is not None else (lambda i: cl[i][pv[i]])
+        self.lines = _Lazy(len(valid), lambda i: line(i) if valid[i] else np.zeros((0, 2)))
         poly = batch.lane_polygon[b].double().cpu().numpy()
         ppv = batch.lane_polygon_valid[b].cpu().numpy()
         self.polys = _Lazy(len(valid), lambda i: shapely.Polygon(poly[i][ppv[i]]) if valid[i] and ppv[i].sum() >= 3 else None)
