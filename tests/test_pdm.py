@@ -382,3 +382,22 @@ def test_scenario_map_reads_the_maps_own_vertices():
     assert len(m.lines[i]) == 21 and int(batch.lane_point_valid[0, i].sum()) == 2
     d, _ = m.nearest_vertex(i, m.lines[i][10] + [0.2, 0.0])
     assert d == pytest.approx(0.2)
+
+
+def test_drivable_area_map_is_the_roadblocks_near_the_ego():
+    """tuplan_garage's drivable-area map: every lane of the roadblocks whose polygon meets the square of half side
+    map_radius around the ego centre; on the straight road (roadblocks of 100 m, lanes at y = 0 and 3.5) a box
+    crossing lane a's edges only (no vertex inside) takes a, and lane b of the same roadblock with it; a corner
+    beyond the map is off the drivable area."""
+    from nutruck.planning.pdm.scorer import ego_areas, lanes_near
+
+    batch = collate([straight_scenario("s")], dtype=F64)
+    got = lanes_near(batch, torch.tensor([[50.0, -8.0]], dtype=F64), 8.0)[0]
+    rb = batch.lane_roadblock[0]
+    assert got.tolist() == ((rb == 1) & batch.lane_valid[0]).tolist()
+    near = lanes_near(batch, torch.tensor([[0.0, 0.0]], dtype=F64), 50.0)
+    pts = torch.tensor([[120.0, 0.0], [20.0, 0.0]], dtype=F64)[None, :, None]  # (1, 2, 1, 2): beyond, within
+    corners = pts[..., None, :].expand(1, 2, 1, 4, 2)
+    _, off_all, _ = ego_areas(pts, corners, batch, batch.lane_on_route)
+    _, off_near, _ = ego_areas(pts, corners, batch, batch.lane_on_route, near)
+    assert off_all[0, :, 0].tolist() == [False, False] and off_near[0, :, 0].tolist() == [True, False]

@@ -27,7 +27,7 @@ from .config import PDMParams, load_params
 from .forecast import build_forecast
 from .proposals import Unroll
 from .route import Paths, ScenarioMap, centreline, dijkstra, offset_path, route_roadblocks, starting_lane, starting_lanes
-from .scorer import score
+from .scorer import lanes_near, score
 from .simulation import simulate
 
 
@@ -123,7 +123,7 @@ class PDMClosedPlanner(TrajectoryPlanner):
             steer = torch.where(v_long.abs() > 0.1, torch.atan(wb * w / v_long.abs().clamp_min(0.1)) * torch.sign(v_long), torch.zeros_like(w))
             state0 = torch.stack([rear[:, 0], rear[:, 1], h, v_long, steer, obs.ego_accel[:, 0].to(**f64)], -1)
         states = simulate(un.poses[:, :, :M + 1], state0, model, self.lqr)
-        sc = score(states, fc, self.paths, batch, self.route_lanes, length, width, r)
+        sc = score(states, fc, self.paths, batch, self.route_lanes, length, width, r, lanes=lanes_near(batch, center, p.map_radius))
         best = sc.score.argmax(-1)  # (B,)
         bidx = torch.arange(B, device=rear.device)
         # the best proposal's unroll to 8 s

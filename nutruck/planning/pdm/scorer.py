@@ -5,7 +5,8 @@ nuPlan's closed-loop metrics re-read for proposals, batched over scenarios and p
 On the simulated rear-axle states ``(B, N, T + 1)`` (T = 40, 0.1 s), with the ego's own footprint (its box
 length and width, rear axle to centre):
 
-* ego areas per step, from the 4 corners and the centre in the lane polygons of the map: MULTIPLE_LANES (more
+* ego areas per step, from the 4 corners and the centre in the lane polygons of the drivable-area map (the
+  lanes of the roadblocks meeting the 100 m square around the ego centre, :func:`lanes_near`): MULTIPLE_LANES (more
   than one polygon holds a corner and none holds all 4), NON_DRIVABLE (a corner in no polygon), ONCOMING (the
   centre in no route lane);
 * ``no_at_fault_collision`` (multiplier): the ego box at t against the forecast at t (red lights and collided
@@ -39,7 +40,7 @@ import numpy as np
 import torch
 
 from ... import _kernels
-from ...geometry import box_corners, boxes_overlap, points_in_polygons_sparse, segment_box_overlap, unit
+from ...geometry import box_corners, boxes_overlap, points_in_polygons, points_in_polygons_sparse, segment_box_overlap, unit
 from . import _pdm_kernels
 from .forecast import Forecast, compact
 from .route import Paths
@@ -160,18 +161,59 @@ def comfort(states: torch.Tensor, dt: float = 0.1) -> torch.Tensor:
             & within(yaw_acc, -MAX_ABS_YAW_ACCEL, MAX_ABS_YAW_ACCEL) & within(yaw_rate, -MAX_ABS_YAW_RATE, MAX_ABS_YAW_RATE))
 
 
-def ego_areas(center: torch.Tensor, corners: torch.Tensor, batch, route_lanes: torch.Tensor):
+def lanes_near(batch, center: torch.Tensor, radius: float) -> torch.Tensor:
+    """``(B, L)`` tuplan_garage's drivable-area map, rebuilt every step (``get_drivable_area_map``): the lanes of
+    every roadblock whose polygon meets the square of half side ``radius`` around the ego centre ``center`` ``(B,
+    2)`` (nuPlan's ``get_proximal_map_objects``), a roadblock's polygon read as the union of its lanes'.  A lane
+    meets the square when its bounding box lies in it, or, for the lanes across its edge, when a vertex lies in
+    it, an edge crosses it (Liang-Barsky clipping) or the lane holds the square's centre."""
+    B, L = batch.lane_valid.shape
+    lo, hi = center - radius, center + radius  # (B, 2)
+    bd = batch.lane_bounds.to(center.dtype)
+    meet = ((bd[..., 0] <= hi[:, None, 0]) & (bd[..., 2] >= lo[:, None, 0]) & (bd[..., 1] <= hi[:, None, 1])
+            & (bd[..., 3] >= lo[:, None, 1]) & batch.lane_valid)
+    within = (meet & (bd[..., 0] >= lo[:, None, 0]) & (bd[..., 2] <= hi[:, None, 0]) & (bd[..., 1] >= lo[:, None, 1])
+              & (bd[..., 3] <= hi[:, None, 1]))
+    hit = within.clone()
+    b, i = (meet & ~within).nonzero(as_tuple=True)
+    if b.numel():
+        poly, pv = batch.lane_polygon[b, i].to(center.dtype), batch.lane_polygon_valid[b, i]  # (n, Q, 2), (n, Q)
+        l0, h0 = lo[b][:, None], hi[b][:, None]
+        vert = (((poly >= l0) & (poly <= h0)).all(-1) & pv).any(-1)
+        nxt = torch.roll(poly, -1, dims=-2)  # each edge to the next vertex; the last valid one closes the ring
+        nxt[torch.arange(len(b), device=b.device), (pv.sum(-1) - 1).clamp_min(0)] = poly[:, 0]
+        d = nxt - poly
+        t0, t1 = torch.zeros_like(d[..., 0]), torch.ones_like(d[..., 0])
+        ok = pv.clone()
+        for pk, qk in ((-d[..., 0], poly[..., 0] - l0[..., 0]), (d[..., 0], h0[..., 0] - poly[..., 0]),
+                       (-d[..., 1], poly[..., 1] - l0[..., 1]), (d[..., 1], h0[..., 1] - poly[..., 1])):
+            ok &= ~((pk == 0) & (qk < 0))
+            t = qk / torch.where(pk == 0, torch.ones_like(pk), pk)
+            t0 = torch.where(pk < 0, torch.maximum(t0, t), t0)
+            t1 = torch.where(pk > 0, torch.minimum(t1, t), t1)
+        edge = (ok & (t0 <= t1)).any(-1)
+        holds = points_in_polygons(center[b][:, None], poly[:, None], pv[:, None])[:, 0, 0]
+        hit[b, i] = vert | edge | holds
+    rb = batch.lane_roadblock
+    key = torch.where(batch.lane_valid, rb, -1) + 1 + (rb.max() + 2) * torch.arange(B, device=rb.device)[:, None]
+    uniq, inv = torch.unique(key, return_inverse=True)
+    roadblock_hit = torch.zeros(len(uniq), dtype=torch.long, device=rb.device).scatter_reduce(
+        0, inv.view(-1), hit.view(-1).long(), "amax")
+    return roadblock_hit[inv].bool() & batch.lane_valid
+
+
+def ego_areas(center: torch.Tensor, corners: torch.Tensor, batch, route_lanes: torch.Tensor, lanes: torch.Tensor | None = None):
     """MULTIPLE_LANES, NON_DRIVABLE, ONCOMING ``(B, N, T)`` from ``center`` ``(B, N, T, 2)`` and ``corners``
-    ``(B, N, T, 4, 2)`` in the lane polygons.  Only the lanes whose bounding box meets the box of the scenario's
-    points are tested (the others hold none of them).  On the CPU a C kernel reduces the point-in-lane tests
-    (:mod:`._pdm_kernels`)."""
+    ``(B, N, T, 4, 2)`` in the lane polygons (``lanes`` ``(B, L)``: only those, e.g. :func:`lanes_near`).  Only
+    the lanes whose bounding box meets the box of the scenario's points are tested (the others hold none of
+    them).  On the CPU a C kernel reduces the point-in-lane tests (:mod:`._pdm_kernels`)."""
     B, N, T = center.shape[:3]
     poly = batch.lane_polygon
     pts = torch.cat([corners, center[..., None, :]], -2).reshape(B, N * T * 5, 2).to(poly.dtype)
     lo, hi = pts.amin(1), pts.amax(1)  # (B, 2)
     bd = batch.lane_bounds.to(poly.dtype)
     near = ((bd[..., 0] <= hi[:, None, 0]) & (bd[..., 2] >= lo[:, None, 0]) & (bd[..., 1] <= hi[:, None, 1])
-            & (bd[..., 3] >= lo[:, None, 1]) & batch.lane_valid)  # (B, L)
+            & (bd[..., 3] >= lo[:, None, 1]) & (batch.lane_valid if lanes is None else lanes))  # (B, L)
     lane, ok = compact(near, at_least=1)  # (B, Lc)
     Q = poly.shape[2]
     poly = poly.gather(1, lane[..., None, None].expand(-1, -1, Q, 2))
@@ -190,15 +232,16 @@ def ego_areas(center: torch.Tensor, corners: torch.Tensor, batch, route_lanes: t
 
 
 def score(states: torch.Tensor, fc: Forecast, paths: Paths, batch, route_lanes: torch.Tensor, length: torch.Tensor,
-          width: torch.Tensor, rear_to_center: torch.Tensor, dt: float = 0.1) -> Scores:
-    """Scores ``(B, N)`` of the simulated states ``(B, N, T + 1, 6)``."""
+          width: torch.Tensor, rear_to_center: torch.Tensor, dt: float = 0.1, lanes: torch.Tensor | None = None) -> Scores:
+    """Scores ``(B, N)`` of the simulated states ``(B, N, T + 1, 6)``; ``lanes`` ``(B, L)``: the drivable-area
+    map's lanes (:func:`lanes_near`; None: every lane of the map)."""
     B, N, T1, _ = states.shape
     dev, dtype = states.device, states.dtype
     rear, h, v = states[..., :2], states[..., 2], states[..., 3]
     center = rear + rear_to_center[:, None, None, None] * unit(h)
     expand = lambda x: x[:, None, None].expand(B, N, T1)  # noqa: E731
     corners = box_corners(center, h, expand(length), expand(width))  # (B, N, T1, 4, 2)
-    multiple, nondrivable, oncoming = ego_areas(center, corners, batch, route_lanes)
+    multiple, nondrivable, oncoming = ego_areas(center, corners, batch, route_lanes, lanes)
     bad_area = multiple | nondrivable
     speed = v.abs()  # hypot(vx, vy) with vy = 0
     ego_r = torch.hypot(length, width) / 2
