@@ -29,11 +29,16 @@ import nutruck_side  # noqa: E402
 import pdm_side  # noqa: E402
 
 TOL_SCORE = 1e-3
-# measured 2026-12-16 (docs/parity.md, "PDM-Closed"): the closed loops agree to within 0.05 m for the first 33, 45
-# and 98 samples and the first step's 15 proposal scores to within 6.8e-4, 3.6e-4 and 3.6e-4 (the target, 0.05 m
-# at every sample, is not met)
-CLOSE_SAMPLES = {"scenarionet_scene-0061": 30, "scenarionet_scene-0103": 40, "scenarionet_scene-0553": 90}
-FIRST_SCORES = {"scenarionet_scene-0061": 1e-3, "scenarionet_scene-0103": 5e-4, "scenarionet_scene-0553": 5e-4}
+# measured 2026-12-17 (docs/parity.md, "PDM-Closed"), all eight nuScenes scenes: five equal at every sample (within
+# 0.4 mm) and every step; scene-0061 and scene-0757 part at steps 11 and 22 (the corridor test's reading on a curve:
+# an agent 7 mm / 0.41 m outside tuplan_garage's buffered corridor counts as a leader in nuTruck), within 0.05 m for
+# their first 56 and 30 samples; scene-0916 parts at step 0 (the route runs on around a loop that tuplan_garage's
+# route correction cuts: proposal 5's end projects onto the loop's return)
+EQUAL = ("scenarionet_scene-0103", "scenarionet_scene-0553", "scenarionet_scene-0655", "scenarionet_scene-0796",
+         "scenarionet_scene-1077")
+CLOSE_SAMPLES = {**{n: 150 for n in EQUAL}, "scenarionet_scene-0061": 55, "scenarionet_scene-0757": 29}
+SAME_CHOICES = {**{n: 150 for n in EQUAL}, "scenarionet_scene-0061": 11, "scenarionet_scene-0757": 22}
+FIRST_SCORES = 1e-5  # the first step's 15 scores (stored to 1e-6)
 
 pytestmark = pytest.mark.skipif(not DEVKIT.exists(), reason="no stored tuplan_garage run")
 
@@ -65,15 +70,19 @@ def test_the_devkits_pdm_trajectory_scores_the_same_in_nutruck(devkit, logs):
         assert not bad, f"{name}: (nuTruck, devkit) {bad}"
 
 
-def test_ego_poses_and_first_choices_against_the_devkit(devkit, ours):
+def test_ego_poses_and_choices_against_the_devkit(devkit, ours):
     rows = pdm_side.compare(ours, devkit)
     for name, n in CLOSE_SAMPLES.items():
         first = rows[name]["first_sample_over_0.05m"]
         assert first is None or first >= n, (name, rows[name])
         dk = devkit["scenarios"][name]
-        assert ours[name]["choices"][0][0] == dk["choices"][0][0], name
+        same = SAME_CHOICES[name]
+        assert [c[0] for c in ours[name]["choices"][:same]] == [c[0] for c in dk["choices"][:same]], name
         diff = np.abs(np.array(ours[name]["choices"][0][2]) - np.array(dk["first_scores"])).max()
-        assert diff <= FIRST_SCORES[name], (name, diff)
+        assert diff <= FIRST_SCORES, (name, diff)
+    for name in EQUAL:
+        assert rows[name]["max_position_diff_m"] < 1e-3 and rows[name]["choice_differs"] == 0, (name, rows[name])
+        assert abs(rows[name]["score_nutruck"] - rows[name]["score_devkit"]) <= TOL_SCORE, name
 
 
 def test_the_comparison_is_not_vacuous(devkit, ours):
@@ -84,3 +93,20 @@ def test_the_comparison_is_not_vacuous(devkit, ours):
     for name in CLOSE_SAMPLES:  # and nuTruck's
         a = np.array(ours[name]["rear_axle"])
         assert np.linalg.norm(a[-1, :2] - a[0, :2]) > 5.0, name
+
+
+REACTIVE = Path(__file__).resolve().parent / "data" / "parity" / "devkit_pdm_closed_reactive.json"
+
+
+@pytest.mark.skipif(not REACTIVE.exists(), reason="no stored tuplan_garage reactive run")
+def test_reactive_scene_without_agents_in_the_way_is_equal(tmp_path):
+    """The reactive challenge (the devkit's IDMAgents, nuTruck's IDM agents): scene-0655, where no agent meets the
+    proposals, agrees at every sample and step; on the other scenes the agents differ from step 0 (docs/parity.md)."""
+    run = json.loads(REACTIVE.read_text())
+    name = "scenarionet_scene-0655"
+    (scene,) = [s for s in (read_scenarionet(p)[0] for p in sorted(DATA.glob("*.pkl"))) if log_name_for(s) == name]
+    write_nuplan([scene], tmp_path, strict=True)
+    ours = pdm_side.evaluate(tmp_path, challenge="reactive")
+    row = pdm_side.compare(ours, {"scenarios": {name: run["scenarios"][name]}})[name]
+    assert row["samples"] == 150 and row["max_position_diff_m"] < 1e-3 and row["choice_differs"] == 0, row
+    assert abs(row["score_nutruck"] - row["score_devkit"]) <= TOL_SCORE

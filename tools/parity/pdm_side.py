@@ -129,7 +129,11 @@ def compare(nt: dict, dk: dict) -> dict:
         kk = min(len(ch_nt), len(ch_dk))
         differ = [i for i in range(kk) if ch_nt[i] != ch_dk[i]]
         dks = devkit_scores(theirs)
+        first_dk = theirs.get("first_scores") or (theirs["choices"][0][2] if theirs.get("choices") else None)
         rows[name] = {
+            "argmax_sample": int(dist.argmax()) if k else None,
+            "first_step_score_diff": float(np.abs(np.array(mine["choices"][0][2]) - np.array(first_dk)).max()) if first_dk else None,
+            "first_choice_differs": (differ[0], ch_nt[differ[0]], ch_dk[differ[0]]) if differ else None,
             "samples": k, "max_position_diff_m": float(dist.max()) if k else None,
             "first_sample_over_0.05m": int(over[0]) if len(over) else None,
             "steps": kk, "choice_differs_at": differ[:20], "choice_differs": len(differ),
@@ -137,6 +141,20 @@ def compare(nt: dict, dk: dict) -> dict:
             "max_metric_diff": max(abs(mine["metrics"][m] - dks[m]) for m in dks),
         }
     return rows
+
+
+def markdown(rows: dict) -> str:
+    """The comparison as the Markdown table of docs/parity.md ("PDM-Closed")."""
+    out = ["| scene | samples within 0.05 m | max position difference (m) | step-0 max score difference | first step choosing "
+           "differently (nuTruck / devkit) | steps choosing differently | score nuTruck / devkit |",
+           "|:--|--:|--:|--:|:-:|--:|--:|"]
+    for name, r in rows.items():
+        within = "all" if r["first_sample_over_0.05m"] is None else f"{r['first_sample_over_0.05m']}"
+        fc = "-" if r["first_choice_differs"] is None else "{} ({} / {})".format(*r["first_choice_differs"])
+        out.append(f"| {name.removeprefix('scenarionet_')} | {within} of {r['samples']} | {r['max_position_diff_m']:.2e} "
+                   f"(sample {r['argmax_sample']}) | {r['first_step_score_diff']:.1e} | {fc} | {r['choice_differs']} of "
+                   f"{r['steps']} | {r['score_nutruck']:.4f} / {r['score_devkit']:.4f} |")
+    return "\n".join(out)
 
 
 def main(argv=None) -> int:
@@ -149,6 +167,7 @@ def main(argv=None) -> int:
                    help="reactive: nuTruck's IDM agents, against a devkit_side.py --observation idm_agents run")
     p.add_argument("--trace", default=None, help="write per log DIR/LOG.json with every step's proposals, states and "
                    "sub-scores (map frame; as devkit_side.py --trace)")
+    p.add_argument("--markdown", action="store_true", help="also print the comparison as docs/parity.md's table")
     p.add_argument("--write-compact", default=None, help="also write the devkit run's compact file (tests/data/parity/) here")
     args = p.parse_args(argv)
     if args.write_compact:
@@ -169,6 +188,8 @@ def main(argv=None) -> int:
         for name, row in doc["comparison"].items():
             print(f"{name}: max |dxy| {row['max_position_diff_m']:.4f} m (first > 0.05 m at sample {row['first_sample_over_0.05m']}), "
                   f"choice differs at {row['choice_differs']} of {row['steps']} steps, score {row['score_nutruck']:.4f} vs {row['score_devkit']}")
+        if args.markdown:
+            print(markdown(doc["comparison"]))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(doc, indent=1))
     print(f"wrote {args.out} ({len(res)} scenarios)")
