@@ -33,7 +33,8 @@ Output (``OUT_JSON``): per scenario (keyed by log name) the aggregator's per-met
 every statistic of every metric (full precision), and the ego at every history sample (150 for a 15 s
 scenario of 151 iterations: the devkit never steps to the last iteration, whose log state only the expert
 has): time, rear-axle pose, centre pose, rear-axle velocity and acceleration (vehicle frame), angular
-velocity and acceleration, tyre steering angle, rounded to 1e-6; ``--plans`` adds every planned trajectory.
+velocity and acceleration, tyre steering angle, rounded to 1e-6; ``--plans`` adds every planned trajectory;
+``--trace DIR`` (``pdm_closed``) writes per log every call's proposals, simulated states and sub-scores.
 Exits non-zero on any failure (a log without exactly one scenario, a scenario of the wrong length, an
 exception anywhere).
 """
