@@ -29,13 +29,12 @@ import nutruck_side  # noqa: E402
 import pdm_side  # noqa: E402
 
 TOL_SCORE = 1e-3
-# measured 2026-12-17 (docs/parity.md, "PDM-Closed"), all eight nuScenes scenes: five equal at every sample (within
+# measured 2026-12-17 (docs/parity.md, "PDM-Closed"), all eight nuScenes scenes: six equal at every sample (within
 # 0.4 mm) and every step; scene-0061 and scene-0757 part at steps 11 and 22 (the corridor test's reading on a curve:
 # an agent 7 mm / 0.41 m outside tuplan_garage's buffered corridor counts as a leader in nuTruck), within 0.05 m for
-# their first 56 and 30 samples; scene-0916 parts at step 0 (the route runs on around a loop that tuplan_garage's
-# route correction cuts: proposal 5's end projects onto the loop's return)
+# their first 56 and 30 samples
 EQUAL = ("scenarionet_scene-0103", "scenarionet_scene-0553", "scenarionet_scene-0655", "scenarionet_scene-0796",
-         "scenarionet_scene-1077")
+         "scenarionet_scene-0916", "scenarionet_scene-1077")
 CLOSE_SAMPLES = {**{n: 150 for n in EQUAL}, "scenarionet_scene-0061": 55, "scenarionet_scene-0757": 29}
 SAME_CHOICES = {**{n: 150 for n in EQUAL}, "scenarionet_scene-0061": 11, "scenarionet_scene-0757": 22}
 FIRST_SCORES = 1e-5  # the first step's 15 scores (stored to 1e-6)
