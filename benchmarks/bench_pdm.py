@@ -15,6 +15,11 @@ scenario-step is one 0.1 s planner step of one scenario inside its window.  Time
 time is measured around its ``plan`` calls, so "where the time goes" splits PDM from the rest of the loop, and
 inside PDM by stage with ``--stages`` (CPU time, inclusive) or ``--profile`` (cProfile).  ``--simulate-det`` adds
 a third row in the same run: PDM-Closed with ``simulate: det`` (its proposals simulated with the DET and iLQR).
+
+``--devkit-python PATH`` (the devkit's venv with tuplan_garage, tools/parity/README.md): then tuplan_garage's own
+PDM-Closed closed loop on one shipped scene (``--devkit-scene``, its first ``--devkit-steps`` steps after the
+first, one core) beside nuTruck's like-for-like loop on it, and the ratios (``benchmarks/originals.py``);
+skipped with a message when PATH is absent.
 """
 
 from __future__ import annotations
@@ -114,6 +119,10 @@ def main() -> None:
     ap.add_argument("--profile", action="store_true", help="cProfile the PDM run and print the top functions")
     ap.add_argument("--stages", action="store_true", help="CPU time of PDM-Closed's stages (inclusive) in the PDM run")
     ap.add_argument("--no-warmup", action="store_true", help="time the first runs too (imports, first-call costs)")
+    ap.add_argument("--devkit-python", default=None, help="the devkit venv's python (with tuplan_garage): also time "
+                    "tuplan_garage's own PDM-Closed loop")
+    ap.add_argument("--devkit-scene", default="scene-0103", help="the shipped nuScenes scene of that comparison")
+    ap.add_argument("--devkit-steps", type=int, default=20, help="its planner steps timed (after the first)")
     ap.add_argument("--simulate-det", action="store_true", help="also PDM-Closed with simulate: det (DET + iLQR proposals)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -156,6 +165,11 @@ def main() -> None:
               f"{r['metrics']:.1f} | {r['wall']:.1f} | {r['failed']} |")
     ratio = (steps / rows["pdm-closed"]["cpu"]) / (steps / rows["expert"]["cpu"])
     print(f"PDM-Closed / expert throughput: {ratio:.3f}")
+    if args.devkit_python:
+        from originals import compare
+
+        compare(args.devkit_python, "pdm-closed", "pdm_closed", args.challenge, args.devkit_scene, args.devkit_steps,
+                steps / rows["pdm-closed"]["cpu"], f" (B = {args.batch}, DET, iLQR, CPU)")
     if args.simulate_det:
         det = rows["pdm-closed-det"]
         print(f"simulate: det against bicycle: {det['planner'] / rows['pdm-closed']['planner']:.1f}x the planner CPU time, "

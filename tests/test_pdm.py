@@ -17,7 +17,7 @@ from nutruck.geometry import box_corners
 from nutruck.planning import PLANNERS
 from nutruck.planning.pdm import PDMClosedPlanner, load_params
 from nutruck.planning.pdm.forecast import Forecast
-from nutruck.planning.pdm.route import Paths
+from nutruck.planning.pdm.route import Paths, ScenarioMap, centreline, offset_path
 from nutruck.planning.pdm.scorer import comfort, ego_areas, score
 from nutruck.scenario.batch import collate
 from nutruck.scenario.schema import CARPARK, Area, ObjectType
@@ -342,3 +342,100 @@ def test_stops_before_a_red_route_connector_and_passes_a_green_one():
     front = CAR.length / 2  # box centre to front bumper
     assert 25.0 < ends[TrafficLightState.RED] < 40.0 - front
     assert ends[TrafficLightState.GREEN] > 45.0
+
+
+# --- parity details with tuplan_garage --------------------------------------------------------------------------
+
+class _Lanes:
+    """Two lanes' centrelines, as ``ScenarioMap`` holds them (its ``headings``: the segment leaving each vertex,
+    the last vertex repeating the one before)."""
+
+    headings = ScenarioMap.headings
+
+    def __init__(self, *lines):
+        self.lines = [np.asarray(x, dtype=float) for x in lines]
+
+
+def test_centreline_keeps_each_lanes_discrete_path_and_the_shared_vertex_twice():
+    """tuplan_garage's centreline is the lanes' discrete paths concatenated: the joint vertex twice, once with
+    each lane's heading; so the heading is the first lane's up to the joint and an offset path steps there."""
+    m = _Lanes([[0, 0], [5, 0], [10, 0]], [[10, 0], [15, 5], [20, 10]])
+    c = centreline(m, [0, 1])
+    assert c.shape == (6, 3)
+    np.testing.assert_allclose(c[2, :2], c[3, :2])
+    np.testing.assert_allclose(c[:, 2], [0, 0, 0, math.pi / 4, math.pi / 4, math.pi / 4])
+    off = offset_path(c, 2.0)
+    np.testing.assert_allclose(off[2, :2], [10, 2], atol=1e-12)  # the first lane's normal at its end
+    np.testing.assert_allclose(off[3, :2], [10 - 2 * math.sqrt(0.5), 2 * math.sqrt(0.5)], atol=1e-12)  # the next's
+    paths = Paths([[c, off]], device="cpu")
+    h = paths.interpolate(torch.tensor([[[7.5, 9.99]]], dtype=F64).expand(1, 2, 2))[0, 0, :, 2]
+    assert float(h.abs().max()) < 1e-12  # the first lane's last segment keeps its heading up to the joint
+
+
+def _tuplan_banded(n):
+    """tuplan_garage's ``_make_banded_difference_matrix`` (batch_lqr_utils.py) as written."""
+    d = np.zeros((n, n + 1))
+    d[:, 1:] = np.eye(n)
+    d[:, :-1] = -np.eye(n)
+    return d
+
+
+def test_proposal_speed_fit_is_tuplan_garages_with_its_difference_matrix():
+    """PDM's batched tracker fits the proposals' speed with tuplan_garage's difference matrix (its second slice
+    assignment overwrites the +1s: the accelerations themselves are penalised): the fit equals the least squares
+    with that matrix, and differs from the devkit tracker's (true differences) on a braking proposal."""
+    from nutruck.control.config import controller_params
+    from nutruck.control.lqr import LQRParams, _banded, fit_profiles
+
+    np.testing.assert_array_equal(_banded(6, F64, "cpu", tuplan=True).numpy(), _tuplan_banded(6))
+    lqr = controller_params("lqr", LQRParams)
+    M, dt = 40, 0.1
+    t = np.arange(M + 1) * dt
+    s = 8.0 * t - 0.5 * 3.0 * t ** 2  # braking at 3 m/s^2 from 8 m/s along a heading of 0.3 rad
+    poses = np.stack([s * math.cos(0.3), s * math.sin(0.3), np.full_like(s, 0.3)], 1)
+    d = np.diff(poses[:, :2], axis=0).reshape(-1)
+    col = np.tile([math.cos(0.3), math.sin(0.3)], M)
+    A = np.repeat(col[:, None] * dt ** 2, M, axis=1)
+    A[:, 0] = col * dt
+    A[np.repeat(np.triu(np.ones((M, M), bool), 1), 2, axis=0)] = 0.0
+    R = np.concatenate([np.zeros((M - 2, 1)), _tuplan_banded(M - 2)], 1)
+    x = np.linalg.pinv(A.T @ A + lqr.jerk_penalty * R.T @ R) @ A.T @ d
+    want = x[0] + np.concatenate([[0.0], np.cumsum(x[1:] * dt)])
+    got, _ = fit_profiles(torch.as_tensor(poses)[None], lqr, tuplan=True)
+    np.testing.assert_allclose(got[0].numpy(), want, atol=1e-9)
+    devkit, _ = fit_profiles(torch.as_tensor(poses)[None], lqr)
+    assert float((devkit[0] - got[0]).abs().max()) > 1e-3
+
+
+def test_scenario_map_reads_the_maps_own_vertices():
+    """PDM's lanes are the map's own vertices (nuPlan's discrete paths), not the batch's fitted centrelines: on
+    the straight road the fitted lanes keep their 2 end points, the map's have 21 vertices, and the centreline,
+    the starting lane's and the route correction's nearest vertex are read on those."""
+    batch = _batch()
+    m = ScenarioMap(batch, 0)
+    for i in range(len(m.valid)):
+        if m.valid[i]:
+            np.testing.assert_array_equal(m.lines[i], batch.lane_centerline_source[0][i])
+    i = int(np.flatnonzero(m.valid)[0])
+    assert len(m.lines[i]) == 21 and int(batch.lane_point_valid[0, i].sum()) == 2
+    d, _ = m.nearest_vertex(i, m.lines[i][10] + [0.2, 0.0])
+    assert d == pytest.approx(0.2)
+
+
+def test_drivable_area_map_is_the_roadblocks_near_the_ego():
+    """tuplan_garage's drivable-area map: every lane of the roadblocks whose polygon meets the square of half side
+    map_radius around the ego centre; on the straight road (roadblocks of 100 m, lanes at y = 0 and 3.5) a box
+    crossing lane a's edges only (no vertex inside) takes a, and lane b of the same roadblock with it; a corner
+    beyond the map is off the drivable area."""
+    from nutruck.planning.pdm.scorer import ego_areas, lanes_near
+
+    batch = collate([straight_scenario("s")], dtype=F64)
+    got = lanes_near(batch, torch.tensor([[50.0, -8.0]], dtype=F64), 8.0)[0]
+    rb = batch.lane_roadblock[0]
+    assert got.tolist() == ((rb == 1) & batch.lane_valid[0]).tolist()
+    near = lanes_near(batch, torch.tensor([[0.0, 0.0]], dtype=F64), 50.0)
+    pts = torch.tensor([[120.0, 0.0], [20.0, 0.0]], dtype=F64)[None, :, None]  # (1, 2, 1, 2): beyond, within
+    corners = pts[..., None, :].expand(1, 2, 1, 4, 2)
+    _, off_all, _ = ego_areas(pts, corners, batch, batch.lane_on_route)
+    _, off_near, _ = ego_areas(pts, corners, batch, batch.lane_on_route, near)
+    assert off_all[0, :, 0].tolist() == [False, False] and off_near[0, :, 0].tolist() == [True, False]

@@ -30,7 +30,7 @@ from .config import PDMParams, load_params
 from .forecast import build_forecast
 from .proposals import Unroll
 from .route import Paths, ScenarioMap, centreline, dijkstra, offset_path, route_roadblocks, starting_lane, starting_lanes
-from .scorer import score
+from .scorer import lanes_near, score
 from .simulation import DET_CONTROLLERS, simulate, simulate_det
 
 
@@ -140,7 +140,7 @@ class PDMClosedPlanner(TrajectoryPlanner):
             states = simulate_det(centre, M, state0, obs, self._det_model, self.det_controller)
         else:
             states = simulate(un.poses[:, :, :M + 1], state0, model, self.lqr)
-        sc = score(states, fc, self.paths, batch, self.route_lanes, length, width, r)
+        sc = score(states, fc, self.paths, batch, self.route_lanes, length, width, r, lanes=lanes_near(batch, center, p.map_radius))
         best = sc.score.argmax(-1)  # (B,)
         bidx = torch.arange(B, device=rear.device)
         # the best proposal's unroll to 8 s
