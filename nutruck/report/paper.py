@@ -11,8 +11,9 @@ Tables (:data:`TABLES`): ``intro``, the paper's introductory table (the nuPlan c
 the DET with iLQR and with iLQR-S, all tracking the expert, non-reactive); ``main``, the paper's main table
 (Tab. "Closed-loop performance of existing planners"): the rule-based rows (IDM and PDM-Closed, each with iLQR and
 iLQR-S), the Plan-R1 rows (:data:`PLANR1_CHECKPOINT` with iLQR and iLQR-S) and the CaRL rows (the policies
-shipped in ``checkpoints/``, one per action pattern), in the three challenges.  A row whose planner is not registered (:data:`nutruck.planning.PLANNERS`) or whose checkpoint is not
-there is left out of the table with a note, not run.
+shipped in ``checkpoints/``, one per action pattern), in the three challenges.  A row whose planner is not
+registered (:data:`nutruck.planning.PLANNERS`) or whose checkpoint is not there is left out of the table with a
+note, not run.
 """
 
 from __future__ import annotations
