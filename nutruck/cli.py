@@ -243,7 +243,7 @@ def paper_tables_cmd(
     reassign_ego: int = typer.Option(1000, "--reassign-ego", min=0, help="Re-assigned scenarios per scene in the 'reassigned' set (0: no such set)."),
     batch_size: int = typer.Option(64, "--batch-size", min=1, help="Scenarios simulated together."),
     workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Run batches on N Ray workers."),
-    only: Optional[List[str]] = typer.Option(None, "--planner", help="Only the rows of these planners (repeatable: idm, pdm-closed, carl, expert)."),
+    only: Optional[List[str]] = typer.Option(None, "--planner", help="Only the rows of these planners (repeatable: idm, pdm-closed, planr1, carl, expert)."),
     sets: Optional[List[str]] = typer.Option(None, "--set", help="Only these scenario sets (repeatable: kept, reassigned)."),
 ) -> None:
     """The paper's tables on the shipped scenes (the DET filter's kept set) and on the ego-reassigned scenarios."""
