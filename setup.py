@@ -64,6 +64,7 @@ SOURCES = {  # each kernel family: its compile flags
     f"{PACKAGE}/planning/idm_kernel.c": IEEE,
     f"{PACKAGE}/features/raster_kernel.c": EXACT,
     f"{PACKAGE}/planning/pdm/pdm_kernels.c": EXACT,
+    f"{PACKAGE}/learning/reward_kernel.c": EXACT,
 }
 # built with -march=native unless NUTRUCK_PORTABLE=1: where it was measured to help (BENCHMARKS.md, "C kernels: build
 # flags"; the metrics kernels stay exact with it: -ffp-contract=off); not the IDM kernels (no measurable gain)

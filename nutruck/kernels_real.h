@@ -12,3 +12,4 @@ int KN(all_finite)(const REAL *p, int64_t n);
 #include "planning/idm_kernel.h"
 #include "planning/pdm/pdm_kernels.h"
 #include "vehicle/det_kernel.h"
+#include "learning/reward_kernel.h"

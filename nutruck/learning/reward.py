@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .. import _kernels
 from ..features.lanes import CurrentLane
 from ..features.route import project
 from ..geometry import box_corners, boxes_overlap, norm2, points_in_polygons_sparse, polygon_bounds
@@ -210,8 +211,30 @@ def _moving_collision(obs, corners: torch.Tensor, moving_speed: float, near: _Ne
     bi, ai = cand.nonzero(as_tuple=True)
     hit = torch.zeros(obs.batch_size, dtype=torch.bool, device=corners.device)
     if bi.numel():
-        ac = box_corners(obs.agent_xy[bi, ai], obs.agent_heading[bi, ai], obs.agent_size[bi, ai, 0], obs.agent_size[bi, ai, 1])
+        xy, heading, size = obs.agent_xy[bi, ai], obs.agent_heading[bi, ai], obs.agent_size[bi, ai, :2]
+        if _kernels.takes("reward_collision", corners, xy, heading, size, norm2="fused", finite=True):
+            return _box_hits(obs.batch_size, bi, corners, xy, heading, size, None, 0)
+        ac = box_corners(xy, heading, size[:, 0], size[:, 1])
         hit = torch.zeros(obs.batch_size, dtype=torch.long, device=corners.device).index_add_(0, bi, boxes_overlap(corners[bi], ac).long()) > 0
+    return hit
+
+
+def _box_hits(B: int, bi: torch.Tensor, corners: torch.Tensor, xy: torch.Tensor, heading: torch.Tensor, size: torch.Tensor,
+              shift: torch.Tensor | None, steps: int) -> torch.Tensor:
+    """``(B,)`` the C kernel ``rw_boxes`` (``nutruck/learning/reward_kernel.c``) on the listed pairs: row ``bi``
+    ``(M,)`` (ego ``corners`` ``(B, 4, 2)``) against the box at ``xy`` ``(M, 2)``, ``heading`` ``(M,)`` (rad),
+    length / width ``size`` ``(M, 2)`` (m): whether they overlap (``steps`` 0) or overlap with the box moved by
+    ``(j + 1) * shift`` ``(M, 2)`` (m) for some ``j < steps``.  The headings' cos / sin are torch's, as
+    :func:`~nutruck.geometry.box_corners` computes them."""
+    hit = torch.zeros(B, dtype=torch.bool)
+    ang = heading.unsqueeze(-1)  # as box_corners rotates
+    cs, sn = torch.cos(ang).contiguous(), torch.sin(ang).contiguous()
+    corners, xy, size = corners.contiguous(), xy.contiguous(), size.contiguous()
+    shift = shift.contiguous() if shift is not None else None
+    bi = bi.contiguous()
+    _kernels.variant("rw_boxes", corners.dtype)(bi.numel(), _kernels.ptr(bi), _kernels.ptr(corners), _kernels.ptr(xy),
+                                                _kernels.ptr(cs), _kernels.ptr(sn), _kernels.ptr(size), _kernels.ptr(shift),
+                                                steps, _kernels.ptr(hit))
     return hit
 
 
@@ -260,8 +283,12 @@ def _ttc_fails(obs, corners: torch.Tensor, c: RewardConfig, near: _Nearby | None
     bi, ai = cand.nonzero(as_tuple=True)
     fail = torch.zeros(B, dtype=torch.bool, device=corners.device)
     if bi.numel():
-        ac = box_corners(obs.agent_xy[bi, ai], obs.agent_heading[bi, ai], obs.agent_size[bi, ai, 0], obs.agent_size[bi, ai, 1])
+        xy, heading, size = obs.agent_xy[bi, ai], obs.agent_heading[bi, ai], obs.agent_size[bi, ai, :2]
         shift = (a_v[bi, ai] - ego_v[bi]) * c.ttc_step
+        if _kernels.takes("reward_ttc", corners, xy, heading, size, shift, norm2="fused", finite=True,
+                         when=c.ttc_horizon_steps > 0):
+            return _box_hits(B, bi, corners, xy, heading, size, shift, c.ttc_horizon_steps)
+        ac = box_corners(xy, heading, size[:, 0], size[:, 1])
         first = first_overlap_step(corners[bi], ac, shift, c.ttc_horizon_steps)
         fail = torch.zeros(B, dtype=torch.long, device=corners.device).index_add_(0, bi, (first < c.ttc_horizon_steps).long()) > 0
     return fail
