@@ -3,7 +3,7 @@ split of rows over threads and the probe of how torch computes 2-vector norms.
 
 Each kernel family is a C file next to the torch code it transcribes (``nutruck/pip_kernel.c`` by
 :mod:`nutruck.geometry`, ``metrics/box_kernels.c``, ``metrics/lane_kernels.c``, ``agents/idm_kernels.c``,
-``vehicle/det_kernel.c``), declared once in ``nutruck/kernels.h`` and built at install into the cffi module
+``vehicle/det_kernel.c``, ``learning/reward_kernel.c``, ...), declared once in ``nutruck/kernels.h`` and built at install into the cffi module
 ``nutruck._clib`` (``setup.py`` says how and why); its Python wrapper (``_pip_kernel.py``, ``_box_kernels.py``, ...)
 lays the tensors out and calls it.  Nothing is compiled at run time.
 
