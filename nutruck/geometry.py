@@ -337,6 +337,32 @@ def point_segment_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) ->
     return torch.linalg.norm(p - (a + t[..., None] * d), dim=-1)
 
 
+def box_segment_distance(o_xy: torch.Tensor, o_h: torch.Tensor, o_len: torch.Tensor, o_wid: torch.Tensor,
+                         a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Distance between boxes ``(B, C)`` (centre ``(B, C, 2)``, heading, length, width) and segments ``a``-``b``
+    ``(B, J, 2)`` of the same scenario: ``(B, C, J)``, 0 where they meet.  In each box's frame: the segment's
+    end points against the rectangle, the rectangle's corners against the segment, and a separating-axis test."""
+    c, s = torch.cos(o_h)[..., None], torch.sin(o_h)[..., None]
+    def local(p):
+        r = p[:, None] - o_xy[:, :, None]
+        return r[..., 0] * c + r[..., 1] * s, -r[..., 0] * s + r[..., 1] * c  # (B, C, J)
+    px, py = local(a)
+    qx, qy = local(b)
+    hl, hw = (0.5 * o_len)[..., None], (0.5 * o_wid)[..., None]
+    def to_rect(x, y):
+        return torch.hypot((x.abs() - hl).clamp_min(0.0), (y.abs() - hw).clamp_min(0.0))
+    d = torch.minimum(to_rect(px, py), to_rect(qx, qy))
+    dx, dy = qx - px, qy - py
+    dd = (dx * dx + dy * dy).clamp_min(1e-18)
+    for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        cx, cy = sx * hl, sy * hw
+        t = (((cx - px) * dx + (cy - py) * dy) / dd).clamp(0.0, 1.0)
+        d = torch.minimum(d, torch.hypot(px + t * dx - cx, py + t * dy - cy))
+    meet = ((torch.minimum(px, qx) <= hl) & (torch.maximum(px, qx) >= -hl) & (torch.minimum(py, qy) <= hw)
+            & (torch.maximum(py, qy) >= -hw) & ((px * -dy + py * dx).abs() <= hl * dy.abs() + hw * dx.abs()))
+    return torch.where(meet, torch.zeros_like(d), d)
+
+
 def polygons_distance(corners_a: torch.Tensor, corners_b: torch.Tensor, valid_b: torch.Tensor | None = None,
                       overlap: torch.Tensor | None = None) -> torch.Tensor:
     """Distance ``(...)`` between polygons ``(..., Na, 2)`` and ``(..., Nb, 2)`` (broadcast; ``valid_b``

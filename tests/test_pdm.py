@@ -439,3 +439,45 @@ def test_drivable_area_map_is_the_roadblocks_near_the_ego():
     _, off_all, _ = ego_areas(pts, corners, batch, batch.lane_on_route)
     _, off_near, _ = ego_areas(pts, corners, batch, batch.lane_on_route, near)
     assert off_all[0, :, 0].tolist() == [False, False] and off_near[0, :, 0].tolist() == [True, False]
+
+
+def test_corridor_test_is_shapelys_square_capped_buffer_on_the_shipped_scenes():
+    """The leading-agent search's corridor test (proposals.Unroll._box_corridor_all) against tuplan_garage's rule:
+    the path's substring from the start progress to ``s1`` buffered by half the ego width with square caps, an
+    object counting where its box intersects it; only boxes within 5 mm of the buffer's boundary may differ
+    (shapely's round joins are polygons)."""
+    import shapely
+    from shapely.ops import substring
+
+    from nutruck.scenario.io import load_scenarios
+
+    scenes = load_scenarios()
+    for s in scenes:
+        s.sim_num_steps = min(s.sim_num_steps, 2)
+    batch = collate(scenes)
+    planner = PLANNERS["pdm-closed"]()
+    simulate(batch, planner, build_controller("ilqr"), challenge="reactive", vehicle="det")
+    un = planner.last["unroll"]
+    inside, _ = un._box_corridor_all()
+    fc, paths = un.fc, un.paths
+    hits = checked = near = 0
+    for b in range(un.B):
+        for k in range(un.K):
+            v = paths.valid[b, k]
+            xy = paths.xyh[b, k, v, :2].numpy()
+            cum = paths.cum[b, k, v].numpy()
+            line = shapely.LineString(xy)
+            s0, s1 = float(un.s0[b, k]) - cum[0], float(un.s1[b, k]) - cum[0]
+            corr = substring(line, s0, s1).buffer(float(un.half[b, 0]), cap_style="square")
+            for o in torch.nonzero(fc.valid[b]).flatten().tolist():
+                for t in (0, fc.center.shape[2] - 1):
+                    poly = shapely.Polygon(fc.corners[b, o, t].numpy())
+                    want = corr.intersects(poly)
+                    got = bool(inside[b, k, o, t])
+                    checked += 1
+                    hits += want
+                    if got != want:
+                        assert corr.boundary.distance(poly) < 5e-3, (b, k, o, t, want)
+                        near += 1
+    assert hits > 50 and checked > hits
+    assert near <= max(1, hits // 100)

@@ -17,18 +17,22 @@ with the rear axle's longitudinal speed; for t = 1 .. T:
 * one IDM step of 0.1 s (exponent 10, acceleration clipped to ``[-decel_max, accel_max]``, no v >= 0 clamp);
 * the pose: the path interpolated at the new progress (rear axle).
 
-Corridor test (a reading of shapely's buffer on the batch): the object box in the frame of the path segment
-nearest its centre, its half extents there against the corridor's half width and the progress interval;
+Corridor test (shapely's square-capped buffer, exactly): an object box meets the corridor where its distance to a
+segment of the path's sub-linestring (clipped to the progress interval) is at most the half width (the union of
+those is the buffer with exact round joins; shapely's are 16-gons per quarter circle, inside them by at most
+0.12 % of the half width) or it overlaps one of the two square caps (half width deep, full width across);
 red-light polygons meet it where a vertex lies within the half width inside the interval or a path vertex of
 the interval lies inside them.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ... import _kernels
-from ...geometry import box_corners, boxes_overlap, points_in_polygons, polygons_distance, unit
+from ...geometry import box_corners, box_segment_distance, boxes_overlap, point_segment_distance, points_in_polygons, polygons_distance, unit
 from . import _pdm_kernels
 from .forecast import Forecast
 from .route import Paths, project_polyline
@@ -117,12 +121,13 @@ class Unroll:
         inside, s = self._corr
         return inside[..., sample], s[..., sample]
 
-    def _box_corridor_all(self, margin: float = 20.0, chunk: int = 16384) -> tuple[torch.Tensor, torch.Tensor]:
+    def _box_corridor_all(self, margin: float = 20.0, chunk: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, K, O, S)`` for every occupancy sample at once: each object centre projected on the window of its
         path around the corridor (``margin`` m either side), only where it lies in the window's bounding box
-        grown by the half width and the object's half diagonal (elsewhere it cannot meet the corridor).  On the CPU a
-        C kernel lists and projects those entries (:mod:`._pdm_kernels`; it also drops the centres far from every
-        chunk of 8 segments), torch tests them."""
+        grown by the object's half diagonal and sqrt(2) x the half width (the farthest a cap corner lies from
+        the path); elsewhere it cannot meet the corridor.  On the CPU a C kernel lists and projects those entries
+        (:mod:`._pdm_kernels`; it also drops the centres far from every chunk of 8 segments), torch tests them
+        (:meth:`_corridor_meets`)."""
         fc = self.fc
         B, K = self.B, self.K
         O, S = fc.center.shape[1], fc.center.shape[2]
@@ -132,18 +137,21 @@ class Unroll:
         if O == 0:
             return inside, s_out
         xy, cum, valid = self.paths.window(self.s0 - margin, self.s1 + margin)  # (B, K, W, ...)
+        line = self._sub_line(xy, cum, valid)
         big = torch.full_like(xy[..., 0], torch.inf)
         lo = torch.stack([torch.where(valid, xy[..., 0], big).amin(-1), torch.where(valid, xy[..., 1], big).amin(-1)], -1)
         hi = torch.stack([torch.where(valid, xy[..., 0], -big).amax(-1), torch.where(valid, xy[..., 1], -big).amax(-1)], -1)
-        grow = self.half[..., None] + self.obj_r[:, None]  # (B, 1, O)
+        grow = math.sqrt(2.0) * self.half[..., None] + self.obj_r[:, None]  # (B, 1, O)
         # objects that stay put (static, or at zero speed): their sample 0 stands for every sample
         still = (fc.center[:, :, -1] == fc.center[:, :, 0]).all(-1)  # (B, O)
         if _kernels.takes("pdm_corridor", xy, cum, lo, hi, grow, fc.center):
-            flat, sc, d, sdx, sdy = _pdm_kernels.corridor(xy, cum, valid, lo, hi, grow, fc.center, fc.valid, still)
+            flat, sc, _, _, _ = _pdm_kernels.corridor(xy, cum, valid, lo, hi, grow, fc.center, fc.valid, still)
             self.stats = (flat.numel(), xy.shape[2])
-            bk, o = flat // S // O, flat // S % O
+            bk, o, t = flat // S // O, flat // S % O, flat % S
             b, k = bk // K, bk % K
-            inside.view(-1)[flat] = self._corridor_ok(b, k, o, sc, d, torch.atan2(sdy, sdx))
+            for i in range(0, flat.numel(), chunk):
+                sl = slice(i, i + chunk)
+                inside.view(-1)[flat[sl]] = self._corridor_meets(line, b[sl], k[sl], o[sl], t[sl])
             s_out.view(-1)[flat] = sc
         else:
             c = fc.center[:, None]  # (B, 1, O, S, 2)
@@ -155,26 +163,56 @@ class Unroll:
             for i in range(0, b.numel(), chunk):
                 bi, ki, oi, ti = b[i:i + chunk], k[i:i + chunk], o[i:i + chunk], t[i:i + chunk]
                 pr = project_polyline(xy[bi, ki], cum[bi, ki], valid[bi, ki], fc.center[bi, oi, ti][:, None])
-                sc, d, hs = pr["arc"][:, 0], pr["lateral"][:, 0], pr["heading"][:, 0]
-                inside[bi, ki, oi, ti] = self._corridor_ok(bi, ki, oi, sc, d, hs)
-                s_out[bi, ki, oi, ti] = sc
+                inside[bi, ki, oi, ti] = self._corridor_meets(line, bi, ki, oi, ti)
+                s_out[bi, ki, oi, ti] = pr["arc"][:, 0]
         st = still[:, None, :, None]
         inside = torch.where(st, inside[..., :1], inside)
         s_out = torch.where(st, s_out[..., :1], s_out)
         return inside, s_out
 
-    def _corridor_ok(self, b: torch.Tensor, k: torch.Tensor, o: torch.Tensor, s: torch.Tensor, d: torch.Tensor,
-                     hs: torch.Tensor) -> torch.Tensor:
-        """Whether object ``o`` ``(n,)`` of scenario ``b`` meets path ``k``'s corridor, from its centre's projection
-        (arc length ``s``, lateral ``d``, the nearest segment's heading ``hs``): its box's half extents along and
-        across that segment against the half width and the progress interval."""
+    def _sub_line(self, xy: torch.Tensor, cum: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The corridor's axis, each path's sub-linestring from ``s0`` to ``s1`` (clipped at the path's end), from
+        the path windows ``xy`` ``(B, K, W, 2)``, ``cum``, ``valid`` ``(B, K, W)``: its segments ``a``, ``b``
+        ``(B, K, W - 1, 2)`` (the window's segments clipped to the interval) and their validity, and the two
+        square caps' corners ``(B, K, 2, 4, 2)`` (the half width deep beyond each end, along its segment, the
+        full width across) with their validity ``(B, K)`` (False: no segment in the interval)."""
+        s0, s1, half = self.s0[..., None], self.s1[..., None], self.half
+        c0, c1 = cum[..., :-1], cum[..., 1:]
+        a, d = xy[..., :-1, :], xy[..., 1:, :] - xy[..., :-1, :]
+        span = c1 - c0
+        ok = valid[..., :-1] & valid[..., 1:] & (span > 0) & (c1 >= s0) & (c0 <= s1)  # (B, K, W - 1)
+        span = torch.where(span > 0, span, torch.ones_like(span))
+        ta, tb = ((s0 - c0) / span).clamp(0, 1), ((s1 - c0) / span).clamp(0, 1)
+        pa, pb = a + ta[..., None] * d, a + tb[..., None] * d
+        first = ok.int().argmax(-1, keepdim=True)  # (B, K, 1): the first and the last segment in the interval
+        last = ok.shape[-1] - 1 - ok.flip(-1).int().argmax(-1, keepdim=True)
+        take = lambda v, j: v.gather(-2, j[..., None].expand(*j.shape, 2))[..., 0, :]  # noqa: E731
+        end = torch.stack([take(pa, first), take(pb, last)], -2)  # (B, K, 2, 2)
+        u = torch.stack([take(d, first), -take(d, last)], -2)  # pointing back into the line
+        heading = torch.atan2(u[..., 1], u[..., 0])
+        h2 = half[..., None].expand_as(heading)
+        caps = box_corners(end - h2[..., None] / 2 * unit(heading), heading, h2, 2 * h2)  # (B, K, 2, 4, 2)
+        return pa, pb, ok, caps, ok.any(-1)
+
+    def _corridor_meets(self, line: tuple[torch.Tensor, ...], b: torch.Tensor, k: torch.Tensor, o: torch.Tensor,
+                        t: torch.Tensor) -> torch.Tensor:
+        """Whether object ``o`` ``(n,)`` of scenario ``b`` at sample ``t`` meets path ``k``'s corridor (shapely's
+        square-capped buffer of the sub-linestring ``line`` of :meth:`_sub_line` by the half width): its box within
+        the half width of a segment (exact distances: the round joins), or overlapping a cap."""
         fc = self.fc
-        rel = fc.heading[b, o] - hs
-        cs, sn = torch.cos(rel).abs(), torch.sin(rel).abs()
-        L, W = fc.length[b, o], fc.width[b, o]
-        ext_s, ext_d = cs * L / 2 + sn * W / 2, sn * L / 2 + cs * W / 2
+        pa, pb, ok, caps, any_ok = line
         half = self.half[b, 0]
-        return (d.abs() <= half + ext_d) & (s + ext_s >= self.s0[b, k] - half) & (s - ext_s <= self.s1[b, k] + half)
+        c, r = fc.center[b, o, t], self.obj_r[b, o]
+        # the segments the centre is near enough for the box to be within the half width (a conservative bound)
+        near = ok[b, k] & (point_segment_distance(c[:, None], pa[b, k], pb[b, k]) <= (half + r)[:, None] * (1 + 1e-9) + 1e-9)
+        e, j = near.nonzero(as_tuple=True)
+        be, oe = b[e], o[e]
+        dist = box_segment_distance(c[e][:, None], fc.heading[be, oe][:, None], fc.length[be, oe][:, None],
+                                    fc.width[be, oe][:, None], pa[be, k[e], j][:, None], pb[be, k[e], j][:, None])[:, 0, 0]
+        meets = torch.zeros_like(b, dtype=torch.bool)
+        meets[e[dist <= half[e]]] = True
+        cap = boxes_overlap(fc.corners[b, o, t][:, None], caps[b, k]).any(-1) & any_ok[b, k]
+        return meets | cap
 
     def _red_progress(self) -> torch.Tensor:
         fc = self.fc
