@@ -30,13 +30,13 @@ import pdm_side  # noqa: E402
 
 TOL_SCORE = 1e-3
 # measured 2026-12-17 (docs/parity.md, "PDM-Closed"), all eight nuScenes scenes: six equal at every sample (within
-# 0.4 mm) and every step; scene-0061 and scene-0757 part at steps 11 and 22 (the corridor test's reading on a curve:
-# an agent 7 mm / 0.41 m outside tuplan_garage's buffered corridor counts as a leader in nuTruck), within 0.05 m for
-# their first 56 and 30 samples
+# 0.4 mm) and every step; scene-0061 within 3e-6 m at every sample, choosing alike up to step 98 (there proposals 5-9
+# tie: equal trajectories and scores, the argmax decided by rounding); scene-0757 alike up to step 50 and within
+# 0.05 m for its first 69 samples (the exact corridor test made both follow tuplan_garage's leaders)
 EQUAL = ("scenarionet_scene-0103", "scenarionet_scene-0553", "scenarionet_scene-0655", "scenarionet_scene-0796",
          "scenarionet_scene-0916", "scenarionet_scene-1077")
-CLOSE_SAMPLES = {**{n: 150 for n in EQUAL}, "scenarionet_scene-0061": 55, "scenarionet_scene-0757": 29}
-SAME_CHOICES = {**{n: 150 for n in EQUAL}, "scenarionet_scene-0061": 11, "scenarionet_scene-0757": 22}
+CLOSE_SAMPLES = {**{n: 150 for n in EQUAL}, "scenarionet_scene-0061": 150, "scenarionet_scene-0757": 68}
+SAME_CHOICES = {**{n: 150 for n in EQUAL}, "scenarionet_scene-0061": 98, "scenarionet_scene-0757": 50}
 FIRST_SCORES = 1e-5  # the first step's 15 scores (stored to 1e-6)
 
 pytestmark = pytest.mark.skipif(not DEVKIT.exists(), reason="no stored tuplan_garage run")

@@ -10,7 +10,7 @@ typedef struct {
   const REAL *wxy, *wcum;        /* (B, K, W, 2), (B, K, W): the path windows */
   const uint8_t *wvalid;         /* (B, K, W) */
   const REAL *lo, *hi;           /* (B, K, 2): the windows' bounding boxes */
-  const REAL *grow;              /* (B, K, O): half width + the object's half diagonal */
+  const REAL *grow;              /* (B, K, O): sqrt(2) x half width + the object's half diagonal */
   const REAL *center;            /* (B, O, S, 2) forecast centres */
   const uint8_t *valid, *still;  /* (B, O) */
 } KN(pdm_corridor_args);
