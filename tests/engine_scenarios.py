@@ -124,3 +124,21 @@ def turn_scenario(sid: str = "turn", speed: float = 12.0, radius: float = 30.0, 
     s.ego.vx = speed * np.cos(h) - w * d * np.sin(h)
     s.ego.vy = speed * np.sin(h) + w * d * np.cos(h)
     return s
+
+
+def pdm_on_shipped_scenes(steps: int):
+    """PDM-Closed (iLQR, the DET, reactive) after ``steps`` closed-loop steps on the shipped scenes: the planner
+    (``planner.last`` holds its last plan's forecast, unroll and simulated states) and the batch."""
+    from nutruck.control import build_controller
+    from nutruck.planning import PLANNERS
+    from nutruck.scenario.batch import collate
+    from nutruck.scenario.io import load_scenarios
+    from nutruck.sim.engine import simulate
+
+    scenes = load_scenarios()
+    for s in scenes:
+        s.sim_num_steps = min(s.sim_num_steps, steps)
+    batch = collate(scenes)
+    planner = PLANNERS["pdm-closed"]()
+    simulate(batch, planner, build_controller("ilqr"), challenge="reactive", vehicle="det")
+    return planner, batch

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from engine_scenarios import straight_scenario
+from engine_scenarios import pdm_on_shipped_scenes, straight_scenario
 
 from nutruck.control import build_controller
 from nutruck.geometry import box_corners
@@ -449,14 +449,7 @@ def test_corridor_test_is_shapelys_square_capped_buffer_on_the_shipped_scenes():
     import shapely
     from shapely.ops import substring
 
-    from nutruck.scenario.io import load_scenarios
-
-    scenes = load_scenarios()
-    for s in scenes:
-        s.sim_num_steps = min(s.sim_num_steps, 2)
-    batch = collate(scenes)
-    planner = PLANNERS["pdm-closed"]()
-    simulate(batch, planner, build_controller("ilqr"), challenge="reactive", vehicle="det")
+    planner, batch = pdm_on_shipped_scenes(2)
     un = planner.last["unroll"]
     inside, _ = un._box_corridor_all()
     fc, paths = un.fc, un.paths

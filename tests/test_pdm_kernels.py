@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from engine_scenarios import pdm_on_shipped_scenes
 
 from nutruck import _kernels
 from nutruck.control import build_controller
@@ -23,12 +24,7 @@ pytestmark = pytest.mark.skipif(_kernels.library() is None, reason="the C kernel
 @pytest.fixture(scope="module")
 def last():
     """PDM-Closed's last plan after 3 closed-loop steps on the shipped scenes (forecast, unroll, simulated states)."""
-    scenes = load_scenarios()
-    for s in scenes:
-        s.sim_num_steps = min(s.sim_num_steps, 3)
-    batch = collate(scenes)
-    planner = PLANNERS["pdm-closed"]()
-    simulate(batch, planner, build_controller("ilqr"), challenge="reactive", vehicle="det")
+    planner, batch = pdm_on_shipped_scenes(3)
     return planner.last, batch
 
 
