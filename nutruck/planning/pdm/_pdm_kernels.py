@@ -30,8 +30,8 @@ def corridor(xy: torch.Tensor, cum: torch.Tensor, valid: torch.Tensor, lo: torch
     """The corridor test's projections: windows ``xy`` ``(B, K, W, 2)``, ``cum``, ``valid`` ``(B, K, W)``, their
     boxes ``lo``, ``hi`` ``(B, K, 2)``, ``grow`` ``(B, K, O)`` (or broadcast to it), forecast centres ``(B, O, S, 2)``, ``obj_valid``,
     ``still`` ``(B, O)``.  Returns the flat indices into ``(B, K, O, S)`` of the entries projected (those in their
-    grown window box, valid, at sample 0 where still, and near the path) and their ``arc``, ``lateral`` and the
-    nearest segment's ``dx``, ``dy`` ``(n,)`` (as :func:`.route.project_polyline`)."""
+    grown window box, valid, at sample 0 where still, and near the path) and their ``arc`` ``(n,)`` (as
+    :func:`.route.project_polyline`)."""
     B, K, W = cum.shape
     O, S = center.shape[1], center.shape[2]
     dt = xy.dtype
@@ -44,10 +44,10 @@ def corridor(xy: torch.Tensor, cum: torch.Tensor, valid: torch.Tensor, lo: torch
     cap = max(1024, B * K * O * 4)
     while True:
         idx = torch.empty(cap, dtype=torch.long)
-        out = [torch.empty(cap, dtype=dt) for _ in range(4)]
-        n = fn(args, 0, B, cap, ptr(idx), *(ptr(t) for t in out))
+        arc = torch.empty(cap, dtype=dt)
+        n = fn(args, 0, B, cap, ptr(idx), ptr(arc))
         if n <= cap:
-            return (idx[:n], *(t[:n] for t in out))
+            return idx[:n], arc[:n]
         cap = n
 
 

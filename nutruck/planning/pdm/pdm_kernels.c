@@ -57,7 +57,7 @@ static inline REAL KN(pdm_segment_d2)(REAL qx, REAL qy, REAL ax, REAL ay, REAL b
 
 
 int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *a, int64_t b0, int64_t b1, int64_t cap, int64_t *idx,
-                         REAL *arc, REAL *lateral, REAL *sdx, REAL *sdy) {
+                         REAL *arc) {
   const long K = a->K, W = a->W, O = a->O, S = a->S;
   const long nch = W > 1 ? (W - 2) / PDM_CHUNK + 1 : 0;
   REAL *box = (REAL *)malloc(sizeof(REAL) * 5 * (size_t)(nch + 1)), *lb = box + 4 * (nch + 1);
@@ -124,15 +124,8 @@ int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *a, int64_t b0, int64_t b1,
             }
           }
           if (n < cap) {
-            const REAL ax = xy[2 * kk], ay = xy[2 * kk + 1];
-            const REAL dx = xy[2 * kk + 2] - ax, dy = xy[2 * kk + 3] - ay;
-            const REAL rx = cx - ax, ry = cy - ay;
-            const REAL dist = MATH(sqrt)(best);
             idx[n] = (bk * O + o) * S + s;
             arc[n] = cum[kk] + bt * (cum[kk + 1] - cum[kk]);
-            lateral[n] = dx * ry - dy * rx >= 0 ? dist : -dist;
-            sdx[n] = dx;
-            sdy[n] = dy;
           }
           n++;
         }

@@ -4,7 +4,7 @@
 /* the corridor test of the leading-agent search (proposals.Unroll._box_corridor_all), pass 1: every (b, k, o, s) of
    rows [b0, b1) whose object centre lies in its path window's bounding box grown by grow, valid, at s = 0 or not
    still, projected on the window (route.project_polyline); up to cap of them listed: the flat index into
-   (B, K, O, S), the arc length, the signed lateral offset and the nearest segment's direction; returns how many */
+   (B, K, O, S) and the arc length; returns how many */
 typedef struct {
   int64_t K, W, O, S;
   const REAL *wxy, *wcum;        /* (B, K, W, 2), (B, K, W): the path windows */
@@ -16,7 +16,7 @@ typedef struct {
 } KN(pdm_corridor_args);
 
 int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *args, int64_t b0, int64_t b1, int64_t cap, int64_t *idx,
-                         REAL *arc, REAL *lateral, REAL *sdx, REAL *sdy);
+                         REAL *arc);
 
 /* the scorer's box pairs (scorer._pairs and the first overlapping slot per (b, n, o)): slot j of proposal n is its
    state slot_t[j] moved by ud * shift[j] (ud NULL: not moved) against object o at forecast sample slot_s[j];

@@ -145,7 +145,7 @@ class Unroll:
         # objects that stay put (static, or at zero speed): their sample 0 stands for every sample
         still = (fc.center[:, :, -1] == fc.center[:, :, 0]).all(-1)  # (B, O)
         if _kernels.takes("pdm_corridor", xy, cum, lo, hi, grow, fc.center):
-            flat, sc, _, _, _ = _pdm_kernels.corridor(xy, cum, valid, lo, hi, grow, fc.center, fc.valid, still)
+            flat, sc = _pdm_kernels.corridor(xy, cum, valid, lo, hi, grow, fc.center, fc.valid, still)
             self.stats = (flat.numel(), xy.shape[2])
             bk, o, t = flat // S // O, flat // S % O, flat % S
             b, k = bk // K, bk % K
