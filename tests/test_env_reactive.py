@@ -135,4 +135,41 @@ def test_the_reactive_observation_after_restarts_is_built_afresh(scenes):
         fresh = env._observe()  # every slot gathered and computed anew
         for name in obs:  # (the restarted rows' current lane is computed on those rows alone: its angles within an ulp)
             torch.testing.assert_close(obs[name], fresh[name], rtol=0, atol=1e-6)
-    assert restarts >= 3 and not env.resumes_episodes
+    assert restarts >= 3
+
+
+def test_a_reactive_environment_resumes_bit_for_bit(scenes):
+    """state_dict after restarts (IDM agents of restarted rows merged into the flat list), saved and loaded into a
+    new environment: both step on with the same observations, rewards and agents' samples, bit for bit."""
+    import io
+
+    def make():
+        return TruckEnv(scenes, num_envs=12, challenge="reactive", seed=3)
+
+    env = make()
+    env.reset()
+    g = torch.Generator().manual_seed(4)
+    actions = [torch.rand(12, 2, generator=g) * 1.2 - 0.2 for _ in range(40)]
+    restarts = 0
+    for a in actions[:20]:
+        _, _, term, trunc, _ = env.step(a)
+        restarts += int((term | trunc).sum())
+    assert restarts >= 2 and env.sim.idm.n > 0
+    buf = io.BytesIO()
+    torch.save(env.state_dict(), buf)
+    buf.seek(0)
+    other = make()
+    other.load_state_dict(torch.load(buf, weights_only=False))
+    moved = 0
+    for a in actions[20:]:
+        s0 = env.sim.idm.s.clone()
+        one, two = env.step(a), other.step(a)
+        for name in one[0]:
+            assert torch.equal(one[0][name], two[0][name]), name
+        for x, y in zip(one[1:4], two[1:4]):
+            assert torch.equal(x, y)
+        for name in ("xy", "valid"):
+            assert torch.equal(env.sim._tracks_tm[name], other.sim._tracks_tm[name]), name
+        if s0.shape == env.sim.idm.s.shape:
+            moved += int((env.sim.idm.s != s0).sum())
+    assert moved > 0  # the agents drove on

@@ -481,6 +481,43 @@ class IDMAgents:
         self._set_pairs(pa, po)
         self._posed = (None, None, None)  # the poses are recomputed from s at the next step
 
+    _TRACK_WRITES = ("xy", "heading", "vel", "size", "valid")  # the track fields :meth:`_write` sets
+
+    def state_dict(self) -> dict:
+        """Everything :meth:`step` reads that the build of the same windows would not give back: every agent's
+        fields, path, lanes and (agent, object) pairs, the open-loop objects, and the samples the agents have
+        written into the tracks over the window (``(n, J - K, ...)``, the agents' slots only: every other slot of
+        the window is an open-loop object's, from the log, or cleared).  A run resumed with
+        :meth:`load_state_dict` steps on bit for bit, restarted rows included (their agents' order and paths are
+        kept, not rebuilt)."""
+        names = (*self._AGENT_FIELDS, *self._PATH_FIELDS, *self._LANE_FIELDS, "ol_b", "ol_slot", "open_loop", "pair_agent",
+                 "pair_obj")
+        d = {name: getattr(self, name).clone() for name in names}
+        d["n"], d["M"], d["A"] = self.n, self.M, self.A
+        tr, K = self.tracks, self.K
+        d["tracks"] = {name: getattr(tr, name)[self.b, self.slot, K:].clone() for name in self._TRACK_WRITES}
+        return d
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict`'s agents over the tracks of the same windows (the tracks as the build left
+        them: the log's history, the open-loop objects over the window; :attr:`mirror` is refreshed too)."""
+        if state["A"] != self.A or state["tracks"]["xy"].shape[1] != self.tracks.xy.shape[2] - self.K:
+            raise ValueError("IDM agents' state of a batch padded differently")
+        dev = self.tracks.xy.device
+        for name, value in state.items():
+            if isinstance(value, torch.Tensor):
+                setattr(self, name, value.to(dev).clone())
+        self.n, self.M = int(state["n"]), int(state["M"])
+        self._set_pairs(self.pair_agent, self.pair_obj)
+        self._posed = (None, None, None)  # recomputed from s at the next step, as after replace_rows
+        self._keep_open_loop_only()
+        tr, K = self.tracks, self.K
+        for name, value in state["tracks"].items():
+            getattr(tr, name)[self.b, self.slot, K:] = value.to(dev)
+        if self.mirror is not None:
+            for name, buf in self.mirror.items():
+                buf.copy_(getattr(tr, name).movedim(2, 1))
+
     # ----- geometry on the path ------------------------------------------------------------------------------
     def _index(self, s):
         i = (s / self.p.path_spacing).floor().long().clamp(0, self.M - 2)

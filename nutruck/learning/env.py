@@ -235,9 +235,9 @@ class TruckEnv:
     # ----- resume --------------------------------------------------------------------------------------------
     @property
     def resumes_episodes(self) -> bool:
-        """:meth:`load_state_dict` restores every running episode exactly (the trainer then continues bit for bit);
-        not in the reactive challenge, whose IDM agents' state is not saved (the episodes then restart)."""
-        return self.challenge != "reactive"
+        """:meth:`load_state_dict` restores every running episode exactly (the trainer then continues bit for bit),
+        in every challenge (reactive: the IDM agents' state with them)."""
+        return True
 
     _ENV_STATE = ("scene", "start", "last_action", "prev_steer", "episode_return", "episode_length")
     _REWARD_STATE = ("rc", "ttc_failed", "comfort_bad")
@@ -245,7 +245,8 @@ class TruckEnv:
     def state_dict(self) -> dict:
         """The sampler's state and, after :meth:`reset`, every slot's episode: its window (scene, start, steps) and
         the simulation's, the reward's and the environment's per-slot state (the windows' log samples are not
-        stored: :meth:`load_state_dict` cuts them from the pool again).  Reactive: the sampler's state only."""
+        stored: :meth:`load_state_dict` cuts them from the pool again); reactive, the IDM agents' state too
+        (:meth:`~nutruck.agents.idm.IDMAgents.state_dict`: their paths and the samples they wrote)."""
         d = {"sampler": self.sampler.generator.get_state()}
         if self.sim is not None and self.resumes_episodes:
             sim = self.sim
@@ -253,6 +254,8 @@ class TruckEnv:
             d["sim_meta"] = {"k": sim.k, "lockstep": sim._lockstep, "failure": list(sim.failure)}
             d["reward"] = {name: getattr(self.reward, name).clone() for name in self._REWARD_STATE}
             d["env"] = {name: getattr(self, name).clone() for name in self._ENV_STATE}
+            if sim.idm is not None:
+                d["idm"] = sim.idm.state_dict()
         return d
 
     def load_state_dict(self, state: dict) -> None:
@@ -271,6 +274,8 @@ class TruckEnv:
             setattr(self.reward, name, value.to(dev).clone())
         for name, value in env.items():
             setattr(self, name, value.to(dev).clone())
+        if sim.idm is not None:
+            sim.idm.load_state_dict(state["idm"])
 
 
 def expanded(pattern: str, action: torch.Tensor, params: DETParams) -> torch.Tensor:
