@@ -467,6 +467,8 @@ def train_planr1_cmd(
     controller: str = typer.Option("ilqr", "--controller", help="rl: the tracking controller in the loop (ilqr | ilqr-s | pure-pursuit)."),
     challenge: str = typer.Option("nonreactive", "--challenge", help="rl: static | nonreactive | reactive."),
     rollover: bool = typer.Option(False, "--rollover", help="rl: multiply the reward by a no-rollover factor from the truck's LTR (off: the paper's)."),
+    rollout: str = typer.Option("closed-loop", "--rollout",
+                                help="rl: closed-loop (the DET and the controller in the simulation) | self-play (the original's token rollout)."),
     lr: Optional[float] = typer.Option(None, "--lr", help="Learning rate (il: 3e-4, rl: 4e-6, the original's)."),
     device: str = typer.Option("cpu", "--device", help="Torch device."),
     threads: int = typer.Option(1, "--threads", min=1, help="Torch threads."),
@@ -478,6 +480,8 @@ def train_planr1_cmd(
         _fail(f"unknown stage {stage!r}; choose il or rl")
     if stage == "rl" and model is None:
         _fail("--stage rl needs --model (the stage-1 model.pt or a Plan-R1 checkpoint)")
+    if rollout not in ("closed-loop", "self-play"):
+        _fail(f"unknown rollout {rollout!r}; choose closed-loop or self-play")
     if challenge not in ("static", "nonreactive", "reactive"):
         _fail(f"unknown challenge {challenge!r}; choose static, nonreactive or reactive")
     if not vocab.is_file():
@@ -506,7 +510,8 @@ def train_planr1_cmd(
         else:
             from .learning.planr1_rl import RLConfig, train_planr1_rl
 
-            cfg = RLConfig(controller=controller, challenge=challenge, rollover=rollover, **({} if lr is None else {"lr": lr}))
+            cfg = RLConfig(controller=controller, challenge=challenge, rollover=rollover, rollout=rollout,
+                           **({} if lr is None else {"lr": lr}))
             train_planr1_rl(pool, model, vocabulary, out, updates=updates, scenes_per_update=scenes_per_update, config=cfg,
                             seed=seed, device=device)
             console.print(f"wrote {out / 'last.pt'} (use: nutruck benchmark --planner planr1 --checkpoint {out / 'last.pt'} --controller ilqr ...)")

@@ -36,6 +36,11 @@ def test_vocabulary_imitation_rl_and_benchmark(tmp_path):
                          "--out", str(rl)])
     assert r.exit_code == 0, r.output
     assert (rl / "last.pt").is_file() and (rl / "log.jsonl").read_text().strip()
+    sp = tmp_path / "rl-self-play"  # the original's token rollout instead of the closed loop
+    r = run.invoke(app, ["train", "planr1", "--stage", "rl", "--model", str(il / "model.pt"), "--vocab", str(vocab), "--data", SCENE,
+                         "--reassign-ego", "0", "--updates", "1", "--scenes-per-update", "1", "--rollout", "self-play", "--out", str(sp)])
+    assert r.exit_code == 0, r.output
+    assert json.loads((sp / "log.jsonl").read_text().splitlines()[0])["reward"] >= 0
 
     r = run.invoke(app, ["benchmark", "--planner", "planr1", "--checkpoint", str(rl / "last.pt"), "--controller", "pure-pursuit",
                          "--challenge", "static", "--scenarios", "scenarionet:scene-0061", "--no-filter",
@@ -50,5 +55,7 @@ def test_bad_planr1_options_are_refused(tmp_path):
     assert r.exit_code != 0 and "choose il or rl" in r.output, r.output
     r = run.invoke(app, ["train", "planr1", "--stage", "rl", "--out", str(tmp_path / "b")])
     assert r.exit_code != 0 and "--model" in r.output, r.output
+    r = run.invoke(app, ["train", "planr1", "--stage", "rl", "--model", "m.pt", "--rollout", "tokens", "--out", str(tmp_path / "d")])
+    assert r.exit_code != 0 and "rollout" in r.output, r.output
     r = run.invoke(app, ["benchmark", "--planner", "planr1", "--challenge", "static", "--out", str(tmp_path / "c")])
     assert r.exit_code != 0 and "checkpoint" in r.output, r.output

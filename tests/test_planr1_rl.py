@@ -18,11 +18,12 @@ from nutruck.learning.planr1_rl import (
     process_advantages,
     rl_loss,
     rl_update,
+    self_play_rollout,
     teacher_forced_logps,
     train_planr1_rl,
 )
 from nutruck.planning.planr1.model import PlanR1, PlanR1Config
-from nutruck.planning.planr1.tokens import MotionVocabulary
+from nutruck.planning.planr1.tokens import MotionVocabulary, decode
 from nutruck.scenario.batch import collate
 
 DECISIONS = 4  # 2 s windows keep the test short
@@ -144,3 +145,106 @@ def test_a_few_updates_raise_the_mean_reward_on_a_trivial_road():
     # deterministic (seeded); measured: rewards 0.92 -> 0.99, P(drive on) 0.19 -> 0.82
     assert sum(last) / 2 > sum(first) / 2 + 0.03, (first, last)
     assert after > before + 0.3, (before, after)
+
+
+def _two_token_road():
+    """'stop' and 'drive on at 8 m/s' tokens, a tiny network, an empty straight road the expert drives at 8 m/s."""
+    t = torch.tensor([[0.0, 0.0, 0.0], [4.0, 0.0, 0.0]])
+    vocab = MotionVocabulary(torch.stack([t, t, t]))
+    torch.manual_seed(5)
+    model = PlanR1(PlanR1Config(num_tokens=2, hidden_dim=16, num_attn_layers=1, num_heads=2))
+    model.init_plan_from_pred()
+    return vocab, model, collate([straight_scenario("s", speed=8.0, num_steps=120)])
+
+
+def test_the_self_play_rollout_moves_every_agent_by_its_token():
+    vocab = grid_vocabulary()
+    model = small_model(vocab, seed=1)
+    with torch.no_grad():
+        for p in model.plan.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    ro = self_play_rollout(model, vocab, collate(scenes()), config(rollout="self-play"), torch.Generator().manual_seed(0))
+    assert ro.sim is None and ro.scenario_steps == 4 * DECISIONS * 5
+    s = ro.sampler
+    sampled = torch.stack(s.sampled, 1)
+    seq = {k: torch.stack(v, 2) for k, v in s.sequence.items()}  # (B, N, 4 + D)
+    assert seq["token"].shape[2] == 4 + DECISIONS
+    assert torch.equal(seq["token"][:, 0, 4:], sampled)  # the ego's executed tokens are the sampled ones
+    # every pose is the previous one moved by its token (the original's transition), from the recorded history
+    inp = s.inputs
+    pos, head = decode(vocab, seq["token"][:, :, 4:], inp.agent_type, inp.position[:, :, -1], inp.heading[:, :, -1])
+    torch.testing.assert_close(seq["position"][:, :, 4:], pos, rtol=0, atol=1e-5)
+    torch.testing.assert_close(seq["heading"][:, :, 4:], head, rtol=0, atol=1e-6)
+    # the decision-time log-probabilities are the teacher-forced ones (the gradient's)
+    with torch.no_grad():
+        plan, pred = teacher_forced_logps(model, s.executed_inputs(), sampled, inp.num_intervals)
+    torch.testing.assert_close(plan, torch.stack(s.logp_plan, 1), rtol=0, atol=1e-5)
+    torch.testing.assert_close(pred, torch.stack(s.logp_pred, 1), rtol=0, atol=1e-5)
+    r = ro.reward
+    assert r["reward"].shape == (4, DECISIONS) and ((r["reward"] >= 0) & (r["reward"] <= 1)).all()
+
+
+def test_self_play_rewards_are_the_hand_computed_ones_on_an_empty_road():
+    """Greedy self-play on the empty road: a 'drive on' rollout drives as the expert (every term 1, reward 1); a
+    'stop' one brakes from 8 m/s to 0 in 0.5 s (beyond the comfort bounds) and makes no progress: the
+    hand-computed rewards."""
+    vocab, model, road = _two_token_road()
+    cfg = config(rollout="self-play", top_k=1, group_size=1)
+    out = {}
+    for token in (0, 1):
+        with torch.no_grad():  # make `token` the argmax of both networks' heads
+            for net in (model.plan, model.pred):
+                last = net.decoder_head.mlp[-1]
+                last.weight.zero_()
+                last.bias.copy_(torch.tensor([1.0, -1.0]) * (1 if token == 0 else -1))
+        ro = self_play_rollout(model, vocab, road, cfg, torch.Generator().manual_seed(0))
+        assert torch.stack(ro.sampler.sampled, 1).eq(token).all()
+        out[token] = ro.reward
+    drive, stop = out[1], out[0]
+    assert drive["valid"].all()
+    torch.testing.assert_close(drive["reward"], torch.ones(1, DECISIONS), rtol=0, atol=1e-5)
+    # stopping: no progress beyond the 2 m threshold against the expert's 16 m (2 / 16), the first step's braking
+    # outside the comfort bounds, then standing still (comfortable); TTC and speed limit met: (2 c + 5 + 2 + p) / 10
+    p = 2.0 / (8.0 * 0.5 * DECISIONS)
+    want = torch.tensor([[(5 + 2 + p) / 10] + [(2 + 5 + 2 + p) / 10] * (DECISIONS - 1)])
+    torch.testing.assert_close(stop["reward"], want, rtol=0, atol=1e-5)
+
+
+def test_a_few_self_play_updates_keep_the_truck_on_the_road():
+    """Two tokens at 8 m/s, 'straight on' and 'veer 2.5 m left' per 0.5 s, on the empty straight road, the network
+    starting with 'veer' the likelier (70 %): veering breaks the comfort bounds and leaves the road within a few
+    decisions (reward 0, the rest masked), so self-play RL must make 'straight on' likelier.
+    (Not 'stop' against 'drive on': once stopped, the original's group-mean advantage over (sample, step) keeps
+    rewarding the comfortable standing still, and driving off again breaks the comfort bounds.)"""
+    t = torch.tensor([[4.0, 0.0, 0.0], [4.0, 2.5, 0.0]])
+    vocab = MotionVocabulary(torch.stack([t, t, t]))
+    torch.manual_seed(5)
+    model = PlanR1(PlanR1Config(num_tokens=2, hidden_dim=16, num_attn_layers=1, num_heads=2))
+    with torch.no_grad():
+        head = model.pred.decoder_head.mlp[-1]
+        head.weight.mul_(0.1)
+        head.bias.copy_(torch.tensor([0.0, 0.85]))  # P(veer) about 0.7
+    model.init_plan_from_pred()
+    road = collate([straight_scenario("s", speed=8.0, num_steps=120)])
+    cfg = config(lr=3e-2, top_k=2, group_size=4, rollout="self-play")
+    gen = torch.Generator().manual_seed(0)
+    opt = make_optimizer(model, cfg)
+
+    def p_straight() -> float:
+        ro = self_play_rollout(model, vocab, road, replace(cfg, top_k=1), gen)
+        p = torch.stack(ro.sampler.logp_plan, 1).exp()[:, :1]  # the first decision (always valid)
+        return float(torch.where(torch.stack(ro.sampler.sampled, 1)[:, :1] == 0, p, 1 - p).mean())
+
+    before = p_straight()
+    rewards = [rl_update(model, vocab, road, opt, cfg, gen)["reward_all"] for _ in range(6)]
+    after = p_straight()
+    # deterministic (seeded); measured: P(straight on) 0.33 -> 0.92, rewards 0.49, 0.26 -> 0.98, 0.96
+    assert after > before + 0.3, (before, after, rewards)
+    assert sum(rewards[-2:]) > sum(rewards[:2]), rewards
+
+
+def test_self_play_has_no_rollover_factor():
+    with pytest.raises(ValueError, match="LTR"):
+        RLConfig(rollout="self-play", rollover=True)
+    with pytest.raises(ValueError, match="rollout"):
+        RLConfig(rollout="tokens")

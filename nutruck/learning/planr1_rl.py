@@ -33,7 +33,9 @@ reproduces the decision-time probabilities; the collisions are nuTruck's box-ove
 the corners of each box inside the other, which misses crossing boxes) against every simulated object, not the
 60 of the token sequence; the drivable area is nuTruck's (lanes, drivable areas, intersections).
 
-The original's self-play token rollout on a static map is not offered here (not done yet).
+The original's self-play token rollout on a static map is an option for comparison (``RLConfig.rollout =
+"self-play"``, :func:`self_play_rollout`): the same reward (:func:`interval_reward`) on the token poses, the same
+advantage, loss and update.
 """
 
 from __future__ import annotations
@@ -49,9 +51,11 @@ from torch.nn import functional as F
 
 from ..control import build_controller
 from ..datatypes.interfaces import MIN_HORIZON, Observation, TrajectoryPlanner
+from ..datatypes.placement import log_offset, place_on_log
 from ..features import planr1 as features
 from ..geometry import box_corners, boxes_overlap, unit
 from ..planning.planr1.convert import save_checkpoint
+from ..planning.planr1.encode import TRUCK_BOX, build_inputs
 from ..planning.planr1.inputs import PlanR1Inputs
 from ..planning.planr1.layers import wrap_angle
 from ..planning.planr1.model import BackboneCache, PlanR1
@@ -96,6 +100,19 @@ class RLConfig:
     max_agents: int = features.MAX_AGENTS_SIM
     controller: str = "ilqr"
     challenge: str = "nonreactive"
+    rollout: str = "closed-loop"
+    """``closed-loop``: the ego drives the DET through ``controller`` in nuTruck's simulation (the paper's setting);
+    ``self-play``: the original's token rollout over the static map (every agent moved by its token, the ego's
+    sampled from ``plan``, the others' the argmax of ``pred``; no physics, no controller; no ``rollover``)."""
+
+    def __post_init__(self):
+        if self.rollout not in ROLLOUTS:
+            raise ValueError(f"unknown rollout {self.rollout!r}; choose one of {', '.join(ROLLOUTS)}")
+        if self.rollout == "self-play" and self.rollover:
+            raise ValueError("the rollover factor needs the truck's LTR: use the closed-loop rollout")
+
+
+ROLLOUTS = ("closed-loop", "self-play")
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -107,24 +124,55 @@ def _fork(state: BackboneCache) -> BackboneCache:
     return replace(state, temporal_kv=list(state.temporal_kv))
 
 
-class GroupSampler(TrajectoryPlanner):
+class TokenEpisode:
+    """One rollout's token sequence (every agent's tokens and poses, one list entry per 0.5 s interval: the history's,
+    then each executed one) and the ego's decisions: the sampled token and its decision-time log-probabilities
+    under ``plan`` and ``pred`` ``(B,)`` per decision."""
+
+    def __init__(self, inputs: PlanR1Inputs | None = None, agents: features.AgentSamples | None = None):
+        self.inputs, self.agents = inputs, agents
+        self.sequence: dict[str, list[torch.Tensor]] = {}
+        if inputs is not None:
+            self.sequence = {k: [getattr(inputs, k)[:, :, t] for t in range(inputs.num_intervals)] for k in SEQUENCE_FIELDS}
+        self.sampled: list[torch.Tensor] = []
+        self.logp_plan: list[torch.Tensor] = []
+        self.logp_pred: list[torch.Tensor] = []
+
+    def decide(self, logits_pred: torch.Tensor, logits_plan: torch.Tensor, top_k: int, generator: torch.Generator | None
+               ) -> torch.Tensor:
+        """Sample the ego's token ``(B,)`` from ``plan``'s logits ``(B, V)`` with top-k and record it."""
+        ego = sample_top_k_top_p(logits_plan, top_k, generator=generator)
+        self.sampled.append(ego)
+        self.logp_plan.append(F.log_softmax(logits_plan, -1).gather(1, ego[:, None])[:, 0])
+        self.logp_pred.append(F.log_softmax(logits_pred, -1).gather(1, ego[:, None])[:, 0])
+        return ego
+
+    def executed_inputs(self) -> PlanR1Inputs:
+        """The episode's token sequence up to the last decision's interval: ``T = 4 + D - 1`` intervals."""
+        d = len(self.sampled)
+        cut = self.inputs.num_intervals + d - 1
+        seq = {k: torch.stack(v[:cut], 2) for k, v in self.sequence.items()}
+        return replace(self.inputs, **seq)
+
+
+SEQUENCE_FIELDS = ("token", "token_valid", "position", "heading", "pose_valid")
+
+
+class GroupSampler(TokenEpisode, TrajectoryPlanner):
     """The ego policy of an RL rollout: a new token every ``INTERVAL_STEPS`` steps (0.5 s), sampled from
     ``plan`` with top-k; in between the last plan shifted.  Keeps the episode's token sequence and, per
     decision, the sampled token and its decision-time log-probabilities under ``plan`` and ``pred``."""
 
     def __init__(self, model: PlanR1, vocab: MotionVocabulary, top_k: int = 50, max_agents: int = features.MAX_AGENTS_SIM,
                  generator: torch.Generator | None = None, decisions: int = 16):
+        super().__init__()
         self.model, self.vocab, self.top_k, self.max_agents = model, vocab, top_k, max_agents
         self.generator, self.decisions = generator, decisions
         self.horizon = MIN_HORIZON
 
     def reset(self, batch: ScenarioBatch) -> None:
         self.polys = features.map_polygons(batch.to("cpu")).to(batch.ego_xy.device)
-        self.inputs: PlanR1Inputs | None = None
-        self.sequence: dict[str, list[torch.Tensor]] = {}
-        self.sampled: list[torch.Tensor] = []
-        self.logp_plan: list[torch.Tensor] = []
-        self.logp_pred: list[torch.Tensor] = []
+        TokenEpisode.__init__(self)
         self._plan: torch.Tensor | None = None
 
     # the executed interval -------------------------------------------------------------------------------
@@ -171,10 +219,8 @@ class GroupSampler(TrajectoryPlanner):
             return self._plan[:, k : k + self.horizon]
         nets = (self.model.pred, self.model.plan)
         if self.inputs is None:
-            self.inputs, self.agents = observed_inputs(obs, self.polys, self.vocab, self.max_agents)
+            TokenEpisode.__init__(self, *observed_inputs(obs, self.polys, self.vocab, self.max_agents))
             inp = self.inputs
-            self.sequence = {k: [getattr(inp, k)[:, :, t] for t in range(inp.num_intervals)]
-                             for k in ("token", "token_valid", "position", "heading", "pose_valid")}
             self.states, logits = [], []
             for net in nets:
                 feat, state = net.backbone(inp, net.map_encoder(inp), cache=True)
@@ -184,10 +230,7 @@ class GroupSampler(TrajectoryPlanner):
             token, pos, head, valid = self._append(obs)
             logits = [net.decoder_head(net.backbone.step(st, self.inputs, token, pos, head, valid))
                       for net, st in zip(nets, self.states)]
-        ego = sample_top_k_top_p(logits[1][:, 0], self.top_k, generator=self.generator)
-        self.sampled.append(ego)
-        self.logp_plan.append(F.log_softmax(logits[1][:, 0], -1).gather(1, ego[:, None])[:, 0])
-        self.logp_pred.append(F.log_softmax(logits[0][:, 0], -1).gather(1, ego[:, None])[:, 0])
+        ego = self.decide(logits[0][:, 0], logits[1][:, 0], self.top_k, self.generator)
         self._plan = self._continuation(obs, nets, logits, ego)
         return self._plan[:, : self.horizon]
 
@@ -213,14 +256,6 @@ class GroupSampler(TrajectoryPlanner):
         rac = obs.rear_axle_to_center
         now = obs.ego_xy - rac[:, None] * unit(obs.ego_heading)
         return interpolate_plan(now, obs.ego_heading, xy, torch.stack(out_h, 1).to(**f), rac, self.horizon + INTERVAL_STEPS - 1)
-
-    # after the rollout -----------------------------------------------------------------------------------
-    def executed_inputs(self) -> PlanR1Inputs:
-        """The episode's token sequence up to the last decision's interval: ``T = 4 + D - 1`` intervals."""
-        d = len(self.sampled)
-        cut = self.inputs.num_intervals + d - 1
-        seq = {k: torch.stack(v[:cut], 2) for k, v in self.sequence.items()}
-        return replace(self.inputs, **seq)
 
 
 def teacher_forced_logps(model: PlanR1, inputs: PlanR1Inputs, sampled: torch.Tensor, history: int
@@ -285,36 +320,83 @@ def _route_progress(pos: torch.Tensor, pos_pre: torch.Tensor, yaw: torch.Tensor,
     return torch.where(ok, adv, 0.0).sum(-1)
 
 
-def planr1_reward(sim: Simulation, sampler: GroupSampler, config: RLConfig) -> dict[str, torch.Tensor]:
-    """The original's reward per 0.5 s interval from the simulated run: ``(B, D)`` ``reward``, ``done`` (a
-    collision or off-road at the interval's end), ``valid`` (the original's mask: up to and including the first
-    done step, and only intervals the simulation ran) and every term."""
-    c = config
-    D = len(sampler.sampled)
-    K, B = sim.K, sim.B
+@dataclass
+class IntervalStates:
+    """What the reward reads of a rollout of ``D`` decisions, at the ends of the 0.5 s intervals (batch frame, m,
+    rad).  Ego samples ``(B, D + 2)``: index 0 is 0.5 s before the first decision, 1 the decision's sample, ``1 + d``
+    the end of interval ``d``; agent samples ``(B, A, D + 1)``: index 0 the first decision's sample, ``d`` the end
+    of interval ``d`` (each box moved forward of its last 0.5 s at constant velocity for the TTC)."""
+
+    ego_xy: torch.Tensor           # (B, D + 2, 2) box centre
+    ego_heading: torch.Tensor      # (B, D + 2)
+    step_ok: torch.Tensor          # (B, D) the interval was run to its end
+    rear_axle_to_center: torch.Tensor  # (B,)
+    ego_length: torch.Tensor       # (B,)
+    ego_width: torch.Tensor        # (B,)
+    agent_xy: torch.Tensor         # (B, A, D + 1, 2) box centre
+    agent_heading: torch.Tensor    # (B, A, D + 1)
+    agent_size: torch.Tensor       # (B, A, D + 1, 2) length, width
+    agent_ok: torch.Tensor         # (B, A, D + 1) seen
+    moving: torch.Tensor           # (B, A) a vehicle, pedestrian or bicycle (else a static object)
+    expert_xy: torch.Tensor        # (B, D + 1, 2) the recorded ego's box centre (placed as the simulated ego) at samples 0..D
+    expert_heading: torch.Tensor   # (B, D + 1)
+    ltr: torch.Tensor | None = None  # (B, D) max |LTR| over each interval (the rollover option)
+
+
+def simulated_states(sim: Simulation, decisions: int) -> IntervalStates:
+    """The reward's states from a closed-loop run of ``decisions`` 0.5 s decisions: the simulated ego and the
+    simulated (or replayed) objects of the tracks."""
+    D, K, B = decisions, sim.K, sim.B
     f = dict(dtype=torch.float32, device=sim.device)
     samples = torch.arange(-1, D + 1, device=sim.device) * INTERVAL_STEPS           # interval ends -0.5 s .. D * 0.5 s
     idx = (K + samples).clamp(max=sim.ego_xy.shape[1] - 1)
-    xy, h = sim.ego_xy[:, idx].to(**f), sim.ego_heading[:, idx].to(**f)
-    rac = sim.rear_axle_to_center.to(**f)
-    length, width = sim.ego_size[:, 0].to(**f), sim.ego_size[:, 1].to(**f)
+    ran = samples[2:] <= sim.steps[:, None]
+    step_ok = sim.sample_valid[:, samples[2:].clamp(max=sim.N)] & ran & ~sim.failed[:, None]
+    tr = sim.tracks
+    aj = K + samples[1:]
+    ex = sim.expert
+    j = (sim.batch.sim_start[:, None] + samples[None, 1:]).clamp(max=ex["xy"].shape[1] - 1)
+    ltr = None
+    if sim.ltr is not None:
+        S = sim.S
+        ltr = sim.ltr.view(B, sim.N, S)[:, : D * INTERVAL_STEPS].reshape(B, D, INTERVAL_STEPS * S).abs().amax(-1).to(**f)
+    return IntervalStates(
+        ego_xy=sim.ego_xy[:, idx].to(**f), ego_heading=sim.ego_heading[:, idx].to(**f), step_ok=step_ok,
+        rear_axle_to_center=sim.rear_axle_to_center.to(**f), ego_length=sim.ego_size[:, 0].to(**f),
+        ego_width=sim.ego_size[:, 1].to(**f), agent_xy=tr.xy[:, :, aj].to(**f), agent_heading=tr.heading[:, :, aj].to(**f),
+        agent_size=tr.size[:, :, aj, :2].to(**f), agent_ok=tr.valid[:, :, aj], moving=of_types(tr.type, AGENT_TYPES),
+        expert_xy=ex["xy"].gather(1, j[..., None].expand(-1, -1, 2)).to(**f), expert_heading=ex["heading"].gather(1, j).to(**f),
+        ltr=ltr)
+
+
+def planr1_reward(sim: Simulation, sampler: GroupSampler, config: RLConfig) -> dict[str, torch.Tensor]:
+    """The original's reward per 0.5 s interval of a closed-loop run (:func:`interval_reward` on
+    :func:`simulated_states`)."""
+    return interval_reward(simulated_states(sim, len(sampler.sampled)), sim.batch, sampler.inputs, sampler.agents.center, config)
+
+
+def interval_reward(st: IntervalStates, batch: ScenarioBatch, inputs: PlanR1Inputs, centre: torch.Tensor,
+                    config: RLConfig) -> dict[str, torch.Tensor]:
+    """The original's reward per 0.5 s interval: ``(B, D)`` ``reward``, ``done`` (a collision or off-road at the
+    interval's end), ``valid`` (the original's mask: up to and including the first done step, and only intervals
+    that were run) and every term.  ``batch``: the scenarios (the drivable area); ``inputs``, ``centre``
+    ``(B, 2)``: the token sequence's lanes and its frame's origin (speed limit and progress)."""
+    c = config
+    B, D = st.step_ok.shape
+    f = dict(dtype=torch.float32, device=st.ego_xy.device)
+    xy, h, rac = st.ego_xy, st.ego_heading, st.rear_axle_to_center
+    length, width = st.ego_length, st.ego_width
     rear = xy - rac[:, None, None] * unit(h)                                          # (B, D + 2, 2)
-    sample_ok = torch.zeros(B, D + 2, dtype=torch.bool, device=sim.device)
-    ran = samples[1:] <= sim.steps[:, None]
-    sample_ok[:, 1:] = sim.sample_valid[:, samples[1:].clamp(max=sim.N)] & ran
-    step_ok = sample_ok[:, 2:] & ~sim.failed[:, None]                                   # (B, D) the interval's end
+    step_ok = st.step_ok
     # boxes at the interval ends
     ego_box = box_corners(xy[:, 2:], h[:, 2:], length[:, None], width[:, None])          # (B, D, 4, 2)
-    tr = sim.tracks
-    aj = K + samples[2:]
-    a_xy, a_h = tr.xy[:, :, aj].to(**f), tr.heading[:, :, aj].to(**f)
-    a_size, a_ok = tr.size[:, :, aj].to(**f), tr.valid[:, :, aj]
+    a_xy, a_h, a_size, a_ok = st.agent_xy[:, :, 1:], st.agent_heading[:, :, 1:], st.agent_size[:, :, 1:], st.agent_ok[:, :, 1:]
     a_box = box_corners(a_xy, a_h, a_size[..., 0], a_size[..., 1])                       # (B, A, D, 4, 2)
-    moving = of_types(tr.type, AGENT_TYPES)[..., None] & a_ok
-    static = of_types(tr.type, STATIC_TYPES)[..., None] & a_ok
+    moving = st.moving[..., None] & a_ok
+    static = ~st.moving[..., None] & a_ok
     agent_hit = _any_overlap(ego_box, a_box, moving)
     obstacle_hit = _any_overlap(ego_box, a_box, static)
-    on_road = in_drivable(sim.batch, ego_box.reshape(B, D * 4, 2).to(sim.dtype)).view(B, D, 4).all(-1)
+    on_road = in_drivable(batch, ego_box.reshape(B, D * 4, 2).to(batch.ego_xy.dtype)).view(B, D, 4).all(-1)
     # comfort on 0.5 s differences of the rear axle (the original's finite differences)
     vel = rear.diff(dim=1) / TOKEN_SECONDS                                              # (B, D + 1, 2)
     acc = vel.diff(dim=1) / TOKEN_SECONDS                                               # (B, D, 2)
@@ -328,29 +410,25 @@ def planr1_reward(sim: Simulation, sampler: GroupSampler, config: RLConfig) -> d
     # TTC: every box moved 0.95 s ahead at its last 0.5 s velocity (rear axle for the ego, box centre for agents)
     ego_v = vel[:, 1:]
     ego_ttc = box_corners(xy[:, 2:] + ego_v * c.ttc_time, hd, length[:, None], width[:, None])
-    prev = K + samples[1:-1]
-    a_prev, a_prev_ok = tr.xy[:, :, prev].to(**f), tr.valid[:, :, prev]
+    a_prev, a_prev_ok = st.agent_xy[:, :, :-1], st.agent_ok[:, :, :-1]
     a_v = torch.where(a_prev_ok[..., None], (a_xy - a_prev) / TOKEN_SECONDS, 0.0)
     a_ttc = box_corners(a_xy + a_v * c.ttc_time, a_h, a_size[..., 0], a_size[..., 1])
     ttc = (~_any_overlap(ego_ttc, a_ttc, moving)).float()
-    # speed limit and progress: per window, on the token sequence's lanes (scene frame)
-    inp = sampler.inputs
-    centre = sampler.agents.center.to(**f)
+    # speed limit and progress: per window, on the token sequence's lanes (its frame)
+    centre = centre.to(**f)
     pos = rear[:, 2:] - centre[:, None]
     speed = torch.linalg.vector_norm(vel[:, 1:], dim=-1)
-    best, has = _nearest_lane(pos, hd, inp, on_route=False)
-    lane = best // inp.num_segments
-    limit = inp.polygon_speed_limit.gather(1, lane)
-    limit_ok = inp.polygon_speed_limit_valid.gather(1, lane) & has
+    best, has = _nearest_lane(pos, hd, inputs, on_route=False)
+    lane = best // inputs.num_segments
+    limit = inputs.polygon_speed_limit.gather(1, lane)
+    limit_ok = inputs.polygon_speed_limit_valid.gather(1, lane) & has
     over = (speed - limit).clamp(min=0) * limit_ok * TOKEN_SECONDS * step_ok
     n = step_ok.sum(-1).clamp(min=1)
     speed_limit = (1 - over.sum(-1) / (c.max_overspeed * n * TOKEN_SECONDS)).clamp(min=0)
-    progress = _route_progress(pos, rear[:, 1:-1] - centre[:, None], hd, inp)
-    ex = sim.expert
-    j = (sim.batch.sim_start[:, None] + samples[None, 1:]).clamp(max=ex["xy"].shape[1] - 1)
-    exy, eh = ex["xy"].gather(1, j[..., None].expand(-1, -1, 2)).to(**f), ex["heading"].gather(1, j).to(**f)
-    erear = exy - rac[:, None, None] * unit(eh) - centre[:, None]
-    expert_progress = _route_progress(erear[:, 1:], erear[:, :-1], eh[:, 1:], inp)
+    progress = _route_progress(pos, rear[:, 1:-1] - centre[:, None], hd, inputs)
+    eh = st.expert_heading
+    erear = st.expert_xy - rac[:, None, None] * unit(eh) - centre[:, None]
+    expert_progress = _route_progress(erear[:, 1:], erear[:, :-1], eh[:, 1:], inputs)
     t = c.progress_threshold
     progress_r = (progress.clamp(min=t) / expert_progress.clamp(min=t)).clamp(max=1.0)
     weights = c.comfort_weight + c.ttc_weight + c.speed_limit_weight + c.progress_weight
@@ -360,14 +438,14 @@ def planr1_reward(sim: Simulation, sampler: GroupSampler, config: RLConfig) -> d
     out = dict(comfort=comfort, ttc=ttc, speed_limit=speed_limit, progress=progress_r, on_road=on_road.float(),
                agent_collision=agent_hit.float(), obstacle_collision=obstacle_hit.float())
     if c.rollover:
-        S = sim.S
-        ltr = sim.ltr.view(B, sim.N, S)[:, : D * INTERVAL_STEPS].reshape(B, D, INTERVAL_STEPS * S).abs().amax(-1).to(**f)
-        nrs = 1 - ((ltr - c.s_safe) / (c.s_max - c.s_safe)).clamp(0, 1)
+        if st.ltr is None:
+            raise ValueError("the rollover factor needs the truck's LTR: a closed-loop rollout")
+        nrs = 1 - ((st.ltr - c.s_safe) / (c.s_max - c.s_safe)).clamp(0, 1)
         reward = reward * nrs
         out["nrs"] = nrs
     done = agent_hit | obstacle_hit | ~on_road
     valid = (~done).float().cumprod(1).bool()
-    valid = torch.cat([torch.ones(B, 1, dtype=torch.bool, device=sim.device), valid[:, :-1]], 1) & step_ok
+    valid = torch.cat([torch.ones(B, 1, dtype=torch.bool, device=f["device"]), valid[:, :-1]], 1) & step_ok
     return dict(reward=reward, done=done, valid=valid, **out)
 
 
@@ -417,10 +495,10 @@ def group_batch(scenes: ScenarioBatch, group_size: int, decisions: int) -> Scena
 
 @dataclass
 class Rollout:
-    """What one closed-loop group rollout leaves for the gradient."""
+    """What one group rollout leaves for the gradient (``sim``: the closed loop's simulation; None for self-play)."""
 
-    sim: Simulation
-    sampler: GroupSampler
+    sim: Simulation | None
+    sampler: TokenEpisode
     reward: dict[str, torch.Tensor]
     advantages: torch.Tensor
     seconds: float
@@ -445,11 +523,87 @@ def closed_loop_rollout(model: PlanR1, vocab: MotionVocabulary, scenes: Scenario
     return Rollout(sim, sampler, reward, adv, time.perf_counter() - t0, steps)
 
 
+def self_play_rollout(model: PlanR1, vocab: MotionVocabulary, scenes: ScenarioBatch, config: RLConfig,
+                      generator: torch.Generator | None = None) -> Rollout:
+    """The original's rollout (``model/PlanR1.py``'s ``rollout``): from each window's 2 s of recorded history (the
+    training features: the ego and its 20 nearest agents, the ego placed as the truck), ``config.decisions``
+    steps of 0.5 s in which every agent moves by its token (:func:`~nutruck.planning.planr1.tokens.transition`),
+    the ego's sampled from ``plan`` with top-k, the others' the argmax of ``pred``; the map static.  The reward's
+    states are the token poses (the ego's box from its rear axle, the agents' boxes, the recorded static objects
+    of the window's first sample); no gradient."""
+    batch = group_batch(scenes, config.group_size, config.decisions)
+    D = config.decisions
+    t0 = time.perf_counter()
+    model.eval()
+    with torch.no_grad():
+        inputs, agents = build_inputs(batch, batch.sim_start, vocab, future=0)
+        episode = TokenEpisode(inputs, agents)
+        nets = (model.pred, model.plan)
+        states, logits = [], []
+        for net in nets:
+            feat, state = net.backbone(inputs, net.map_encoder(inputs), cache=True)
+            states.append(state)
+            logits.append(net.decoder_head(feat[:, :, -1]))
+        pos, head, valid = inputs.position[:, :, -1], inputs.heading[:, :, -1], inputs.pose_valid[:, :, -1]
+        poses = [(inputs.position[:, :, -2], inputs.heading[:, :, -2]), (pos, head)]
+        for d in range(D):
+            token = logits[0].argmax(-1)
+            token[:, 0] = episode.decide(logits[0][:, 0], logits[1][:, 0], config.top_k, generator)
+            token = token * inputs.agent_valid
+            pos, head = transition(pos, head, token, inputs.agent_type, vocab.table)
+            poses.append((pos, head))
+            for k, v in zip(SEQUENCE_FIELDS, (token, valid, pos, head, valid)):
+                episode.sequence[k].append(v)
+            if d + 1 < D:
+                logits = [net.decoder_head(net.backbone.step(st, inputs, token, pos, head, valid)) for net, st in zip(nets, states)]
+        reward = interval_reward(_token_states(batch, inputs, agents, poses), batch, inputs, agents.center, config)
+    adv = process_advantages(reward["reward"], reward["valid"], config.group_size, config.scaling_factor)
+    return Rollout(None, episode, reward, adv, time.perf_counter() - t0, batch.batch_size * D * INTERVAL_STEPS)
+
+
+def _token_states(batch: ScenarioBatch, inputs: PlanR1Inputs, agents: features.AgentSamples,
+                  poses: list[tuple[torch.Tensor, torch.Tensor]]) -> IntervalStates:
+    """The reward's states of a self-play rollout: ``poses``, the token sequence's poses ``(B, N, 2)``, ``(B, N)``
+    (its frame) at -0.5 s, now and the end of every interval; the recorded static objects of now."""
+    f = dict(dtype=torch.float32, device=batch.ego_xy.device)
+    B = batch.batch_size
+    D = len(poses) - 2
+    centre = agents.center.to(**f)
+    xy = torch.stack([p for p, _ in poses], 2) + centre[:, None, None]                  # (B, N, D + 2, 2)
+    h = torch.stack([q for _, q in poses], 2)
+    box = inputs.agent_box.to(**f)                                                       # front, rear, left, right
+    rac = (box[:, 0, 0] - box[:, 0, 1]) / 2                                              # the ego's rear axle to its centre
+    ego_xy = xy[:, 0] + rac[:, None, None] * unit(h[:, 0])
+    # the agents of the sequence, then the recorded static objects (standing still)
+    ok = (inputs.agent_valid & inputs.pose_valid[:, :, -1])[:, 1:]
+    size = torch.stack([box[:, 1:, 0] + box[:, 1:, 1], box[:, 1:, 2] + box[:, 1:, 3]], -1)  # (B, N - 1, 2)
+    b = torch.arange(B, device=f["device"])
+    j = batch.sim_start
+    static = of_types(batch.agent_type, STATIC_TYPES) & batch.agent_valid[b, :, j]
+    s_xy, s_h, s_size = batch.agent_xy[b, :, j].to(**f), batch.agent_heading[b, :, j].to(**f), batch.agent_size[b, :, j, :2].to(**f)
+    S = s_xy.shape[1]
+    agent_xy = torch.cat([xy[:, 1:, 1:], s_xy[:, :, None].expand(B, S, D + 1, 2)], 1)
+    agent_h = torch.cat([h[:, 1:, 1:], s_h[:, :, None].expand(B, S, D + 1)], 1)
+    agent_size = torch.cat([size, s_size], 1)[:, :, None].expand(-1, -1, D + 1, 2)
+    agent_ok = torch.cat([ok, static], 1)[:, :, None].expand(-1, -1, D + 1)
+    moving = torch.cat([ok, torch.zeros_like(static)], 1)
+    expert = place_on_log(batch, log_offset(batch, "det", TRUCK_BOX[2]))
+    je = (j[:, None] + torch.arange(D + 1, device=f["device"]) * INTERVAL_STEPS).clamp(max=expert["xy"].shape[1] - 1)
+    return IntervalStates(
+        ego_xy=ego_xy, ego_heading=h[:, 0], step_ok=torch.ones(B, D, dtype=torch.bool, device=f["device"]),
+        rear_axle_to_center=rac, ego_length=box[:, 0, 0] + box[:, 0, 1], ego_width=box[:, 0, 2] + box[:, 0, 3],
+        agent_xy=agent_xy, agent_heading=agent_h, agent_size=agent_size, agent_ok=agent_ok, moving=moving,
+        expert_xy=expert["xy"].gather(1, je[..., None].expand(-1, -1, 2)).to(**f), expert_heading=expert["heading"].gather(1, je).to(**f))
+
+
+ROLLOUT_FUNCTIONS = {"closed-loop": closed_loop_rollout, "self-play": self_play_rollout}
+
+
 def rl_update(model: PlanR1, vocab: MotionVocabulary, scenes: ScenarioBatch, optimizer: torch.optim.Optimizer,
               config: RLConfig, generator: torch.Generator | None = None) -> dict[str, float]:
     """One update: the rollout, the teacher-forced log-probabilities, the loss and an optimizer step; returns
     the logged numbers (losses, rewards, times)."""
-    ro = closed_loop_rollout(model, vocab, scenes, config, generator)
+    ro = ROLLOUT_FUNCTIONS[config.rollout](model, vocab, scenes, config, generator)
     t0 = time.perf_counter()
     s = ro.sampler
     sampled = torch.stack(s.sampled, 1)
@@ -557,7 +711,8 @@ def train_planr1_rl(scenarios: list[Scenario], model: PlanR1 | str | Path, vocab
     return model
 
 
-__all__ = ["GroupSampler", "RLConfig", "closed_loop_rollout", "group_batch", "make_optimizer", "planr1_reward",
-           "process_advantages", "rl_loss", "rl_update", "teacher_forced_logps", "train_planr1_rl"]
+__all__ = ["ROLLOUTS", "GroupSampler", "IntervalStates", "RLConfig", "TokenEpisode", "closed_loop_rollout", "group_batch",
+           "interval_reward", "make_optimizer", "planr1_reward", "process_advantages", "rl_loss", "rl_update",
+           "self_play_rollout", "simulated_states", "teacher_forced_logps", "train_planr1_rl"]
 
 
