@@ -9,6 +9,8 @@ BIN := $(VENV)/bin
 OUT ?= runs/default
 # the tests fail where the C kernels are not usable (0: allow the torch-only paths, e.g. without a compiler)
 NUTRUCK_REQUIRE_FASTPATH ?= 1
+# test processes (pytest-xdist, one test file per process at a time; 1: no xdist)
+TEST_WORKERS ?= 2
 KERNEL_SOURCES := setup.py $(shell find nutruck -name '*.c' -o -name '*.h')
 PARITY_WORK ?= ../parity-work
 DEVKIT_GIT_DIR ?=
@@ -26,7 +28,7 @@ $(BIN)/nutruck: pyproject.toml $(KERNEL_SOURCES)
 venv: $(BIN)/nutruck
 
 test: venv
-	NUTRUCK_REQUIRE_FASTPATH=$(NUTRUCK_REQUIRE_FASTPATH) $(BIN)/python -m pytest -q
+	NUTRUCK_REQUIRE_FASTPATH=$(NUTRUCK_REQUIRE_FASTPATH) $(BIN)/python -m pytest -q $(if $(filter 1,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 
 benchmark: venv
 	$(BIN)/nutruck benchmark --planner expert --controller pure-pursuit --challenge all --out $(OUT)
