@@ -2,6 +2,7 @@
 fall on a tiny scene set, resume is exact) and the validation metrics."""
 
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +75,9 @@ def test_training_learns_and_resumes_exactly(tmp_path):
     _, ev = train_planr1_il(sc, vocab(), tmp_path / "a", cfg, TINY, progress=False)
     rows = (tmp_path / "a" / "train.csv").read_text().splitlines()
     assert len(rows) == 4
+    # the header is the first row's, and only the last epoch evaluates: the evaluation still has its columns
+    ade = rows[0].split(",").index("ade")
+    assert rows[1].split(",")[ade] == "nan" and abs(float(rows[3].split(",")[ade]) - ev["ade"]) < 1e-4
     loss = [float(r.split(",")[3]) for r in rows[1:]]
     assert loss[-1] < loss[0]
     assert 0.0 <= ev["val_token_acc"] <= 1.0 and ev["cv_ade"] < 1e-3  # constant velocity is exact on this scene
@@ -84,6 +88,11 @@ def test_training_learns_and_resumes_exactly(tmp_path):
     assert len((tmp_path / "b" / "train.csv").read_text().splitlines()) == 4
     m_full, _, _ = load_model(tmp_path / "a" / "model.pt")
     for (k, p), q in zip(m_full.state_dict().items(), m_resumed.state_dict().values()):
+        assert torch.equal(p, q), k
+    # a warm start from a's model: its weights before the first step
+    warm = dataclasses.replace(cfg, init_from=str(tmp_path / "a" / "model.pt"))
+    m_warm, _ = train_planr1_il(sc, vocab(), tmp_path / "c", warm, TINY, progress=False, stop_after_epochs=0)
+    for (k, p), q in zip(m_full.state_dict().items(), m_warm.state_dict().values()):
         assert torch.equal(p, q), k
 
 

@@ -207,6 +207,9 @@ def geometric_token_init(model: PlanR1Network, vocab: MotionVocabulary, seed: in
 # ---------------------------------------------------------------------------------------------------------------
 # validation
 
+EVAL_KEYS = ("val_loss", "val_token_acc", "ade", "fde", "cv_ade", "cv_fde", "ego_ade", "ego_fde", "ego_cv_ade", "ego_cv_fde")
+"""What :func:`evaluate` returns, in order."""
+
 
 @torch.no_grad()
 def evaluate(model: PlanR1Network, windows: Windows, vocab: MotionVocabulary, batch_size: int = 64) -> dict[str, float]:
@@ -276,6 +279,9 @@ class ILConfig:
     token_init: str = "original"
     """``"original"`` (the original's initialisation) or ``"geometry"`` (:func:`geometric_token_init`: the token
     tables and the head's output layer from the tokens' motions; the network is unchanged)."""
+    init_from: str | None = None
+    """A stage-1 ``model.pt`` (:func:`save_model`) of the same configuration to start from instead of the
+    initialisation (a warm start: a new optimiser and schedule)."""
 
 
 def train_planr1_il(scenarios: list[Scenario], vocab: MotionVocabulary, out_dir: str | Path, config: ILConfig = ILConfig(),
@@ -306,6 +312,11 @@ def train_planr1_il(scenarios: list[Scenario], vocab: MotionVocabulary, out_dir:
         geometric_token_init(model, vocab, seed=config.seed)
     elif config.token_init != "original":
         raise ValueError(f"token_init: 'original' or 'geometry', got {config.token_init!r}")
+    if config.init_from is not None:  # warm start: the weights of an earlier run's model.pt (not its optimiser)
+        init, _, _ = load_model(config.init_from)
+        if dataclasses.asdict(init.cfg) != dataclasses.asdict(model_config):
+            raise ValueError(f"init_from {config.init_from}: another configuration ({init.cfg})")
+        model.load_state_dict(init.state_dict())
     model = model.to(device)
     opt = torch.optim.AdamW(optimizer_groups(model, config.weight_decay), lr=config.lr, weight_decay=config.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(config.warmup_epochs, config.epochs))
@@ -365,6 +376,8 @@ def train_planr1_il(scenarios: list[Scenario], vocab: MotionVocabulary, out_dir:
             if val_w is not None and (epoch % config.eval_every == 0 or epoch == config.epochs):
                 last_eval = evaluate(model, val_w, vocab_dev)
                 row.update(last_eval)
+            elif val_w is not None:  # every row has the columns (the CSV's header is its first row's)
+                row.update(dict.fromkeys(EVAL_KEYS, math.nan))
             log.write(row)
             if tb is not None:
                 for k, v in row.items():
@@ -382,7 +395,8 @@ def train_planr1_il(scenarios: list[Scenario], vocab: MotionVocabulary, out_dir:
     if val_w is not None and not last_eval and epoch > 0:  # stopped before any evaluation: evaluate what was trained
         last_eval = evaluate(model, val_w, vocab_dev)
         (out / "eval.json").write_text(json.dumps({"epoch": epoch, **last_eval}, indent=2) + "\n")
-    save_model(out / "model.pt", model, vocab, {"il": dataclasses.asdict(config), "epoch": epoch, "eval": last_eval})
+    save_model(out / "model.pt", model, vocab, {"il": dataclasses.asdict(config), "epoch": epoch, "eval": last_eval,
+                                               "val_scenes": meta["val_scenes"]})
     return model, last_eval
 
 
