@@ -3,7 +3,6 @@ fall on a tiny scene set, resume is exact) and the validation metrics."""
 
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -12,12 +11,10 @@ from engine_scenarios import straight_scenario
 from nutruck.learning.planr1_il import (
     ILConfig,
     evaluate,
-    geometric_token_init,
     load_model,
     make_windows,
     optimizer_groups,
     split_scenes,
-    token_geometry,
     train_planr1_il,
     warmup_cosine,
 )
@@ -101,25 +98,3 @@ def test_evaluate_constant_velocity_scene():
     ev = evaluate(PlanR1Network(TINY), w, vocab())
     assert ev["ego_cv_ade"] < 1e-3 and ev["ade"] > 0 and 0 <= ev["val_token_acc"] <= 1
 
-
-def test_geometric_token_init_scores_the_nearest_motion():
-    """The head's output layer after ``geometric_token_init`` scores token k highest for the hidden state that
-    carries token k's motion; similar motions get similar embeddings; the network's parameters keep their names
-    and shapes."""
-    v = MotionVocabulary.load(Path(__file__).resolve().parents[1] / "checkpoints" / "planr1-tokens-1024.pt")
-    cfg = PlanR1Config(hidden_dim=32, num_attn_layers=1, num_heads=2)
-    m = PlanR1Network(cfg)
-    shapes = {k: p.shape for k, p in m.state_dict().items()}
-    q = geometric_token_init(m, v, seed=0)
-    assert {k: p.shape for k, p in m.state_dict().items()} == shapes
-    g = token_geometry(v)
-    unique = torch.unique(g[0], dim=0, return_inverse=True)[1]
-    first = torch.zeros(len(torch.unique(unique)), dtype=torch.long).scatter_reduce(0, unique, torch.arange(len(unique)), "amin", include_self=False)
-    head = m.decoder_head.mlp[3]
-    logits = (g[0][first] @ q.T) @ head.weight.T + head.bias  # the hidden state Q g_k
-    assert torch.equal(logits.argmax(-1), first)
-    e = m.backbone.token_emb_vehicle.weight
-    d_emb = torch.cdist(e, e)
-    d_geo = torch.cdist(g[0], g[0])
-    near, far = d_geo < 0.05, d_geo > 1.0
-    assert d_emb[near].mean() < 0.5 * d_emb[far].mean()

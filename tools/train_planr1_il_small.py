@@ -3,7 +3,7 @@ torch thread, bounded wall time; copies ``model.pt`` to ``checkpoints/planr1-il-
 held-out ADE (all agents) beats constant velocity (``nutruck train planr1 --stage il`` runs the same training
 without the copy rule):
 
-    nice .venv/bin/python tools/train_planr1_il_small.py --out runs/planr1-il-small [--minutes 20 --hidden 32 --layers 2 --token-init geometry]
+    nice .venv/bin/python tools/train_planr1_il_small.py --out runs/planr1-il-small [--minutes 20 --hidden 32 --layers 2]
 """
 
 from __future__ import annotations
@@ -37,8 +37,6 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=1024)
     ap.add_argument("--eval-every", type=int, default=1)
-    ap.add_argument("--token-init", choices=("original", "geometry"), default="original",
-                    help="geometry: the token tables and the head's output layer from the tokens' motions (planr1_il.geometric_token_init)")
     ap.add_argument("--init-from", type=Path, default=None, help="start from this stage-1 model.pt (same configuration)")
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--vocab", type=Path, default=ROOT / "checkpoints" / "planr1-tokens-1024.pt")
@@ -49,7 +47,7 @@ def main() -> None:
     scenarios = scenes + [r for s in scenes for r in reassigned_scenarios(s)]
     cfg = ILConfig(epochs=a.epochs, batch_size=a.batch, lr=a.lr, warmup_epochs=a.warmup, seed=a.seed,
                    time_budget_s=a.minutes * 60, eval_every=a.eval_every,
-                   token_init=a.token_init, init_from=str(a.init_from) if a.init_from else None)
+                   init_from=str(a.init_from) if a.init_from else None)
     mcfg = PlanR1Config(hidden_dim=a.hidden, num_attn_layers=a.layers, num_heads=a.heads)
     _, ev = train_planr1_il(scenarios, MotionVocabulary.load(a.vocab), a.out, cfg, mcfg, progress=False)
     took = {"wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(time.process_time() - c0, 1)}

@@ -35,7 +35,7 @@ from ..planning.planr1.encode import TRUCK_BOX, build_inputs
 from ..planning.planr1.inputs import PlanR1Inputs, cat
 from ..planning.planr1.model import PlanR1Config, PlanR1Network, next_token_loss, next_token_targets
 from ..planning.planr1.rollout import rollout
-from ..planning.planr1.tokens import INTERVAL_STEPS, MotionVocabulary, box_corners
+from ..planning.planr1.tokens import INTERVAL_STEPS, MotionVocabulary
 from ..scenario.batch import collate
 from ..scenario.schema import Scenario
 from .ppo import CsvLog, _save, _tensorboard, rng_state, set_rng_state
@@ -166,44 +166,6 @@ def warmup_cosine(warmup_epochs: int, total_epochs: int):
     return f
 
 
-def token_geometry(vocab: MotionVocabulary) -> torch.Tensor:
-    """``(3, V, 8)``: each token's motion as the displacement of the four corners of the tokeniser's box
-    (:data:`~nutruck.planning.planr1.tokens.TOKEN_BOX`) from the interval's start pose to its end pose, m, divided
-    by the RMS displacement of the vehicle tokens (so vehicle features have unit RMS norm); the L2 distance
-    between two rows is proportional to the corner distance the tokeniser measures, up to the mean-of-norms vs norm."""
-    zero = torch.zeros(3)
-    start = box_corners(zero)  # (4, 2)
-    end = box_corners(vocab.table)  # (3, V, 4, 2)
-    g = (end - start).flatten(-2)
-    return g / g[0].square().sum(-1).mean().sqrt()
-
-
-@torch.no_grad()
-def geometric_token_init(model: PlanR1Network, vocab: MotionVocabulary, seed: int = 0, head_scale: float = 2.0) -> torch.Tensor:
-    """Initialise, in place, the token tables and the head's output layer of ``model`` from the tokens' motions
-    (:func:`token_geometry` ``g``), so that similar motions start with similar embeddings and the head starts as a
-    nearest-motion scorer; the network (modules, shapes, forward) is the original's, only its initial values differ:
-
-    - each type's token table ``(V, D)``: its orthogonal initialisation plus ``g Q^T`` (``Q`` ``(D, 8)`` orthonormal
-      columns, one random draw shared by the types);
-    - the head's last linear layer: ``logits_k = s (2 g_k . (Q^T h) - |g_k|^2)``, i.e. weight ``2 s g Q^T`` and bias
-      ``-s |g|^2`` with the vehicle geometry (the head is shared by the types; vehicles are most targets), ``s`` =
-      ``head_scale``: the argmax is the token whose motion is nearest to the 8-vector ``Q^T h`` the network emits.
-
-    Needs ``hidden_dim >= 8``.  Returns ``Q``."""
-    d = model.cfg.hidden_dim
-    gen = torch.Generator().manual_seed(seed)
-    q, _ = torch.linalg.qr(torch.randn(d, 8, generator=gen))  # (D, 8), orthonormal columns
-    geo = token_geometry(vocab).to(q)
-    for t, table in enumerate((model.backbone.token_emb_vehicle, model.backbone.token_emb_pedestrian,
-                               model.backbone.token_emb_bicycle)):
-        table.weight.add_((geo[t] @ q.T).to(table.weight))
-    head = model.decoder_head.mlp[3]
-    head.weight.copy_(2.0 * head_scale * geo[0] @ q.T)
-    head.bias.copy_(-head_scale * geo[0].square().sum(-1))
-    return q
-
-
 # ---------------------------------------------------------------------------------------------------------------
 # validation
 
@@ -276,9 +238,6 @@ class ILConfig:
     max_agents: int = features.MAX_AGENTS
     time_budget_s: float | None = None
     """Stop (after a checkpoint) once this much training time has passed in this call; the run resumes later."""
-    token_init: str = "original"
-    """``"original"`` (the original's initialisation) or ``"geometry"`` (:func:`geometric_token_init`: the token
-    tables and the head's output layer from the tokens' motions; the network is unchanged)."""
     init_from: str | None = None
     """A stage-1 ``model.pt`` (:func:`save_model`) of the same configuration to start from instead of the
     initialisation (a warm start: a new optimiser and schedule)."""
@@ -308,10 +267,6 @@ def train_planr1_il(scenarios: list[Scenario], vocab: MotionVocabulary, out_dir:
 
     torch.manual_seed(config.seed)
     model = PlanR1Network(model_config)
-    if config.token_init == "geometry":
-        geometric_token_init(model, vocab, seed=config.seed)
-    elif config.token_init != "original":
-        raise ValueError(f"token_init: 'original' or 'geometry', got {config.token_init!r}")
     if config.init_from is not None:  # warm start: the weights of an earlier run's model.pt (not its optimiser)
         init, _, _ = load_model(config.init_from)
         if dataclasses.asdict(init.cfg) != dataclasses.asdict(model_config):
