@@ -91,10 +91,17 @@ def test_training_learns_and_resumes_exactly(tmp_path):
     m_warm, _ = train_planr1_il(sc, vocab(), tmp_path / "c", warm, TINY, progress=False, stop_after_epochs=0)
     for (k, p), q in zip(m_full.state_dict().items(), m_warm.state_dict().values()):
         assert torch.equal(p, q), k
+    # stopped one epoch after the last evaluation: model.pt holds the evaluation of what it holds, not the stale one
+    late = dataclasses.replace(warm, epochs=4, eval_every=2)
+    m_late, ev_late = train_planr1_il(sc, vocab(), tmp_path / "d", late, TINY, progress=False, stop_after_epochs=3)
+    _, _, info = load_model(tmp_path / "d" / "model.pt")
+    again = evaluate(m_late, make_windows(split_scenes(sc, 0.34)[1], vocab()), vocab())
+    assert info["epoch"] == 3 and str(info["eval"]) == str(ev_late) == str(again)  # str: NaN (no 8 s future) equal too
 
 
 def test_evaluate_constant_velocity_scene():
     w = make_windows(scenes(1, T=71), vocab(), stride=20)
     ev = evaluate(PlanR1Network(TINY), w, vocab())
-    assert ev["ego_cv_ade"] < 1e-3 and ev["ade"] > 0 and 0 <= ev["val_token_acc"] <= 1
+    assert ev["ego_cv_ade"] < 1e-3 and ev["ego_cvh_ade"] < 1e-3 and ev["cvh_fde"] != ev["cvh_fde"]  # exact; no 8 s future
+    assert ev["ade"] > 0 and 0 <= ev["val_token_acc"] <= 1
 

@@ -169,18 +169,21 @@ def warmup_cosine(warmup_epochs: int, total_epochs: int):
 # ---------------------------------------------------------------------------------------------------------------
 # validation
 
-EVAL_KEYS = ("val_loss", "val_token_acc", "ade", "fde", "cv_ade", "cv_fde", "ego_ade", "ego_fde", "ego_cv_ade", "ego_cv_fde")
+EVAL_KEYS = ("val_loss", "val_token_acc", "ade", "fde", "cv_ade", "cv_fde", "cvh_ade", "cvh_fde",
+             "ego_ade", "ego_fde", "ego_cv_ade", "ego_cv_fde", "ego_cvh_ade", "ego_cvh_fde")
 """What :func:`evaluate` returns, in order."""
 
 
 @torch.no_grad()
 def evaluate(model: PlanR1Network, windows: Windows, vocab: MotionVocabulary, batch_size: int = 64) -> dict[str, float]:
     """Held-out token accuracy and loss (teacher forcing) and open-loop ADE / FDE (m) of greedy rollouts from the
-    4 history intervals, ego and all agents, beside constant velocity (``cv_*``) on the same windows and agents."""
+    4 history intervals, ego and all agents, beside constant velocity on the same windows, agents and intervals:
+    ``cv_*`` from the recorded current position and velocity (the bar; a recorded velocity is the source's or a
+    central difference, so it looks up to 0.1 s ahead), ``cvh_*`` from what the network sees (the
+    token-reconstructed current pose and the displacement over the last 0.5 s of history)."""
     was = model.training
     model.eval()
-    sums = {k: 0.0 for k in ("loss", "correct", "tokens", "ade", "fde", "cv_ade", "cv_fde", "n", "nf",
-                            "ego_ade", "ego_fde", "ego_cv_ade", "ego_cv_fde", "ego_n", "ego_nf")}
+    sums = dict.fromkeys(("loss", "correct", "tokens", "n", "nf", "ego_n", "ego_nf") + EVAL_KEYS[2:], 0.0)
     h = model.cfg.num_historical_intervals
     dt = torch.arange(1, model.cfg.num_future_intervals + 1, device=next(model.parameters()).device) * (INTERVAL_STEPS * 0.1)
     for i in range(0, len(windows), batch_size):
@@ -197,24 +200,26 @@ def evaluate(model: PlanR1Network, windows: Windows, vocab: MotionVocabulary, ba
             sums["tokens"] += float(mask.sum())
         out = rollout(model, inp.intervals(0, h), vocab.table)
         cv = w.now_position[:, :, None] + w.now_velocity[:, :, None] * dt[None, None, :, None]
+        # constant velocity from what the network sees: the last 0.5 s of the token-reconstructed history
+        past = inp.pose_valid[:, :, h - 2, None]
+        v_hist = torch.where(past, (inp.position[:, :, h - 1] - inp.position[:, :, h - 2]) / (INTERVAL_STEPS * 0.1), w.now_velocity)
+        cvh = torch.where(past[..., None], inp.position[:, :, h - 1, None], w.now_position[:, :, None]) + v_hist[:, :, None] * dt[None, None, :, None]
         ok = w.target_valid & out.valid & inp.agent_valid[..., None]
         for prefix, rows in (("", slice(None)), ("ego_", slice(0, 1))):
             m = ok[:, rows]
-            e = torch.linalg.vector_norm(out.position[:, rows] - w.target[:, rows], dim=-1)
-            ecv = torch.linalg.vector_norm(cv[:, rows] - w.target[:, rows], dim=-1)
-            sums[prefix + "ade"] += float(e[m].sum())
-            sums[prefix + "cv_ade"] += float(ecv[m].sum())
-            sums[prefix + "n"] += float(m.sum())
             last = m[..., -1]
-            sums[prefix + "fde"] += float(e[..., -1][last].sum())
-            sums[prefix + "cv_fde"] += float(ecv[..., -1][last].sum())
+            for name, pred in (("", out.position), ("cv_", cv), ("cvh_", cvh)):
+                e = torch.linalg.vector_norm(pred[:, rows] - w.target[:, rows], dim=-1)
+                sums[prefix + name + "ade"] += float(e[m].sum())
+                sums[prefix + name + "fde"] += float(e[..., -1][last].sum())
+            sums[prefix + "n"] += float(m.sum())
             sums[prefix + "nf"] += float(last.sum())
     model.train(was)
     div = lambda a, b: sums[a] / sums[b] if sums[b] else math.nan  # noqa: E731
-    return {"val_loss": div("loss", "tokens"), "val_token_acc": div("correct", "tokens"),
-            "ade": div("ade", "n"), "fde": div("fde", "nf"), "cv_ade": div("cv_ade", "n"), "cv_fde": div("cv_fde", "nf"),
-            "ego_ade": div("ego_ade", "ego_n"), "ego_fde": div("ego_fde", "ego_nf"),
-            "ego_cv_ade": div("ego_cv_ade", "ego_n"), "ego_cv_fde": div("ego_cv_fde", "ego_nf")}
+    out = {"val_loss": div("loss", "tokens"), "val_token_acc": div("correct", "tokens")}
+    for k in EVAL_KEYS[2:]:
+        out[k] = div(k, ("ego_" if k.startswith("ego_") else "") + ("n" if k.endswith("ade") else "nf"))
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -297,6 +302,7 @@ def train_planr1_il(scenarios: list[Scenario], vocab: MotionVocabulary, out_dir:
         task = bar.add_task("il", total=len(train_w), epoch=epoch, epochs=config.epochs, info="")
         bar.start()
     last_eval: dict[str, float] = {}
+    eval_epoch = -1  # the epoch ``last_eval`` is of
     started, done_here = time.perf_counter(), 0
     try:
         while epoch < config.epochs and (stop_after_epochs is None or done_here < stop_after_epochs):
@@ -329,7 +335,7 @@ def train_planr1_il(scenarios: list[Scenario], vocab: MotionVocabulary, out_dir:
             sched.step()
             epoch += 1
             if val_w is not None and (epoch % config.eval_every == 0 or epoch == config.epochs):
-                last_eval = evaluate(model, val_w, vocab_dev)
+                last_eval, eval_epoch = evaluate(model, val_w, vocab_dev), epoch
                 row.update(last_eval)
             elif val_w is not None:  # every row has the columns (the CSV's header is its first row's)
                 row.update(dict.fromkeys(EVAL_KEYS, math.nan))
@@ -347,7 +353,7 @@ def train_planr1_il(scenarios: list[Scenario], vocab: MotionVocabulary, out_dir:
             bar.stop()
         if tb is not None:
             tb.close()
-    if val_w is not None and not last_eval and epoch > 0:  # stopped before any evaluation: evaluate what was trained
+    if val_w is not None and eval_epoch != epoch and epoch > 0:  # stopped after the last evaluation: evaluate what was trained
         last_eval = evaluate(model, val_w, vocab_dev)
         (out / "eval.json").write_text(json.dumps({"epoch": epoch, **last_eval}, indent=2) + "\n")
     save_model(out / "model.pt", model, vocab, {"il": dataclasses.asdict(config), "epoch": epoch, "eval": last_eval,
