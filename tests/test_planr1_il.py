@@ -2,6 +2,8 @@
 fall on a tiny scene set, resume is exact) and the validation metrics."""
 
 
+import dataclasses
+
 import numpy as np
 import torch
 from engine_scenarios import straight_scenario
@@ -70,6 +72,9 @@ def test_training_learns_and_resumes_exactly(tmp_path):
     _, ev = train_planr1_il(sc, vocab(), tmp_path / "a", cfg, TINY, progress=False)
     rows = (tmp_path / "a" / "train.csv").read_text().splitlines()
     assert len(rows) == 4
+    # the header is the first row's, and only the last epoch evaluates: the evaluation still has its columns
+    ade = rows[0].split(",").index("ade")
+    assert rows[1].split(",")[ade] == "nan" and abs(float(rows[3].split(",")[ade]) - ev["ade"]) < 1e-4
     loss = [float(r.split(",")[3]) for r in rows[1:]]
     assert loss[-1] < loss[0]
     assert 0.0 <= ev["val_token_acc"] <= 1.0 and ev["cv_ade"] < 1e-3  # constant velocity is exact on this scene
@@ -81,9 +86,22 @@ def test_training_learns_and_resumes_exactly(tmp_path):
     m_full, _, _ = load_model(tmp_path / "a" / "model.pt")
     for (k, p), q in zip(m_full.state_dict().items(), m_resumed.state_dict().values()):
         assert torch.equal(p, q), k
+    # a warm start from a's model: its weights before the first step
+    warm = dataclasses.replace(cfg, init_from=str(tmp_path / "a" / "model.pt"))
+    m_warm, _ = train_planr1_il(sc, vocab(), tmp_path / "c", warm, TINY, progress=False, stop_after_epochs=0)
+    for (k, p), q in zip(m_full.state_dict().items(), m_warm.state_dict().values()):
+        assert torch.equal(p, q), k
+    # stopped one epoch after the last evaluation: model.pt holds the evaluation of what it holds, not the stale one
+    late = dataclasses.replace(warm, epochs=4, eval_every=2)
+    m_late, ev_late = train_planr1_il(sc, vocab(), tmp_path / "d", late, TINY, progress=False, stop_after_epochs=3)
+    _, _, info = load_model(tmp_path / "d" / "model.pt")
+    again = evaluate(m_late, make_windows(split_scenes(sc, 0.34)[1], vocab()), vocab())
+    assert info["epoch"] == 3 and str(info["eval"]) == str(ev_late) == str(again)  # str: NaN (no 8 s future) equal too
 
 
 def test_evaluate_constant_velocity_scene():
     w = make_windows(scenes(1, T=71), vocab(), stride=20)
     ev = evaluate(PlanR1Network(TINY), w, vocab())
-    assert ev["ego_cv_ade"] < 1e-3 and ev["ade"] > 0 and 0 <= ev["val_token_acc"] <= 1
+    assert ev["ego_cv_ade"] < 1e-3 and ev["ego_cvh_ade"] < 1e-3 and ev["cvh_fde"] != ev["cvh_fde"]  # exact; no 8 s future
+    assert ev["ade"] > 0 and 0 <= ev["val_token_acc"] <= 1
+
