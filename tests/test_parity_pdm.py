@@ -29,14 +29,14 @@ import nutruck_side  # noqa: E402
 import pdm_side  # noqa: E402
 
 TOL_SCORE = 1e-3
-# measured 2026-12-17 (docs/parity.md, "PDM-Closed"), all eight nuScenes scenes: six equal at every sample (within
-# 0.4 mm) and every step; scene-0061 within 3e-6 m at every sample, choosing alike up to step 98 (there proposals 5-9
-# tie: equal trajectories and scores, the argmax decided by rounding); scene-0757 alike up to step 50 and within
-# 0.05 m for its first 69 samples (the exact corridor test made both follow tuplan_garage's leaders)
-EQUAL = ("scenarionet_scene-0103", "scenarionet_scene-0553", "scenarionet_scene-0655", "scenarionet_scene-0796",
-         "scenarionet_scene-0916", "scenarionet_scene-1077")
-CLOSE_SAMPLES = {**{n: 150 for n in EQUAL}, "scenarionet_scene-0061": 150, "scenarionet_scene-0757": 68}
-SAME_CHOICES = {**{n: 150 for n in EQUAL}, "scenarionet_scene-0061": 98, "scenarionet_scene-0757": 50}
+# measured 2026-12-17 (docs/parity.md, "PDM-Closed"), all eight nuScenes scenes: seven equal at every sample (within
+# 0.4 mm) and every step (scene-0757 since the leading-agent row's stale fields are tuplan_garage's,
+# proposals.Unroll._carried: before, it parted at step 50); scene-0061 within 3e-6 m at every sample, choosing alike
+# up to step 98 (there proposals 5-9 tie: equal trajectories and scores, the argmax decided by rounding)
+EQUAL = ("scenarionet_scene-0103", "scenarionet_scene-0553", "scenarionet_scene-0655", "scenarionet_scene-0757",
+         "scenarionet_scene-0796", "scenarionet_scene-0916", "scenarionet_scene-1077")
+CLOSE_SAMPLES = {**{n: 150 for n in EQUAL}, "scenarionet_scene-0061": 150}
+SAME_CHOICES = {**{n: 150 for n in EQUAL}, "scenarionet_scene-0061": 98}
 FIRST_SCORES = 1e-5  # the first step's 15 scores (stored to 1e-6)
 
 pytestmark = pytest.mark.skipif(not DEVKIT.exists(), reason="no stored tuplan_garage run")

@@ -226,6 +226,47 @@ def test_first_step_quirk_and_idm_unroll():
     assert out.shape == (1, 80, 3) and torch.isfinite(out).all()
 
 
+def _stale_row(has, sets_v, v, rear_length):
+    """tuplan_garage's leading-agent row as its generator leaves it per proposal: one row per path and search,
+    filled proposal after proposal, a leader writing the speed (not a red light's), a free road the rear length."""
+    speed, rear, out = 0.0, 0.0, []
+    for h, s, vv in zip(has, sets_v, v):
+        if h and s:
+            speed = vv
+        if not h:
+            rear = rear_length
+        out.append((speed, rear))
+    return out
+
+
+def test_leader_speed_and_rear_length_carry_over_the_proposals_of_a_path_as_in_tuplan_garage():
+    """A proposal on a free road after one with a leader keeps that leader's speed, a red light sets none, and a
+    leader after a free road keeps the free road's rear length; each path's row starts afresh (scene-0757 parted
+    from tuplan_garage at step 41 without this)."""
+    batch, obs = _obs(straight_scenario("q", speed=5.0))
+    pl = PDMClosedPlanner()
+    pl.reset(batch)
+    pl.plan(obs)
+    un = pl.last["unroll"]
+    g = torch.Generator().manual_seed(0)
+    has = torch.rand(1, 15, generator=g) < 0.5
+    red = torch.rand(1, 15, generator=g) < 0.3
+    has[0, :5] = torch.tensor([True, False, True, False, False])  # a leader, free, a leader, free, free
+    red[0, :5] = torch.tensor([False, False, True, False, False])  # the second leader is a red light
+    v = torch.rand(1, 15, generator=g, dtype=F64) * 10
+    vel, rear = un._carried(has, has & ~red, v, 5)
+    half = float(un.ego_length[0]) / 2
+    for k in range(3):
+        sl = slice(5 * k, 5 * k + 5)
+        want = _stale_row(has[0, sl].tolist(), (~red[0, sl]).tolist(), v[0, sl].tolist(), half)
+        assert vel[0, sl].tolist() == [w[0] for w in want] and rear[0, sl].tolist() == [w[1] for w in want]
+    assert vel[0, :5].tolist() == [v[0, 0].item()] * 5  # the red light and the free roads keep the first speed
+    assert rear[0, :5].tolist() == [0.0] + [half] * 4  # the red light after a free road keeps its rear length
+    # one proposal alone (the best one's extension to 8 s): its own values
+    vel1, rear1 = un._carried(has[:, :1], has[:, :1], v[:, :1], 1)
+    assert vel1.item() == v[0, 0].item() and rear1.item() == 0.0
+
+
 def test_emergency_brake_fires_under_its_rule_only():
     obstacle = [dict(x=6.5, y=0.0, vx=0.0, type=int(ObjectType.VEHICLE))]  # 1.3 m ahead of the front
     for speed, fires in ((3.0, True), (6.0, False)):

@@ -12,8 +12,11 @@ with the rear axle's longitudinal speed; for t = 1 .. T:
   progress to ``max target speed x 8 s`` further, ``ego width / 2`` either side, square ends), whose centre
   projects ahead of the proposal's progress at t - 1; the nearest by the distance between the proposal's ego
   box at t - 1 and the object's; the leader's progress is the proposal's plus that distance, its speed
-  ``|v| cos(object heading - ego heading)`` for agents and 0 for static objects and red lights; with none,
-  the path's end with rear length ``ego length / 2`` (free road);
+  ``|v| cos(object heading - ego heading)`` for agents and 0 for static objects; with none, the path's end
+  with rear length ``ego length / 2`` (free road); tuplan_garage's generator fills one leading-agent row per
+  path and search, proposal by proposal, each writing only some of its fields, so a proposal inherits the last
+  leader speed set before it on its path (a free road too; a red light sets none) and, once a proposal before
+  it had a free road, the rear length ``ego length / 2`` (the stale-row quirk, :meth:`Unroll._carried`);
 * one IDM step of 0.1 s (exponent 10, acceleration clipped to ``[-decel_max, accel_max]``, no v >= 0 clamp);
 * the pose: the path interpolated at the new progress (rear axle).
 
@@ -278,6 +281,7 @@ class Unroll:
                 vel = torch.where(fc.is_agent.gather(1, arg), vel, torch.zeros_like(vel))
                 better = dmin < best
                 best, best_v = torch.where(better, dmin, best), torch.where(better, vel, best_v)
+        red_won = torch.zeros_like(prog, dtype=torch.bool)
         R = fc.red_valid.shape[1]
         if R and self._red_in.any():
             bi = bidx.expand_as(kk)
@@ -294,18 +298,33 @@ class Unroll:
                 dist[b, n, r] = d
                 dmin = dist.min(-1).values
                 better = dmin < best
-                best, best_v = torch.where(better, dmin, best), torch.where(better, torch.zeros_like(best_v), best_v)
+                best, red_won = torch.where(better, dmin, best), red_won | better
         has = torch.isfinite(best)
         free_x = self.paths.length.gather(1, kk)
-        lead = torch.stack([
-            torch.where(has, prog + best, free_x),
-            torch.where(has, best_v, torch.zeros_like(best_v)),
-            torch.where(has, torch.zeros_like(prog), (self.ego_length / 2)[:, None].expand_as(prog)),
-        ], -1)
+        vel, rear = self._carried(has, has & ~red_won, best_v, self.Np if every else 1)
+        lead = torch.stack([torch.where(has, prog + best, free_x), vel, rear], -1)
         if every:
             self.lead[:, :, t] = lead
         else:
             self.lead[bidx, rows, t] = lead
+
+    def _carried(self, has: torch.Tensor, sets_v: torch.Tensor, v: torch.Tensor, group: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The leader's speed and rear length ``(B, n)`` as tuplan_garage's generator leaves them: it fills one
+        leading-agent row per path and search, proposal after proposal (``group`` consecutive rows, in policy
+        order), and each proposal writes only some fields of it: with a leader the progress and, unless the leader
+        is a red light, the speed; on a free road the progress and the rear length (``ego length / 2``).  So a
+        proposal keeps the speed of the last one before it (or its own) that set one (0 if none did: a free road
+        after a leader keeps the leader's speed), and the rear length ``ego length / 2`` once a proposal at or
+        before it had a free road (a leader after a free road is met ``ego length / 2`` early).  ``has`` ``(B,
+        n)``: a leader; ``sets_v``: a leader that is not a red light, of speed ``v``."""
+        B, n = has.shape
+        g = lambda x: x.reshape(B, n // group, group)  # noqa: E731
+        pos = torch.arange(group, device=has.device).expand(B, n // group, group)
+        last = torch.where(g(sets_v), pos, torch.full_like(pos, -1)).cummax(-1).values
+        vel = torch.where(last >= 0, g(v).gather(-1, last.clamp_min(0)), torch.zeros_like(g(v)))
+        free_seen = g(~has).to(torch.int8).cummax(-1).values.bool()
+        rear = torch.where(free_seen, (self.ego_length / 2)[:, None, None].expand_as(g(v)), torch.zeros_like(g(v)))
+        return vel.reshape(B, n), rear.reshape(B, n)
 
     def idm(self, t: int, rows: torch.Tensor | None) -> None:
         """One IDM step to ``t`` for the proposals ``rows`` ``(B, n)`` (None: all N, path by path)."""
