@@ -216,6 +216,24 @@ def test_reactive_idm_agent_stops_at_a_red_light_and_goes_on_green():
     assert front[-1] > stop_line + 1.0  # went on when the light turned green
 
 
+def test_reactive_idm_agent_drives_at_the_target_velocity_where_the_map_has_no_limit():
+    """nuPlan's agents take the lane's speed_limit_mps, or target_velocity (10 m/s) where it is None; nuTruck's
+    readers put a default limit (35 mph) on such lanes with speed_limit_is_default, which must not count."""
+    import dataclasses
+
+    def agent_speed(default: bool):
+        s = straight_scenario("lim", speed=0.0, sim_steps=40, objects=[dict(x=20.0, y=0.0, vx=10.0)])
+        if default:
+            s.map.lanes = {k: dataclasses.replace(v, speed_limit=15.6464, speed_limit_is_default=True) for k, v in s.map.lanes.items()}
+        h = run(collate([s]), challenge="reactive")
+        return h.agent_vel[0, 0, :, 0]
+
+    real, none = agent_speed(False), agent_speed(True)
+    assert real[0] == none[0] == pytest.approx(10.0)
+    assert real.max() > 10.2 and real[-1] > none[-1] + 1.0  # speeds up towards the limit of 15 m/s (the route end ahead holds it back)
+    assert none.max() <= 10.0 + 1e-6  # already at the target velocity: no faster
+
+
 def test_reactive_agents_far_from_the_ego_are_removed():
     s = straight_scenario("far", speed=0.0, sim_steps=20, objects=[dict(x=-150.0, y=0.0, vx=5.0), dict(x=-60.0, y=3.5, vx=0.0)])
     h = run(collate([s]), challenge="reactive")

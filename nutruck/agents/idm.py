@@ -19,7 +19,8 @@ Rules and parameters follow nuPlan's ``IDMAgents`` observation (``idm_agents_obs
   open-loop object, or the stop line at the start of a RED lane on the path (speed 0); else the route's end.
 * **Law**: ``s* = s0 + v T + v (v - v_lead) / (2 sqrt(a b))``, ``s = max(gap, s0)``,
   ``dv/dt = a (1 - (v / v0)^4 - (s* / s)^2)`` clipped to ``[-b, a]``, forward Euler: progress advances by
-  the old speed, ``v <- max(v + dv/dt dt, 0)``.  ``v0`` is the speed limit of the lane the agent is on.
+  the old speed, ``v <- max(v + dv/dt dt, 0)``.  ``v0`` is the speed limit of the lane the agent is on,
+  ``target_velocity`` (10 m/s) where the map gives the lane none (``lane_speed_limit_is_default``).
 
 All agents are updated simultaneously from the states at sample k (nuPlan updates them one after another
 within a step, so an agent can see the already-moved position of an earlier one).
@@ -312,8 +313,12 @@ class IDMAgents:
         # per path point: the lane it lies on
         seg_of = torch.searchsorted(seg_end.contiguous(), r.contiguous(), right=False).clamp_max(G - 1)
         self.point_lane = seq.gather(-1, seg_of)  # (B, V, M), -1 past the end
-        limit = batch.lane_speed_limit[bi[..., None], self.point_lane.clamp_min(0)]
-        self.point_v0 = torch.where((self.point_lane >= 0) & (limit > 0), limit, torch.full_like(limit, p.target_velocity))
+        lane = (bi[..., None], self.point_lane.clamp_min(0))
+        limit = batch.lane_speed_limit[lane]
+        # a map without a limit for the lane (the reader's default stands in: speed_limit_is_default) drives at
+        # target_velocity, as nuPlan's agents do where the lane's speed_limit_mps is None
+        has_limit = (self.point_lane >= 0) & (limit > 0) & ~batch.lane_speed_limit_is_default[lane]
+        self.point_v0 = torch.where(has_limit, limit, torch.full_like(limit, p.target_velocity))
 
     def _overlapping(self, xy, hd, ol):
         """``(n,)`` whether each placed agent's snapped box (centre ``(n, 2)``, heading ``(n,)``) overlaps the

@@ -2,13 +2,15 @@
 loop of ``devkit_side.py --planner pdm_closed --controller two_stage`` on one log, up to a step, and at the chosen
 steps what its generator, observation and scorer held, recorded by wrapping their methods (their code unchanged).
 
-``pdm_probe.py LOGS LOG_NAME OUT.json --steps 41 50 [--observation tracks|idm_agents]``
+``pdm_probe.py LOGS LOG_NAME OUT.json --steps 41 50 [--observation tracks|idm_agents] [--agents]``
 
 Per chosen step: the ego's rear axle; every object of the observation (token, type, centre, heading, speed,
 the velocity the forecast moves it by, box); the collided tokens; per path and leader search (even time
 index) the tokens meeting its corridor with their centre's progress on the path; per proposal the leading
 agent array (progress, speed, rear length) at every time index; every collision the scorer classified
-(proposal, time index, token, nuPlan collision type) and the three multipliers.  The counterpart on nuTruck's
+(proposal, time index, token, nuPlan collision type) and the three multipliers.  ``--agents``: also, at every
+step up to the last chosen one, the ego's rear axle and every tracked object of the planner's input (token, type,
+centre x, y, heading, velocity x, y), e.g. the devkit's IDM agents of the reactive challenge.  The counterpart on nuTruck's
 side is ``pdm_side.py --probe``.
 """
 
@@ -80,6 +82,7 @@ def main(argv=None) -> int:
     p.add_argument("out")
     p.add_argument("--steps", type=int, nargs="+", required=True, help="planner calls to record (0 = the first)")
     p.add_argument("--observation", choices=("tracks", "idm_agents"), default="tracks")
+    p.add_argument("--agents", action="store_true", help="also every step's tracked objects and ego")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
     (scenario,) = build_scenarios(Path(args.logs), [args.log_name])
@@ -91,11 +94,18 @@ def main(argv=None) -> int:
     instrument(planner, record)
     planner.initialize(sim.initialize())
     out, step, want = {}, 0, set(args.steps)
+    agents = []
     while sim.is_simulation_running() and step <= max(want):
         record["on"] = step in want
         record["cur"] = {"corridor": [], "collisions": []}
         inp = sim.get_planner_input()
         trajectory = planner.compute_trajectory(inp)
+        if args.agents:
+            ego, seen = inp.history.current_state
+            agents.append({"ego_rear_axle": [ego.rear_axle.x, ego.rear_axle.y, ego.rear_axle.heading],
+                           "objects": {o.track_token: [o.tracked_object_type.name, o.center.x, o.center.y, o.center.heading,
+                                                       *((o.velocity.x, o.velocity.y) if hasattr(o, "velocity") else (0.0, 0.0))]
+                                       for o in seen.tracked_objects}})
         if step in want:
             ego = inp.history.current_state[0]
             obs = planner._observation
@@ -119,6 +129,8 @@ def main(argv=None) -> int:
             print(f"step {step}: {len(rec['objects'])} objects, {len(rec['collisions'])} collisions classified", flush=True)
         sim.propagate(trajectory)
         step += 1
+    if args.agents:
+        out["agents"] = agents
     Path(args.out).write_text(json.dumps(out))
     print(f"wrote {args.out}")
     return 0
