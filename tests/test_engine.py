@@ -234,6 +234,25 @@ def test_reactive_idm_agent_drives_at_the_target_velocity_where_the_map_has_no_l
     assert none.max() <= 10.0 + 1e-6  # already at the target velocity: no faster
 
 
+def test_reactive_idm_agent_starts_on_the_lane_whose_own_polygon_holds_it():
+    """nuPlan tests an agent's centre against the map's lane polygons, which may reach past the lane's
+    boundaries: a vehicle 0.25 m outside lane b's boundaries but inside its polygon starts on lane b, snapped."""
+    import dataclasses
+
+    def first_sample(widen: bool):
+        s = straight_scenario("poly", speed=0.0, sim_steps=10, objects=[dict(x=30.0, y=5.5, vx=5.0)])
+        if widen:  # lane b1's own area reaches to y = 6 (its right boundary at 1.75, its left at 5.25)
+            b1 = s.map.lanes["b1"]
+            poly = np.array([[0.0, 1.75], [100.0, 1.75], [100.0, 6.0], [0.0, 6.0]])
+            s.map.lanes = {**s.map.lanes, "b1": dataclasses.replace(b1, polygon=poly)}
+        h = run(collate([s]), challenge="reactive")
+        return h.agent_valid[0, 0, 0], h.agent_xy[0, 0, 0]
+
+    valid, xy = first_sample(True)
+    assert valid and xy[1] == pytest.approx(3.5, abs=1e-6)  # on lane b's centreline
+    assert not first_sample(False)[0]  # in no lane: dropped
+
+
 def test_reactive_agents_far_from_the_ego_are_removed():
     s = straight_scenario("far", speed=0.0, sim_steps=20, objects=[dict(x=-150.0, y=0.0, vx=5.0), dict(x=-60.0, y=3.5, vx=0.0)])
     h = run(collate([s]), challenge="reactive")

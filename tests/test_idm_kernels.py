@@ -117,7 +117,9 @@ def test_leaders_match_torch_on_scrambled_states(which, dtype, monkeypatch):
 def test_falls_back_to_torch_without_the_library(monkeypatch):
     batch = scenes("few", torch.float32)
     # the ego played back from the log, so that both runs see the same ego (the truck's own fast path is not exact)
-    got = fast(simulate, batch, ExpertPlanner(), LogPlaybackController(), challenge="reactive", kernels=("idm_leaders", "idm_lane_boxes"))
+    # (the lane boxes come from the batch's lane_bounds where it has the map's lane polygons, as collate's
+    # batches do: idm_lane_boxes serves batches without them, test_lane_boxes_match_torch checks it)
+    got = fast(simulate, batch, ExpertPlanner(), LogPlaybackController(), challenge="reactive", kernels=("idm_leaders",))
     without_library(monkeypatch)
     with kernel_calls() as calls:
         ref = simulate(batch, ExpertPlanner(), LogPlaybackController(), challenge="reactive")

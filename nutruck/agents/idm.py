@@ -193,7 +193,11 @@ class IDMAgents:
             return lane, arc
         # lanes whose bounding box (grown by the snap distance) holds a candidate; the rest cannot match
         pts, pv_all = batch.lane_centerline, batch.lane_point_valid
-        if _kernels.takes("idm_lane_boxes", pts, batch.lane_left, batch.lane_right):
+        own = batch.lane_polygon is not None and batch.lane_bounds is not None
+        if own:  # the map's own lane areas (nuPlan's point-in-lane test), which may reach past the boundaries
+            lo = batch.lane_bounds[..., :2].to(xy.dtype) - p.connector_snap
+            hi = batch.lane_bounds[..., 2:].to(xy.dtype) + p.connector_snap
+        elif _kernels.takes("idm_lane_boxes", pts, batch.lane_left, batch.lane_right):
             lo, hi = _idm_kernels.lane_boxes(batch.lane_left, batch.lane_right, pts, pv_all, p.connector_snap)
         else:
             big = torch.finfo(pts.dtype).max
@@ -215,7 +219,10 @@ class IDMAgents:
         # each lane's polygon once (pure data movement, so the same entries as per pair), then per pair
         lanes, inv = torch.unique(pb * L + pl, return_inverse=True)
         usub = lambda x: x[lanes // L, lanes % L][:, None]  # noqa: E731
-        poly, ppv = lane_polygons(usub(batch.lane_left), usub(batch.lane_right), usub(pv_all))
+        if own:
+            poly, ppv = usub(batch.lane_polygon.to(xy.dtype)), usub(batch.lane_polygon_valid)
+        else:
+            poly, ppv = lane_polygons(usub(batch.lane_left), usub(batch.lane_right), usub(pv_all))
         poly, ppv = poly[inv], ppv[inv]
         inside = points_in_polygons(q, poly, ppv)[:, 0, 0]
         conn = batch.lane_is_connector[pb, pl]
