@@ -98,14 +98,18 @@ REACTIVE = Path(__file__).resolve().parent / "data" / "parity" / "devkit_pdm_clo
 
 
 @pytest.mark.skipif(not REACTIVE.exists(), reason="no stored tuplan_garage reactive run")
-def test_reactive_scene_without_agents_in_the_way_is_equal(tmp_path):
+def test_reactive_scenes_without_agents_in_the_way_or_with_agents_alike(tmp_path):
     """The reactive challenge (the devkit's IDMAgents, nuTruck's IDM agents): scene-0655, where no agent meets the
-    proposals, agrees at every sample and step; on the other scenes the agents differ from step 0 (docs/parity.md)."""
+    proposals, agrees at every sample and step; scene-1077, whose agents start and drive alike since nuTruck's take
+    the target velocity where the map has no limit and the map's lane polygons, chooses alike at every step (before:
+    6 steps apart from step 144, scores 0.934 / 0.895); on the other scenes the agents differ (docs/parity.md)."""
     run = json.loads(REACTIVE.read_text())
-    name = "scenarionet_scene-0655"
-    (scene,) = [s for s in (read_scenarionet(p)[0] for p in sorted(DATA.glob("*.pkl"))) if log_name_for(s) == name]
-    write_nuplan([scene], tmp_path, strict=True)
+    names = ("scenarionet_scene-0655", "scenarionet_scene-1077")
+    scenes = [s for s in (read_scenarionet(p)[0] for p in sorted(DATA.glob("*.pkl"))) if log_name_for(s) in names]
+    write_nuplan(scenes, tmp_path, strict=True)
     ours = pdm_side.evaluate(tmp_path, challenge="reactive")
-    row = pdm_side.compare(ours, {"scenarios": {name: run["scenarios"][name]}})[name]
-    assert row["samples"] == 150 and row["max_position_diff_m"] < 1e-3 and row["choice_differs"] == 0, row
-    assert abs(row["score_nutruck"] - row["score_devkit"]) <= TOL_SCORE
+    rows = pdm_side.compare(ours, {"scenarios": {n: run["scenarios"][n] for n in names}})
+    for name, within in zip(names, (1e-3, 0.2)):
+        row = rows[name]
+        assert row["samples"] == 150 and row["max_position_diff_m"] < within and row["choice_differs"] == 0, (name, row)
+        assert abs(row["score_nutruck"] - row["score_devkit"]) <= TOL_SCORE, (name, row)
