@@ -19,7 +19,8 @@ Rules and parameters follow nuPlan's ``IDMAgents`` observation (``idm_agents_obs
   open-loop object, or the stop line at the start of a RED lane on the path (speed 0); else the route's end.
 * **Law**: ``s* = s0 + v T + v (v - v_lead) / (2 sqrt(a b))``, ``s = max(gap, s0)``,
   ``dv/dt = a (1 - (v / v0)^4 - (s* / s)^2)`` clipped to ``[-b, a]``, forward Euler: progress advances by
-  the old speed, ``v <- max(v + dv/dt dt, 0)``.  ``v0`` is the speed limit of the lane the agent is on.
+  the old speed, ``v <- max(v + dv/dt dt, 0)``.  ``v0`` is the speed limit of the lane the agent is on,
+  ``target_velocity`` (10 m/s) where the map gives the lane none (``lane_speed_limit_is_default``).
 
 All agents are updated simultaneously from the states at sample k (nuPlan updates them one after another
 within a step, so an agent can see the already-moved position of an earlier one).
@@ -192,7 +193,11 @@ class IDMAgents:
             return lane, arc
         # lanes whose bounding box (grown by the snap distance) holds a candidate; the rest cannot match
         pts, pv_all = batch.lane_centerline, batch.lane_point_valid
-        if _kernels.takes("idm_lane_boxes", pts, batch.lane_left, batch.lane_right):
+        own = batch.lane_polygon is not None and batch.lane_bounds is not None
+        if own:  # the map's own lane areas (nuPlan's point-in-lane test), which may reach past the boundaries
+            lo = batch.lane_bounds[..., :2].to(xy.dtype) - p.connector_snap
+            hi = batch.lane_bounds[..., 2:].to(xy.dtype) + p.connector_snap
+        elif _kernels.takes("idm_lane_boxes", pts, batch.lane_left, batch.lane_right):
             lo, hi = _idm_kernels.lane_boxes(batch.lane_left, batch.lane_right, pts, pv_all, p.connector_snap)
         else:
             big = torch.finfo(pts.dtype).max
@@ -214,7 +219,10 @@ class IDMAgents:
         # each lane's polygon once (pure data movement, so the same entries as per pair), then per pair
         lanes, inv = torch.unique(pb * L + pl, return_inverse=True)
         usub = lambda x: x[lanes // L, lanes % L][:, None]  # noqa: E731
-        poly, ppv = lane_polygons(usub(batch.lane_left), usub(batch.lane_right), usub(pv_all))
+        if own:
+            poly, ppv = usub(batch.lane_polygon.to(xy.dtype)), usub(batch.lane_polygon_valid)
+        else:
+            poly, ppv = lane_polygons(usub(batch.lane_left), usub(batch.lane_right), usub(pv_all))
         poly, ppv = poly[inv], ppv[inv]
         inside = points_in_polygons(q, poly, ppv)[:, 0, 0]
         conn = batch.lane_is_connector[pb, pl]
@@ -312,8 +320,12 @@ class IDMAgents:
         # per path point: the lane it lies on
         seg_of = torch.searchsorted(seg_end.contiguous(), r.contiguous(), right=False).clamp_max(G - 1)
         self.point_lane = seq.gather(-1, seg_of)  # (B, V, M), -1 past the end
-        limit = batch.lane_speed_limit[bi[..., None], self.point_lane.clamp_min(0)]
-        self.point_v0 = torch.where((self.point_lane >= 0) & (limit > 0), limit, torch.full_like(limit, p.target_velocity))
+        lane = (bi[..., None], self.point_lane.clamp_min(0))
+        limit = batch.lane_speed_limit[lane]
+        # a map without a limit for the lane (the reader's default stands in: speed_limit_is_default) drives at
+        # target_velocity, as nuPlan's agents do where the lane's speed_limit_mps is None
+        has_limit = (self.point_lane >= 0) & (limit > 0) & ~batch.lane_speed_limit_is_default[lane]
+        self.point_v0 = torch.where(has_limit, limit, torch.full_like(limit, p.target_velocity))
 
     def _overlapping(self, xy, hd, ol):
         """``(n,)`` whether each placed agent's snapped box (centre ``(n, 2)``, heading ``(n,)``) overlaps the
