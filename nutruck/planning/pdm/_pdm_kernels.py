@@ -26,28 +26,39 @@ _MIN_ROWS_PER_THREAD = 8
 
 
 def corridor(xy: torch.Tensor, cum: torch.Tensor, valid: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, grow: torch.Tensor,
-             center: torch.Tensor, obj_valid: torch.Tensor, still: torch.Tensor):
-    """The corridor test's projections: windows ``xy`` ``(B, K, W, 2)``, ``cum``, ``valid`` ``(B, K, W)``, their
-    boxes ``lo``, ``hi`` ``(B, K, 2)``, ``grow`` ``(B, K, O)`` (or broadcast to it), forecast centres ``(B, O, S, 2)``, ``obj_valid``,
-    ``still`` ``(B, O)``.  Returns the flat indices into ``(B, K, O, S)`` of the entries projected (those in their
-    grown window box, valid, at sample 0 where still, and near the path) and their ``arc`` ``(n,)`` (as
-    :func:`.route.project_polyline`)."""
+             center: torch.Tensor, obj_valid: torch.Tensor, still: torch.Tensor, line: tuple[torch.Tensor, ...],
+             half: torch.Tensor, obj_cos: torch.Tensor, obj_sin: torch.Tensor, obj_len: torch.Tensor, obj_wid: torch.Tensor,
+             obj_r: torch.Tensor, obj_c: torch.Tensor):
+    """The corridor test: windows ``xy`` ``(B, K, W, 2)``, ``cum``, ``valid`` ``(B, K, W)``, their boxes ``lo``,
+    ``hi`` ``(B, K, 2)``, ``grow`` ``(B, K, O)`` (or broadcast to it), forecast centres ``(B, O, S, 2)``,
+    ``obj_valid``, ``still`` ``(B, O)``; the corridor's axis ``line`` (:meth:`.proposals.Unroll._sub_line`), half
+    width ``half`` ``(B,)``, the boxes' ``cos`` / ``sin`` of the heading, length, width, half diagonal ``(B, O)`` and
+    corners ``obj_c`` ``(B, O, S, 4, 2)``.  Returns the flat indices into ``(B, K, O, S)`` of the entries projected
+    (those in their grown window box, valid, at sample 0 where still, and near the path), their ``arc`` ``(n,)``
+    (as :func:`.route.project_polyline`) and whether they meet the corridor ``(n,)`` uint8 (1 yes, 0 no, 2 too
+    near the half width for libm's hypot to decide: :meth:`.proposals.Unroll._corridor_meets` decides)."""
     B, K, W = cum.shape
     O, S = center.shape[1], center.shape[2]
     dt = xy.dtype
     grow = grow.expand(B, K, O)
-    xy, cum, lo, hi, grow, center = (t.contiguous() for t in (xy, cum, lo, hi, grow, center))
-    v8, ov8, st8 = (t.to(torch.uint8).contiguous() for t in (valid, obj_valid, still))
+    pa, pb, seg_ok, caps, caps_ok = line
+    xy, cum, lo, hi, grow, center, pa, pb, caps, half, obj_cos, obj_sin, obj_len, obj_wid, obj_r, obj_c = (
+        t.contiguous() for t in (xy, cum, lo, hi, grow, center, pa, pb, caps, half, obj_cos, obj_sin, obj_len, obj_wid,
+                                 obj_r, obj_c))
+    v8, ov8, st8, sok8, cok8 = (t.to(torch.uint8).contiguous() for t in (valid, obj_valid, still, seg_ok, caps_ok))
     args = struct(ctype("pdm_corridor_args", dt), K=K, W=W, O=O, S=S, wxy=ptr(xy), wcum=ptr(cum), wvalid=ptr(v8), lo=ptr(lo),
-                  hi=ptr(hi), grow=ptr(grow), center=ptr(center), valid=ptr(ov8), still=ptr(st8))
+                  hi=ptr(hi), grow=ptr(grow), center=ptr(center), valid=ptr(ov8), still=ptr(st8), pa=ptr(pa), pb=ptr(pb),
+                  seg_ok=ptr(sok8), caps=ptr(caps), caps_ok=ptr(cok8), half=ptr(half), obj_cos=ptr(obj_cos),
+                  obj_sin=ptr(obj_sin), obj_len=ptr(obj_len), obj_wid=ptr(obj_wid), obj_r=ptr(obj_r), obj_c=ptr(obj_c))
     fn = variant("pdm_corridor", dt)
     cap = max(1024, B * K * O * 4)
     while True:
         idx = torch.empty(cap, dtype=torch.long)
         arc = torch.empty(cap, dtype=dt)
-        n = fn(args, 0, B, cap, ptr(idx), ptr(arc))
+        meets = torch.empty(cap, dtype=torch.uint8)
+        n = fn(args, 0, B, cap, ptr(idx), ptr(arc), ptr(meets))
         if n <= cap:
-            return idx[:n], arc[:n]
+            return idx[:n], arc[:n], meets[:n]
         cap = n
 
 

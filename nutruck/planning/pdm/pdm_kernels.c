@@ -56,8 +56,83 @@ static inline REAL KN(pdm_segment_d2)(REAL qx, REAL qy, REAL ax, REAL ay, REAL b
 }
 
 
+/* geometry.point_segment_distance: |p - (a + t d)|, d = b - a, t = clamp((p - a).d / max(d.d, 1e-18), 0, 1) */
+static inline REAL KN(pdm_point_segment)(REAL px, REAL py, REAL ax, REAL ay, REAL bx, REAL by) {
+  const REAL dx = bx - ax, dy = by - ay;
+  REAL dd = dx * dx + dy * dy;
+  dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
+  REAL t = ((px - ax) * dx + (py - ay) * dy) / dd;
+  t = t < 0 ? 0 : (t > 1 ? 1 : t);
+  return KN(bk_norm2)(px - (ax + t * dx), py - (ay + t * dy));
+}
+
+/* geometry.box_segment_distance of one box (centre cx, cy, cos / sin of its heading c, s: torch's, half length and
+   width hl, hw) and one segment a-b: 0 where they meet, else the least of the six distances, by libm's hypot (torch's
+   differs in the last bit now and then: callers compare it with a margin) */
+static inline REAL KN(pdm_box_segment)(REAL cx, REAL cy, REAL c, REAL s, REAL hl, REAL hw, REAL ax, REAL ay, REAL bx,
+                                       REAL by) {
+  const REAL rax = ax - cx, ray = ay - cy, rbx = bx - cx, rby = by - cy;
+  const REAL px = rax * c + ray * s, py = -rax * s + ray * c;
+  const REAL qx = rbx * c + rby * s, qy = -rbx * s + rby * c;
+  const REAL dx = qx - px, dy = qy - py;
+  const REAL mnx = px < qx ? px : qx, mxx = px > qx ? px : qx, mny = py < qy ? py : qy, mxy = py > qy ? py : qy;
+  const REAL ady = dy < 0 ? -dy : dy, adx = dx < 0 ? -dx : dx;
+  REAL cr = px * -dy + py * dx;
+  cr = cr < 0 ? -cr : cr;
+  if (mnx <= hl && mxx >= -hl && mny <= hw && mxy >= -hw && cr <= hl * ady + hw * adx) return 0;
+  REAL ex = (px < 0 ? -px : px) - hl, ey = (py < 0 ? -py : py) - hw;
+  REAL d = MATH(hypot)(ex > 0 ? ex : 0, ey > 0 ? ey : 0);
+  ex = (qx < 0 ? -qx : qx) - hl;
+  ey = (qy < 0 ? -qy : qy) - hw;
+  const REAL dq = MATH(hypot)(ex > 0 ? ex : 0, ey > 0 ? ey : 0);
+  d = dq < d ? dq : d;
+  REAL dd = dx * dx + dy * dy;
+  dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
+  for (int i = 0; i < 4; i++) {
+    const REAL kx = (i < 2 ? 1 : -1) * hl, ky = (i & 1 ? -1 : 1) * hw;
+    REAL t = ((kx - px) * dx + (ky - py) * dy) / dd;
+    t = t < 0 ? 0 : (t > 1 ? 1 : t);
+    const REAL e = MATH(hypot)(px + t * dx - kx, py + t * dy - ky);
+    d = e < d ? e : d;
+  }
+  return d;
+}
+
+/* Unroll._corridor_meets for one listed entry: 1 meets, 0 does not, 2 a segment's distance lies within 1e-12 of the
+   half width (libm's hypot may decide it otherwise than torch's) and nothing else meets; lb the squared distances
+   of the centre to the chunks' boxes */
+static inline uint8_t KN(pdm_meets)(const KN(pdm_corridor_args) *a, long b, long bk, long o, long s, REAL cx, REAL cy,
+                                    const REAL *lb, long nch) {
+  const long W = a->W, O = a->O, S = a->S;
+  const REAL half = a->half[b], r = a->obj_r[b * O + o];
+  const REAL reach = (half + r) * (REAL)(1 + 1e-9) + (REAL)1e-9, skip = KN(pdm_margin)(reach);
+  const REAL hl = (REAL)0.5 * a->obj_len[b * O + o], hw = (REAL)0.5 * a->obj_wid[b * O + o];
+  const REAL c = a->obj_cos[b * O + o], sn = a->obj_sin[b * O + o];
+  const REAL lo = half * (REAL)(1 - 1e-12), hi = half * (REAL)(1 + 1e-12);
+  const REAL *pa = a->pa + bk * (W - 1) * 2, *pb = a->pb + bk * (W - 1) * 2;
+  const uint8_t *ok = a->seg_ok + bk * (W - 1);
+  int unsure = 0;
+  for (long ch = 0; ch < nch; ch++) {
+    if (lb[ch] > skip * skip) continue; /* every segment of the chunk is farther than reach from the centre */
+    const long p1 = (ch + 1) * PDM_CHUNK < W - 1 ? (ch + 1) * PDM_CHUNK : W - 1;
+    for (long j = ch * PDM_CHUNK; j < p1; j++) {
+      if (!ok[j]) continue;
+      const REAL ax = pa[2 * j], ay = pa[2 * j + 1], bx = pb[2 * j], by = pb[2 * j + 1];
+      if (!(KN(pdm_point_segment)(cx, cy, ax, ay, bx, by) <= reach)) continue;
+      const REAL d = KN(pdm_box_segment)(cx, cy, c, sn, hl, hw, ax, ay, bx, by);
+      if (d < lo) return 1;
+      unsure |= d <= hi;
+    }
+  }
+  if (a->caps_ok[bk]) {
+    const REAL *oc = a->obj_c + ((b * O + o) * S + s) * 8, *cp = a->caps + bk * 16;
+    if (KN(bk_overlap)(oc, cp) || KN(bk_overlap)(oc, cp + 8)) return 1;
+  }
+  return unsure ? 2 : 0;
+}
+
 int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *a, int64_t b0, int64_t b1, int64_t cap, int64_t *idx,
-                         REAL *arc) {
+                         REAL *arc, uint8_t *meets) {
   const long K = a->K, W = a->W, O = a->O, S = a->S;
   const long nch = W > 1 ? (W - 2) / PDM_CHUNK + 1 : 0;
   REAL *box = (REAL *)malloc(sizeof(REAL) * 5 * (size_t)(nch + 1)), *lb = box + 4 * (nch + 1);
@@ -126,6 +201,7 @@ int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *a, int64_t b0, int64_t b1,
           if (n < cap) {
             idx[n] = (bk * O + o) * S + s;
             arc[n] = cum[kk] + bt * (cum[kk + 1] - cum[kk]);
+            meets[n] = KN(pdm_meets)(a, b, bk, o, s, cx, cy, lb, nch);
           }
           n++;
         }
@@ -208,16 +284,6 @@ void KN(pdm_pairs)(const KN(pdm_pairs_args) *a, int64_t b0, int64_t b1) {
     }
   }
   free(obox);
-}
-
-/* geometry.point_segment_distance: |p - (a + t d)|, d = b - a, t = clamp((p - a).d / max(d.d, 1e-18), 0, 1) */
-static inline REAL KN(pdm_point_segment)(REAL px, REAL py, REAL ax, REAL ay, REAL bx, REAL by) {
-  const REAL dx = bx - ax, dy = by - ay;
-  REAL dd = dx * dx + dy * dy;
-  dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
-  REAL t = ((px - ax) * dx + (py - ay) * dy) / dd;
-  t = t < 0 ? 0 : (t > 1 ? 1 : t);
-  return KN(bk_norm2)(px - (ax + t * dx), py - (ay + t * dy));
 }
 
 /* geometry.polygons_distance of two boxes (every corner of each against every edge of the other, the ring closed

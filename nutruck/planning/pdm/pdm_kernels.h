@@ -1,10 +1,13 @@
 /* nutruck/planning/pdm/pdm_kernels.c: PDM-Closed's costly stages on CPU, for one REAL (see
    nutruck/kernels.h); wrappers in nutruck/planning/pdm/_pdm_kernels.py. */
 
-/* the corridor test of the leading-agent search (proposals.Unroll._box_corridor_all), pass 1: every (b, k, o, s) of
-   rows [b0, b1) whose object centre lies in its path window's bounding box grown by grow, valid, at s = 0 or not
-   still, projected on the window (route.project_polyline); up to cap of them listed: the flat index into
-   (B, K, O, S) and the arc length; returns how many */
+/* the corridor test of the leading-agent search (proposals.Unroll._box_corridor_all and _corridor_meets): every
+   (b, k, o, s) of rows [b0, b1) whose object centre lies in its path window's bounding box grown by grow, valid, at
+   s = 0 or not still, and near the path, projected on the window (route.project_polyline) and tested against the
+   corridor (Unroll._corridor_meets: the box within the half width of a segment of the sub-linestring pa-pb, exact
+   but for libm's hypot, or overlapping a cap); up to cap of them listed: the flat index into (B, K, O, S), the arc
+   length and whether it meets the corridor (1), does not (0) or lies within 1e-12 of the half width by libm's hypot
+   (2: the caller decides with torch's); returns how many */
 typedef struct {
   int64_t K, W, O, S;
   const REAL *wxy, *wcum;        /* (B, K, W, 2), (B, K, W): the path windows */
@@ -13,10 +16,19 @@ typedef struct {
   const REAL *grow;              /* (B, K, O): sqrt(2) x half width + the object's half diagonal */
   const REAL *center;            /* (B, O, S, 2) forecast centres */
   const uint8_t *valid, *still;  /* (B, O) */
+  const REAL *pa, *pb;           /* (B, K, W - 1, 2): the sub-linestring's segments (Unroll._sub_line) */
+  const uint8_t *seg_ok;         /* (B, K, W - 1) */
+  const REAL *caps;              /* (B, K, 2, 4, 2): the square caps' corners */
+  const uint8_t *caps_ok;        /* (B, K) */
+  const REAL *half;              /* (B,) the corridor's half width */
+  const REAL *obj_cos, *obj_sin; /* (B, O) cos, sin of the box heading (torch's) */
+  const REAL *obj_len, *obj_wid; /* (B, O) */
+  const REAL *obj_r;             /* (B, O) half diagonals */
+  const REAL *obj_c;             /* (B, O, S, 4, 2) the forecast boxes' corners */
 } KN(pdm_corridor_args);
 
 int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *args, int64_t b0, int64_t b1, int64_t cap, int64_t *idx,
-                         REAL *arc);
+                         REAL *arc, uint8_t *meets);
 
 /* the scorer's box pairs (scorer._pairs and the first overlapping slot per (b, n, o)): slot j of proposal n is its
    state slot_t[j] moved by ud * shift[j] (ud NULL: not moved) against object o at forecast sample slot_s[j];

@@ -144,14 +144,18 @@ class Unroll:
         grow = math.sqrt(2.0) * self.half[..., None] + self.obj_r[:, None]  # (B, 1, O)
         # objects that stay put (static, or at zero speed): their sample 0 stands for every sample
         still = (fc.center[:, :, -1] == fc.center[:, :, 0]).all(-1)  # (B, O)
-        if _kernels.takes("pdm_corridor", xy, cum, lo, hi, grow, fc.center):
-            flat, sc = _pdm_kernels.corridor(xy, cum, valid, lo, hi, grow, fc.center, fc.valid, still)
+        half = self.half[:, 0]
+        if _kernels.takes("pdm_corridor", xy, cum, lo, hi, grow, fc.center, line[0], line[3], half, fc.heading, fc.length,
+                          self.obj_r, fc.corners, norm2="fused"):
+            flat, sc, meets = _pdm_kernels.corridor(xy, cum, valid, lo, hi, grow, fc.center, fc.valid, still, line, half,
+                                                    torch.cos(fc.heading), torch.sin(fc.heading), fc.length, fc.width,
+                                                    self.obj_r, fc.corners)
             self.stats = (flat.numel(), xy.shape[2])
-            bk, o, t = flat // S // O, flat // S % O, flat % S
-            b, k = bk // K, bk % K
-            for i in range(0, flat.numel(), chunk):
-                sl = slice(i, i + chunk)
-                inside.view(-1)[flat[sl]] = self._corridor_meets(line, b[sl], k[sl], o[sl], t[sl])
+            inside.view(-1)[flat] = meets == 1
+            unsure = flat[meets == 2]  # libm's hypot too near the half width: torch's decides
+            if unsure.numel():
+                bk, o, t = unsure // S // O, unsure // S % O, unsure % S
+                inside.view(-1)[unsure] = self._corridor_meets(line, bk // K, bk % K, o, t)
             s_out.view(-1)[flat] = sc
         else:
             c = fc.center[:, None]  # (B, 1, O, S, 2)
