@@ -208,11 +208,13 @@ def test_project_kernel_equals_torch(last, monkeypatch):
 
 def test_red_lights_holding_the_path_by_bounding_box_equal_every_vertex(monkeypatch):
     """The red lights' test of the path vertices (proposals.Unroll._red_holds_path) on the vertices in each polygon's
-    bounding box equals the test of every vertex, at every plan of a closed loop where red lights are on the route."""
+    bounding box equals the test of every vertex, and the corridor test of the polygons' vertices projected only near
+    the path's window (Unroll._red_corridor) that of every vertex, at every plan of a closed loop where red lights
+    are on the route."""
     from nutruck.planning.pdm.proposals import Unroll
 
-    seen = {"red": 0, "held": 0}
-    orig = Unroll._red_holds_path
+    seen = {"red": 0, "held": 0, "corridor": 0}
+    orig, orig_corridor = Unroll._red_holds_path, Unroll._red_corridor
 
     def both(self, dense=False):
         got, ref = orig(self), orig(self, dense=True)
@@ -221,9 +223,16 @@ def test_red_lights_holding_the_path_by_bounding_box_equal_every_vertex(monkeypa
         seen["held"] += int(got.sum())
         return got
 
+    def both_corridor(self):
+        got, ref = orig_corridor(self), orig_corridor(self, dense=True)
+        assert torch.equal(got, ref)
+        seen["corridor"] += int(got.sum())
+        return got
+
     monkeypatch.setattr(Unroll, "_red_holds_path", both)
+    monkeypatch.setattr(Unroll, "_red_corridor", both_corridor)
     scenes = load_scenarios()
     for s in scenes:
         s.sim_num_steps = min(s.sim_num_steps, 25)
     simulate(collate(scenes), PLANNERS["pdm-closed"](), build_controller("ilqr"), challenge="reactive", vehicle="det")
-    assert seen["red"] > 0 and seen["held"] > 0  # not vacuous
+    assert seen["red"] > 0 and seen["held"] > 0 and seen["corridor"] > 0  # not vacuous

@@ -155,18 +155,22 @@ def areas(inside: torch.Tensor, ok: torch.Tensor, route: torch.Tensor) -> tuple[
     return tuple(out)
 
 
-def project(xyh: torch.Tensor, cum: torch.Tensor, valid: torch.Tensor, points: torch.Tensor, k0: int) -> tuple[torch.Tensor, ...]:
+def project(xyh: torch.Tensor, cum: torch.Tensor, valid: torch.Tensor, points: torch.Tensor, k0: int,
+            mask: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
     """:meth:`.route.Paths.project` of ``points`` ``(B, Kp, M, 2)`` on the paths ``k0 .. k0 + Kp - 1`` of ``xyh``
     ``(B, K, P, 3)``, ``cum``, ``valid`` ``(B, K, P)``: ``arc``, the squared distance, the side (the lateral's sign)
-    and the nearest segment's ``dx``, ``dy`` ``(B, Kp, M)``."""
+    and the nearest segment's ``dx``, ``dy`` ``(B, Kp, M)``; only where ``mask`` ``(B, Kp, M)`` (None: everywhere),
+    NaN elsewhere."""
     B, K, P = cum.shape
     Kp, M = points.shape[1], points.shape[2]
     dt = xyh.dtype
     xyh, cum, points = xyh.contiguous(), cum.contiguous(), points.contiguous()
     v8 = valid.contiguous().view(torch.uint8)
+    m8 = mask.expand(B, Kp, M).to(torch.uint8).contiguous() if mask is not None else None
     out = [torch.empty(B, Kp, M, dtype=dt) for _ in range(5)]
     args = struct(ctype("pdm_project_args", dt), K=K, k0=k0, Kp=Kp, P=P, M=M, xyh=ptr(xyh), cum=ptr(cum), valid=ptr(v8),
-                  points=ptr(points), arc=ptr(out[0]), dist2=ptr(out[1]), side=ptr(out[2]), sdx=ptr(out[3]), sdy=ptr(out[4]))
+                  points=ptr(points), mask=ptr(m8), arc=ptr(out[0]), dist2=ptr(out[1]), side=ptr(out[2]), sdx=ptr(out[3]),
+                  sdy=ptr(out[4]))
     fn = variant("pdm_project", dt)
     parallel(lambda lo, hi: fn(args, lo, hi), B, _MIN_ROWS_PER_THREAD)
     return tuple(out)

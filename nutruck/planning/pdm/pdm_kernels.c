@@ -544,14 +544,15 @@ void KN(pdm_project)(const KN(pdm_project_args) *a, int64_t b0, int64_t b1) {
         /* route.project_polyline: the first nearest valid segment (torch's argmin), all-invalid -> segment 0 */
         REAL best = INFINITY, bt = 0;
         long kk = -1;
-        for (long p = 0; p < P - 1; p++) {
+        const int skip = a->mask && !a->mask[bq * M + m];
+        for (long p = 0; p < P - 1 && !skip; p++) {
           REAL t;
           REAL d2 = KN(pdm_segment_d2)(qx, qy, xyh[3 * p], xyh[3 * p + 1], xyh[3 * p + 3], xyh[3 * p + 4], &t);
           if (!(v[p] && v[p + 1])) d2 = INFINITY;
           if (kk < 0 || d2 < best) { best = d2; bt = t; kk = p; }
         }
         const long o = bq * M + m;
-        if (kk < 0) { /* a single vertex: no segment */
+        if (kk < 0) { /* a single vertex: no segment; or not in the mask */
           a->arc[o] = a->dist2[o] = a->side[o] = NAN;
           a->sdx[o] = a->sdy[o] = NAN;
           continue;

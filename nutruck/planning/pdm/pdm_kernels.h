@@ -102,12 +102,14 @@ void KN(pdm_areas)(const KN(pdm_areas_args) *args, int64_t r0, int64_t r1);
 
 /* route.Paths.project (route.project_polyline) on paths k0 .. k0 + Kp - 1 of xyh (B, K, P, 3), cum, valid (B, K, P):
    points (B, Kp, M, 2) of rows [b0, b1) -> arc, the squared distance, the side (its sign: the lateral's) and the
-   nearest segment's dx, dy (B, Kp, M); the square root is left to torch (torch.sqrt is not libm's) */
+   nearest segment's dx, dy (B, Kp, M); the square root is left to torch (torch.sqrt is not libm's); only the points
+   of mask (B, Kp, M) (NULL: every point), NaN elsewhere */
 typedef struct {
   int64_t K, k0, Kp, P, M;
   const REAL *xyh, *cum;
   const uint8_t *valid;
   const REAL *points;
+  const uint8_t *mask;
   REAL *arc, *dist2, *side, *sdx, *sdy;
 } KN(pdm_project_args);
 

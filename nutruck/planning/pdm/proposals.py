@@ -72,19 +72,32 @@ class Unroll:
         self._red_in = self._red_corridor()
 
     # --- the corridor -------------------------------------------------------------------------------------
-    def _red_corridor(self) -> torch.Tensor:
-        """``(B, K, R)`` red lights meeting each path's corridor (static: once per step)."""
+    def _red_corridor(self, margin: float = 1.0, dense: bool = False) -> torch.Tensor:
+        """``(B, K, R)`` red lights meeting each path's corridor (static: once per step).  A polygon vertex meets it
+        where it projects within the half width of the path at an arc length in the interval grown by the half
+        width; so only the vertices in the bounding box of the path's window over that interval (grown by
+        ``margin`` m more), grown by the half width and ``margin``, are projected: the others fail the test
+        (``dense``: every vertex, the reference)."""
         fc = self.fc
         B, K = self.B, self.K
         R = fc.red_valid.shape[1]
         if R == 0:
             return torch.zeros(B, K, 0, dtype=torch.bool, device=self.x0.device)
         Q = fc.red_polygon.shape[2]
-        pts = fc.red_polygon.reshape(B, 1, R * Q, 2).expand(B, K, R * Q, 2)
-        pr = self.paths.project(pts)
-        s, d = pr["arc"].view(B, K, R, Q), pr["lateral"].view(B, K, R, Q)
         s0, s1, half = self.s0[..., None, None], self.s1[..., None, None], self.half[..., None, None]
-        vert = (d.abs() <= half) & (s >= s0 - half) & (s <= s1 + half) & fc.red_point_valid[:, None]
+        xy, _, valid = self.paths.window(self.s0 - self.half - margin, self.s1 + self.half + margin)  # (B, K, W, ...)
+        big = torch.full_like(xy[..., 0], torch.inf)
+        grow = (self.half + margin)[..., None]  # (B, 1, 1)
+        lo = torch.stack([torch.where(valid, xy[..., 0], big).amin(-1), torch.where(valid, xy[..., 1], big).amin(-1)], -1) - grow
+        hi = torch.stack([torch.where(valid, xy[..., 0], -big).amax(-1), torch.where(valid, xy[..., 1], -big).amax(-1)], -1) + grow
+        pts = fc.red_polygon.reshape(B, 1, R * Q, 2)
+        near = ((pts >= lo[:, :, None]) & (pts <= hi[:, :, None])).all(-1)  # (B, K, R Q)
+        near &= (fc.red_point_valid & fc.red_valid[..., None]).reshape(B, 1, R * Q)
+        if dense:
+            near = fc.red_point_valid.reshape(B, 1, R * Q).expand(B, K, R * Q)
+        pr = self.paths.project(pts.expand(B, K, R * Q, 2), mask=near)
+        s, d = pr["arc"].view(B, K, R, Q), pr["lateral"].view(B, K, R, Q)
+        vert = (d.abs() <= half) & (s >= s0 - half) & (s <= s1 + half) & near.view(B, K, R, Q)
         return (vert.any(-1) | self._red_holds_path()) & fc.red_valid[:, None]
 
     def _red_holds_path(self, dense: bool = False) -> torch.Tensor:

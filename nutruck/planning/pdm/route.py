@@ -374,15 +374,16 @@ class Paths:
         h = torch.remainder(out[..., 2] + math.pi, 2 * math.pi) - math.pi
         return torch.cat([out[..., :2], h[..., None]], -1)
 
-    def project(self, points: torch.Tensor, path: int | None = None) -> dict[str, torch.Tensor]:
+    def project(self, points: torch.Tensor, path: int | None = None, mask: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Projection of ``points`` ``(B, K, M, 2)`` on each path (shapely ``project``: the nearest point's arc
         length): ``arc``, ``lateral`` (signed, left positive), ``heading`` of the nearest segment, ``(B, K, M)``;
-        with ``path``, ``points`` ``(B, 1, M, 2)`` on that path only (``(B, 1, M)``)."""
+        with ``path``, ``points`` ``(B, 1, M, 2)`` on that path only (``(B, 1, M)``).  ``mask`` ``(B, K, M)``: only
+        those points are needed (the others may come back as anything, NaN from the C kernel)."""
         fits = points.shape[1] == (1 if path is not None else self.cum.shape[1])
         if fits and points.shape[-2] and self.cum.shape[-1] > 1 and _kernels.takes("pdm_project", self.xyh, points):
             B, Kp, M = points.shape[:3]
             arc, d2, side, sdx, sdy = _pdm_kernels.project(self.xyh, self.cum, self.valid, points.expand(B, Kp, M, 2),
-                                                           0 if path is None else path)
+                                                           0 if path is None else path, mask)
             dist = d2.sqrt()
             return {"arc": arc, "lateral": torch.where(side >= 0, dist, -dist), "heading": torch.atan2(sdy, sdx)}
         if path is not None:
