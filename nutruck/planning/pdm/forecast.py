@@ -107,9 +107,9 @@ def build_forecast(obs, p, collided: torch.Tensor, red_collided: torch.Tensor, r
     light = obs.traffic_light
     red = (light == int(TrafficLightState.RED)) & route_lanes & obs.batch.lane_is_connector & obs.batch.lane_valid & ~red_collided
     ridx, rvalid = compact(red)
-    poly = obs.batch.lane_polygon.to(**f64)
+    poly = obs.batch.lane_polygon
     Q = poly.shape[2]
-    red_poly = poly.gather(1, ridx[..., None, None].expand(-1, -1, Q, 2))
+    red_poly = poly.gather(1, ridx[..., None, None].expand(-1, -1, Q, 2)).to(**f64)  # only the red ones widened
     red_pv = obs.batch.lane_polygon_valid.gather(1, ridx[..., None].expand(-1, -1, Q)) & rvalid[..., None]
     # collisions now: ignored from now on
     es = obs.ego_size.to(**f64)

@@ -196,6 +196,9 @@ def lanes_near(batch, center: torch.Tensor, radius: float) -> torch.Tensor:
         poly, pv = batch.lane_polygon[b, i].to(center.dtype), batch.lane_polygon_valid[b, i]  # (n, Q, 2), (n, Q)
         l0, h0 = lo[b][:, None], hi[b][:, None]
         vert = (((poly >= l0) & (poly <= h0)).all(-1) & pv).any(-1)
+        hit[b, i] = vert
+        rest = (~vert).nonzero(as_tuple=True)[0]  # the edge and centre tests only where no vertex lies in the square
+        b, i, poly, pv, l0, h0 = b[rest], i[rest], poly[rest], pv[rest], l0[rest], h0[rest]
         nxt = torch.roll(poly, -1, dims=-2)  # each edge to the next vertex; the last valid one closes the ring
         nxt[torch.arange(len(b), device=b.device), (pv.sum(-1) - 1).clamp_min(0)] = poly[:, 0]
         d = nxt - poly
@@ -208,8 +211,10 @@ def lanes_near(batch, center: torch.Tensor, radius: float) -> torch.Tensor:
             t0 = torch.where(pk < 0, torch.maximum(t0, t), t0)
             t1 = torch.where(pk > 0, torch.minimum(t1, t), t1)
         edge = (ok & (t0 <= t1)).any(-1)
-        holds = points_in_polygons(center[b][:, None], poly[:, None], pv[:, None])[:, 0, 0]
-        hit[b, i] = vert | edge | holds
+        hit[b, i] = edge
+        rest = (~edge).nonzero(as_tuple=True)[0]  # the centre test only where no edge crosses the square
+        b, i, poly, pv = b[rest], i[rest], poly[rest], pv[rest]
+        hit[b, i] = points_in_polygons(center[b][:, None], poly[:, None], pv[:, None])[:, 0, 0]
     rb = batch.lane_roadblock
     key = torch.where(batch.lane_valid, rb, -1) + 1 + (rb.max() + 2) * torch.arange(B, device=rb.device)[:, None]
     uniq, inv = torch.unique(key, return_inverse=True)
