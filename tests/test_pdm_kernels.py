@@ -206,6 +206,19 @@ def test_project_kernel_equals_torch(last, monkeypatch):
             assert torch.equal(ref[key], got[key]), key
 
 
+def test_interpolate_kernel_equals_torch(last, monkeypatch):
+    """The path interpolation in C (pdm_interpolate) against route.Paths.interpolate's torch code, bit for bit: the
+    proposals' progress, and arc lengths before the start, on the vertices, beyond the end."""
+    un = last[0]["unroll"]
+    paths = un.paths
+    B, K = paths.length.shape
+    g = torch.Generator().manual_seed(1)
+    s = torch.cat([un.progress.view(B, K, -1), paths.cum[..., :7], paths.length[..., None] * torch.rand(B, K, 20, generator=g,
+                   dtype=paths.cum.dtype) * 1.3 - 2.0], -1)
+    ref, got = _both(monkeypatch, lambda: paths.interpolate(s), "pdm_interpolate")
+    assert torch.equal(ref, got)
+
+
 def test_red_lights_holding_the_path_by_bounding_box_equal_every_vertex(monkeypatch):
     """The red lights' test of the path vertices (proposals.Unroll._red_holds_path) on the vertices in each polygon's
     bounding box equals the test of every vertex, and the corridor test of the polygons' vertices projected only near

@@ -174,3 +174,18 @@ def project(xyh: torch.Tensor, cum: torch.Tensor, valid: torch.Tensor, points: t
     fn = variant("pdm_project", dt)
     parallel(lambda lo, hi: fn(args, lo, hi), B, _MIN_ROWS_PER_THREAD)
     return tuple(out)
+
+
+def interpolate(xyh: torch.Tensor, cum: torch.Tensor, length: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """:meth:`.route.Paths.interpolate`: poses ``(B, K, M, 3)`` at arc lengths ``s`` ``(B, K, M)`` on the paths
+    ``xyh`` ``(B, K, P, 3)``, ``cum`` ``(B, K, P)``, ``length`` ``(B, K)``."""
+    B, K, P = cum.shape
+    M = s.shape[2]
+    dt = xyh.dtype
+    xyh, cum, length, s = xyh.contiguous(), cum.contiguous(), length.contiguous(), s.contiguous()
+    out = torch.empty(B, K, M, 3, dtype=dt)
+    args = struct(ctype("pdm_interpolate_args", dt), K=K, P=P, M=M, xyh=ptr(xyh), cum=ptr(cum), length=ptr(length), s=ptr(s),
+                  out=ptr(out))
+    fn = variant("pdm_interpolate", dt)
+    parallel(lambda lo, hi: fn(args, lo, hi), B, _MIN_ROWS_PER_THREAD)
+    return out

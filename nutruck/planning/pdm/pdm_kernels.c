@@ -569,4 +569,34 @@ void KN(pdm_project)(const KN(pdm_project_args) *a, int64_t b0, int64_t b1) {
     }
 }
 
+void KN(pdm_interpolate)(const KN(pdm_interpolate_args) *a, int64_t b0, int64_t b1) {
+  const long K = a->K, P = a->P, M = a->M;
+  for (long b = b0; b < b1; b++)
+    for (long k = 0; k < K; k++) {
+      const long bk = b * K + k;
+      const REAL *cum = a->cum + bk * P, *xyh = a->xyh + bk * P * 3, len = a->length[bk];
+      for (long m = 0; m < M; m++) {
+        REAL s = a->s[bk * M + m];
+        s = s < (REAL)1e-5 ? (REAL)1e-5 : s;
+        s = len < s ? len : s;
+        long lo = 0, hi = P; /* torch.searchsorted(right=True): the elements <= s */
+        while (lo < hi) {
+          const long mid = lo + (hi - lo) / 2;
+          if (cum[mid] <= s) lo = mid + 1; else hi = mid;
+        }
+        const long i = lo < 1 ? 1 : (lo > P - 1 ? P - 1 : lo);
+        const REAL c0 = cum[i - 1], c1 = cum[i];
+        REAL span = c1 - c0;
+        span = span < (REAL)1e-12 ? (REAL)1e-12 : span;
+        REAL w = (s - c0) / span;
+        w = w < 0 ? 0 : (w > 1 ? 1 : w);
+        const REAL *p0 = xyh + (i - 1) * 3, *p1 = xyh + i * 3;
+        REAL *o = a->out + (bk * M + m) * 3;
+        o[0] = p0[0] + w * (p1[0] - p0[0]);
+        o[1] = p0[1] + w * (p1[1] - p0[1]);
+        o[2] = KN(pdm_wrap)(p0[2] + w * (p1[2] - p0[2]));
+      }
+    }
+}
+
 #endif /* REAL */

@@ -114,3 +114,14 @@ typedef struct {
 } KN(pdm_project_args);
 
 void KN(pdm_project)(const KN(pdm_project_args) *args, int64_t b0, int64_t b1);
+
+/* route.Paths.interpolate: the poses (B, K, M, 3) at arc lengths s (B, K, M) of rows [b0, b1) on the paths xyh
+   (B, K, P, 3), cum (B, K, P), length (B, K): s clipped to [1e-5, length], the segment by torch.searchsorted (right),
+   linear in x, y and heading, the heading wrapped (torch.remainder) */
+typedef struct {
+  int64_t K, P, M;
+  const REAL *xyh, *cum, *length, *s;
+  REAL *out;
+} KN(pdm_interpolate_args);
+
+void KN(pdm_interpolate)(const KN(pdm_interpolate_args) *args, int64_t b0, int64_t b1);

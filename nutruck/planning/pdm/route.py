@@ -362,7 +362,10 @@ class Paths:
 
     def interpolate(self, s: torch.Tensor) -> torch.Tensor:
         """``(B, K, M, 3)`` poses at arc lengths ``s`` ``(B, K, M)`` (clipped to ``[1e-5, length]``, heading
-        wrapped), linear in x, y and the unwrapped heading (``PDMPath.interpolate``)."""
+        wrapped), linear in x, y and the unwrapped heading (``PDMPath.interpolate``).  On the CPU a C kernel
+        (:mod:`._pdm_kernels`, bit for bit)."""
+        if self.cum.shape[-1] > 1 and _kernels.takes("pdm_interpolate", self.xyh, self.cum, self.length, s):
+            return _pdm_kernels.interpolate(self.xyh, self.cum, self.length, s)
         s = torch.minimum(s.clamp_min(1e-5), self.length[..., None])
         P = self.cum.shape[-1]
         i = torch.searchsorted(self.cum.contiguous(), s.contiguous(), right=True).clamp(1, P - 1)
