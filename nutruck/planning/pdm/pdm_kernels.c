@@ -100,9 +100,12 @@ static inline REAL KN(pdm_box_segment)(REAL cx, REAL cy, REAL c, REAL s, REAL hl
 
 /* Unroll._corridor_meets for one listed entry: 1 meets, 0 does not, 2 a segment's distance lies within 1e-12 of the
    half width (libm's hypot may decide it otherwise than torch's) and nothing else meets; lb the squared distances
-   of the centre to the chunks' boxes */
+   of the centre to the chunks' boxes, d2 to the window's path, gm grow with a margin: beyond it neither a segment
+   of the sub-linestring (on the path, reach <= grow) nor a cap (within sqrt(2) x the half width of the path) can
+   meet the box */
 static inline uint8_t KN(pdm_meets)(const KN(pdm_corridor_args) *a, long b, long bk, long o, long s, REAL cx, REAL cy,
-                                    const REAL *lb, long nch) {
+                                    const REAL *lb, long nch, REAL d2, REAL gm) {
+  if (d2 > gm * gm) return 0;
   const long W = a->W, O = a->O, S = a->S;
   const REAL half = a->half[b], r = a->obj_r[b * O + o];
   const REAL reach = (half + r) * (REAL)(1 + 1e-9) + (REAL)1e-9, skip = KN(pdm_margin)(reach);
@@ -201,7 +204,7 @@ int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *a, int64_t b0, int64_t b1,
           if (n < cap) {
             idx[n] = (bk * O + o) * S + s;
             arc[n] = cum[kk] + bt * (cum[kk + 1] - cum[kk]);
-            meets[n] = KN(pdm_meets)(a, b, bk, o, s, cx, cy, lb, nch);
+            meets[n] = KN(pdm_meets)(a, b, bk, o, s, cx, cy, lb, nch, best, gm);
           }
           n++;
         }
