@@ -219,6 +219,22 @@ def test_interpolate_kernel_equals_torch(last, monkeypatch):
     assert torch.equal(ref, got)
 
 
+def test_idm_kernel_equals_torch(last, monkeypatch):
+    """The IDM steps in C (pdm_idm: the step and the pose on the path, torch's pow) against Unroll.idm's torch code,
+    bit for bit, over the 4 s unroll of every proposal."""
+    un = last[0]["unroll"]
+    B, N = un.progress.shape[:2]
+    rows = torch.arange(N)[None].expand(B, N)
+
+    def unroll():
+        un.run(1, un.p.proposal_poses, rows)
+        return un.progress.clone(), un.speed.clone(), un.poses.clone(), un.lead.clone()
+
+    ref, got = _both(monkeypatch, unroll, "pdm_idm")
+    for r, g in zip(ref, got):
+        assert torch.equal(r, g)
+
+
 def test_red_lights_holding_the_path_by_bounding_box_equal_every_vertex(monkeypatch):
     """The red lights' test of the path vertices (proposals.Unroll._red_holds_path) on the vertices in each polygon's
     bounding box equals the test of every vertex, and the corridor test of the polygons' vertices projected only near

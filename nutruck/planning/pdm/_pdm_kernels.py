@@ -189,3 +189,23 @@ def interpolate(xyh: torch.Tensor, cum: torch.Tensor, length: torch.Tensor, s: t
     fn = variant("pdm_interpolate", dt)
     parallel(lambda lo, hi: fn(args, lo, hi), B, _MIN_ROWS_PER_THREAD)
     return out
+
+
+def idm(un, t: int, pw: torch.Tensor, p) -> None:
+    """One IDM step to ``t`` of every proposal of the unroll ``un`` (:meth:`.proposals.Unroll.idm`, bit for bit):
+    writes ``un.progress``, ``un.speed`` and ``un.poses`` at ``t`` in place; ``pw`` ``(B, N)`` the target-speed
+    term ``(v / v0) ** exponent`` (torch's pow); ``p`` the :class:`.config.PDMParams`."""
+    paths = un.paths
+    B, K, P = paths.cum.shape
+    N, T1 = un.progress.shape[1], un.progress.shape[2]
+    dt = un.progress.dtype
+    for x in (un.progress, un.speed, un.poses, un.lead):
+        if not x.is_contiguous():
+            raise ValueError("pdm idm: the unroll's tensors must be contiguous")
+    pw, xyh, cum, length = pw.contiguous(), paths.xyh.contiguous(), paths.cum.contiguous(), paths.length.contiguous()
+    args = struct(ctype("pdm_idm_args", dt), K=K, P=P, N=N, T1=T1, t=t, Np=un.Np, progress=ptr(un.progress), speed=ptr(un.speed),
+                  poses=ptr(un.poses), lead=ptr(un.lead), pw=ptr(pw), xyh=ptr(xyh), cum=ptr(cum), length=ptr(length),
+                  g0=p.min_gap_to_lead_agent, headway=p.headway_time, denom=2 * (p.accel_max * p.decel_max) ** 0.5,
+                  a_max=p.accel_max, b_max=p.decel_max)
+    fn = variant("pdm_idm", dt)
+    parallel(lambda lo, hi: fn(args, lo, hi), B, _MIN_ROWS_PER_THREAD)

@@ -572,33 +572,56 @@ void KN(pdm_project)(const KN(pdm_project_args) *a, int64_t b0, int64_t b1) {
     }
 }
 
+/* route.Paths.interpolate at one arc length s on one path (cum, xyh of P vertices, its length): the pose into o */
+static inline void KN(pdm_interp1)(const REAL *cum, const REAL *xyh, long P, REAL len, REAL s, REAL *o) {
+  s = s < (REAL)1e-5 ? (REAL)1e-5 : s;
+  s = len < s ? len : s;
+  long lo = 0, hi = P; /* torch.searchsorted(right=True): the elements <= s */
+  while (lo < hi) {
+    const long mid = lo + (hi - lo) / 2;
+    if (cum[mid] <= s) lo = mid + 1; else hi = mid;
+  }
+  const long i = lo < 1 ? 1 : (lo > P - 1 ? P - 1 : lo);
+  const REAL c0 = cum[i - 1], c1 = cum[i];
+  REAL span = c1 - c0;
+  span = span < (REAL)1e-12 ? (REAL)1e-12 : span;
+  REAL w = (s - c0) / span;
+  w = w < 0 ? 0 : (w > 1 ? 1 : w);
+  const REAL *p0 = xyh + (i - 1) * 3, *p1 = xyh + i * 3;
+  o[0] = p0[0] + w * (p1[0] - p0[0]);
+  o[1] = p0[1] + w * (p1[1] - p0[1]);
+  o[2] = KN(pdm_wrap)(p0[2] + w * (p1[2] - p0[2]));
+}
+
 void KN(pdm_interpolate)(const KN(pdm_interpolate_args) *a, int64_t b0, int64_t b1) {
   const long K = a->K, P = a->P, M = a->M;
   for (long b = b0; b < b1; b++)
     for (long k = 0; k < K; k++) {
       const long bk = b * K + k;
-      const REAL *cum = a->cum + bk * P, *xyh = a->xyh + bk * P * 3, len = a->length[bk];
-      for (long m = 0; m < M; m++) {
-        REAL s = a->s[bk * M + m];
-        s = s < (REAL)1e-5 ? (REAL)1e-5 : s;
-        s = len < s ? len : s;
-        long lo = 0, hi = P; /* torch.searchsorted(right=True): the elements <= s */
-        while (lo < hi) {
-          const long mid = lo + (hi - lo) / 2;
-          if (cum[mid] <= s) lo = mid + 1; else hi = mid;
-        }
-        const long i = lo < 1 ? 1 : (lo > P - 1 ? P - 1 : lo);
-        const REAL c0 = cum[i - 1], c1 = cum[i];
-        REAL span = c1 - c0;
-        span = span < (REAL)1e-12 ? (REAL)1e-12 : span;
-        REAL w = (s - c0) / span;
-        w = w < 0 ? 0 : (w > 1 ? 1 : w);
-        const REAL *p0 = xyh + (i - 1) * 3, *p1 = xyh + i * 3;
-        REAL *o = a->out + (bk * M + m) * 3;
-        o[0] = p0[0] + w * (p1[0] - p0[0]);
-        o[1] = p0[1] + w * (p1[1] - p0[1]);
-        o[2] = KN(pdm_wrap)(p0[2] + w * (p1[2] - p0[2]));
-      }
+      for (long m = 0; m < M; m++)
+        KN(pdm_interp1)(a->cum + bk * P, a->xyh + bk * P * 3, P, a->length[bk], a->s[bk * M + m], a->out + (bk * M + m) * 3);
+    }
+}
+
+void KN(pdm_idm)(const KN(pdm_idm_args) *a, int64_t b0, int64_t b1) {
+  const long K = a->K, P = a->P, N = a->N, T1 = a->T1, t = a->t, Np = a->Np;
+  for (long b = b0; b < b1; b++)
+    for (long n = 0; n < N; n++) {
+      const long bn = b * N + n, k = b * K + n / Np;
+      const long e0 = bn * T1 + t - 1, e1 = e0 + 1;
+      const REAL x = a->progress[e0], v = a->speed[e0];
+      const REAL *ld = a->lead + e1 * 3;
+      const REAL s_star = (a->g0 + v * a->headway) + v * (v - ld[1]) / a->denom;
+      REAL s_alpha = (ld[0] - x) - ld[2];
+      s_alpha = s_alpha < a->g0 ? a->g0 : s_alpha;
+      const REAL q = s_star / s_alpha;
+      REAL acc = a->a_max * ((1 - a->pw[bn]) - q * q);
+      acc = acc < -a->b_max ? -a->b_max : acc;
+      acc = acc > a->a_max ? a->a_max : acc;
+      const REAL x1 = x + (REAL)0.1 * v;
+      a->progress[e1] = x1;
+      a->speed[e1] = v + (REAL)0.1 * acc;
+      KN(pdm_interp1)(a->cum + k * P, a->xyh + k * P * 3, P, a->length[k], x1, a->poses + e1 * 3);
     }
 }
 

@@ -327,6 +327,11 @@ class Unroll:
     def idm(self, t: int, rows: torch.Tensor | None) -> None:
         """One IDM step to ``t`` for the proposals ``rows`` ``(B, n)`` (None: all N, path by path)."""
         p = self.p
+        if rows is None and self.paths.cum.shape[-1] > 1 and _kernels.takes("pdm_idm", self.progress, self.speed, self.poses,
+                                                                             self.lead, self.target, self.paths.xyh):
+            pw = (self.speed[:, :, t - 1] / self.target) ** p.acceleration_exponent  # torch's pow (not libm's)
+            _pdm_kernels.idm(self, t, pw, p)
+            return
         if rows is None:
             x, v = self.progress[:, :, t - 1], self.speed[:, :, t - 1]
             xl, vl, lr = self.lead[:, :, t].unbind(-1)
