@@ -221,13 +221,14 @@ def test_interpolate_kernel_equals_torch(last, monkeypatch):
 
 def test_idm_kernel_equals_torch(last, monkeypatch):
     """The IDM steps in C (pdm_idm: the step and the pose on the path, torch's pow) against Unroll.idm's torch code,
-    bit for bit, over the 4 s unroll of every proposal."""
+    bit for bit, over the 4 s unroll of every proposal and the 8 s of one per scenario."""
     un = last[0]["unroll"]
     B, N = un.progress.shape[:2]
     rows = torch.arange(N)[None].expand(B, N)
 
     def unroll():
         un.run(1, un.p.proposal_poses, rows)
+        un.run(un.p.proposal_poses + 1, un.p.trajectory_poses, rows[:, 3:4] + torch.arange(B)[:, None] % 2)  # some rows
         return un.progress.clone(), un.speed.clone(), un.poses.clone(), un.lead.clone()
 
     ref, got = _both(monkeypatch, unroll, "pdm_idm")

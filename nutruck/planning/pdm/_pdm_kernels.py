@@ -191,10 +191,11 @@ def interpolate(xyh: torch.Tensor, cum: torch.Tensor, length: torch.Tensor, s: t
     return out
 
 
-def idm(un, t: int, pw: torch.Tensor, p) -> None:
-    """One IDM step to ``t`` of every proposal of the unroll ``un`` (:meth:`.proposals.Unroll.idm`, bit for bit):
-    writes ``un.progress``, ``un.speed`` and ``un.poses`` at ``t`` in place; ``pw`` ``(B, N)`` the target-speed
-    term ``(v / v0) ** exponent`` (torch's pow); ``p`` the :class:`.config.PDMParams`."""
+def idm(un, t: int, pw: torch.Tensor, p, rows: torch.Tensor | None = None) -> None:
+    """One IDM step to ``t`` of the proposals ``rows`` ``(B, n)`` (None: every one) of the unroll ``un``
+    (:meth:`.proposals.Unroll.idm`, bit for bit): writes ``un.progress``, ``un.speed`` and ``un.poses`` at ``t`` in
+    place; ``pw`` ``(B, n)`` the target-speed term ``(v / v0) ** exponent`` (torch's pow); ``p`` the
+    :class:`.config.PDMParams`."""
     paths = un.paths
     B, K, P = paths.cum.shape
     N, T1 = un.progress.shape[1], un.progress.shape[2]
@@ -203,7 +204,9 @@ def idm(un, t: int, pw: torch.Tensor, p) -> None:
         if not x.is_contiguous():
             raise ValueError("pdm idm: the unroll's tensors must be contiguous")
     pw, xyh, cum, length = pw.contiguous(), paths.xyh.contiguous(), paths.cum.contiguous(), paths.length.contiguous()
-    args = struct(ctype("pdm_idm_args", dt), K=K, P=P, N=N, T1=T1, t=t, Np=un.Np, progress=ptr(un.progress), speed=ptr(un.speed),
+    rows = rows.to(torch.long).contiguous() if rows is not None else None
+    args = struct(ctype("pdm_idm_args", dt), K=K, P=P, N=N, T1=T1, t=t, Np=un.Np, n=rows.shape[1] if rows is not None else N,
+                  rows=ptr(rows), progress=ptr(un.progress), speed=ptr(un.speed),
                   poses=ptr(un.poses), lead=ptr(un.lead), pw=ptr(pw), xyh=ptr(xyh), cum=ptr(cum), length=ptr(length),
                   g0=p.min_gap_to_lead_agent, headway=p.headway_time, denom=2 * (p.accel_max * p.decel_max) ** 0.5,
                   a_max=p.accel_max, b_max=p.decel_max)

@@ -604,9 +604,10 @@ void KN(pdm_interpolate)(const KN(pdm_interpolate_args) *a, int64_t b0, int64_t 
 }
 
 void KN(pdm_idm)(const KN(pdm_idm_args) *a, int64_t b0, int64_t b1) {
-  const long K = a->K, P = a->P, N = a->N, T1 = a->T1, t = a->t, Np = a->Np;
+  const long K = a->K, P = a->P, N = a->N, T1 = a->T1, t = a->t, Np = a->Np, R = a->rows ? a->n : N;
   for (long b = b0; b < b1; b++)
-    for (long n = 0; n < N; n++) {
+    for (long r = 0; r < R; r++) {
+      const long n = a->rows ? a->rows[b * R + r] : r, pr = b * R + r;
       const long bn = b * N + n, k = b * K + n / Np;
       const long e0 = bn * T1 + t - 1, e1 = e0 + 1;
       const REAL x = a->progress[e0], v = a->speed[e0];
@@ -615,7 +616,7 @@ void KN(pdm_idm)(const KN(pdm_idm_args) *a, int64_t b0, int64_t b1) {
       REAL s_alpha = (ld[0] - x) - ld[2];
       s_alpha = s_alpha < a->g0 ? a->g0 : s_alpha;
       const REAL q = s_star / s_alpha;
-      REAL acc = a->a_max * ((1 - a->pw[bn]) - q * q);
+      REAL acc = a->a_max * ((1 - a->pw[pr]) - q * q);
       acc = acc < -a->b_max ? -a->b_max : acc;
       acc = acc > a->a_max ? a->a_max : acc;
       const REAL x1 = x + (REAL)0.1 * v;

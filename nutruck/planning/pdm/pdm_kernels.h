@@ -126,12 +126,13 @@ typedef struct {
 
 void KN(pdm_interpolate)(const KN(pdm_interpolate_args) *args, int64_t b0, int64_t b1);
 
-/* one IDM step of proposals.Unroll.idm for every proposal n of rows [b0, b1) (on path n / Np), to t: progress,
-   speed (B, N, T1) and the pose (B, N, T1, 3) at t from t - 1 and the leader lead (B, N, T1, 3) at t, the target
-   speed's term pw = (v / v0)^exponent (B, N) from torch (its pow is not libm's); the pose by route.Paths.interpolate
-   on xyh (B, K, P, 3), cum (B, K, P), length (B, K) */
+/* one IDM step of proposals.Unroll.idm for the proposals n = rows[b, r] (rows NULL: every n) of scenarios [b0, b1)
+   (on path n / Np), to t: progress, speed (B, N, T1) and the pose (B, N, T1, 3) at t from t - 1 and the leader lead
+   (B, N, T1, 3) at t, the target speed's term pw = (v / v0)^exponent (B, n) from torch (its pow is not libm's);
+   the pose by route.Paths.interpolate on xyh (B, K, P, 3), cum (B, K, P), length (B, K) */
 typedef struct {
-  int64_t K, P, N, T1, t, Np;
+  int64_t K, P, N, T1, t, Np, n;
+  const int64_t *rows;            /* (B, n), or NULL */
   REAL *progress, *speed, *poses;
   const REAL *lead, *pw, *xyh, *cum, *length;
   REAL g0, headway, denom, a_max, b_max;  /* denom = 2 sqrt(a_max b_max), Python's */

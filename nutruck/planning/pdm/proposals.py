@@ -327,10 +327,14 @@ class Unroll:
     def idm(self, t: int, rows: torch.Tensor | None) -> None:
         """One IDM step to ``t`` for the proposals ``rows`` ``(B, n)`` (None: all N, path by path)."""
         p = self.p
-        if rows is None and self.paths.cum.shape[-1] > 1 and _kernels.takes("pdm_idm", self.progress, self.speed, self.poses,
-                                                                             self.lead, self.target, self.paths.xyh):
-            pw = (self.speed[:, :, t - 1] / self.target) ** p.acceleration_exponent  # torch's pow (not libm's)
-            _pdm_kernels.idm(self, t, pw, p)
+        if self.paths.cum.shape[-1] > 1 and _kernels.takes("pdm_idm", self.progress, self.speed, self.poses, self.lead,
+                                                            self.target, self.paths.xyh):
+            if rows is None:
+                pw = (self.speed[:, :, t - 1] / self.target) ** p.acceleration_exponent  # torch's pow (not libm's)
+            else:
+                bidx = torch.arange(self.B, device=rows.device)[:, None]
+                pw = (self.speed[bidx, rows, t - 1] / self.target.gather(1, rows)) ** p.acceleration_exponent
+            _pdm_kernels.idm(self, t, pw, p, rows)
             return
         if rows is None:
             x, v = self.progress[:, :, t - 1], self.speed[:, :, t - 1]
