@@ -206,13 +206,45 @@ def test_project_kernel_equals_torch(last, monkeypatch):
             assert torch.equal(ref[key], got[key]), key
 
 
+def test_interpolate_kernel_equals_torch(last, monkeypatch):
+    """The path interpolation in C (pdm_interpolate) against route.Paths.interpolate's torch code, bit for bit: the
+    proposals' progress, and arc lengths before the start, on the vertices, beyond the end."""
+    un = last[0]["unroll"]
+    paths = un.paths
+    B, K = paths.length.shape
+    g = torch.Generator().manual_seed(1)
+    s = torch.cat([un.progress.view(B, K, -1), paths.cum[..., :7], paths.length[..., None] * torch.rand(B, K, 20, generator=g,
+                   dtype=paths.cum.dtype) * 1.3 - 2.0], -1)
+    ref, got = _both(monkeypatch, lambda: paths.interpolate(s), "pdm_interpolate")
+    assert torch.equal(ref, got)
+
+
+def test_idm_kernel_equals_torch(last, monkeypatch):
+    """The IDM steps in C (pdm_idm: the step and the pose on the path, torch's pow) against Unroll.idm's torch code,
+    bit for bit, over the 4 s unroll of every proposal and the 8 s of one per scenario."""
+    un = last[0]["unroll"]
+    B, N = un.progress.shape[:2]
+    rows = torch.arange(N)[None].expand(B, N)
+
+    def unroll():
+        un.run(1, un.p.proposal_poses, rows)
+        un.run(un.p.proposal_poses + 1, un.p.trajectory_poses, rows[:, 3:4] + torch.arange(B)[:, None] % 2)  # some rows
+        return un.progress.clone(), un.speed.clone(), un.poses.clone(), un.lead.clone()
+
+    ref, got = _both(monkeypatch, unroll, "pdm_idm")
+    for r, g in zip(ref, got):
+        assert torch.equal(r, g)
+
+
 def test_red_lights_holding_the_path_by_bounding_box_equal_every_vertex(monkeypatch):
     """The red lights' test of the path vertices (proposals.Unroll._red_holds_path) on the vertices in each polygon's
-    bounding box equals the test of every vertex, at every plan of a closed loop where red lights are on the route."""
+    bounding box equals the test of every vertex, and the corridor test of the polygons' vertices projected only near
+    the path's window (Unroll._red_corridor) that of every vertex, at every plan of a closed loop where red lights
+    are on the route."""
     from nutruck.planning.pdm.proposals import Unroll
 
-    seen = {"red": 0, "held": 0}
-    orig = Unroll._red_holds_path
+    seen = {"red": 0, "held": 0, "corridor": 0}
+    orig, orig_corridor = Unroll._red_holds_path, Unroll._red_corridor
 
     def both(self, dense=False):
         got, ref = orig(self), orig(self, dense=True)
@@ -221,9 +253,16 @@ def test_red_lights_holding_the_path_by_bounding_box_equal_every_vertex(monkeypa
         seen["held"] += int(got.sum())
         return got
 
+    def both_corridor(self):
+        got, ref = orig_corridor(self), orig_corridor(self, dense=True)
+        assert torch.equal(got, ref)
+        seen["corridor"] += int(got.sum())
+        return got
+
     monkeypatch.setattr(Unroll, "_red_holds_path", both)
+    monkeypatch.setattr(Unroll, "_red_corridor", both_corridor)
     scenes = load_scenarios()
     for s in scenes:
         s.sim_num_steps = min(s.sim_num_steps, 25)
     simulate(collate(scenes), PLANNERS["pdm-closed"](), build_controller("ilqr"), challenge="reactive", vehicle="det")
-    assert seen["red"] > 0 and seen["held"] > 0  # not vacuous
+    assert seen["red"] > 0 and seen["held"] > 0 and seen["corridor"] > 0  # not vacuous

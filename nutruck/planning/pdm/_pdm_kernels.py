@@ -26,28 +26,39 @@ _MIN_ROWS_PER_THREAD = 8
 
 
 def corridor(xy: torch.Tensor, cum: torch.Tensor, valid: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, grow: torch.Tensor,
-             center: torch.Tensor, obj_valid: torch.Tensor, still: torch.Tensor):
-    """The corridor test's projections: windows ``xy`` ``(B, K, W, 2)``, ``cum``, ``valid`` ``(B, K, W)``, their
-    boxes ``lo``, ``hi`` ``(B, K, 2)``, ``grow`` ``(B, K, O)`` (or broadcast to it), forecast centres ``(B, O, S, 2)``, ``obj_valid``,
-    ``still`` ``(B, O)``.  Returns the flat indices into ``(B, K, O, S)`` of the entries projected (those in their
-    grown window box, valid, at sample 0 where still, and near the path) and their ``arc`` ``(n,)`` (as
-    :func:`.route.project_polyline`)."""
+             center: torch.Tensor, obj_valid: torch.Tensor, still: torch.Tensor, line: tuple[torch.Tensor, ...],
+             half: torch.Tensor, obj_cos: torch.Tensor, obj_sin: torch.Tensor, obj_len: torch.Tensor, obj_wid: torch.Tensor,
+             obj_r: torch.Tensor, obj_c: torch.Tensor):
+    """The corridor test: windows ``xy`` ``(B, K, W, 2)``, ``cum``, ``valid`` ``(B, K, W)``, their boxes ``lo``,
+    ``hi`` ``(B, K, 2)``, ``grow`` ``(B, K, O)`` (or broadcast to it), forecast centres ``(B, O, S, 2)``,
+    ``obj_valid``, ``still`` ``(B, O)``; the corridor's axis ``line`` (:meth:`.proposals.Unroll._sub_line`), half
+    width ``half`` ``(B,)``, the boxes' ``cos`` / ``sin`` of the heading, length, width, half diagonal ``(B, O)`` and
+    corners ``obj_c`` ``(B, O, S, 4, 2)``.  Returns the flat indices into ``(B, K, O, S)`` of the entries projected
+    (those in their grown window box, valid, at sample 0 where still, and near the path), their ``arc`` ``(n,)``
+    (as :func:`.route.project_polyline`) and whether they meet the corridor ``(n,)`` uint8 (1 yes, 0 no, 2 too
+    near the half width for libm's hypot to decide: :meth:`.proposals.Unroll._corridor_meets` decides)."""
     B, K, W = cum.shape
     O, S = center.shape[1], center.shape[2]
     dt = xy.dtype
     grow = grow.expand(B, K, O)
-    xy, cum, lo, hi, grow, center = (t.contiguous() for t in (xy, cum, lo, hi, grow, center))
-    v8, ov8, st8 = (t.to(torch.uint8).contiguous() for t in (valid, obj_valid, still))
+    pa, pb, seg_ok, caps, caps_ok = line
+    xy, cum, lo, hi, grow, center, pa, pb, caps, half, obj_cos, obj_sin, obj_len, obj_wid, obj_r, obj_c = (
+        t.contiguous() for t in (xy, cum, lo, hi, grow, center, pa, pb, caps, half, obj_cos, obj_sin, obj_len, obj_wid,
+                                 obj_r, obj_c))
+    v8, ov8, st8, sok8, cok8 = (t.to(torch.uint8).contiguous() for t in (valid, obj_valid, still, seg_ok, caps_ok))
     args = struct(ctype("pdm_corridor_args", dt), K=K, W=W, O=O, S=S, wxy=ptr(xy), wcum=ptr(cum), wvalid=ptr(v8), lo=ptr(lo),
-                  hi=ptr(hi), grow=ptr(grow), center=ptr(center), valid=ptr(ov8), still=ptr(st8))
+                  hi=ptr(hi), grow=ptr(grow), center=ptr(center), valid=ptr(ov8), still=ptr(st8), pa=ptr(pa), pb=ptr(pb),
+                  seg_ok=ptr(sok8), caps=ptr(caps), caps_ok=ptr(cok8), half=ptr(half), obj_cos=ptr(obj_cos),
+                  obj_sin=ptr(obj_sin), obj_len=ptr(obj_len), obj_wid=ptr(obj_wid), obj_r=ptr(obj_r), obj_c=ptr(obj_c))
     fn = variant("pdm_corridor", dt)
     cap = max(1024, B * K * O * 4)
     while True:
         idx = torch.empty(cap, dtype=torch.long)
         arc = torch.empty(cap, dtype=dt)
-        n = fn(args, 0, B, cap, ptr(idx), ptr(arc))
+        meets = torch.empty(cap, dtype=torch.uint8)
+        n = fn(args, 0, B, cap, ptr(idx), ptr(arc), ptr(meets))
         if n <= cap:
-            return idx[:n], arc[:n]
+            return idx[:n], arc[:n], meets[:n]
         cap = n
 
 
@@ -144,18 +155,60 @@ def areas(inside: torch.Tensor, ok: torch.Tensor, route: torch.Tensor) -> tuple[
     return tuple(out)
 
 
-def project(xyh: torch.Tensor, cum: torch.Tensor, valid: torch.Tensor, points: torch.Tensor, k0: int) -> tuple[torch.Tensor, ...]:
+def project(xyh: torch.Tensor, cum: torch.Tensor, valid: torch.Tensor, points: torch.Tensor, k0: int,
+            mask: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
     """:meth:`.route.Paths.project` of ``points`` ``(B, Kp, M, 2)`` on the paths ``k0 .. k0 + Kp - 1`` of ``xyh``
     ``(B, K, P, 3)``, ``cum``, ``valid`` ``(B, K, P)``: ``arc``, the squared distance, the side (the lateral's sign)
-    and the nearest segment's ``dx``, ``dy`` ``(B, Kp, M)``."""
+    and the nearest segment's ``dx``, ``dy`` ``(B, Kp, M)``; only where ``mask`` ``(B, Kp, M)`` (None: everywhere),
+    NaN elsewhere."""
     B, K, P = cum.shape
     Kp, M = points.shape[1], points.shape[2]
     dt = xyh.dtype
     xyh, cum, points = xyh.contiguous(), cum.contiguous(), points.contiguous()
     v8 = valid.contiguous().view(torch.uint8)
+    m8 = mask.expand(B, Kp, M).to(torch.uint8).contiguous() if mask is not None else None
     out = [torch.empty(B, Kp, M, dtype=dt) for _ in range(5)]
     args = struct(ctype("pdm_project_args", dt), K=K, k0=k0, Kp=Kp, P=P, M=M, xyh=ptr(xyh), cum=ptr(cum), valid=ptr(v8),
-                  points=ptr(points), arc=ptr(out[0]), dist2=ptr(out[1]), side=ptr(out[2]), sdx=ptr(out[3]), sdy=ptr(out[4]))
+                  points=ptr(points), mask=ptr(m8), arc=ptr(out[0]), dist2=ptr(out[1]), side=ptr(out[2]), sdx=ptr(out[3]),
+                  sdy=ptr(out[4]))
     fn = variant("pdm_project", dt)
     parallel(lambda lo, hi: fn(args, lo, hi), B, _MIN_ROWS_PER_THREAD)
     return tuple(out)
+
+
+def interpolate(xyh: torch.Tensor, cum: torch.Tensor, length: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """:meth:`.route.Paths.interpolate`: poses ``(B, K, M, 3)`` at arc lengths ``s`` ``(B, K, M)`` on the paths
+    ``xyh`` ``(B, K, P, 3)``, ``cum`` ``(B, K, P)``, ``length`` ``(B, K)``."""
+    B, K, P = cum.shape
+    M = s.shape[2]
+    dt = xyh.dtype
+    xyh, cum, length, s = xyh.contiguous(), cum.contiguous(), length.contiguous(), s.contiguous()
+    out = torch.empty(B, K, M, 3, dtype=dt)
+    args = struct(ctype("pdm_interpolate_args", dt), K=K, P=P, M=M, xyh=ptr(xyh), cum=ptr(cum), length=ptr(length), s=ptr(s),
+                  out=ptr(out))
+    fn = variant("pdm_interpolate", dt)
+    parallel(lambda lo, hi: fn(args, lo, hi), B, _MIN_ROWS_PER_THREAD)
+    return out
+
+
+def idm(un, t: int, pw: torch.Tensor, p, rows: torch.Tensor | None = None) -> None:
+    """One IDM step to ``t`` of the proposals ``rows`` ``(B, n)`` (None: every one) of the unroll ``un``
+    (:meth:`.proposals.Unroll.idm`, bit for bit): writes ``un.progress``, ``un.speed`` and ``un.poses`` at ``t`` in
+    place; ``pw`` ``(B, n)`` the target-speed term ``(v / v0) ** exponent`` (torch's pow); ``p`` the
+    :class:`.config.PDMParams`."""
+    paths = un.paths
+    B, K, P = paths.cum.shape
+    N, T1 = un.progress.shape[1], un.progress.shape[2]
+    dt = un.progress.dtype
+    for x in (un.progress, un.speed, un.poses, un.lead):
+        if not x.is_contiguous():
+            raise ValueError("pdm idm: the unroll's tensors must be contiguous")
+    pw, xyh, cum, length = pw.contiguous(), paths.xyh.contiguous(), paths.cum.contiguous(), paths.length.contiguous()
+    rows = rows.to(torch.long).contiguous() if rows is not None else None
+    args = struct(ctype("pdm_idm_args", dt), K=K, P=P, N=N, T1=T1, t=t, Np=un.Np, n=rows.shape[1] if rows is not None else N,
+                  rows=ptr(rows), progress=ptr(un.progress), speed=ptr(un.speed),
+                  poses=ptr(un.poses), lead=ptr(un.lead), pw=ptr(pw), xyh=ptr(xyh), cum=ptr(cum), length=ptr(length),
+                  g0=p.min_gap_to_lead_agent, headway=p.headway_time, denom=2 * (p.accel_max * p.decel_max) ** 0.5,
+                  a_max=p.accel_max, b_max=p.decel_max)
+    fn = variant("pdm_idm", dt)
+    parallel(lambda lo, hi: fn(args, lo, hi), B, _MIN_ROWS_PER_THREAD)

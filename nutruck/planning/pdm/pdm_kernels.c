@@ -56,8 +56,86 @@ static inline REAL KN(pdm_segment_d2)(REAL qx, REAL qy, REAL ax, REAL ay, REAL b
 }
 
 
+/* geometry.point_segment_distance: |p - (a + t d)|, d = b - a, t = clamp((p - a).d / max(d.d, 1e-18), 0, 1) */
+static inline REAL KN(pdm_point_segment)(REAL px, REAL py, REAL ax, REAL ay, REAL bx, REAL by) {
+  const REAL dx = bx - ax, dy = by - ay;
+  REAL dd = dx * dx + dy * dy;
+  dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
+  REAL t = ((px - ax) * dx + (py - ay) * dy) / dd;
+  t = t < 0 ? 0 : (t > 1 ? 1 : t);
+  return KN(bk_norm2)(px - (ax + t * dx), py - (ay + t * dy));
+}
+
+/* geometry.box_segment_distance of one box (centre cx, cy, cos / sin of its heading c, s: torch's, half length and
+   width hl, hw) and one segment a-b: 0 where they meet, else the least of the six distances, by libm's hypot (torch's
+   differs in the last bit now and then: callers compare it with a margin) */
+static inline REAL KN(pdm_box_segment)(REAL cx, REAL cy, REAL c, REAL s, REAL hl, REAL hw, REAL ax, REAL ay, REAL bx,
+                                       REAL by) {
+  const REAL rax = ax - cx, ray = ay - cy, rbx = bx - cx, rby = by - cy;
+  const REAL px = rax * c + ray * s, py = -rax * s + ray * c;
+  const REAL qx = rbx * c + rby * s, qy = -rbx * s + rby * c;
+  const REAL dx = qx - px, dy = qy - py;
+  const REAL mnx = px < qx ? px : qx, mxx = px > qx ? px : qx, mny = py < qy ? py : qy, mxy = py > qy ? py : qy;
+  const REAL ady = dy < 0 ? -dy : dy, adx = dx < 0 ? -dx : dx;
+  REAL cr = px * -dy + py * dx;
+  cr = cr < 0 ? -cr : cr;
+  if (mnx <= hl && mxx >= -hl && mny <= hw && mxy >= -hw && cr <= hl * ady + hw * adx) return 0;
+  REAL ex = (px < 0 ? -px : px) - hl, ey = (py < 0 ? -py : py) - hw;
+  REAL d = MATH(hypot)(ex > 0 ? ex : 0, ey > 0 ? ey : 0);
+  ex = (qx < 0 ? -qx : qx) - hl;
+  ey = (qy < 0 ? -qy : qy) - hw;
+  const REAL dq = MATH(hypot)(ex > 0 ? ex : 0, ey > 0 ? ey : 0);
+  d = dq < d ? dq : d;
+  REAL dd = dx * dx + dy * dy;
+  dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
+  for (int i = 0; i < 4; i++) {
+    const REAL kx = (i < 2 ? 1 : -1) * hl, ky = (i & 1 ? -1 : 1) * hw;
+    REAL t = ((kx - px) * dx + (ky - py) * dy) / dd;
+    t = t < 0 ? 0 : (t > 1 ? 1 : t);
+    const REAL e = MATH(hypot)(px + t * dx - kx, py + t * dy - ky);
+    d = e < d ? e : d;
+  }
+  return d;
+}
+
+/* Unroll._corridor_meets for one listed entry: 1 meets, 0 does not, 2 a segment's distance lies within 1e-12 of the
+   half width (libm's hypot may decide it otherwise than torch's) and nothing else meets; lb the squared distances
+   of the centre to the chunks' boxes, d2 to the window's path, gm grow with a margin: beyond it neither a segment
+   of the sub-linestring (on the path, reach <= grow) nor a cap (within sqrt(2) x the half width of the path) can
+   meet the box */
+static inline uint8_t KN(pdm_meets)(const KN(pdm_corridor_args) *a, long b, long bk, long o, long s, REAL cx, REAL cy,
+                                    const REAL *lb, long nch, REAL d2, REAL gm) {
+  if (d2 > gm * gm) return 0;
+  const long W = a->W, O = a->O, S = a->S;
+  const REAL half = a->half[b], r = a->obj_r[b * O + o];
+  const REAL reach = (half + r) * (REAL)(1 + 1e-9) + (REAL)1e-9, skip = KN(pdm_margin)(reach);
+  const REAL hl = (REAL)0.5 * a->obj_len[b * O + o], hw = (REAL)0.5 * a->obj_wid[b * O + o];
+  const REAL c = a->obj_cos[b * O + o], sn = a->obj_sin[b * O + o];
+  const REAL lo = half * (REAL)(1 - 1e-12), hi = half * (REAL)(1 + 1e-12);
+  const REAL *pa = a->pa + bk * (W - 1) * 2, *pb = a->pb + bk * (W - 1) * 2;
+  const uint8_t *ok = a->seg_ok + bk * (W - 1);
+  int unsure = 0;
+  for (long ch = 0; ch < nch; ch++) {
+    if (lb[ch] > skip * skip) continue; /* every segment of the chunk is farther than reach from the centre */
+    const long p1 = (ch + 1) * PDM_CHUNK < W - 1 ? (ch + 1) * PDM_CHUNK : W - 1;
+    for (long j = ch * PDM_CHUNK; j < p1; j++) {
+      if (!ok[j]) continue;
+      const REAL ax = pa[2 * j], ay = pa[2 * j + 1], bx = pb[2 * j], by = pb[2 * j + 1];
+      if (!(KN(pdm_point_segment)(cx, cy, ax, ay, bx, by) <= reach)) continue;
+      const REAL d = KN(pdm_box_segment)(cx, cy, c, sn, hl, hw, ax, ay, bx, by);
+      if (d < lo) return 1;
+      unsure |= d <= hi;
+    }
+  }
+  if (a->caps_ok[bk]) {
+    const REAL *oc = a->obj_c + ((b * O + o) * S + s) * 8, *cp = a->caps + bk * 16;
+    if (KN(bk_overlap)(oc, cp) || KN(bk_overlap)(oc, cp + 8)) return 1;
+  }
+  return unsure ? 2 : 0;
+}
+
 int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *a, int64_t b0, int64_t b1, int64_t cap, int64_t *idx,
-                         REAL *arc) {
+                         REAL *arc, uint8_t *meets) {
   const long K = a->K, W = a->W, O = a->O, S = a->S;
   const long nch = W > 1 ? (W - 2) / PDM_CHUNK + 1 : 0;
   REAL *box = (REAL *)malloc(sizeof(REAL) * 5 * (size_t)(nch + 1)), *lb = box + 4 * (nch + 1);
@@ -126,6 +204,7 @@ int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *a, int64_t b0, int64_t b1,
           if (n < cap) {
             idx[n] = (bk * O + o) * S + s;
             arc[n] = cum[kk] + bt * (cum[kk + 1] - cum[kk]);
+            meets[n] = KN(pdm_meets)(a, b, bk, o, s, cx, cy, lb, nch, best, gm);
           }
           n++;
         }
@@ -208,16 +287,6 @@ void KN(pdm_pairs)(const KN(pdm_pairs_args) *a, int64_t b0, int64_t b1) {
     }
   }
   free(obox);
-}
-
-/* geometry.point_segment_distance: |p - (a + t d)|, d = b - a, t = clamp((p - a).d / max(d.d, 1e-18), 0, 1) */
-static inline REAL KN(pdm_point_segment)(REAL px, REAL py, REAL ax, REAL ay, REAL bx, REAL by) {
-  const REAL dx = bx - ax, dy = by - ay;
-  REAL dd = dx * dx + dy * dy;
-  dd = dd < (REAL)1e-18 ? (REAL)1e-18 : dd;
-  REAL t = ((px - ax) * dx + (py - ay) * dy) / dd;
-  t = t < 0 ? 0 : (t > 1 ? 1 : t);
-  return KN(bk_norm2)(px - (ax + t * dx), py - (ay + t * dy));
 }
 
 /* geometry.polygons_distance of two boxes (every corner of each against every edge of the other, the ring closed
@@ -478,14 +547,15 @@ void KN(pdm_project)(const KN(pdm_project_args) *a, int64_t b0, int64_t b1) {
         /* route.project_polyline: the first nearest valid segment (torch's argmin), all-invalid -> segment 0 */
         REAL best = INFINITY, bt = 0;
         long kk = -1;
-        for (long p = 0; p < P - 1; p++) {
+        const int skip = a->mask && !a->mask[bq * M + m];
+        for (long p = 0; p < P - 1 && !skip; p++) {
           REAL t;
           REAL d2 = KN(pdm_segment_d2)(qx, qy, xyh[3 * p], xyh[3 * p + 1], xyh[3 * p + 3], xyh[3 * p + 4], &t);
           if (!(v[p] && v[p + 1])) d2 = INFINITY;
           if (kk < 0 || d2 < best) { best = d2; bt = t; kk = p; }
         }
         const long o = bq * M + m;
-        if (kk < 0) { /* a single vertex: no segment */
+        if (kk < 0) { /* a single vertex: no segment; or not in the mask */
           a->arc[o] = a->dist2[o] = a->side[o] = NAN;
           a->sdx[o] = a->sdy[o] = NAN;
           continue;
@@ -499,6 +569,60 @@ void KN(pdm_project)(const KN(pdm_project_args) *a, int64_t b0, int64_t b1) {
         a->sdx[o] = dx;
         a->sdy[o] = dy;
       }
+    }
+}
+
+/* route.Paths.interpolate at one arc length s on one path (cum, xyh of P vertices, its length): the pose into o */
+static inline void KN(pdm_interp1)(const REAL *cum, const REAL *xyh, long P, REAL len, REAL s, REAL *o) {
+  s = s < (REAL)1e-5 ? (REAL)1e-5 : s;
+  s = len < s ? len : s;
+  long lo = 0, hi = P; /* torch.searchsorted(right=True): the elements <= s */
+  while (lo < hi) {
+    const long mid = lo + (hi - lo) / 2;
+    if (cum[mid] <= s) lo = mid + 1; else hi = mid;
+  }
+  const long i = lo < 1 ? 1 : (lo > P - 1 ? P - 1 : lo);
+  const REAL c0 = cum[i - 1], c1 = cum[i];
+  REAL span = c1 - c0;
+  span = span < (REAL)1e-12 ? (REAL)1e-12 : span;
+  REAL w = (s - c0) / span;
+  w = w < 0 ? 0 : (w > 1 ? 1 : w);
+  const REAL *p0 = xyh + (i - 1) * 3, *p1 = xyh + i * 3;
+  o[0] = p0[0] + w * (p1[0] - p0[0]);
+  o[1] = p0[1] + w * (p1[1] - p0[1]);
+  o[2] = KN(pdm_wrap)(p0[2] + w * (p1[2] - p0[2]));
+}
+
+void KN(pdm_interpolate)(const KN(pdm_interpolate_args) *a, int64_t b0, int64_t b1) {
+  const long K = a->K, P = a->P, M = a->M;
+  for (long b = b0; b < b1; b++)
+    for (long k = 0; k < K; k++) {
+      const long bk = b * K + k;
+      for (long m = 0; m < M; m++)
+        KN(pdm_interp1)(a->cum + bk * P, a->xyh + bk * P * 3, P, a->length[bk], a->s[bk * M + m], a->out + (bk * M + m) * 3);
+    }
+}
+
+void KN(pdm_idm)(const KN(pdm_idm_args) *a, int64_t b0, int64_t b1) {
+  const long K = a->K, P = a->P, N = a->N, T1 = a->T1, t = a->t, Np = a->Np, R = a->rows ? a->n : N;
+  for (long b = b0; b < b1; b++)
+    for (long r = 0; r < R; r++) {
+      const long n = a->rows ? a->rows[b * R + r] : r, pr = b * R + r;
+      const long bn = b * N + n, k = b * K + n / Np;
+      const long e0 = bn * T1 + t - 1, e1 = e0 + 1;
+      const REAL x = a->progress[e0], v = a->speed[e0];
+      const REAL *ld = a->lead + e1 * 3;
+      const REAL s_star = (a->g0 + v * a->headway) + v * (v - ld[1]) / a->denom;
+      REAL s_alpha = (ld[0] - x) - ld[2];
+      s_alpha = s_alpha < a->g0 ? a->g0 : s_alpha;
+      const REAL q = s_star / s_alpha;
+      REAL acc = a->a_max * ((1 - a->pw[pr]) - q * q);
+      acc = acc < -a->b_max ? -a->b_max : acc;
+      acc = acc > a->a_max ? a->a_max : acc;
+      const REAL x1 = x + (REAL)0.1 * v;
+      a->progress[e1] = x1;
+      a->speed[e1] = v + (REAL)0.1 * acc;
+      KN(pdm_interp1)(a->cum + k * P, a->xyh + k * P * 3, P, a->length[k], x1, a->poses + e1 * 3);
     }
 }
 

@@ -1,10 +1,13 @@
 /* nutruck/planning/pdm/pdm_kernels.c: PDM-Closed's costly stages on CPU, for one REAL (see
    nutruck/kernels.h); wrappers in nutruck/planning/pdm/_pdm_kernels.py. */
 
-/* the corridor test of the leading-agent search (proposals.Unroll._box_corridor_all), pass 1: every (b, k, o, s) of
-   rows [b0, b1) whose object centre lies in its path window's bounding box grown by grow, valid, at s = 0 or not
-   still, projected on the window (route.project_polyline); up to cap of them listed: the flat index into
-   (B, K, O, S) and the arc length; returns how many */
+/* the corridor test of the leading-agent search (proposals.Unroll._box_corridor_all and _corridor_meets): every
+   (b, k, o, s) of rows [b0, b1) whose object centre lies in its path window's bounding box grown by grow, valid, at
+   s = 0 or not still, and near the path, projected on the window (route.project_polyline) and tested against the
+   corridor (Unroll._corridor_meets: the box within the half width of a segment of the sub-linestring pa-pb, exact
+   but for libm's hypot, or overlapping a cap); up to cap of them listed: the flat index into (B, K, O, S), the arc
+   length and whether it meets the corridor (1), does not (0) or lies within 1e-12 of the half width by libm's hypot
+   (2: the caller decides with torch's); returns how many */
 typedef struct {
   int64_t K, W, O, S;
   const REAL *wxy, *wcum;        /* (B, K, W, 2), (B, K, W): the path windows */
@@ -13,10 +16,19 @@ typedef struct {
   const REAL *grow;              /* (B, K, O): sqrt(2) x half width + the object's half diagonal */
   const REAL *center;            /* (B, O, S, 2) forecast centres */
   const uint8_t *valid, *still;  /* (B, O) */
+  const REAL *pa, *pb;           /* (B, K, W - 1, 2): the sub-linestring's segments (Unroll._sub_line) */
+  const uint8_t *seg_ok;         /* (B, K, W - 1) */
+  const REAL *caps;              /* (B, K, 2, 4, 2): the square caps' corners */
+  const uint8_t *caps_ok;        /* (B, K) */
+  const REAL *half;              /* (B,) the corridor's half width */
+  const REAL *obj_cos, *obj_sin; /* (B, O) cos, sin of the box heading (torch's) */
+  const REAL *obj_len, *obj_wid; /* (B, O) */
+  const REAL *obj_r;             /* (B, O) half diagonals */
+  const REAL *obj_c;             /* (B, O, S, 4, 2) the forecast boxes' corners */
 } KN(pdm_corridor_args);
 
 int64_t KN(pdm_corridor)(const KN(pdm_corridor_args) *args, int64_t b0, int64_t b1, int64_t cap, int64_t *idx,
-                         REAL *arc);
+                         REAL *arc, uint8_t *meets);
 
 /* the scorer's box pairs (scorer._pairs and the first overlapping slot per (b, n, o)): slot j of proposal n is its
    state slot_t[j] moved by ud * shift[j] (ud NULL: not moved) against object o at forecast sample slot_s[j];
@@ -90,13 +102,40 @@ void KN(pdm_areas)(const KN(pdm_areas_args) *args, int64_t r0, int64_t r1);
 
 /* route.Paths.project (route.project_polyline) on paths k0 .. k0 + Kp - 1 of xyh (B, K, P, 3), cum, valid (B, K, P):
    points (B, Kp, M, 2) of rows [b0, b1) -> arc, the squared distance, the side (its sign: the lateral's) and the
-   nearest segment's dx, dy (B, Kp, M); the square root is left to torch (torch.sqrt is not libm's) */
+   nearest segment's dx, dy (B, Kp, M); the square root is left to torch (torch.sqrt is not libm's); only the points
+   of mask (B, Kp, M) (NULL: every point), NaN elsewhere */
 typedef struct {
   int64_t K, k0, Kp, P, M;
   const REAL *xyh, *cum;
   const uint8_t *valid;
   const REAL *points;
+  const uint8_t *mask;
   REAL *arc, *dist2, *side, *sdx, *sdy;
 } KN(pdm_project_args);
 
 void KN(pdm_project)(const KN(pdm_project_args) *args, int64_t b0, int64_t b1);
+
+/* route.Paths.interpolate: the poses (B, K, M, 3) at arc lengths s (B, K, M) of rows [b0, b1) on the paths xyh
+   (B, K, P, 3), cum (B, K, P), length (B, K): s clipped to [1e-5, length], the segment by torch.searchsorted (right),
+   linear in x, y and heading, the heading wrapped (torch.remainder) */
+typedef struct {
+  int64_t K, P, M;
+  const REAL *xyh, *cum, *length, *s;
+  REAL *out;
+} KN(pdm_interpolate_args);
+
+void KN(pdm_interpolate)(const KN(pdm_interpolate_args) *args, int64_t b0, int64_t b1);
+
+/* one IDM step of proposals.Unroll.idm for the proposals n = rows[b, r] (rows NULL: every n) of scenarios [b0, b1)
+   (on path n / Np), to t: progress, speed (B, N, T1) and the pose (B, N, T1, 3) at t from t - 1 and the leader lead
+   (B, N, T1, 3) at t, the target speed's term pw = (v / v0)^exponent (B, n) from torch (its pow is not libm's);
+   the pose by route.Paths.interpolate on xyh (B, K, P, 3), cum (B, K, P), length (B, K) */
+typedef struct {
+  int64_t K, P, N, T1, t, Np, n;
+  const int64_t *rows;            /* (B, n), or NULL */
+  REAL *progress, *speed, *poses;
+  const REAL *lead, *pw, *xyh, *cum, *length;
+  REAL g0, headway, denom, a_max, b_max;  /* denom = 2 sqrt(a_max b_max), Python's */
+} KN(pdm_idm_args);
+
+void KN(pdm_idm)(const KN(pdm_idm_args) *args, int64_t b0, int64_t b1);

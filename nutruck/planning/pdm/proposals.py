@@ -75,19 +75,32 @@ class Unroll:
         self._red_in = self._red_corridor()
 
     # --- the corridor -------------------------------------------------------------------------------------
-    def _red_corridor(self) -> torch.Tensor:
-        """``(B, K, R)`` red lights meeting each path's corridor (static: once per step)."""
+    def _red_corridor(self, margin: float = 1.0, dense: bool = False) -> torch.Tensor:
+        """``(B, K, R)`` red lights meeting each path's corridor (static: once per step).  A polygon vertex meets it
+        where it projects within the half width of the path at an arc length in the interval grown by the half
+        width; so only the vertices in the bounding box of the path's window over that interval (grown by
+        ``margin`` m more), grown by the half width and ``margin``, are projected: the others fail the test
+        (``dense``: every vertex, the reference)."""
         fc = self.fc
         B, K = self.B, self.K
         R = fc.red_valid.shape[1]
         if R == 0:
             return torch.zeros(B, K, 0, dtype=torch.bool, device=self.x0.device)
         Q = fc.red_polygon.shape[2]
-        pts = fc.red_polygon.reshape(B, 1, R * Q, 2).expand(B, K, R * Q, 2)
-        pr = self.paths.project(pts)
-        s, d = pr["arc"].view(B, K, R, Q), pr["lateral"].view(B, K, R, Q)
         s0, s1, half = self.s0[..., None, None], self.s1[..., None, None], self.half[..., None, None]
-        vert = (d.abs() <= half) & (s >= s0 - half) & (s <= s1 + half) & fc.red_point_valid[:, None]
+        xy, _, valid = self.paths.window(self.s0 - self.half - margin, self.s1 + self.half + margin)  # (B, K, W, ...)
+        big = torch.full_like(xy[..., 0], torch.inf)
+        grow = (self.half + margin)[..., None]  # (B, 1, 1)
+        lo = torch.stack([torch.where(valid, xy[..., 0], big).amin(-1), torch.where(valid, xy[..., 1], big).amin(-1)], -1) - grow
+        hi = torch.stack([torch.where(valid, xy[..., 0], -big).amax(-1), torch.where(valid, xy[..., 1], -big).amax(-1)], -1) + grow
+        pts = fc.red_polygon.reshape(B, 1, R * Q, 2)
+        near = ((pts >= lo[:, :, None]) & (pts <= hi[:, :, None])).all(-1)  # (B, K, R Q)
+        near &= (fc.red_point_valid & fc.red_valid[..., None]).reshape(B, 1, R * Q)
+        if dense:
+            near = fc.red_point_valid.reshape(B, 1, R * Q).expand(B, K, R * Q)
+        pr = self.paths.project(pts.expand(B, K, R * Q, 2), mask=near)
+        s, d = pr["arc"].view(B, K, R, Q), pr["lateral"].view(B, K, R, Q)
+        vert = (d.abs() <= half) & (s >= s0 - half) & (s <= s1 + half) & near.view(B, K, R, Q)
         return (vert.any(-1) | self._red_holds_path()) & fc.red_valid[:, None]
 
     def _red_holds_path(self, dense: bool = False) -> torch.Tensor:
@@ -147,14 +160,18 @@ class Unroll:
         grow = math.sqrt(2.0) * self.half[..., None] + self.obj_r[:, None]  # (B, 1, O)
         # objects that stay put (static, or at zero speed): their sample 0 stands for every sample
         still = (fc.center[:, :, -1] == fc.center[:, :, 0]).all(-1)  # (B, O)
-        if _kernels.takes("pdm_corridor", xy, cum, lo, hi, grow, fc.center):
-            flat, sc = _pdm_kernels.corridor(xy, cum, valid, lo, hi, grow, fc.center, fc.valid, still)
+        half = self.half[:, 0]
+        if _kernels.takes("pdm_corridor", xy, cum, lo, hi, grow, fc.center, line[0], line[3], half, fc.heading, fc.length,
+                          self.obj_r, fc.corners, norm2="fused"):
+            flat, sc, meets = _pdm_kernels.corridor(xy, cum, valid, lo, hi, grow, fc.center, fc.valid, still, line, half,
+                                                    torch.cos(fc.heading), torch.sin(fc.heading), fc.length, fc.width,
+                                                    self.obj_r, fc.corners)
             self.stats = (flat.numel(), xy.shape[2])
-            bk, o, t = flat // S // O, flat // S % O, flat % S
-            b, k = bk // K, bk % K
-            for i in range(0, flat.numel(), chunk):
-                sl = slice(i, i + chunk)
-                inside.view(-1)[flat[sl]] = self._corridor_meets(line, b[sl], k[sl], o[sl], t[sl])
+            inside.view(-1)[flat] = meets == 1
+            unsure = flat[meets == 2]  # libm's hypot too near the half width: torch's decides
+            if unsure.numel():
+                bk, o, t = unsure // S // O, unsure // S % O, unsure % S
+                inside.view(-1)[unsure] = self._corridor_meets(line, bk // K, bk % K, o, t)
             s_out.view(-1)[flat] = sc
         else:
             c = fc.center[:, None]  # (B, 1, O, S, 2)
@@ -329,6 +346,15 @@ class Unroll:
     def idm(self, t: int, rows: torch.Tensor | None) -> None:
         """One IDM step to ``t`` for the proposals ``rows`` ``(B, n)`` (None: all N, path by path)."""
         p = self.p
+        if self.paths.cum.shape[-1] > 1 and _kernels.takes("pdm_idm", self.progress, self.speed, self.poses, self.lead,
+                                                            self.target, self.paths.xyh):
+            if rows is None:
+                pw = (self.speed[:, :, t - 1] / self.target) ** p.acceleration_exponent  # torch's pow (not libm's)
+            else:
+                bidx = torch.arange(self.B, device=rows.device)[:, None]
+                pw = (self.speed[bidx, rows, t - 1] / self.target.gather(1, rows)) ** p.acceleration_exponent
+            _pdm_kernels.idm(self, t, pw, p, rows)
+            return
         if rows is None:
             x, v = self.progress[:, :, t - 1], self.speed[:, :, t - 1]
             xl, vl, lr = self.lead[:, :, t].unbind(-1)
