@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from nutruck import _kernels
+from nutruck.agents.replay import replay_agents
 from nutruck.features.lanes import current_lane
 from nutruck.geometry import norm2
 from nutruck.learning.env import TruckEnv
@@ -58,15 +59,22 @@ def test_shared_geometry_and_pool_tracks_match_the_separate_paths(scenes, challe
         for name in ("index", "center_distance", "boundary_distance", "in_lanes"):
             assert torch.equal(getattr(shared, name), getattr(alone, name)), name
         assert torch.equal(_route_factor(obs, shared, sim, geo), _route_factor(obs, alone, sim))
-        # the agents read from the pool's table are the slots' own tracks at each slot's sample (history included)
-        assert sim._pool_tracks
+        # the agents read from the pool's table are the replay of the slots' windows cut with their agents' samples
+        # at each slot's sample (history included); the slots hold no copy of them, nor does their batch
+        assert sim._pool_tracks and sim._tracks is None and sim.batch.agent_xy.shape[2] == 0
+        windows = env.windows.take(env.scene, env.start, sim.steps)
+        replay = replay_agents(windows, sim.N + 1, sim.K)
+        if challenge == "static":
+            replay.valid[:, :, sim.K :] = False
         b, j = torch.arange(B), sim.K + sim.t
         h = j[:, None] + torch.arange(-sim.K, 1)
         for name in ("xy", "heading", "vel", "size", "valid"):
-            mine = getattr(sim.tracks, name)  # (B, A, J, ...): the windows' replay, static rule applied
+            mine = getattr(replay, name)  # (B, A, J, ...): the windows' replay, static rule applied
             assert torch.equal(getattr(obs, f"agent_{name}"), mine[b, :, j]), name
+            assert torch.equal(getattr(sim.tracks, name), mine), name  # (gathered from the pool's table, for the record)
             if name != "size":  # (the observation's history has no sizes)
                 assert torch.equal(getattr(obs, f"agent_history_{name}"), mine[b[:, None], :, h].movedim(1, 2)), name
+        assert torch.equal(obs.agent_type, replay.type)
         if challenge == "static":
             assert not obs.agent_valid.any()
     assert restarts > 0

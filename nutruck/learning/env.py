@@ -129,7 +129,12 @@ class TruckEnv:
     # ----- windows -------------------------------------------------------------------------------------------
     def _windows(self, count: int):
         scene, start, steps = self.sampler.draw(count)
-        return scene.to(self.device), start.to(self.device), self.windows.take(scene, start, steps)
+        return scene.to(self.device), start.to(self.device), self._take(scene, start, steps)
+
+    def _take(self, scene: torch.Tensor, start: torch.Tensor, steps: torch.Tensor):
+        """The windows' batch; without the agents' samples where the slots read them from the pool's time-major
+        table (not reactive, whose IDM agents start from the windows' tracks)."""
+        return self.windows.take(scene, start, steps, agents=self.challenge == "reactive")
 
     def _paths(self, sim: Simulation, rows: torch.Tensor):
         return self.builder.paths(sim.expert["xy"][rows], sim.expert["valid"][rows], sim.batch.sim_start[rows], sim.steps[rows],
@@ -260,7 +265,7 @@ class TruckEnv:
         if "sim" not in state:
             return
         env, dev = state["env"], self.device
-        windows = self.windows.take(env["scene"].to(dev), env["start"].to(dev), state["sim"]["steps"].to(dev))
+        windows = self._take(env["scene"].to(dev), env["start"].to(dev), state["sim"]["steps"].to(dev))
         self.scene, self.start = env["scene"].to(dev).clone(), env["start"].to(dev).clone()  # (_build reads them)
         self._build(windows)  # the windows' samples, placement and replay, as they were built
         sim = self.sim

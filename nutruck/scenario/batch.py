@@ -562,10 +562,12 @@ class WindowSource:
             self.padded[name] = torch.cat([torch.full(before, fill, dtype=v.dtype, device=v.device), v,
                                            torch.full(after, fill, dtype=v.dtype, device=v.device)], dim)
 
-    def take(self, idx: torch.Tensor, start: torch.Tensor, steps: torch.Tensor) -> ScenarioBatch:
+    def take(self, idx: torch.Tensor, start: torch.Tensor, steps: torch.Tensor, agents: bool = True) -> ScenarioBatch:
         """The scenarios ``idx`` (``(R,)`` long) cut to the windows that start at log index ``start``: every
         time-indexed field holds the ``length`` log samples from ``start - history`` on (samples outside the log
-        invalid and zero, lights ``UNKNOWN``), ``sim_start = history``, ``sim_steps = steps``, ``num_steps = length``."""
+        invalid and zero, lights ``UNKNOWN``), ``sim_start = history``, ``sim_steps = steps``, ``num_steps = length``.
+        ``agents=False``: the agents' samples are left out (``agent_xy`` ... ``agent_valid`` hold no samples,
+        ``(R, A, 0, ...)``), for a simulation that reads them from :meth:`time_major` (about 1.4 MB a window less)."""
         pool, dev = self.pool, self.pool.ego_xy.device
         idx, start = idx.to(dev), start.to(dev)
         R, J = idx.numel(), self.length
@@ -575,6 +577,9 @@ class WindowSource:
             if f.name in self.padded:
                 dim = 2 if f.name.startswith("agent_") else 1
                 pad = self.padded[f.name]
+                if dim == 2 and not agents:
+                    kw[f.name] = pad.new_empty((R, pad.shape[1], 0, *pad.shape[3:]))
+                    continue
                 # the time dim and those after it as one (the samples' values contiguous): the window starting at
                 # each sample is then a run of J samples of that flat dim (one gather, no transposing copy)
                 inner = math.prod(pad.shape[dim + 1:])

@@ -31,7 +31,7 @@ from dataclasses import fields
 import torch
 
 from ..agents.idm import IDMAgents
-from ..agents.replay import lazy_zeros, replay_agents, window_index
+from ..agents.replay import AgentTracks, lazy_zeros, replay_agents, window_index
 from ..control.log_playback import LogPlaybackController
 from ..datatypes import CHALLENGES
 from ..datatypes.history import SimHistory
@@ -166,24 +166,28 @@ class Simulation:
         # agents: the log replayed; none over the window (static); IDM agents that own the tracks (reactive)
         # IDM edits the tracks in place, and reset_rows writes into them: copies, except where the batch holds just the
         # window (window_rows: the tracks are then views of the whole time axis, and the batch's rows move with them)
-        windowed = bool((batch.sim_start == self.K).all()) and batch.ego_xy.shape[1] == self.K + N + 1
-        self.tracks = replay_agents(batch, N + 1, self.K, copy=challenge == "reactive" or (resettable and not windowed))
-        self.idm = None
-        if challenge == "static":
-            self.tracks.valid[:, :, self.K :] = False
-        elif challenge == "reactive":
-            self.idm = IDMAgents(batch, self.tracks, N, self.ego_xy[:, self.K], self.ego_heading[:, self.K], self.ego_size)
         # per-slot episodes read one sample per slot each step: a time-major table makes that a row copy.  Each
         # slot's sample j is row _tm_base[b] + j of the flattened (rows, A, ...) tables _tm: the simulation's own
         # time-major copy of its tracks (base b J); or, with track_source (the replay of a pool's samples, not
-        # reactive), the pool's time-major padded samples (WindowSource.time_major_tables) at each window's first
-        # row, read in place, so that a restart copies no track samples (a simulation built only to be copied into
-        # another's slots, _for_rows, has neither)
+        # reactive), the pool's time-major padded samples (WindowSource.time_major) at each window's first row,
+        # read in place: the simulation then holds no agent samples of its own (its batch may hold none either,
+        # WindowSource.take(agents=False)), and a restart copies none (a simulation built only to be copied into
+        # another's slots, _for_rows, has no time-major copy)
         self._tm = self._tm_base = None
         self._tracks_tm = None
-        self._pool_tracks = track_source is not None and resettable and challenge != "reactive" and not _for_rows
+        self._pool_tracks = track_source is not None and resettable and challenge != "reactive"
+        self._tracks = None
+        if not self._pool_tracks:
+            windowed = bool((batch.sim_start == self.K).all()) and batch.ego_xy.shape[1] == self.K + N + 1
+            self._tracks = replay_agents(batch, N + 1, self.K, copy=challenge == "reactive" or (resettable and not windowed))
+        self.idm = None
+        if challenge == "static" and not self._pool_tracks:  # (the pool's reads apply the rule themselves)
+            self._tracks.valid[:, :, self.K :] = False
+        elif challenge == "reactive":
+            self.idm = IDMAgents(batch, self._tracks, N, self.ego_xy[:, self.K], self.ego_heading[:, self.K], self.ego_size)
         if self._pool_tracks:
             tables, base = track_source
+            self._track_tables = tables  # (what reset_rows's simulation of the new windows reads too)
             self._tm = {name: tables[name].flatten(0, 1) for name in _TRACK_FIELDS}
             self._tm_base = base.to(self.device).long().clone()
         elif resettable and not _for_rows:
@@ -191,8 +195,8 @@ class Simulation:
             self._tm = {name: v.flatten(0, 1) for name, v in self._tracks_tm.items()}
             self._tm_base = torch.arange(B, device=self.device) * (self.K + N + 1)
         # the track fields that are views of the batch's (the windowed replay): reset_rows's assign_rows writes them
-        self._track_views = {name for name in (*_TRACK_FIELDS, "type")
-                             if _same_memory(getattr(self.tracks, name), getattr(batch, f"agent_{name}"))}
+        self._track_views = set() if self._pool_tracks else {
+            name for name in (*_TRACK_FIELDS, "type") if _same_memory(getattr(self._tracks, name), getattr(batch, f"agent_{name}"))}
         if self.idm is not None and resettable:
             self.idm.mirror = self._tracks_tm  # the IDM agents write each new sample into the time-major copy too
 
@@ -210,6 +214,21 @@ class Simulation:
         r = self.ego_xy[:, self.K] - batch.ego_xy[b, batch.sim_start]  # recorded centre -> truck centre
         perp = torch.stack([-r[:, 1], r[:, 0]], -1)  # z x r
         return v0 + (w - w0)[:, None] * perp, w
+
+    @property
+    def tracks(self) -> AgentTracks:
+        """The agents over each slot's buffer samples (:class:`~nutruck.agents.replay.AgentTracks`).  With a
+        ``track_source`` the simulation holds none: they are gathered from the pool's table (a copy, for the
+        record; the steps read one sample per slot)."""
+        if not self._pool_tracks:
+            return self._tracks
+        J = self.K + self.N + 1
+        rows = (self._tm_base[:, None] + torch.arange(J, device=self.device)).flatten()
+        out = {name: self._tm[name].index_select(0, rows).view(self.B, J, *self._tm[name].shape[1:]).movedim(1, 2)
+               for name in _TRACK_FIELDS}
+        if self.challenge == "static":  # the replay's rule: no agent from sample K on
+            out["valid"][:, :, self.K :] = False
+        return AgentTracks(**out, type=self.batch.agent_type, history=self.K)
 
     # ----- records ---------------------------------------------------------------------------------------
     def _fail_one(self, i: int, reason: str) -> None:
@@ -282,22 +301,23 @@ class Simulation:
             return
         if windows.batch_size != rows.numel():
             raise ValueError(f"{rows.numel()} rows to reset but {windows.batch_size} windows")
+        if self._pool_tracks and track_base is None:
+            raise ValueError("a simulation over a track_source needs each new window's track_base")
+        source = (self._track_tables, track_base) if self._pool_tracks else None
         fresh = Simulation(windows, self.planner, None, self.challenge, self.vehicle_name, fast=self.veh.model.fast
                            if isinstance(self.veh, DETVehicle) else True, horizon=self.N, resettable=True,
-                           _reset_components=False, _for_rows=True,
+                           _reset_components=False, _for_rows=True, track_source=source,
                            det_params=getattr(self.veh, "params", None) if self.vehicle_name == "det" else None)
         for name in self._ROW_STATE:
             put_rows(getattr(self, name), rows, getattr(fresh, name))
         for key, value in self.expert.items():
             put_rows(value, rows, fresh.expert[key])
-        for name in (*_TRACK_FIELDS, "type"):
-            if name not in self._track_views:  # (the views of the batch's fields get their rows from assign_rows below)
-                put_rows(getattr(self.tracks, name), rows, getattr(fresh.tracks, name))
-        if self._pool_tracks:
-            if track_base is None:
-                raise ValueError("a simulation over a track_source needs each new window's track_base")
+        if self._pool_tracks:  # the slots read their new windows' samples in the pool's table
             put_rows(self._tm_base, rows, track_base)
         else:
+            for name in (*_TRACK_FIELDS, "type"):
+                if name not in self._track_views:  # (the views of the batch's fields get their rows from assign_rows below)
+                    put_rows(getattr(self._tracks, name), rows, getattr(fresh._tracks, name))
             for name, value in self._tracks_tm.items():
                 put_rows(value, rows, getattr(fresh.tracks, name).movedim(2, 1))  # (R, A, J, ...) -> the slots' (R, J, A, ...)
         if self.idm is not None:  # the new windows' IDM agents (placed, with their paths and pairs) replace those rows'
@@ -316,9 +336,9 @@ class Simulation:
         history out: ``agent_history_*`` then hold the current sample alone (``K' = 1``), which saves copying
         every track's last 2 s each step where the caller does not use them (the training environment)."""
         self._slot_obs = None
-        if not self._lockstep:
+        if not self._lockstep or self._pool_tracks:  # (the pool's samples are read per slot, in lockstep too)
             obs = self._observe_slots(agent_history)
-            self._slot_obs = obs if not agent_history else None  # what refresh_observation may update in place
+            self._slot_obs = obs if not agent_history and not self._lockstep else None  # what refresh_observation may update
             return obs
         k, K, j, tr = self.k, self.K, self.K + self.k, self.tracks
         batch = self.batch
@@ -367,7 +387,7 @@ class Simulation:
     def _observe_slots(self, agent_history: bool = True, rows: torch.Tensor | None = None) -> Observation:
         """:meth:`observe` with each slot at its own step ``t[b]`` (gathers instead of slices); ``rows``: only those
         slots' gathered fields (``(R, ...)``; the simulation's buffers whole), for :meth:`refresh_observation`."""
-        K, tr, batch = self.K, self.tracks, self.batch
+        K, batch = self.K, self.batch
         b, t = (self._rows, self.t) if rows is None else (rows, self.t[rows])
         j = self.K + t  # (B,)
         h = j[:, None] + torch.arange(-K, 1, device=self.device)  # (B, K + 1) the history's buffer samples
@@ -394,7 +414,7 @@ class Simulation:
         last = (t * self.S - 1).clamp(0, max(self.N * self.S - 1, 0))  # the previous interval's last substep
         return Observation(
             step=self.k,
-            time_s=t.to(self.dtype) * DT,
+            time_s=torch.full(t.shape, self.k * DT, dtype=self.dtype, device=self.device) if self._lockstep else t.to(self.dtype) * DT,
             log_index=log_index,
             active=self.active if rows is None else self.active[rows],
             ego_xy=self.ego_xy[b, j], ego_heading=self.ego_heading[b, j], ego_vel=self.ego_vel[b, j],
@@ -405,7 +425,8 @@ class Simulation:
             vehicle=self.vehicle_name, vehicle_params=self.veh.params,
             vehicle_state=self.state, control_prev=self.u_prev,
             agent_xy=current["xy"], agent_heading=current["heading"], agent_vel=current["vel"],
-            agent_size=current["size"], agent_type=tr.type, agent_valid=current["valid"],
+            agent_size=current["size"], agent_type=batch.agent_type if self._pool_tracks else self._tracks.type,
+            agent_valid=current["valid"],
             agent_history_xy=hist("xy"), agent_history_heading=hist("heading"),
             agent_history_vel=hist("vel"), agent_history_valid=hist("valid"),
             traffic_light=tl, batch=batch,
