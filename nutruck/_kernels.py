@@ -173,6 +173,12 @@ def ptr(t: torch.Tensor | None):
     return ffi.NULL if t is None else ffi.cast(_CTYPE[t.dtype], t.data_ptr())
 
 
+def byte_ptr(t: torch.Tensor):
+    """A ``uint8_t *`` to ``t``'s first byte (any dtype; for kernels that copy bytes).  The caller keeps ``t``
+    alive during the call."""
+    return _state()["ffi"].cast("uint8_t *", t.data_ptr())
+
+
 def struct(ctype: str, **fields):
     """A new C struct ``ctype`` (e.g. ``"bk_ttc_args_f32"``) with ``fields`` set (each checked against the header's
     field types; the rest zero), passed to a kernel as a pointer."""

@@ -18,6 +18,10 @@
 const char *kernels_source_hash(void) { return NUTRUCK_SOURCE_HASH; }
 const char *kernels_native_cpu(void) { return NUTRUCK_NATIVE_CPU; }
 
+void copy_runs(int64_t n, const int64_t *dst_at, const int64_t *src_at, uint8_t *dst, const uint8_t *src, int64_t bytes) {
+  for (int64_t i = 0; i < n; i++) memcpy(dst + dst_at[i], src + src_at[i], (size_t)bytes);
+}
+
 /* the float (_f32) and double (_f64) variants: this file again with REAL defined */
 #define REAL float
 #define KN(name) name##_f32

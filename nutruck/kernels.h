@@ -21,6 +21,10 @@ const char *kernels_source_hash(void);
 const char *kernels_native_cpu(void);
 
 /* the kernels without floating-point data */
+
+/* nutruck/kernels.c, for nutruck.scenario.batch's row copies: n runs of `bytes` bytes, run i from src + src_at[i] to
+   dst + dst_at[i] (byte offsets; the runs do not overlap) */
+void copy_runs(int64_t n, const int64_t *dst_at, const int64_t *src_at, uint8_t *dst, const uint8_t *src, int64_t bytes);
 #include "metrics/lane_kernels.h"
 
 /* the raster observation's static sampling, float32 only */

@@ -14,6 +14,7 @@ from nutruck.features.lanes import current_lane
 from nutruck.geometry import norm2
 from nutruck.learning.env import TruckEnv
 from nutruck.learning.reward import _route_factor, ego_geometry, in_drivable
+from nutruck.scenario.batch import put_rows, select_rows
 from nutruck.scenario.io import load_scenarios
 
 
@@ -78,3 +79,32 @@ def test_shared_geometry_and_pool_tracks_match_the_separate_paths(scenes, challe
         if challenge == "static":
             assert not obs.agent_valid.any()
     assert restarts > 0
+
+
+def test_row_copies_are_torchs(scenes):
+    """put_rows / select_rows (one memcpy a row, the C kernel copy_runs) and WindowSource.take (one run a window) give
+    torch's index_copy_ / index_select / slices, on every dtype the batch holds; out-of-range rows fall back to
+    torch's checks."""
+    g = torch.Generator().manual_seed(3)
+    for dtype in (torch.float32, torch.float64, torch.int64, torch.int8, torch.bool):
+        src = (torch.randn(7, 5, 3, generator=g) * 50).to(dtype)
+        dst = (torch.randn(11, 5, 3, generator=g) * 50).to(dtype)
+        rows, idx = torch.tensor([9, 0, 4, 10]), torch.tensor([6, 6, 0, 3])
+        want = dst.clone().index_copy_(0, rows, src.index_select(0, idx))
+        before = _kernels.taken()["copy_runs"]
+        put_rows(dst, rows, select_rows(src, idx))
+        assert torch.equal(dst, want), dtype
+        if _kernels.library() is not None and not _kernels.disabled():
+            assert _kernels.taken()["copy_runs"] == before + 2  # the C copies ran
+        with pytest.raises(IndexError):
+            select_rows(src, torch.tensor([7]))
+    env = TruckEnv(scenes, num_envs=4, challenge="reactive", seed=0)
+    win = env.windows
+    idx, start, steps = torch.tensor([3, 0, 3, 15]), torch.tensor([0, 40, 7, 100]), torch.tensor([150, 100, 150, 30])
+    got = win.take(idx, start, steps)
+    J = win.length
+    for name, pad in win.padded.items():
+        want = pad[idx[:, None], torch.arange(J) + start[:, None]] if not name.startswith("agent_") else \
+            pad[idx[:, None, None], torch.arange(pad.shape[1])[None, :, None], (torch.arange(J) + start[:, None])[:, None]]
+        assert torch.equal(getattr(got, name), want), name
+    assert win.take(idx, start, steps, agents=False).agent_xy.shape == (4, win.padded["agent_xy"].shape[1], 0, 2)

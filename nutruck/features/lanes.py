@@ -9,7 +9,6 @@ to that lane's centreline and to the nearer of its two boundaries (only on a lan
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from types import SimpleNamespace
 
 import torch
 
@@ -106,14 +105,3 @@ def current_lane(batch: ScenarioBatch, xy: torch.Tensor, heading: torch.Tensor, 
     is_conn = batch.lane_is_connector.gather(1, safe)[:, 0] & has
     return CurrentLane(index=index, on_route=on_route, is_connector=is_conn, in_lanes=inside, **out)
 
-
-LANE_FIELDS = ("lane_valid", "lane_polygon", "lane_polygon_valid", "lane_bounds", "lane_centerline", "lane_point_valid",
-               "lane_left", "lane_right", "lane_on_route", "lane_is_connector")
-"""The :class:`ScenarioBatch` fields :func:`current_lane` reads."""
-
-
-def current_lane_rows(batch: ScenarioBatch, rows: torch.Tensor, xy: torch.Tensor, heading: torch.Tensor) -> CurrentLane:
-    """:func:`current_lane` of the scenarios ``rows`` ``(R,)`` of ``batch`` (``xy`` ``(R, 2)``, ``heading`` ``(R,)``),
-    copying only those rows' lane fields (:data:`LANE_FIELDS`; not the whole scenarios, as ``take_rows`` would)."""
-    pick = lambda v: None if v is None else v.index_select(0, rows.to(v.device))  # noqa: E731
-    return current_lane(SimpleNamespace(**{name: pick(getattr(batch, name)) for name in LANE_FIELDS}), xy, heading)

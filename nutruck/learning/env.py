@@ -25,7 +25,7 @@ import torch
 
 from ..datatypes.interfaces import ActionPlanner
 from ..features.builder import OBS_KINDS, ObservationBuilder
-from ..features.lanes import current_lane, current_lane_rows
+from ..features.lanes import current_lane
 from ..features.route import project
 from ..scenario.batch import WindowSource, collate, put_rows
 from ..scenario.schema import HISTORY_STEPS, SIM_STEPS
@@ -209,17 +209,18 @@ class TruckEnv:
             info["final_obs"] = self._observe(obs, lane, arc)
         if bool(done.any()):
             rows = done.nonzero().flatten()
-            arc[rows] = self._restart(rows)
+            arc[rows], windows = self._restart(rows)
             obs = sim.refresh_observation(obs, rows)  # the restarted slots' first observation (the others' unchanged)
-            if self.obs_kind == "vector":  # the current lane changes only in the restarted slots
-                lane.put(rows, current_lane_rows(sim.batch, rows, obs.ego_xy[rows], obs.ego_heading[rows]))
+            if self.obs_kind == "vector":  # the current lane changes only in the restarted slots (on their windows' lanes)
+                lane.put(rows, current_lane(windows, obs.ego_xy[rows], obs.ego_heading[rows]))
             out = self._observe(obs, lane, arc)
         else:
             out = self._observe(obs, lane, arc)
         return out, reward.float(), terminated, truncated, info
 
-    def _restart(self, rows: torch.Tensor) -> torch.Tensor:
-        """New windows in the slots ``rows``; returns the ego's projection on each new path ``(R,)`` (m)."""
+    def _restart(self, rows: torch.Tensor):
+        """New windows in the slots ``rows``; returns the ego's projection on each new path ``(R,)`` (m) and the
+        windows' batch (``R`` rows)."""
         scene, start, windows = self._windows(rows.numel())
         sim = self.sim
         sim.reset_rows(rows, windows, self.windows.track_base(scene, start) if self.challenge != "reactive" else None)
@@ -235,7 +236,7 @@ class TruckEnv:
         self.prev_steer[rows] = 0.0
         self.episode_return[rows] = 0.0
         self.episode_length[rows] = 0
-        return arc
+        return arc, windows
 
     # ----- resume --------------------------------------------------------------------------------------------
     @property

@@ -200,7 +200,7 @@ class _Nearby:
     def __init__(self, obs):
         self.agent = of_types(obs.agent_type, AGENT_TYPES)
         self.speed = norm2(obs.agent_vel)
-        self.reach = 0.5 * (torch.linalg.norm(obs.ego_size[:, :2], dim=-1)[:, None] + torch.linalg.norm(obs.agent_size[..., :2], dim=-1))
+        self.reach = 0.5 * (torch.linalg.norm(obs.ego_size[:, :2], dim=-1)[:, None] + norm2(obs.agent_size[..., :2].contiguous()))
         self.dist = norm2(obs.agent_xy - obs.ego_xy[:, None])
 
 

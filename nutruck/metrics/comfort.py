@@ -79,9 +79,14 @@ def savgol_rows(y: torch.Tensor, n: torch.Tensor, window: int, polyorder: int, d
     """:func:`savgol` as one batched product, each row with the matrix of its own length (for short rows of many
     lengths at once: the training reward's recent samples).  The same filter; the sums may differ from
     :func:`savgol`'s in the last bits."""
+    return torch.bmm(_row_matrices(y, n, window, polyorder, deriv, delta), y.unsqueeze(-1)).squeeze(-1)
+
+
+def _row_matrices(y: torch.Tensor, n: torch.Tensor, window: int, polyorder: int, deriv: int, delta: float) -> torch.Tensor:
+    """``(B, K, K)``: each row's :func:`savgol_matrix` of its length ``n`` (of :func:`savgol_rows` on ``y`` ``(B, K)``)."""
     K = y.shape[-1]
     M = torch.as_tensor(_savgol_stack(K, window, polyorder, deriv, float(delta)), dtype=y.dtype, device=y.device)
-    return torch.bmm(M.index_select(0, n.clamp(0, K)), y.unsqueeze(-1)).squeeze(-1)
+    return M.index_select(0, n.clamp(0, K))
 
 
 def _round(x: torch.Tensor, decimals: int) -> torch.Tensor:
@@ -128,7 +133,15 @@ def comfort_checks(accel: torch.Tensor, heading: torch.Tensor, yaw_rate: torch.T
     ``(B, K)``, ``valid`` ``(B, K)`` with the ``n`` ``(B,)`` valid samples first, ``dt`` s, ``rear_to_center``
     ``(B,)`` (nuPlan's lateral mode only).  The training reward (:mod:`nutruck.learning.reward`) runs it on the
     episode's recent samples, with ``per_row_filters`` (:func:`savgol_rows`: one product for rows of many lengths)."""
-    filt = savgol_rows if per_row_filters else savgol
+    filt = savgol
+    if per_row_filters:  # one product per signal; the rows' matrices picked once per filter (the same values)
+        picked = {}
+
+        def filt(y, n, window, polyorder, deriv=0, delta=1.0):
+            key = (window, polyorder, deriv, float(delta))
+            if key not in picked:
+                picked[key] = _row_matrices(y, n, *key)
+            return torch.bmm(picked[key], y.unsqueeze(-1)).squeeze(-1)
     dec = config.comfort_decimals
     sig = _signals(accel, yaw_rate, dt, rear_to_center, nuplan_lateral)
     lon = _round(filt(sig["lon"], n, config.accel_window, 2), dec)

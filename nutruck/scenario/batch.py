@@ -18,6 +18,7 @@ import shapely
 import torch
 from shapely import STRtree
 
+from .. import _kernels
 from .common import extend_route, reach_distance
 from .schema import CARPARK, Area, MapData, Scenario, TrafficLightState
 
@@ -495,7 +496,7 @@ def _pad_ints(rows: list[list[int]]) -> np.ndarray:
 def _pick_rows(v, idx: torch.Tensor):
     """Rows ``idx`` of one ScenarioBatch field: a tensor on its first dimension, a list or an array by position."""
     if isinstance(v, torch.Tensor):
-        return v.index_select(0, idx.to(v.device))
+        return select_rows(v, idx)
     if isinstance(v, np.ndarray):
         return v[idx.cpu().numpy()]
     if isinstance(v, list):
@@ -503,12 +504,49 @@ def _pick_rows(v, idx: torch.Tensor):
     return v
 
 
+def copy_runs(dst: torch.Tensor, dst_at: torch.Tensor, src: torch.Tensor, src_at: torch.Tensor, run: int) -> bool:
+    """Copy ``n`` runs of ``run`` elements: run ``i`` from element ``src_at[i]`` of contiguous ``src`` to element
+    ``dst_at[i]`` of contiguous ``dst`` (``(n,)`` long each, the runs in ``dst`` distinct and not overlapping), by the
+    C kernel ``copy_runs`` (``nutruck/kernels.c``, one ``memcpy`` a run: the same bytes; torch's ``index_copy_``
+    moves 1-byte elements one at a time, at about a tenth of that speed).  Returns False (nothing copied) where
+    the kernel declines: not on the CPU, not contiguous, other dtypes, offsets out of range."""
+    if not (_kernels.takes("copy_runs", dst, src, floats=False) and dst.dtype == src.dtype and dst.is_contiguous()
+            and src.is_contiguous() and dst_at.numel() == src_at.numel()):
+        return False
+    n = dst_at.numel()
+    if n == 0 or run == 0:
+        return True
+    d_lo, d_hi, s_lo, s_hi = torch.stack([*torch.aminmax(dst_at), *torch.aminmax(src_at)]).tolist()
+    if d_lo < 0 or s_lo < 0 or d_hi + run > dst.numel() or s_hi + run > src.numel():
+        return False
+    size = dst.element_size()
+    dst_b, src_b = (dst_at.long() * size).contiguous(), (src_at.long() * size).contiguous()
+    _kernels.library().copy_runs(n, _kernels.ptr(dst_b), _kernels.ptr(src_b), _kernels.byte_ptr(dst), _kernels.byte_ptr(src),
+                                 run * size)
+    return True
+
+
+def select_rows(v: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``v.index_select(0, idx)``: one ``memcpy`` a row (:func:`copy_runs`) where the kernel takes it."""
+    idx = idx.to(v.device)
+    out = torch.empty((idx.numel(), *v.shape[1:]), dtype=v.dtype, device=v.device)
+    row = math.prod(v.shape[1:])
+    if copy_runs(out, torch.arange(idx.numel(), device=v.device) * row, v, idx * row, row):
+        return out
+    return v.index_select(0, idx)
+
+
 def put_rows(dst: torch.Tensor, rows: torch.Tensor, src: torch.Tensor) -> None:
     """``dst[rows] = src`` in place, for distinct ``rows`` ``(R,)`` long and ``src`` broadcastable to ``(R,
-    *dst.shape[1:])`` (cast to ``dst``'s dtype and device): one ``index_copy_``, a slice copy per row (the indexed
-    assignment's element-wise kernel is 10-30x slower on rows of many elements, e.g. a slot's tracks)."""
+    *dst.shape[1:])`` (cast to ``dst``'s dtype and device): one ``memcpy`` a row (:func:`copy_runs`), else one
+    ``index_copy_`` (the indexed assignment's element-wise kernel is 10-30x slower on rows of many elements, e.g. a
+    slot's tracks)."""
     rows = rows.to(dst.device)
-    dst.index_copy_(0, rows, src.to(device=dst.device, dtype=dst.dtype).expand(rows.numel(), *dst.shape[1:]))
+    src = src.to(device=dst.device, dtype=dst.dtype)
+    row = math.prod(dst.shape[1:])
+    if src.shape == (rows.numel(), *dst.shape[1:]) and copy_runs(dst, rows * row, src, torch.arange(rows.numel()) * row, row):
+        return
+    dst.index_copy_(0, rows, src.expand(rows.numel(), *dst.shape[1:]))
 
 
 def take_rows(batch: ScenarioBatch, idx: torch.Tensor) -> ScenarioBatch:
@@ -583,10 +621,17 @@ class WindowSource:
                 # the time dim and those after it as one (the samples' values contiguous): the window starting at
                 # each sample is then a run of J samples of that flat dim (one gather, no transposing copy)
                 inner = math.prod(pad.shape[dim + 1:])
-                flat = pad.reshape(*pad.shape[:dim], pad.shape[dim] * inner)
-                win = flat.unfold(dim, J * inner, inner)  # (..., T' - J + 1, J inner)
-                x = win[idx, :, start] if dim == 2 else win[idx, start]  # padded start - history + history = start
-                kw[f.name] = x.reshape(R, *pad.shape[1:dim], J, *pad.shape[dim + 1:])
+                shape = (R, *pad.shape[1:dim], J, *pad.shape[dim + 1:])
+                # the window of row idx starting at sample start (padded start - history + history = start): one
+                # run of J inner values per row (per row and agent), one memcpy each
+                lead = idx if dim == 1 else (idx[:, None] * pad.shape[1] + torch.arange(pad.shape[1], device=dev)).flatten()
+                at = (lead * pad.shape[dim] + (start if dim == 1 else start.repeat_interleave(pad.shape[1]))) * inner
+                x = torch.empty(shape, dtype=pad.dtype, device=dev)
+                if not copy_runs(x, torch.arange(lead.numel(), device=dev) * (J * inner), pad, at, J * inner):
+                    flat = pad.reshape(*pad.shape[:dim], pad.shape[dim] * inner)
+                    win = flat.unfold(dim, J * inner, inner)  # (..., T' - J + 1, J inner)
+                    x = (win[idx, :, start] if dim == 2 else win[idx, start]).reshape(shape)
+                kw[f.name] = x
             else:
                 kw[f.name] = _pick_rows(v, idx)
         kw.update(sim_start=torch.full((R,), self.history, dtype=torch.long, device=dev), sim_steps=steps.to(dev).long(),
