@@ -87,8 +87,8 @@ def test_row_copies_are_torchs(scenes):
     torch's checks."""
     g = torch.Generator().manual_seed(3)
     for dtype in (torch.float32, torch.float64, torch.int64, torch.int8, torch.bool):
-        src = (torch.randn(7, 5, 3, generator=g) * 50).to(dtype)
-        dst = (torch.randn(11, 5, 3, generator=g) * 50).to(dtype)
+        src = (torch.randn(7, 128, 160, generator=g) * 50).to(dtype)  # (rows of 20,480: copy_runs takes them)
+        dst = (torch.randn(11, 128, 160, generator=g) * 50).to(dtype)
         rows, idx = torch.tensor([9, 0, 4, 10]), torch.tensor([6, 6, 0, 3])
         want = dst.clone().index_copy_(0, rows, src.index_select(0, idx))
         before = _kernels.taken()["copy_runs"]

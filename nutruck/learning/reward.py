@@ -276,7 +276,8 @@ def _ttc_fails(obs, corners: torch.Tensor, c: RewardConfig, near: _Nearby | None
     speed = torch.linalg.norm(obs.ego_vel, dim=-1)
     ego_v = speed[:, None] * torch.stack([torch.cos(obs.ego_heading), torch.sin(obs.ego_heading)], -1)
     a_speed = torch.where(near.agent, near.speed, torch.zeros_like(obs.agent_heading))
-    a_v = a_speed[..., None] * torch.stack([torch.cos(obs.agent_heading), torch.sin(obs.agent_heading)], -1)
+    # the agents' cos / sin over the whole (B, A) table (torch's values there), their velocities only where listed
+    a_cos, a_sin = torch.cos(obs.agent_heading), torch.sin(obs.agent_heading)
     horizon = c.ttc_step * c.ttc_horizon_steps
     reach = near.reach + horizon * (speed[:, None] + a_speed)
     cand = obs.agent_valid & (near.dist <= reach) & (speed > c.ttc_stopped_speed)[:, None]
@@ -284,7 +285,8 @@ def _ttc_fails(obs, corners: torch.Tensor, c: RewardConfig, near: _Nearby | None
     fail = torch.zeros(B, dtype=torch.bool, device=corners.device)
     if bi.numel():
         xy, heading, size = obs.agent_xy[bi, ai], obs.agent_heading[bi, ai], obs.agent_size[bi, ai, :2]
-        shift = (a_v[bi, ai] - ego_v[bi]) * c.ttc_step
+        a_spd = a_speed[bi, ai]
+        shift = (torch.stack([a_spd * a_cos[bi, ai], a_spd * a_sin[bi, ai]], -1) - ego_v[bi]) * c.ttc_step
         if _kernels.takes("reward_ttc", corners, xy, heading, size, shift, norm2="fused", finite=True,
                          when=c.ttc_horizon_steps > 0):
             return _box_hits(B, bi, corners, xy, heading, size, shift, c.ttc_horizon_steps)

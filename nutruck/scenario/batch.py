@@ -526,13 +526,19 @@ def copy_runs(dst: torch.Tensor, dst_at: torch.Tensor, src: torch.Tensor, src_at
     return True
 
 
+_COPY_BYTES = 1 << 16
+"""The smallest copy :func:`put_rows` and :func:`select_rows` give :func:`copy_runs` (below it the checks cost more
+than torch's element-wise copy)."""
+
+
 def select_rows(v: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """``v.index_select(0, idx)``: one ``memcpy`` a row (:func:`copy_runs`) where the kernel takes it."""
     idx = idx.to(v.device)
-    out = torch.empty((idx.numel(), *v.shape[1:]), dtype=v.dtype, device=v.device)
     row = math.prod(v.shape[1:])
-    if copy_runs(out, torch.arange(idx.numel(), device=v.device) * row, v, idx * row, row):
-        return out
+    if idx.numel() * row * v.element_size() >= _COPY_BYTES:
+        out = torch.empty((idx.numel(), *v.shape[1:]), dtype=v.dtype, device=v.device)
+        if copy_runs(out, torch.arange(idx.numel(), device=v.device) * row, v, idx * row, row):
+            return out
     return v.index_select(0, idx)
 
 
@@ -544,7 +550,8 @@ def put_rows(dst: torch.Tensor, rows: torch.Tensor, src: torch.Tensor) -> None:
     rows = rows.to(dst.device)
     src = src.to(device=dst.device, dtype=dst.dtype)
     row = math.prod(dst.shape[1:])
-    if src.shape == (rows.numel(), *dst.shape[1:]) and copy_runs(dst, rows * row, src, torch.arange(rows.numel()) * row, row):
+    if (rows.numel() * row * dst.element_size() >= _COPY_BYTES and src.shape == (rows.numel(), *dst.shape[1:])
+            and copy_runs(dst, rows * row, src, torch.arange(rows.numel(), device=dst.device) * row, row)):
         return
     dst.index_copy_(0, rows, src.expand(rows.numel(), *dst.shape[1:]))
 
