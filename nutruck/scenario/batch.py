@@ -509,9 +509,10 @@ def copy_runs(dst: torch.Tensor, dst_at: torch.Tensor, src: torch.Tensor, src_at
     ``dst_at[i]`` of contiguous ``dst`` (``(n,)`` long each, the runs in ``dst`` distinct and not overlapping), by the
     C kernel ``copy_runs`` (``nutruck/kernels.c``, one ``memcpy`` a run: the same bytes; torch's ``index_copy_``
     moves 1-byte elements one at a time, at about a tenth of that speed).  Returns False (nothing copied) where
-    the kernel declines: not on the CPU, not contiguous, other dtypes, offsets out of range."""
+    the kernel declines: not on the CPU, not contiguous, other dtypes, one storage, offsets out of range."""
     if not (_kernels.takes("copy_runs", dst, src, floats=False) and dst.dtype == src.dtype and dst.is_contiguous()
-            and src.is_contiguous() and dst_at.numel() == src_at.numel()):
+            and src.is_contiguous() and dst_at.numel() == src_at.numel()
+            and dst.untyped_storage().data_ptr() != src.untyped_storage().data_ptr()):  # (memcpy: no aliasing)
         return False
     n = dst_at.numel()
     if n == 0 or run == 0:
