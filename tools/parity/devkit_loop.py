@@ -26,17 +26,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from devkit_side import (  # noqa: E402
     build_scenarios,
     challenge_of,
-    make_controller,
-    make_observation,
     make_planner,
+    make_simulation,
     metrics_config,
 )
 from nuplan.planning.script.builders.metric_builder import build_metrics_engines  # noqa: E402
-from nuplan.planning.simulation.simulation import Simulation  # noqa: E402
-from nuplan.planning.simulation.simulation_setup import SimulationSetup  # noqa: E402
-from nuplan.planning.simulation.simulation_time_controller.step_simulation_time_controller import (  # noqa: E402
-    StepSimulationTimeController,
-)
 
 
 def clock() -> tuple[float, float]:
@@ -54,9 +48,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
     (scenario,) = build_scenarios(Path(args.logs), [args.log_name])
-    setup = SimulationSetup(StepSimulationTimeController(scenario), make_observation(args.observation, scenario),
-                            make_controller("two_stage", scenario), scenario)
-    sim = Simulation(setup, simulation_history_buffer_duration=2.0)
+    sim = make_simulation(scenario, args.observation, "two_stage")
     planner = make_planner(args.planner, scenario)
     w0, c0 = clock()
     planner.initialize(sim.initialize())

@@ -272,6 +272,14 @@ def make_observation(name: str, scenario):
     raise ValueError(name)
 
 
+def make_simulation(scenario, observation: str, controller: str):
+    """The devkit's closed loop of one scenario: its step time controller, the observation, the ego controller and
+    a 2 s history buffer (what nuPlan's simulation builder makes)."""
+    setup = SimulationSetup(StepSimulationTimeController(scenario), make_observation(observation, scenario),
+                            make_controller(controller, scenario), scenario)
+    return Simulation(setup, simulation_history_buffer_duration=2.0)
+
+
 def challenge_of(observation: str) -> str:
     return "closed_loop_reactive_agents" if observation == "idm_agents" else "closed_loop_nonreactive_agents"
 
@@ -400,9 +408,7 @@ def run(args) -> dict:
         if scenario.get_number_of_iterations() != want:
             raise SystemExit(f"{scenario.log_name}: {scenario.get_number_of_iterations()} iterations, the log's"
                              f" window has {want} (scenario type {scenario.scenario_type!r})")
-        setup = SimulationSetup(StepSimulationTimeController(scenario), make_observation(args.observation, scenario),
-                                make_controller(args.controller, scenario), scenario)
-        sim = Simulation(setup, simulation_history_buffer_duration=2.0)
+        sim = make_simulation(scenario, args.observation, args.controller)
         planner = make_planner(args.planner, scenario, trace=bool(args.trace))
         planner.initialize(sim.initialize())
         plans = []

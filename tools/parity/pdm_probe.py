@@ -25,12 +25,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from devkit_side import build_scenarios, make_controller, make_observation, make_planner  # noqa: E402
-from nuplan.planning.simulation.simulation import Simulation  # noqa: E402
-from nuplan.planning.simulation.simulation_setup import SimulationSetup  # noqa: E402
-from nuplan.planning.simulation.simulation_time_controller.step_simulation_time_controller import (  # noqa: E402
-    StepSimulationTimeController,
-)
+from devkit_side import build_scenarios, make_planner, make_simulation  # noqa: E402
 
 
 def _object(obj) -> dict:
@@ -86,9 +81,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
     (scenario,) = build_scenarios(Path(args.logs), [args.log_name])
-    setup = SimulationSetup(StepSimulationTimeController(scenario), make_observation(args.observation, scenario),
-                            make_controller("two_stage", scenario), scenario)
-    sim = Simulation(setup, simulation_history_buffer_duration=2.0)
+    sim = make_simulation(scenario, args.observation, "two_stage")
     planner = make_planner("pdm_closed", scenario)
     record: dict = {}
     instrument(planner, record)
