@@ -27,7 +27,9 @@ def test_the_main_table_carries_the_papers_rule_based_planr1_and_carl_rows():
 def test_a_table_runs_writes_and_resumes(tmp_path, monkeypatch):
     table = Table("t", "A test table", ("static", "nonreactive"), ("CLS", "NRS"),
                   (Row({"Planner": "expert", "Controller": "PP"}, "expert", "pure-pursuit", "det", {"Static CLS": 50.0}),
-                   Row({"Planner": "missing", "Controller": "PP"}, "no-such-planner", "pure-pursuit", "det")))
+                   Row({"Planner": "missing", "Controller": "PP"}, "no-such-planner", "pure-pursuit", "det"),
+                   *(Row({"Planner": "Plan-R1", "Controller": c}, "planr1", c, "det", checkpoint="checkpoints/none.pt")
+                     for c in ("ilqr", "ilqr-s"))))
     monkeypatch.setitem(paper.TABLES, "t", table)
     scenes = [straight_scenario("a", speed=6.0), straight_scenario("b", speed=9.0)]
     files = paper_tables(tmp_path, {"set": scenes}, ["t"], progress=False)
@@ -38,6 +40,7 @@ def test_a_table_runs_writes_and_resumes(tmp_path, monkeypatch):
     assert 90.0 < frame.loc[0, "Static CLS"] <= 100.0 and frame.loc[0, "Nonreactive NRS"] == 100.0
     md = (tmp_path / "t-set.md").read_text()
     assert "/ 50.00" in md and "no-such-planner" in md
+    assert md.count("planr1: checkpoints/none.pt (not trained)") == 1  # one note for the untrained policy's two rows
     calls = []
     real = paper.run_benchmark
     monkeypatch.setattr(paper, "run_benchmark", lambda *a, **k: calls.append(r := real(*a, **k)) or r)

@@ -137,8 +137,8 @@ def paper_tables(out: Path, scenario_sets: dict[str, list[Scenario]], names: lis
                 continue
             results = {}
             rows = [r for r in table.rows if r.planner in PLANNERS and (r.checkpoint is None or r.checkpoint_path.is_file())]
-            missing = sorted({r.planner for r in table.rows} - {r.planner for r in rows})
-            missing += sorted(f"{r.checkpoint} (not trained)" for r in table.rows if r.planner in PLANNERS and r not in rows)
+            missing = sorted({r.planner for r in table.rows if r.planner not in PLANNERS})
+            missing += sorted({f"{r.planner}: {r.checkpoint} (not trained)" for r in table.rows if r.planner in PLANNERS and r not in rows})
             table = replace(table, rows=tuple(rows))
             stem = out / f"{name}-{set_name}"
             if not rows:
