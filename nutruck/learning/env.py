@@ -131,10 +131,19 @@ class TruckEnv:
         scene, start, steps = self.sampler.draw(count)
         return scene.to(self.device), start.to(self.device), self._take(scene, start, steps)
 
+    @property
+    def _reads_pool(self) -> bool:
+        """The slots read the replayed agents' samples from the pool's time-major table (a restart copies none, the
+        windows carry none); not reactive, whose IDM agents start from the windows' tracks and edit them."""
+        return self.challenge != "reactive"
+
     def _take(self, scene: torch.Tensor, start: torch.Tensor, steps: torch.Tensor):
-        """The windows' batch; without the agents' samples where the slots read them from the pool's time-major
-        table (not reactive, whose IDM agents start from the windows' tracks)."""
-        return self.windows.take(scene, start, steps, agents=self.challenge == "reactive")
+        """The windows' batch (without the agents' samples where :attr:`_reads_pool`)."""
+        return self.windows.take(scene, start, steps, agents=not self._reads_pool)
+
+    def _track_base(self, scene: torch.Tensor, start: torch.Tensor) -> torch.Tensor | None:
+        """Each window's first row in the pool's time-major table where :attr:`_reads_pool`, else None."""
+        return self.windows.track_base(scene, start) if self._reads_pool else None
 
     def _paths(self, sim: Simulation, rows: torch.Tensor):
         return self.builder.paths(sim.expert["xy"][rows], sim.expert["valid"][rows], sim.batch.sim_start[rows], sim.steps[rows],
@@ -152,9 +161,7 @@ class TruckEnv:
     def _build(self, batch) -> None:
         """A new simulation of the slots' windows ``batch``, every slot at its first step."""
         B = self.num_envs
-        # the slots read the replayed agents' samples from the pool's time-major table (not reactive, whose IDM
-        # agents edit their tracks): a restart copies none
-        source = None if self.challenge == "reactive" else (self.windows.time_major(), self.windows.track_base(self.scene, self.start))
+        source = (self.windows.time_major(), self._track_base(self.scene, self.start)) if self._reads_pool else None
         self.sim = Simulation(batch, self._given, None, self.challenge, "det", det_params=self._det_params, horizon=self.window_steps,
                               resettable=True, track_source=source)
         f = dict(dtype=self.sim.dtype, device=self.device)
@@ -223,7 +230,7 @@ class TruckEnv:
         windows' batch (``R`` rows)."""
         scene, start, windows = self._windows(rows.numel())
         sim = self.sim
-        sim.reset_rows(rows, windows, self.windows.track_base(scene, start) if self.challenge != "reactive" else None)
+        sim.reset_rows(rows, windows, self._track_base(scene, start))
         self.scene[rows] = scene
         self.start[rows] = start
         pts, ok, cum = self._paths(sim, rows)
