@@ -248,3 +248,15 @@ def test_self_play_has_no_rollover_factor():
         RLConfig(rollout="self-play", rollover=True)
     with pytest.raises(ValueError, match="rollout"):
         RLConfig(rollout="tokens")
+
+
+def test_the_rollover_option_multiplies_the_reward_by_the_no_rollover_factor():
+    vocab = grid_vocabulary()
+    model = small_model(vocab, seed=1)
+    runs = [closed_loop_rollout(model, vocab, collate(scenes()), config(rollover=r), torch.Generator().manual_seed(0))
+            for r in (False, True)]
+    plain, safe = runs[0].reward, runs[1].reward
+    assert "nrs" not in plain and ((safe["nrs"] >= 0) & (safe["nrs"] <= 1)).all()
+    ltr = runs[1].sim.ltr.view(4, runs[1].sim.N, runs[1].sim.S)[:, : DECISIONS * 5].abs().reshape(4, DECISIONS, -1).amax(-1)
+    torch.testing.assert_close(safe["nrs"], (1 - ((ltr - 0.5) / 0.4).clamp(0, 1)).float(), rtol=0, atol=1e-6)
+    torch.testing.assert_close(safe["reward"], plain["reward"] * safe["nrs"], rtol=0, atol=1e-6)

@@ -343,9 +343,9 @@ class IntervalStates:
     ltr: torch.Tensor | None = None  # (B, D) max |LTR| over each interval (the rollover option)
 
 
-def simulated_states(sim: Simulation, decisions: int) -> IntervalStates:
+def simulated_states(sim: Simulation, decisions: int, with_ltr: bool = False) -> IntervalStates:
     """The reward's states from a closed-loop run of ``decisions`` 0.5 s decisions: the simulated ego and the
-    simulated (or replayed) objects of the tracks."""
+    simulated (or replayed) objects of the tracks; ``with_ltr``: the truck's max |LTR| per interval too."""
     D, K, B = decisions, sim.K, sim.B
     f = dict(dtype=torch.float32, device=sim.device)
     samples = torch.arange(-1, D + 1, device=sim.device) * INTERVAL_STEPS           # interval ends -0.5 s .. D * 0.5 s
@@ -357,7 +357,7 @@ def simulated_states(sim: Simulation, decisions: int) -> IntervalStates:
     ex = sim.expert
     j = (sim.batch.sim_start[:, None] + samples[None, 1:]).clamp(max=ex["xy"].shape[1] - 1)
     ltr = None
-    if sim.ltr is not None:
+    if with_ltr:
         S = sim.S
         ltr = sim.ltr.view(B, sim.N, S)[:, : D * INTERVAL_STEPS].reshape(B, D, INTERVAL_STEPS * S).abs().amax(-1).to(**f)
     return IntervalStates(
@@ -372,7 +372,8 @@ def simulated_states(sim: Simulation, decisions: int) -> IntervalStates:
 def planr1_reward(sim: Simulation, sampler: GroupSampler, config: RLConfig) -> dict[str, torch.Tensor]:
     """The original's reward per 0.5 s interval of a closed-loop run (:func:`interval_reward` on
     :func:`simulated_states`)."""
-    return interval_reward(simulated_states(sim, len(sampler.sampled)), sim.batch, sampler.inputs, sampler.agents.center, config)
+    states = simulated_states(sim, len(sampler.sampled), with_ltr=config.rollover)
+    return interval_reward(states, sim.batch, sampler.inputs, sampler.agents.center, config)
 
 
 def interval_reward(st: IntervalStates, batch: ScenarioBatch, inputs: PlanR1Inputs, centre: torch.Tensor,
