@@ -14,7 +14,6 @@ from engine_scenarios import straight_scenario
 from kernel_checks import fast, kernel_calls, torch_only, without_library
 
 from nutruck import _kernels
-from nutruck.agents import _idm_kernels
 from nutruck.control import LogPlaybackController, PurePursuitController
 from nutruck.planning.expert import ExpertPlanner
 from nutruck.scenario.batch import collate
@@ -117,8 +116,6 @@ def test_leaders_match_torch_on_scrambled_states(which, dtype, monkeypatch):
 def test_falls_back_to_torch_without_the_library(monkeypatch):
     batch = scenes("few", torch.float32)
     # the ego played back from the log, so that both runs see the same ego (the truck's own fast path is not exact)
-    # (the lane boxes come from the batch's lane_bounds where it has the map's lane polygons, as collate's
-    # batches do: idm_lane_boxes serves batches without them, test_lane_boxes_match_torch checks it)
     got = fast(simulate, batch, ExpertPlanner(), LogPlaybackController(), challenge="reactive", kernels=("idm_leaders",))
     without_library(monkeypatch)
     with kernel_calls() as calls:
@@ -134,24 +131,6 @@ def test_takes_only_cpu_float_without_grad():
     assert not _kernels.takes("idm_leaders", x.half())
     assert not _kernels.takes("idm_leaders", x, torch.zeros(3, dtype=torch.float64))
     assert not _kernels.takes("idm_leaders", torch.zeros(3, requires_grad=True))
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_lane_boxes_match_torch(dtype):
-    batch = collate(load_scenarios(), dtype=dtype)
-    left, right, pts, pv = batch.lane_left.clone(), batch.lane_right, batch.lane_centerline, batch.lane_point_valid.clone()
-    pv[0, 0] = False  # a lane without points: the dtype's largest value, grown
-    pv[0, 1, 1:] = False  # a single point
-    left[0, 2, 0, 0] = float("nan")  # NaN wins, as in torch's amin / amax
-    pv[0, 2, 0] = True
-    big = torch.finfo(dtype).max
-    ext = torch.stack([left, right, pts], 2)
-    m = pv[:, :, None, :, None].expand_as(ext)
-    lo = torch.where(m, ext, torch.full_like(ext, big)).amin((2, 3)) - 2.0
-    hi = torch.where(m, ext, torch.full_like(ext, -big)).amax((2, 3)) + 2.0
-    c_lo, c_hi = _idm_kernels.lane_boxes(left, right, pts, pv, 2.0)
-    assert torch.equal(lo.nan_to_num(), c_lo.nan_to_num()) and torch.equal(hi.nan_to_num(), c_hi.nan_to_num())
-    assert torch.equal(lo.isnan(), c_lo.isnan()) and bool(c_lo[0, 2].isnan().any())
 
 
 def test_pairs_by_group_equal_the_dense_nonzero():

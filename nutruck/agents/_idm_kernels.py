@@ -1,5 +1,4 @@
-"""The C kernels of the leader search of the IDM agents (:meth:`nutruck.agents.idm.IDMAgents._leaders`) on CPU,
-and the lanes' bounding boxes of their placement (:func:`lane_boxes`, exact: only comparisons), in
+"""The C kernels of the leader search of the IDM agents (:meth:`nutruck.agents.idm.IDMAgents._leaders`) on CPU, in
 ``nutruck/agents/idm_kernels.c``.
 
 A faithful transcription of the torch code, bit for bit, agent by agent instead of over padded pair
@@ -72,20 +71,6 @@ def candidates(*, size, alive, ahead, back, win, coarse_len, fine_len, stride, c
     fn = variant("idm_candidates", dt_)
     parallel(lambda lo, hi: fn(args, lo, hi), n, _MIN_ROWS_PER_THREAD)
     return cnt, (fobj, fkey, farc, flat, fdx, fdy, foh)
-
-
-def lane_boxes(left: torch.Tensor, right: torch.Tensor, center: torch.Tensor, valid: torch.Tensor, snap: float):
-    """``(lo, hi)`` ``(B, L, 2)``: the bounding box of each lane's valid boundary and centreline points
-    (``(B, L, P, 2)``, ``valid`` ``(B, L, P)``) grown by ``snap``, as ``amin`` / ``amax`` over the points masked
-    by the dtype's largest value give it."""
-    B, L, P, _ = center.shape
-    dt_ = center.dtype
-    lo, hi = torch.empty(B, L, 2, dtype=dt_), torch.empty(B, L, 2, dtype=dt_)
-    fn = variant("idm_lane_boxes", dt_)
-    keep = (left.contiguous(), right.contiguous(), center.contiguous(), valid.contiguous())
-    args = [P] + [_ptr(x) for x in keep] + [torch.finfo(dt_).max, snap, _ptr(lo), _ptr(hi)]
-    parallel(lambda i0, i1: fn(i0, i1, *args), B * L, 1024)
-    return lo, hi
 
 
 def choose(*, size, ahead, cnt, fine, cos, sin, o_len, o_wid, o_speed, gap, vlead) -> None:

@@ -197,8 +197,6 @@ class IDMAgents:
         if own:  # the map's own lane areas (nuPlan's point-in-lane test), which may reach past the boundaries
             lo = batch.lane_bounds[..., :2].to(xy.dtype) - p.connector_snap
             hi = batch.lane_bounds[..., 2:].to(xy.dtype) + p.connector_snap
-        elif _kernels.takes("idm_lane_boxes", pts, batch.lane_left, batch.lane_right):
-            lo, hi = _idm_kernels.lane_boxes(batch.lane_left, batch.lane_right, pts, pv_all, p.connector_snap)
         else:
             big = torch.finfo(pts.dtype).max
             P = pts.shape[2]

@@ -264,28 +264,6 @@ void KN(idm_candidates)(const KN(idm_candidates_args) *args, int64_t i0, int64_t
   }
 }
 
-/* lanes [i0, i1) of (n, P, 2) boundaries and centrelines: the bounding box of their valid points grown by snap
-   (torch's amin / amax: NaN wins; no valid point: the dtype's largest value) */
-void KN(idm_lane_boxes)(int64_t i0, int64_t i1, int64_t P, const REAL *left, const REAL *right, const REAL *center,
-                        const uint8_t *valid, REAL big, REAL snap, REAL *lo, REAL *hi) {
-  for (long i = i0; i < i1; i++) {
-    REAL l0 = big, l1 = big, h0 = -big, h1 = -big;
-    const REAL* lines[3] = {left + i * P * 2, right + i * P * 2, center + i * P * 2};
-    for (int c = 0; c < 3; c++) {
-      for (long j = 0; j < P; j++) {
-        if (!valid[i * P + j]) continue;
-        const REAL x = lines[c][2 * j], y = lines[c][2 * j + 1];
-        l0 = x < l0 || isnan(x) ? (isnan(l0) ? l0 : x) : l0;
-        l1 = y < l1 || isnan(y) ? (isnan(l1) ? l1 : y) : l1;
-        h0 = x > h0 || isnan(x) ? (isnan(h0) ? h0 : x) : h0;
-        h1 = y > h1 || isnan(y) ? (isnan(h1) ? h1 : y) : h1;
-      }
-    }
-    lo[2 * i] = l0 - snap; lo[2 * i + 1] = l1 - snap;
-    hi[2 * i] = h0 + snap; hi[2 * i + 1] = h1 + snap;
-  }
-}
-
 /* agents [i0, i1): the nearest hit among the fine candidates (equal gaps: the nearest along the path, then
    object order) replaces the gap when nearer */
 void KN(idm_choose)(const KN(idm_choose_args) *args, int64_t i0, int64_t i1) {

@@ -50,7 +50,3 @@ typedef struct {
 
 void KN(idm_choose)(const KN(idm_choose_args) *args, int64_t i0, int64_t i1);
 
-/* lanes [i0, i1) of (n, P, 2) boundaries and centrelines: the bounding box of their valid points grown by snap
-   (torch's amin / amax: NaN wins; no valid point: big, the dtype's largest value) -> lo, hi (n, 2) */
-void KN(idm_lane_boxes)(int64_t i0, int64_t i1, int64_t P, const REAL *left, const REAL *right, const REAL *center,
-                        const uint8_t *valid, REAL big, REAL snap, REAL *lo, REAL *hi);
